@@ -1,0 +1,12 @@
+"""calligrax: a simulated xArm7 learns Japanese calligraphy from demonstrations.
+
+Importing calligrax turns off XLA's CPU fusion emitters (see `calligrax._platform`),
+which makes MJX on the CPU about 100x faster with jax 0.10. It must happen before
+jax creates its CPU backend, so import calligrax before you touch jax arrays.
+"""
+
+from calligrax import _platform
+
+_platform.configure_xla()
+
+__version__ = "0.1.0"

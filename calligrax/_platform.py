@@ -1,0 +1,31 @@
+"""Platform defaults that calligrax applies before jax starts.
+
+With jax 0.10 on the CPU, XLA's fusion emitters make MJX graphs pathologically slow
+(`mjx.kinematics` vmapped over 64: 1628 ms with them, 0.67 ms without; compile of a
+100-step scan: 225 s vs 12 s). The flag only affects XLA's CPU backend, so setting it
+leaves the GPU path untouched. A user's own choice in XLA_FLAGS always wins.
+"""
+
+from __future__ import annotations
+
+import os
+
+CPU_FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
+_FLAG_NAME = "xla_cpu_use_fusion_emitters"
+
+
+def configure_xla(environ: dict[str, str] | None = None) -> str:
+    """Adds the CPU fast-path flag to XLA_FLAGS unless the user already set it.
+
+    Args:
+      environ: the environment to edit (default `os.environ`).
+
+    Returns:
+      The resulting XLA_FLAGS value.
+    """
+    env = os.environ if environ is None else environ
+    flags = env.get("XLA_FLAGS", "")
+    if _FLAG_NAME not in flags:
+        flags = f"{flags} {CPU_FAST_FLAG}".strip()
+        env["XLA_FLAGS"] = flags
+    return flags

@@ -1,0 +1,29 @@
+"""Shared CLI plumbing: one-line errors and non-zero exits, never tracebacks for user mistakes."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from calligrax.errors import CalligraxError
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse that reports a wrong flag in one line and exits 2."""
+
+    def error(self, message: str) -> None:  # noqa: D102
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def run_main(main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> None:
+    """Runs `main`, turning a `CalligraxError` into one line on stderr and exit code 1."""
+    try:
+        code = main(argv)
+    except CalligraxError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+    sys.exit(code or 0)
