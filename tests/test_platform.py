@@ -1,0 +1,41 @@
+"""The CPU fast path: calligrax turns XLA's fusion emitters off unless the user chose otherwise."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+from calligrax import _platform
+
+
+def test_adds_flag_to_empty_environment():
+    env: dict[str, str] = {}
+    assert _platform.configure_xla(env) == _platform.CPU_FAST_FLAG
+    assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=false"
+
+
+def test_keeps_other_flags():
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    _platform.configure_xla(env)
+    assert env["XLA_FLAGS"].split() == [
+        "--xla_force_host_platform_device_count=4",
+        "--xla_cpu_use_fusion_emitters=false",
+    ]
+
+
+def test_user_choice_wins():
+    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+    _platform.configure_xla(env)
+    assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+
+
+def test_import_sets_flag_before_jax_backend_starts():
+    code = (
+        "import os, calligrax, jax, jax.numpy as jnp; jnp.zeros(1).block_until_ready();"
+        "print(os.environ['XLA_FLAGS'])"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "--xla_cpu_use_fusion_emitters=false" in out.stdout
