@@ -8,5 +8,6 @@ jax creates its CPU backend, so import calligrax before you touch jax arrays.
 from calligrax import _platform
 
 _platform.configure_xla()
+_platform.import_mjx_quietly()
 
 __version__ = "0.1.0"

@@ -29,3 +29,17 @@ def configure_xla(environ: dict[str, str] | None = None) -> str:
         flags = f"{flags} {CPU_FAST_FLAG}".strip()
         env["XLA_FLAGS"] = flags
     return flags
+
+
+def import_mjx_quietly() -> None:
+    """Imports `mujoco.mjx` with its start-up prints silenced.
+
+    mujoco-mjx prints "Failed to import warp" to stdout when the optional MuJoCo Warp
+    backend is absent, which it always is here (calligrax uses the JAX implementation);
+    the message would otherwise lead every CLI's output.
+    """
+    import contextlib  # noqa: PLC0415
+    import io  # noqa: PLC0415
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        import mujoco.mjx  # noqa: F401, PLC0415

@@ -48,7 +48,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     args = parser.parse_args()
     results = {}
-    for label, flags in (("fast (default)", None), ("fusion emitters on", "--xla_cpu_use_fusion_emitters=true")):
+    for label, flags in (
+        ("fast (default)", None),
+        ("fusion emitters on", "--xla_cpu_use_fusion_emitters=true"),
+    ):
         env = dict(os.environ)
         env.pop("XLA_FLAGS", None)
         if flags:
@@ -60,10 +63,14 @@ def main() -> None:
     print(f"{'setting':22s} {'kin ms':>9s} {'kin 1st s':>10s} {'scan ms':>9s} {'scan 1st s':>11s}")
     for label, r in results.items():
         k, s = r["kinematics"], r["step_scan"]
-        print(f"{label:22s} {k['median_ms']:9.2f} {k['first_call_s']:10.1f} {s['median_ms']:9.1f} {s['first_call_s']:11.1f}")
+        print(
+            f"{label:22s} {k['median_ms']:9.2f} {k['first_call_s']:10.1f} {s['median_ms']:9.1f} {s['first_call_s']:11.1f}"
+        )
     fast, slow = results["fast (default)"], results["fusion emitters on"]
-    print(f"speed-up: kinematics {slow['kinematics']['median_ms'] / fast['kinematics']['median_ms']:.0f}x, "
-          f"step scan {slow['step_scan']['median_ms'] / fast['step_scan']['median_ms']:.0f}x")
+    print(
+        f"speed-up: kinematics {slow['kinematics']['median_ms'] / fast['kinematics']['median_ms']:.0f}x, "
+        f"step scan {slow['step_scan']['median_ms'] / fast['step_scan']['median_ms']:.0f}x"
+    )
 
 
 if __name__ == "__main__":

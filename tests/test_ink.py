@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import calligrax  # noqa: F401  (sets the CPU XLA flag before jax starts)
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import calligrax  # noqa: F401  (sets the CPU XLA flag before jax starts)
 from calligrax import ink
 
 CFG = ink.InkConfig()
@@ -43,7 +43,9 @@ def test_fast_segment_is_continuous_with_constant_width():
     depth = 0.001
     canvas = np.asarray(_seg(ink.blank_canvas(CFG), [0.006, 0.0, -depth], [-0.006, 0.0, -depth]))
     # The segment runs along paper x, i.e. down the rows, at y = 0 (between cols 149 and 150).
-    rows = slice(int((CFG.half_size - 0.005) / CFG.resolution), int((CFG.half_size + 0.005) / CFG.resolution))
+    rows = slice(
+        int((CFG.half_size - 0.005) / CFG.resolution), int((CFG.half_size + 0.005) / CFG.resolution)
+    )
     column_band = canvas[rows, 145:155]
     assert (column_band.max(axis=1) == 1.0).all()
     width_m = canvas[rows].sum(axis=1) * CFG.resolution
@@ -77,7 +79,9 @@ def test_orientation_matches_the_image_convention():
 
 
 def test_edges_of_the_canvas_clip_safely():
-    c = np.asarray(_seg(ink.blank_canvas(CFG), [0.0749, -0.0749, -0.001], [0.0749, -0.0749, -0.001]))
+    c = np.asarray(
+        _seg(ink.blank_canvas(CFG), [0.0749, -0.0749, -0.001], [0.0749, -0.0749, -0.001])
+    )
     assert c[0, -1] == 1.0 and c.sum() > 0
 
 
@@ -93,12 +97,16 @@ def test_jit_equals_eager():
     a = jnp.array([0.01, -0.01, -0.0013])
     b = jnp.array([0.015, -0.004, -0.0009])
     eager = ink.deposit_segment(ink.blank_canvas(CFG), a, b, CFG)
-    np.testing.assert_allclose(np.asarray(eager), np.asarray(_seg(ink.blank_canvas(CFG), a, b)), atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(eager), np.asarray(_seg(ink.blank_canvas(CFG), a, b)), atol=1e-4
+    )
 
 
 def test_vmap_over_seeds():
     tips = jnp.array([[[0.0, 0.0, -0.001]] * 2, [[0.01, 0.01, 0.001]] * 2])  # (2 seeds, 2, 3)
-    canvases = jax.jit(jax.vmap(lambda t: ink.deposit_segment(ink.blank_canvas(CFG), t[0], t[1], CFG)))(tips)
+    canvases = jax.jit(
+        jax.vmap(lambda t: ink.deposit_segment(ink.blank_canvas(CFG), t[0], t[1], CFG))
+    )(tips)
     assert canvases.shape == (2, 300, 300)
     assert float(canvases[0].sum()) > 0 and float(canvases[1].sum()) == 0
 

@@ -36,6 +36,8 @@ def test_import_sets_flag_before_jax_backend_starts():
         "print(os.environ['XLA_FLAGS'])"
     )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
     assert out.returncode == 0, out.stderr
     assert "--xla_cpu_use_fusion_emitters=false" in out.stdout
