@@ -122,7 +122,7 @@ def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConf
     qpos = np.zeros((T, 7))
     qcmd = np.zeros((T, 7))
     pose[0] = scene.pen_pose(model, data)
-    qpos[0] = data.qpos[ids.qpos_adr]
+    qpos[0] = data.qpos[list(ids.qpos_adr)]
     qcmd[0] = data.ctrl.copy()
     n_ink = cfg.substeps // cfg.ink_every
     ik_seconds = 0.0
@@ -142,7 +142,7 @@ def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConf
         if (tips_paper[:, 2] < 0).any():  # skip the device call while the pen is in the air
             canvas = deposit(canvas, jnp.asarray(tips_paper, jnp.float32), cfg=cfg.ink)
         pose[k + 1] = scene.pen_pose(model, data)
-        qpos[k + 1] = data.qpos[ids.qpos_adr]
+        qpos[k + 1] = data.qpos[list(ids.qpos_adr)]
     depth = paper_pos[2] - pose[:, 2]
     return Execution(
         plan=plan,

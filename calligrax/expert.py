@@ -53,7 +53,7 @@ class ExpertConfig:
     travel_speed: float = 0.12
     safe_height: float = 0.012
     press_depth: float = 0.0015
-    lean_deg: float = 12.0
+    lean_deg: float = 10.0
     press_time: float = 0.3
     lift_time: float = 0.25
     min_stroke_time: float = 0.35
@@ -92,7 +92,7 @@ class Style:
 
     seed: int
     speed_scale: float = 1.0
-    lean_deg: float = 12.0
+    lean_deg: float = 10.0
     press_depth: float = 0.0015
     scale: float = 1.0
     offset_xy: tuple[float, float] = (0.0, 0.0)

@@ -1,0 +1,51 @@
+<!--
+  calligrax scene: the xArm7 with its pen (xarm7.xml), a table whose top is z = 0, a 0.15 m
+  square sheet of paper centred at (0.42, 0) and a fixed overview camera.
+  World: link_base at the origin, +x forward from the robot, +z up.
+-->
+<mujoco model="calligrax_scene">
+  <include file="xarm7.xml"/>
+
+  <statistic center="0.3 0 0.2" extent="0.8"/>
+
+  <visual>
+    <headlight ambient="0.3 0.3 0.3" diffuse="0.4 0.4 0.4" specular="0 0 0"/>
+    <global offwidth="640" offheight="640"/>
+  </visual>
+
+  <asset>
+    <material name="table_gray" rgba="0.45 0.45 0.47 1"/>
+    <material name="paper_white" rgba="1 1 1 1"/>
+  </asset>
+
+  <worldbody>
+    <light name="sun" type="directional" pos="0 0 1.5" dir="0.2822 0.1881 -0.9407"
+      diffuse="0.8 0.8 0.8" specular="0.1 0.1 0.1" castshadow="false"/>
+
+    <!-- Table top at z = 0; purely visual. -->
+    <geom name="table" type="box" pos="0.25 0 -0.02" size="0.5 0.5 0.02" material="table_gray"
+      contype="0" conaffinity="0"/>
+
+    <!-- The body origin is the centre of the sheet's top surface. -->
+    <body name="paper" pos="0.42 0 0.0005">
+      <geom name="paper" type="box" pos="0 0 -0.0005" size="0.075 0.075 0.0005"
+        material="paper_white" contype="0" conaffinity="0"/>
+      <!-- The pen tip's contact surface (conaffinity 2 meets the tip's contype 2). Invisible:
+           alpha 0 without a material, which mjx.ray and the renderer skip, and group 3.
+           priority 1 makes its condim/solref/solimp those of the contact. Soft like a brush
+           and frictionless: with solimp d = 0.3 an IK press 1-3 mm below the surface settles at
+           about 0.97 of that depth, linearly, and the small contact force barely deflects the
+           PD-servoed arm (with d = 0.9 it bent the arm, 0.2-0.65 of the depth depending on the
+           pen's lean); condim 3 would tie the normal compliance to the friction. -->
+      <geom name="paper_contact" type="plane" size="0.075 0.075 0.01" rgba="0 0 0 0" group="3"
+        contype="0" conaffinity="2" priority="1" condim="1" solref="0.2 1"
+        solimp="0.3 0.3 0.001"/>
+    </body>
+
+    <!-- Behind-above the sheet on the robot's right (elevation 45 deg, azimuth 45 deg), 0.27 m
+         from its centre, aimed at it; image up = world +x, image right = world -y, so the
+         character reads upright. The sheet spans about pixels 6-58 of a 64x64 image. -->
+    <camera name="overview" pos="0.29 -0.13 0.184" fovy="45"
+      xyaxes="0 -0.81598 -0.57808 0.86575 -0.28931 0.40838"/>
+  </worldbody>
+</mujoco>
