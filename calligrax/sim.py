@@ -48,6 +48,7 @@ class RolloutConfig:
       control_hz: control rate, Hz.
       substeps: physics steps per control step.
       ink_every: substeps between ink samples.
+      chunk: control steps per jitted `lax.scan` call (one compilation serves any length).
       record_images: keep every camera frame in the output (B x T x H x W x 3 uint8);
         off for large batches where only the final canvases matter.
       ink: canvas and brush.
@@ -58,10 +59,12 @@ class RolloutConfig:
     control_hz: float = 20.0
     substeps: int = 25
     ink_every: int = 5
+    chunk: int = 50
     record_images: bool = True
     ink: ink.InkConfig = ink.InkConfig()
     ik: ik.IKConfig = ik.IKConfig()
-    render: render.RenderConfig = render.RenderConfig()
+    # No shadows: the arm's shadow would hide the ink the policy must see, at 2x the cost.
+    render: render.RenderConfig = render.RenderConfig(shadows=False)
 
     def __post_init__(self):
         if self.substeps % self.ink_every:
@@ -211,51 +214,60 @@ class Engine:
         self._ik_seconds += time.perf_counter() - t0
         return out
 
-    def _build(self, planner: Planner, num_steps: int):
+    def _build(self, planner: Planner):
+        """Jitted (init, chunk) functions for one planner; the chunk length is `cfg.chunk`."""
         cfg = self.cfg
         ids = self.ids
         m0 = self.mjx_model
         dt_control = 1.0 / cfg.control_hz
         cam = ids.camera
+        lag_7 = self.lag_7
+        home_7 = jnp.asarray(self.home_qpos)
 
         def physics(m, d, q_prev_7, q_next_7):
             ctrl_Sx7 = servo.substep_ctrl(
-                q_prev_7, q_next_7, self.lag_7, cfg.substeps, dt_control, xp=jnp
+                q_prev_7, q_next_7, lag_7, cfg.substeps, dt_control, xp=jnp
             )
 
             def sub(d, ctrl_7):
                 d = mjx.step(m, d.replace(ctrl=ctrl_7))
                 return d, d.site_xpos[ids.tip_site]
 
-            with jax.named_scope("physics"):
-                d, tips_Sx3 = jax.lax.scan(sub, d, ctrl_Sx7)
+            d, tips_Sx3 = jax.lax.scan(sub, d, ctrl_Sx7)
             return d, tips_Sx3[cfg.ink_every - 1 :: cfg.ink_every]
 
-        def paper_frame(d):
-            return d.xpos[ids.paper_body], d.xmat[ids.paper_body]
-
         def observe(m, d, canvas, lighting, step):
-            with jax.named_scope("render"):
-                image = render.render(m, d, canvas, lighting, cam, ids, cfg.render)
+            image = render.render(m, d, canvas, lighting, cam, ids, cfg.render)
             return Observation(image_HxWx3=image, pose_7=pen_pose(d, ids.tip_site), step=step)
 
-        def run(pert: perturb.Perturbation, planner_state):
-            m_B = jax.vmap(lambda p: perturb.apply_to_model(m0, p, ids))(pert)
-            q0_Bx7 = jax.vmap(lambda p: perturb.initial_qpos(jnp.asarray(self.home_qpos), p))(pert)
+        def models(pert):
+            return jax.vmap(lambda p: perturb.apply_to_model(m0, p, ids))(pert)
+
+        def init(pert: perturb.Perturbation, planner_state):
+            m_B = models(pert)
+            q0_Bx7 = jax.vmap(lambda p: perturb.initial_qpos(home_7, p))(pert)
 
             def init_data(m, q0):
-                d = mjx.make_data(m)
-                d = d.replace(qpos=q0, ctrl=q0)
+                d = mjx.make_data(m).replace(qpos=q0, ctrl=q0)
                 return mjx.forward(m, d)
 
             d_B = jax.vmap(init_data)(m_B, q0_Bx7)
             canvas_B = jnp.zeros((q0_Bx7.shape[0], cfg.ink.size, cfg.ink.size), jnp.float32)
             step0 = jnp.zeros(q0_Bx7.shape[0], jnp.int32)
             obs_B = jax.vmap(observe)(m_B, d_B, canvas_B, pert.lighting, step0)
+            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B)
+            first = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=obs_B.pose_7)
+            if cfg.record_images:
+                first["image"] = obs_B.image_HxWx3
+            return carry, first
+
+        def chunk(carry, pert: perturb.Perturbation, k0):
+            m_B = models(pert)
 
             def control_step(carry, k):
                 d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B = carry
-                target_Bx7, pstate_B = jax.vmap(planner)(pstate_B, obs_B)
+                with jax.named_scope("planner"):
+                    target_Bx7, pstate_B = jax.vmap(planner)(pstate_B, obs_B)
                 with jax.named_scope("ik"):
                     qnext_Bx7 = jax.pure_callback(
                         self._ik_host,
@@ -264,6 +276,7 @@ class Engine:
                         target_Bx7.astype(jnp.float32),
                         vmap_method="broadcast_all",
                     )
+                # The seed's joint tracking noise, a fresh draw per control step.
                 noise_Bx7 = jax.vmap(
                     lambda p: (
                         p.tracking_noise_std
@@ -271,31 +284,26 @@ class Engine:
                     )
                 )(pert)
                 qsent_Bx7 = qnext_Bx7 + noise_Bx7
-                d_B, tips_BxNx3 = jax.vmap(physics)(m_B, d_B, qsent_prev_Bx7, qsent_Bx7)
+                with jax.named_scope("physics"):
+                    d_B, tips_BxNx3 = jax.vmap(physics)(m_B, d_B, qsent_prev_Bx7, qsent_Bx7)
 
-                def inks(canvas, d_prev_tip, tips, d):
-                    pos, mat = paper_frame(d)
-                    pts = jnp.concatenate([d_prev_tip[None], tips], axis=0)
-                    return ink.deposit_path(canvas, ink.world_to_paper(pts, pos, mat), cfg.ink)
+                def inks(canvas, prev_tip_3, tips_Nx3, d):
+                    pts = jnp.concatenate([prev_tip_3[None], tips_Nx3], axis=0)
+                    paper = ink.world_to_paper(pts, d.xpos[ids.paper_body], d.xmat[ids.paper_body])
+                    return ink.deposit_path(canvas, paper, cfg.ink)
 
                 with jax.named_scope("ink"):
                     canvas_B = jax.vmap(inks)(canvas_B, obs_B.pose_7[:, :3], tips_BxNx3, d_B)
-                obs_B = jax.vmap(observe)(m_B, d_B, canvas_B, pert.lighting, obs_B.step + 1)
+                with jax.named_scope("render"):
+                    obs_B = jax.vmap(observe)(m_B, d_B, canvas_B, pert.lighting, obs_B.step + 1)
                 out = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=target_Bx7)
                 if cfg.record_images:
                     out["image"] = obs_B.image_HxWx3
                 return (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B), out
 
-            carry0 = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B)
-            carry, outs = jax.lax.scan(control_step, carry0, jnp.arange(num_steps - 1))
-            first = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=obs_B.pose_7)
-            if cfg.record_images:
-                first["image"] = obs_B.image_HxWx3
-            traj = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b], axis=0), first, outs)
-            traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)  # (T, B, ...) -> (B, T, ...)
-            return traj, carry[3]
+            return jax.lax.scan(control_step, carry, k0 + jnp.arange(cfg.chunk))
 
-        return jax.jit(run)
+        return jax.jit(init), jax.jit(chunk, donate_argnums=0)
 
     def rollout(
         self,
@@ -303,31 +311,52 @@ class Engine:
         planner_state: Any,
         pert: perturb.Perturbation,
         num_steps: int,
+        progress: bool = False,
     ) -> Rollout:
         """Runs `num_steps` control steps (including the initial state) for every seed.
+
+        The control steps run in jitted chunks of `cfg.chunk` steps (each a `lax.scan`),
+        so one compilation serves every rollout length and a progress bar can follow.
 
         Args:
           planner: the per-seed planner (see the module docstring).
           planner_state: its batched initial state (leading axis B).
           pert: batched perturbations (leading axis B), e.g. from `perturbations`.
           num_steps: T, the number of control steps recorded (T - 1 are executed).
+          progress: show a tqdm progress bar over control steps.
 
         Returns:
           A `Rollout` of NumPy arrays.
         """
-        key = (planner, int(num_steps))
-        if key not in self._compiled:
-            self._compiled[key] = self._build(planner, int(num_steps))
+        from tqdm.auto import tqdm  # noqa: PLC0415
+
+        if planner not in self._compiled:
+            self._compiled[planner] = self._build(planner)
+        init, chunk = self._compiled[planner]
         self._ik_seconds = 0.0
         t0 = time.perf_counter()
-        traj, canvas = jax.block_until_ready(self._compiled[key](pert, planner_state))
+        carry, first = init(pert, planner_state)
+        parts = [jax.tree.map(lambda x: np.asarray(x)[None], first)]
+        n_chunks = -(-(num_steps - 1) // self.cfg.chunk)
+        bar = tqdm(total=num_steps - 1, desc="rollout", unit="step", disable=not progress)
+        for c in range(n_chunks):
+            carry, outs = chunk(carry, pert, jnp.int32(c * self.cfg.chunk))
+            parts.append(jax.tree.map(np.asarray, outs))
+            bar.update(min(self.cfg.chunk, num_steps - 1 - c * self.cfg.chunk))
+        bar.close()
+        canvas = np.asarray(carry[3])
         seconds = time.perf_counter() - t0
+        # (T, B, ...) -> (B, T, ...), cut to num_steps.
+        traj = {
+            k: np.swapaxes(np.concatenate([p[k] for p in parts], axis=0)[:num_steps], 0, 1)
+            for k in parts[0]
+        }
         return Rollout(
-            pose_BxTx7=np.asarray(traj["pose"]),
-            qpos_BxTx7=np.asarray(traj["qpos"]),
-            target_BxTx7=np.asarray(traj["target"]),
-            image_BxTxHxWx3=np.asarray(traj["image"]) if "image" in traj else None,
-            canvas_BxHxW=np.asarray(canvas),
+            pose_BxTx7=traj["pose"],
+            qpos_BxTx7=traj["qpos"],
+            target_BxTx7=traj["target"],
+            image_BxTxHxWx3=traj.get("image"),
+            canvas_BxHxW=canvas,
             seconds=seconds,
             ik_seconds=self._ik_seconds,
         )
