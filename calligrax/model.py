@@ -1,0 +1,477 @@
+"""The policy: a variational encoder, a (Bi)LSTM latent predictor and pose/image decoders.
+
+The paper's planning policy pi(s_{t+1} | s_t) (Xie et al., "variational imitation learning"):
+
+1. Encoder q(z|s), per window step t: the camera image through the residual feature-pyramid
+   network (`nn.fpn_encoder`; `nn.resnet_encoder` for the ablation), concatenated with the
+   pen pose, the time and the glyph embedding, through an MLP -> (mu_t, log sigma_t), a
+   diagonal Gaussian. Training samples z_t = mu_t + sigma_t * eps (reparameterization);
+   evaluation, and the non-variational ablation, use z_t = mu_t.
+2. Latent prediction: a BiLSTM (an LSTM for the ablation) over the window's latents, each
+   step's input [z_t, glyph embedding]; its output at the last step, through a dense layer, is
+   the predicted next latent z_{T+1}.
+3. Decoders p(s'|z) from z_{T+1}: the next pen pose (MLP -> translation, as a residual on the
+   last pose's translation when `residual_pose`, and a unit quaternion) and the next camera
+   image (transposed convolutions -> HxWx3 in [0, 1]).
+
+The reference glyph (a rendered image of the target character, 1 = ink) is the character
+conditioning. A small CNN embeds it once per sample; the embedding enters the encoder and,
+again, every LSTM input step: through that bypass the character identity does not have to
+pass the KL-regularized latent bottleneck, which would otherwise pay to keep it.
+
+All inputs are normalized floats (normalization is the data side's job and is saved with the
+weights): images in [0, 1], pose = (normalized tip translation (3), unit quaternion wxyz (4)),
+glyph in [0, 1], time = seconds since the demonstration's start / 10.
+
+The window, online (closed loop), step by step
+-----------------------------------------------
+The policy sees the last W = `cfg.window` observations, oldest first. At control step k:
+
+1. Observe o_k = (image, pose, time) (+ the glyph, the same for the whole episode).
+2. Slide it into the window: the window holds (o_{k-W+1}, ..., o_k). For k < W-1 the missing
+   older slots are filled with the FIRST observation o_0, so at k = 0 the window is W copies of
+   o_0. Training windows must be padded the same way (repeat the first frame of the
+   demonstration), so that the start of an episode looks the same in training and online.
+3. Run the policy on the window (evaluation mode: z = mu) -> the predicted next pose, with its
+   quaternion canonicalized to w >= 0. The controller (IK) tracks it; repeat.
+
+`policy_step(params, cfg, state, obs) -> (pose_7, state)` does exactly that for one rollout
+(vmap it over seeds; all of it jits and scans). Because the encoder is per frame and
+batch-independent (GroupNorm), the window state stores the encoder means mu_t of the last W
+observations instead of the observations themselves: each step encodes one new frame, not W,
+and gives the same result as `policy_apply(..., train=False)` on the same window of raw
+observations (the tests check this).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+
+from calligrax import nn
+from calligrax.errors import ConfigError
+
+ENCODERS = ("fpn", "resnet")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of the policy. The defaults are the small CPU model.
+
+    Attributes:
+      image_size: camera image height = width [px]; divisible by 2^len(channels).
+      channels: ResNet stage widths; stage i outputs at stride 2^(i+1).
+      blocks_per_stage: residual blocks per stage.
+      fpn_channels: width of every pyramid level (the encoder feature is len(channels) * this).
+      glyph_size: reference glyph height = width [px]; divisible by 2^len(glyph_channels).
+      glyph_channels: widths of the glyph CNN's stride-2 convs.
+      glyph_dim: glyph embedding size.
+      encoder_hidden: hidden width of the encoder head MLP.
+      latent_dim: Z, the size of the latent z.
+      lstm_hidden: hidden size of each LSTM direction.
+      decoder_hidden: hidden width of the pose decoder MLP.
+      window: W, the number of past observations the policy sees.
+      encoder: "fpn" (the paper) or "resnet" (ablation: only the last stage pooled).
+      bidirectional: BiLSTM (the paper) or a forward LSTM (ablation).
+      variational: q(z|s) a Gaussian with reparameterized samples (the paper) or z = mu.
+      use_time: feed the time input to the encoder.
+      residual_pose: predict the next translation as a residual on the last pose's.
+    """
+
+    image_size: int = 64
+    channels: tuple[int, ...] = (8, 16, 32, 64)
+    blocks_per_stage: int = 1
+    fpn_channels: int = 16
+    glyph_size: int = 64
+    glyph_channels: tuple[int, ...] = (8, 16, 32)
+    glyph_dim: int = 32
+    encoder_hidden: int = 128
+    latent_dim: int = 64
+    lstm_hidden: int = 128
+    decoder_hidden: int = 128
+    window: int = 8
+    encoder: str = "fpn"
+    bidirectional: bool = True
+    variational: bool = True
+    use_time: bool = True
+    residual_pose: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
+        object.__setattr__(self, "glyph_channels", tuple(int(c) for c in self.glyph_channels))
+        if self.encoder not in ENCODERS:
+            raise ConfigError(f"ModelConfig.encoder={self.encoder!r}: must be one of {ENCODERS}")
+        for name in ("image_size", "blocks_per_stage", "fpn_channels", "glyph_size", "glyph_dim",
+                     "encoder_hidden", "latent_dim", "lstm_hidden", "decoder_hidden", "window"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"ModelConfig.{name}={getattr(self, name)}: must be >= 1")
+        for name in ("channels", "glyph_channels"):
+            value = getattr(self, name)
+            if not value or min(value) < 1:
+                raise ConfigError(f"ModelConfig.{name}={value}: must be a non-empty tuple of >= 1")
+        for size, stages, what in (
+            (self.image_size, self.channels, "image_size/channels"),
+            (self.glyph_size, self.glyph_channels, "glyph_size/glyph_channels"),
+        ):
+            if size % 2 ** len(stages):
+                raise ConfigError(
+                    f"ModelConfig.{what}: size {size} is not divisible by 2^{len(stages)}; "
+                    f"use a multiple of {2 ** len(stages)} or fewer stages"
+                )
+
+    @classmethod
+    def full(cls, **overrides) -> ModelConfig:
+        """The GPU preset: wider stages, two blocks per stage, bigger latent and LSTM."""
+        preset = dict(
+            channels=(32, 64, 128, 256),
+            blocks_per_stage=2,
+            fpn_channels=64,
+            glyph_channels=(16, 32, 64),
+            glyph_dim=64,
+            encoder_hidden=256,
+            latent_dim=128,
+            lstm_hidden=256,
+            decoder_hidden=256,
+        )
+        preset.update(overrides)
+        return cls(**preset)
+
+    @property
+    def image_feature_dim(self) -> int:
+        """Size of the image encoder's output feature."""
+        if self.encoder == "fpn":
+            return len(self.channels) * self.fpn_channels
+        return self.channels[-1]
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Batch:
+    """A batch of training windows (all normalized floats; B samples, T = window steps).
+
+    Attributes:
+      image_BxTxHxWx3: the last T camera frames, oldest first, float32 in [0, 1].
+      pose_BxTx7: the pen poses at those frames: normalized translation (3) + unit quat wxyz (4).
+      glyph_BxGxG: the reference glyph of the target character, float32 in [0, 1], 1 = ink.
+      time_BxT: seconds since the start of the demonstration / 10.
+      next_pose_Bx7: target, the pose at the next control step (same normalization).
+      next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
+    """
+
+    image_BxTxHxWx3: jax.Array
+    pose_BxTx7: jax.Array
+    glyph_BxGxG: jax.Array
+    time_BxT: jax.Array
+    next_pose_Bx7: jax.Array | None = None
+    next_image_BxHxWx3: jax.Array | None = None
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class Observation:
+    """One control step's observation of one rollout (unbatched; vmap over rollouts).
+
+    Attributes:
+      image_HxWx3: camera frame, float32 in [0, 1].
+      pose_7: pen pose, normalized translation (3) + unit quaternion wxyz (4).
+      glyph_GxG: reference glyph, float32 in [0, 1], 1 = ink.
+      time: scalar, seconds since the episode's start / 10.
+    """
+
+    image_HxWx3: jax.Array
+    pose_7: jax.Array
+    glyph_GxG: jax.Array
+    time: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class WindowState:
+    """The online window of one rollout.
+
+    Attributes:
+      mu_WxZ: encoder means of the last W observations, oldest first.
+      count: int32 scalar, observations seen so far (0 = empty: the next one fills every slot).
+    """
+
+    mu_WxZ: jax.Array
+    count: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters.
+
+
+def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
+    """All policy parameters as a nested dict (one key per leaf)."""
+    (k_img, k_glyph, k_head, k_lstm, k_latent, k_pose, k_image_dec) = jax.random.split(key, 7)
+    z = cfg.latent_dim
+    if cfg.encoder == "fpn":
+        image_encoder = nn.init_fpn_encoder(
+            k_img, 3, cfg.channels, cfg.fpn_channels, cfg.blocks_per_stage
+        )
+    else:
+        image_encoder = nn.init_resnet_encoder(k_img, 3, cfg.channels, cfg.blocks_per_stage)
+
+    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.use_time)
+    head_out = 2 * z if cfg.variational else z
+    lstm_in = z + cfg.glyph_dim
+    if cfg.bidirectional:
+        lstm = nn.init_bilstm(k_lstm, lstm_in, cfg.lstm_hidden)
+    else:
+        lstm = nn.init_lstm_cell(k_lstm, lstm_in, cfg.lstm_hidden)
+    lstm_out = cfg.lstm_hidden * (2 if cfg.bidirectional else 1)
+
+    # The pose head starts near "no motion, pen straight down": tiny last-layer weights, and the
+    # quaternion bias at the identity (the pen-down orientation, see common conventions), so
+    # the unit normalization never starts near the zero vector, where its gradient blows up.
+    pose_decoder = nn.init_mlp(k_pose, (z, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
+    last = f"dense_{len(pose_decoder) - 1}"
+    pose_decoder[last]["b"] = jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32)
+
+    return {
+        "image_encoder": image_encoder,
+        "glyph_encoder": _init_glyph_encoder(k_glyph, cfg),
+        "encoder_head": nn.init_mlp(k_head, (head_in, cfg.encoder_hidden, head_out), 0.1),
+        "lstm": lstm,
+        "latent_head": nn.init_dense(k_latent, lstm_out, z),
+        "pose_decoder": pose_decoder,
+        "image_decoder": _init_image_decoder(k_image_dec, cfg),
+    }
+
+
+def _init_glyph_encoder(key: jax.Array, cfg: ModelConfig) -> nn.Params:
+    keys = jax.random.split(key, len(cfg.glyph_channels) + 1)
+    params = {}
+    prev = 1
+    for i, ch in enumerate(cfg.glyph_channels):
+        params[f"conv_{i}"] = nn.init_conv2d(keys[i], prev, ch, 3)
+        params[f"norm_{i}"] = nn.init_group_norm(ch)
+        prev = ch
+    params["out"] = nn.init_dense(keys[-1], prev, cfg.glyph_dim)
+    return params
+
+
+def _init_image_decoder(key: jax.Array, cfg: ModelConfig) -> nn.Params:
+    n = len(cfg.channels)
+    h0 = cfg.image_size // 2**n
+    # Mirror of the encoder: channels[-1] at stride 2^n, up to 3 (RGB) at full resolution.
+    widths = [*reversed(cfg.channels), 3]
+    keys = jax.random.split(key, n + 1)
+    params = {"dense": nn.init_dense(keys[0], cfg.latent_dim, h0 * h0 * widths[0])}
+    for i in range(n):
+        params[f"up_{i}"] = nn.init_conv_transpose2d(keys[i + 1], widths[i], widths[i + 1], 4)
+        if i < n - 1:
+            params[f"norm_{i}"] = nn.init_group_norm(widths[i + 1])
+    return params
+
+
+# --------------------------------------------------------------------------------------------
+# The network, piece by piece.
+
+
+def embed_glyph(params: nn.Params, cfg: ModelConfig, glyph_BxGxG: jax.Array) -> jax.Array:
+    """Reference glyph -> embedding_BxE (E = cfg.glyph_dim)."""
+    del cfg  # The structure is in the params.
+    p = params["glyph_encoder"]
+    x = (2.0 * glyph_BxGxG - 1.0)[..., None]
+    for i in range(len(p) // 2):
+        x = jax.nn.relu(nn.group_norm(p[f"norm_{i}"], nn.conv2d(p[f"conv_{i}"], x, 2)))
+    return nn.dense(p["out"], nn.global_avg_pool(x))
+
+
+def _encode_with_glyph(
+    params: nn.Params,
+    cfg: ModelConfig,
+    image_BxTxHxWx3: jax.Array,
+    pose_BxTx7: jax.Array,
+    time_BxT: jax.Array,
+    glyph_BxE: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    b, t = image_BxTxHxWx3.shape[:2]
+    with jax.named_scope("image_encoder"):
+        frames = 2.0 * image_BxTxHxWx3.reshape(b * t, *image_BxTxHxWx3.shape[2:]) - 1.0
+        encode_image = nn.fpn_encoder if cfg.encoder == "fpn" else nn.resnet_encoder
+        feat_BxTxF = encode_image(params["image_encoder"], frames).reshape(b, t, -1)
+    parts = [feat_BxTxF, jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1])), pose_BxTx7]
+    if cfg.use_time:
+        parts.append(time_BxT[..., None])
+    with jax.named_scope("encoder_head"):
+        out = nn.mlp(params["encoder_head"], jnp.concatenate(parts, axis=-1))
+    if cfg.variational:
+        mu, logstd = jnp.split(out, 2, axis=-1)
+    else:
+        mu, logstd = out, jnp.zeros_like(out)
+    return mu, logstd
+
+
+def encode(
+    params: nn.Params,
+    cfg: ModelConfig,
+    image_BxTxHxWx3: jax.Array,
+    pose_BxTx7: jax.Array,
+    glyph_BxGxG: jax.Array,
+    time_BxT: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """The encoder q(z|s) at every window step.
+
+    Returns:
+      (mu_BxTxZ, logstd_BxTxZ): mean and log standard deviation of the diagonal Gaussian
+      (logstd is zeros, and unused, when not `cfg.variational`).
+    """
+    glyph_BxE = embed_glyph(params, cfg, glyph_BxGxG)
+    return _encode_with_glyph(params, cfg, image_BxTxHxWx3, pose_BxTx7, time_BxT, glyph_BxE)
+
+
+def predict_latent(
+    params: nn.Params, cfg: ModelConfig, z_BxTxZ: jax.Array, glyph_BxE: jax.Array
+) -> jax.Array:
+    """(Bi)LSTM over the window's latents -> the predicted next latent z_next_BxZ."""
+    b, t, _ = z_BxTxZ.shape
+    glyph_BxTxE = jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1]))
+    x_TxBxD = jnp.swapaxes(jnp.concatenate([z_BxTxZ, glyph_BxTxE], axis=-1), 0, 1)
+    if cfg.bidirectional:
+        h_TxBxH = nn.bilstm(params["lstm"], x_TxBxD)
+    else:
+        zeros = jnp.zeros((b, cfg.lstm_hidden), x_TxBxD.dtype)
+        h_TxBxH, _ = nn.lstm(params["lstm"], x_TxBxD, zeros, zeros)
+    return nn.dense(params["latent_head"], h_TxBxH[-1])
+
+
+def decode_pose(
+    params: nn.Params, cfg: ModelConfig, z_BxZ: jax.Array, last_pose_Bx7: jax.Array
+) -> jax.Array:
+    """Next pose_Bx7: translation (residual on last_pose's if `cfg.residual_pose`) + unit quat.
+
+    The quaternion is NOT sign-canonicalized here: the loss is sign-invariant, and flipping at
+    w = 0 would make the output discontinuous. `canonicalize_pose` does it at output time.
+    """
+    out = nn.mlp(params["pose_decoder"], z_BxZ)
+    trans = out[..., :3]
+    if cfg.residual_pose:
+        trans = trans + last_pose_Bx7[..., :3]
+    quat = out[..., 3:]
+    quat = quat * jax.lax.rsqrt(jnp.sum(quat * quat, axis=-1, keepdims=True) + 1e-12)
+    return jnp.concatenate([trans, quat], axis=-1)
+
+
+def decode_image(params: nn.Params, cfg: ModelConfig, z_BxZ: jax.Array) -> jax.Array:
+    """Next image_BxHxWx3 in [0, 1] from the latent (dense -> transposed convs -> sigmoid)."""
+    p = params["image_decoder"]
+    n = len(cfg.channels)
+    h0 = cfg.image_size // 2**n
+    x = jax.nn.relu(nn.dense(p["dense"], z_BxZ)).reshape(z_BxZ.shape[0], h0, h0, -1)
+    for i in range(n - 1):
+        x = jax.nn.relu(nn.group_norm(p[f"norm_{i}"], nn.conv_transpose2d(p[f"up_{i}"], x, 2)))
+    # The last upsampling writes RGB directly: a conv after it at full resolution would be
+    # the decoder's most expensive layer.
+    return jax.nn.sigmoid(nn.conv_transpose2d(p[f"up_{n - 1}"], x, 2))
+
+
+def canonicalize_pose(pose_x7: jax.Array) -> jax.Array:
+    """Flips the quaternion part (..., 3:7) to w >= 0 (q and -q are the same rotation)."""
+    quat = pose_x7[..., 3:]
+    quat = jnp.where(quat[..., :1] < 0, -quat, quat)
+    return jnp.concatenate([pose_x7[..., :3], quat], axis=-1)
+
+
+def _check_batch(cfg: ModelConfig, batch: Batch) -> None:
+    b = batch.image_BxTxHxWx3.shape[0]
+    want = {
+        "image_BxTxHxWx3": (b, cfg.window, cfg.image_size, cfg.image_size, 3),
+        "pose_BxTx7": (b, cfg.window, 7),
+        "glyph_BxGxG": (b, cfg.glyph_size, cfg.glyph_size),
+        "time_BxT": (b, cfg.window),
+    }
+    for name, shape in want.items():
+        got = getattr(batch, name).shape
+        if got != shape:
+            raise ConfigError(f"Batch.{name} has shape {got}; the ModelConfig needs {shape}")
+
+
+def policy_apply(
+    params: nn.Params, cfg: ModelConfig, batch: Batch, key: jax.Array | None, train: bool
+) -> dict[str, jax.Array]:
+    """The policy on a batch of windows.
+
+    Args:
+      params: from `init_policy(key, cfg)`.
+      cfg: the model config.
+      batch: the inputs (targets, if present, are ignored).
+      key: PRNG key for the reparameterized sample; only used (and required) when
+        `train` and `cfg.variational`.
+      train: sample z (True) or use the mean (False, evaluation).
+
+    Returns:
+      dict with next_pose_Bx7 (quaternion unit, not sign-canonicalized), next_image_BxHxWx3 in
+      [0, 1], mu_BxTxZ, logstd_BxTxZ.
+    """
+    _check_batch(cfg, batch)
+    glyph_BxE = embed_glyph(params, cfg, batch.glyph_BxGxG)
+    mu, logstd = _encode_with_glyph(
+        params, cfg, batch.image_BxTxHxWx3, batch.pose_BxTx7, batch.time_BxT, glyph_BxE
+    )
+    if train and cfg.variational:
+        if key is None:
+            raise ConfigError("policy_apply(train=True) of a variational model needs a PRNG key")
+        z = mu + jnp.exp(logstd) * nn.normal(key, mu.shape, mu.dtype)
+    else:
+        z = mu
+    with jax.named_scope("latent_prediction"):
+        z_next = predict_latent(params, cfg, z, glyph_BxE)
+    with jax.named_scope("decoders"):
+        next_pose = decode_pose(params, cfg, z_next, batch.pose_BxTx7[:, -1])
+        next_image = decode_image(params, cfg, z_next)
+    return {
+        "next_pose_Bx7": next_pose,
+        "next_image_BxHxWx3": next_image,
+        "mu_BxTxZ": mu,
+        "logstd_BxTxZ": logstd,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Online use.
+
+
+def init_window_state(cfg: ModelConfig) -> WindowState:
+    """An empty window for one rollout (the first `policy_step` fills it)."""
+    return WindowState(
+        mu_WxZ=jnp.zeros((cfg.window, cfg.latent_dim), jnp.float32),
+        count=jnp.zeros((), jnp.int32),
+    )
+
+
+def policy_step(
+    params: nn.Params, cfg: ModelConfig, state: WindowState, obs: Observation
+) -> tuple[jax.Array, WindowState]:
+    """One closed-loop control step of one rollout (see the module docstring).
+
+    Args:
+      params, cfg: the policy.
+      state: the window so far (`init_window_state(cfg)` at the episode's start).
+      obs: this step's observation.
+
+    Returns:
+      (pose_7, state): the predicted next pose (normalized translation, unit quaternion with
+      w >= 0) and the window including `obs`.
+    """
+    glyph_1xE = embed_glyph(params, cfg, obs.glyph_GxG[None])
+    mu, _ = _encode_with_glyph(
+        params,
+        cfg,
+        obs.image_HxWx3[None, None],
+        obs.pose_7[None, None],
+        jnp.reshape(obs.time, (1, 1)),
+        glyph_1xE,
+    )
+    mu_Z = mu[0, 0]
+    slid = jnp.concatenate([state.mu_WxZ[1:], mu_Z[None]], axis=0)
+    # The first observation fills every slot: the window's start is padded by repeating it.
+    mu_WxZ = jnp.where(state.count == 0, jnp.broadcast_to(mu_Z, slid.shape), slid)
+    z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
+    pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None])[0])
+    return pose_7, dataclasses.replace(state, mu_WxZ=mu_WxZ, count=state.count + 1)

@@ -1,0 +1,78 @@
+"""Normalization of the policy's inputs and outputs, saved with every checkpoint.
+
+Pen poses are (tip translation in metres (3), unit quaternion wxyz (4)). The translation is
+standardized with per-axis statistics of the training demonstrations; the quaternion is
+left as it is (already of unit scale). Images are uint8 -> float32 in [0, 1]; time is
+seconds since the start of the demonstration / `time_scale`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Normalization:
+    """Statistics of the training data.
+
+    Attributes:
+      pose_mean_3: mean tip translation, m.
+      pose_std_3: standard deviation of the tip translation per axis, m (floored at 1 mm).
+      time_scale: seconds per unit of the policy's time input.
+    """
+
+    pose_mean_3: jax.Array
+    pose_std_3: jax.Array
+    time_scale: float = dataclasses.field(default=10.0, metadata=dict(static=True))
+
+    def to_dict(self) -> dict:
+        return dict(
+            pose_mean_3=np.asarray(self.pose_mean_3).tolist(),
+            pose_std_3=np.asarray(self.pose_std_3).tolist(),
+            time_scale=self.time_scale,
+        )
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalization:
+        return cls(
+            pose_mean_3=jnp.asarray(d["pose_mean_3"], jnp.float32),
+            pose_std_3=jnp.asarray(d["pose_std_3"], jnp.float32),
+            time_scale=float(d["time_scale"]),
+        )
+
+
+def fit(poses_Nx7: np.ndarray, time_scale: float = 10.0) -> Normalization:
+    """Statistics of a stack of pen poses (all steps of all training demonstrations)."""
+    t = np.asarray(poses_Nx7, np.float64)[:, :3]
+    return Normalization(
+        pose_mean_3=jnp.asarray(t.mean(axis=0), jnp.float32),
+        pose_std_3=jnp.asarray(np.maximum(t.std(axis=0), 1e-3), jnp.float32),
+        time_scale=time_scale,
+    )
+
+
+def pose_in(norm: Normalization, pose_x7: jax.Array) -> jax.Array:
+    """World pen pose(s) (..., 7) -> the policy's normalized pose."""
+    t = (pose_x7[..., :3] - norm.pose_mean_3) / norm.pose_std_3
+    return jnp.concatenate([t, pose_x7[..., 3:]], axis=-1)
+
+
+def pose_out(norm: Normalization, pose_x7: jax.Array) -> jax.Array:
+    """The policy's normalized pose(s) (..., 7) -> world pen pose (m, unit quaternion)."""
+    t = pose_x7[..., :3] * norm.pose_std_3 + norm.pose_mean_3
+    return jnp.concatenate([t, pose_x7[..., 3:]], axis=-1)
+
+
+def image_in(image_uint8: jax.Array) -> jax.Array:
+    """uint8 RGB image(s) -> float32 in [0, 1]."""
+    return image_uint8.astype(jnp.float32) / 255.0
+
+
+def time_in(norm: Normalization, seconds: jax.Array) -> jax.Array:
+    """Seconds since the start of the episode -> the policy's time input."""
+    return jnp.asarray(seconds, jnp.float32) / norm.time_scale

@@ -1,0 +1,231 @@
+"""The policy network of calligrax.model: shapes, modes, the online window, overfitting."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from calligrax import loss, model, nn
+from calligrax.errors import ConfigError
+
+TINY = model.ModelConfig(
+    image_size=16,
+    channels=(4, 8),
+    fpn_channels=4,
+    glyph_size=8,
+    glyph_channels=(4,),
+    glyph_dim=4,
+    encoder_hidden=16,
+    latent_dim=4,
+    lstm_hidden=8,
+    decoder_hidden=16,
+    window=3,
+)
+
+
+def make_batch(seed, cfg, b=2):
+    """A random batch (NumPy RNG: no XLA compile per shape) with unit quaternions."""
+    rng = np.random.default_rng(seed)
+    t, s = cfg.window, cfg.image_size
+
+    def unit(q):
+        return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+    pose = np.concatenate([rng.normal(size=(b, t, 3)), unit(rng.normal(size=(b, t, 4)))], -1)
+    next_pose = np.concatenate([pose[:, -1, :3] + 0.1, unit(rng.normal(size=(b, 4)))], -1)
+    arrays = dict(
+        image_BxTxHxWx3=rng.uniform(size=(b, t, s, s, 3)),
+        pose_BxTx7=pose,
+        glyph_BxGxG=rng.uniform(size=(b, cfg.glyph_size, cfg.glyph_size)),
+        time_BxT=np.sort(rng.uniform(size=(b, t)), axis=1),
+        next_pose_Bx7=next_pose,
+        next_image_BxHxWx3=rng.uniform(size=(b, s, s, 3)),
+    )
+    return model.Batch(**{k: jnp.asarray(v, jnp.float32) for k, v in arrays.items()})
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},
+        {"encoder": "resnet", "bidirectional": False, "variational": False},
+        {"use_time": False, "residual_pose": False, "blocks_per_stage": 2},
+    ],
+)
+def test_policy_apply_shapes_and_ranges(overrides):
+    cfg = dataclasses.replace(TINY, **overrides)
+    k_init, k_z = jax.random.split(jax.random.key(0))
+    params = model.init_policy(k_init, cfg)
+    batch = make_batch(0, cfg, b=2)
+    apply = jax.jit(model.policy_apply, static_argnums=(1, 4))
+    out = apply(params, cfg, batch, k_z, True)
+    assert out["next_pose_Bx7"].shape == (2, 7)
+    assert out["next_image_BxHxWx3"].shape == (2, 16, 16, 3)
+    assert out["mu_BxTxZ"].shape == (2, 3, 4)
+    assert out["logstd_BxTxZ"].shape == (2, 3, 4)
+    np.testing.assert_allclose(jnp.linalg.norm(out["next_pose_Bx7"][:, 3:], axis=-1), 1, atol=1e-5)
+    image = np.asarray(out["next_image_BxHxWx3"])
+    assert image.min() >= 0 and image.max() <= 1
+    # The pose head starts small: with residual_pose the prediction starts near the last pose.
+    if cfg.residual_pose:
+        step = out["next_pose_Bx7"][:, :3] - batch.pose_BxTx7[:, -1, :3]
+        assert np.abs(step).max() < 0.5
+    for leaf in jax.tree.leaves(out):
+        assert np.all(np.isfinite(leaf))
+
+
+def test_eval_is_deterministic_and_train_samples():
+    k_init, k1, k2 = jax.random.split(jax.random.key(1), 3)
+    params = model.init_policy(k_init, TINY)
+    batch = make_batch(1, TINY)
+    apply = jax.jit(model.policy_apply, static_argnums=(1, 4))
+    eval1 = apply(params, TINY, batch, k1, False)
+    eval2 = apply(params, TINY, batch, k2, False)
+    np.testing.assert_array_equal(eval1["next_pose_Bx7"], eval2["next_pose_Bx7"])
+    train1 = apply(params, TINY, batch, k1, True)
+    train2 = apply(params, TINY, batch, k2, True)
+    assert not np.allclose(train1["next_pose_Bx7"], train2["next_pose_Bx7"])
+    np.testing.assert_array_equal(train1["mu_BxTxZ"], eval1["mu_BxTxZ"])
+    # Deterministic ablation: training mode is the evaluation mode, no key needed.
+    cfg = dataclasses.replace(TINY, variational=False)
+    params = model.init_policy(k_init, cfg)
+    out = model.policy_apply(params, cfg, batch, None, train=True)
+    np.testing.assert_array_equal(out["logstd_BxTxZ"], 0)
+    np.testing.assert_allclose(
+        out["next_pose_Bx7"], model.policy_apply(params, cfg, batch, None, False)["next_pose_Bx7"]
+    )
+
+
+def test_param_structure_follows_config():
+    params = model.init_policy(jax.random.key(0), TINY)
+    assert set(params) == {
+        "image_encoder", "glyph_encoder", "encoder_head", "lstm", "latent_head", "pose_decoder",
+        "image_decoder",
+    }
+    assert set(params["lstm"]) == {"fwd", "bwd"}
+    assert "lateral" in params["image_encoder"]
+    ablation = model.init_policy(
+        jax.random.key(0), dataclasses.replace(TINY, bidirectional=False, encoder="resnet")
+    )
+    assert set(ablation["lstm"]) == {"w_x", "w_h", "b"}
+    assert "lateral" not in ablation["image_encoder"]
+    assert nn.count_params(ablation) < nn.count_params(params)
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError, match="encoder"):
+        model.ModelConfig(encoder="vit")
+    with pytest.raises(ConfigError, match="divisible"):
+        model.ModelConfig(image_size=60)
+    with pytest.raises(ConfigError, match="window"):
+        model.ModelConfig(window=0)
+    full = model.ModelConfig.full()
+    assert full.channels == (32, 64, 128, 256) and full.blocks_per_stage == 2
+    assert model.ModelConfig.full(window=4).window == 4
+    assert model.ModelConfig(channels=[8, 16]).channels == (8, 16)  # Lists become tuples.
+
+
+def test_batch_shape_mismatch_is_a_config_error():
+    params = model.init_policy(jax.random.key(0), TINY)
+    batch = make_batch(1, dataclasses.replace(TINY, window=4))
+    with pytest.raises(ConfigError, match="image_BxTxHxWx3"):
+        model.policy_apply(params, TINY, batch, jax.random.key(2), True)
+    with pytest.raises(ConfigError, match="key"):
+        model.policy_apply(params, TINY, make_batch(1, TINY), None, True)
+
+
+def test_canonicalize_pose():
+    pose = jnp.array([[1.0, 2, 3, -0.5, 0.5, 0.5, 0.5], [1.0, 2, 3, 0.5, -0.5, 0.5, 0.5]])
+    np.testing.assert_array_equal(
+        model.canonicalize_pose(pose),
+        [[1.0, 2, 3, 0.5, -0.5, -0.5, -0.5], [1.0, 2, 3, 0.5, -0.5, 0.5, 0.5]],
+    )
+
+
+def _window_batch(obs_seq, k, w):
+    """The window of steps k-w+1 .. k of one observation sequence, padded with step 0."""
+    idx = np.maximum(np.arange(k - w + 1, k + 1), 0)
+    return model.Batch(
+        image_BxTxHxWx3=obs_seq.image_HxWx3[None, idx],
+        pose_BxTx7=obs_seq.pose_7[None, idx],
+        glyph_BxGxG=obs_seq.glyph_GxG[None, 0],
+        time_BxT=obs_seq.time[None, idx],
+    )
+
+
+def test_policy_step_equals_policy_apply_on_the_window():
+    cfg = TINY
+    params = model.init_policy(jax.random.key(0), cfg)
+    steps, seeds = 5, 2
+    seq = make_batch(3, dataclasses.replace(cfg, window=steps), b=seeds)
+    # Observations per seed and step: obs_SxK (the glyph is the same at every step).
+    obs = model.Observation(
+        image_HxWx3=seq.image_BxTxHxWx3,
+        pose_7=seq.pose_BxTx7,
+        glyph_GxG=jnp.broadcast_to(seq.glyph_BxGxG[:, None], (seeds, steps, 8, 8)),
+        time=seq.time_BxT,
+    )
+
+    def rollout(obs_K):
+        def step(state, o):
+            pose, state = model.policy_step(params, cfg, state, o)
+            return state, pose
+
+        return jax.lax.scan(step, model.init_window_state(cfg), obs_K)[1]
+
+    poses_SxKx7 = jax.jit(jax.vmap(rollout))(obs)
+    apply = jax.jit(model.policy_apply, static_argnums=(1, 4))
+    for s in range(seeds):
+        obs_s = jax.tree.map(lambda a, s=s: a[s], obs)
+        for k in range(steps):
+            out = apply(params, cfg, _window_batch(obs_s, k, cfg.window), None, False)
+            want = model.canonicalize_pose(out["next_pose_Bx7"][0])
+            np.testing.assert_allclose(poses_SxKx7[s, k], want, atol=2e-5)
+            assert poses_SxKx7[s, k, 3] >= 0
+
+
+def _fit(cfg, batch, steps, lr):
+    params = model.init_policy(jax.random.key(0), cfg)
+    loss_cfg = loss.LossConfig(mse_image=0.1, kl=1e-4)
+    opt = optax.adam(lr)
+
+    @jax.jit
+    def train_step(params, opt_state, key):
+        (value, metrics), grads = jax.value_and_grad(loss.loss_fn, has_aux=True)(
+            params, cfg, loss_cfg, batch, key
+        )
+        updates, opt_state = opt.update(grads, opt_state)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    def pose_loss(metrics):
+        return float(metrics["mse_t"] + metrics["mse_r"])
+
+    opt_state = opt.init(params)
+    key = jax.random.key(1)
+    history = []
+    for i in range(steps):
+        params, opt_state, metrics = train_step(params, opt_state, jax.random.fold_in(key, i))
+        history.append(pose_loss(metrics))
+    return params, history
+
+
+def test_loss_drops_10x_quickly():
+    batch = make_batch(5, TINY, b=4)
+    _, history = _fit(TINY, batch, 120, 1e-2)
+    assert history[-1] < history[0] / 10, (history[0], history[-1])
+
+
+@pytest.mark.slow
+def test_overfits_one_batch():
+    batch = make_batch(5, TINY, b=4)
+    params, history = _fit(TINY, batch, 400, 1e-2)
+    assert history[-1] < 1e-3, (history[0], history[-1])
+    out = model.policy_apply(params, TINY, batch, None, False)
+    err = loss.pose_errors(out["next_pose_Bx7"], batch.next_pose_Bx7)
+    assert float(err["mse_t"] + err["mse_r"]) < 1e-3
