@@ -1,0 +1,168 @@
+"""The learned policy as a closed-loop planner of the batched engine (`calligrax.sim.Engine`).
+
+The engine calls `planner(state, obs: sim.Observation) -> (target_pose_7, state)` for one seed
+and vmaps it over the seeds. `make_planner` builds that function from trained parameters:
+
+1. the observation is normalized the way the training data were (`calligrax.normalize`):
+   uint8 image -> [0, 1]; measured world pen pose -> normalized translation + unit quaternion;
+   time = obs.step / control_hz seconds -> the time input;
+2. `model.policy_step` slides the new frame into the window and predicts the next pose
+   (evaluation mode, z = mu, quaternion with w >= 0);
+3. the prediction goes back to world units (`normalize.pose_out`) and through the safety
+   clamp below; that is the target the engine's IK tracks.
+
+Parameters are closed over, not carried in the planner state: the engine vmaps the planner
+over the state's leading (seed) axis, so parameters in the state would have to be tiled B
+times and carried (and donated) through every chunk of the rollout. The state holds only what
+differs per seed: the window (`model.WindowState`) and the reference glyph.
+
+The engine caches its compiled functions per planner object (`Engine._compiled[planner]`), so
+build ONE planner per (params, config) and reuse it for every rollout; a fresh
+`make_planner(...)` per rollout would recompile the whole rollout each time.
+
+Safety clamp
+------------
+The target translation is clipped to a box around the paper: x, y within the sheet
+(`scene.PAPER_CENTER` +- `scene.PAPER_HALF`) plus a 2 cm margin, z in
+[paper_z - 4 mm, paper_z + 60 mm], grown to contain the measured tip (the target may not leave
+the box further than the pen already is). Why: a policy off its training distribution can
+extrapolate its residual pose head step after step; without the clamp the IK would drive the
+pen, and the arm behind it, through the paper and the table (MJX contact penetration and
+solver blow-ups that no longer measure the policy) or out of the workspace. 4 mm below the
+paper leaves room for the expert's press (1.5 mm, the paper contact is soft) and the paper's
+height jitter; the xy margin covers the paper's 5 mm placement jitter and the lean. Growing
+the box to the measured tip matters at the start: the home pose holds the tip about 28 cm
+above the paper, and a fixed 60 mm ceiling would turn the first target into a 22 cm jump;
+with it, the pen may descend from there but never climb above where it is.
+A target with a non-finite component (a diverged network) is replaced by the measured pose,
+i.e. the arm holds still, since IK cannot track NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
+from calligrax import glyphs, model, nn, normalize, scene, sim
+from calligrax.errors import ConfigError
+
+# Safety box around the paper (see the module docstring), m.
+XY_MARGIN = 0.02
+Z_BELOW = 0.004
+Z_ABOVE = 0.06
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlannerState:
+    """The policy planner's state (one seed; `initial_state` gives it a leading axis B).
+
+    Attributes:
+      window: the online window of encoder means (`model.WindowState`).
+      glyph_GxG: the reference glyph of the character to write, float32 in [0, 1], 1 = ink.
+    """
+
+    window: model.WindowState
+    glyph_GxG: jax.Array
+
+
+def glyph_image(char: str, size: int) -> np.ndarray:
+    """The policy's reference glyph of `char`: size x size float32 in [0, 1], 1 = ink.
+
+    Row 0 is the character's top, column 0 its left (`glyphs.render_reference`).
+
+    Raises:
+      UnknownCharacterError: `char` has no KanjiVG file.
+    """
+    image = glyphs.render_reference(glyphs.load_glyph(char), size_px=size)
+    return (1.0 - image.astype(np.float32) / 255.0).astype(np.float32)
+
+
+def initial_state(model_cfg: model.ModelConfig, glyph_images_BxGxG) -> PlannerState:
+    """The batched planner state at the start of an episode: empty windows and the glyphs.
+
+    Args:
+      model_cfg: the policy's config (window length, latent size, glyph size).
+      glyph_images_BxGxG: one reference glyph per seed, float32 in [0, 1], 1 = ink
+        (e.g. stacked `glyph_image(char, model_cfg.glyph_size)`).
+
+    Returns:
+      A `PlannerState` whose leaves have a leading axis B.
+    """
+    glyph = jnp.asarray(glyph_images_BxGxG, jnp.float32)
+    g = model_cfg.glyph_size
+    if glyph.ndim != 3 or glyph.shape[1:] != (g, g):
+        raise ConfigError(
+            f"glyph images have shape {glyph.shape}; the ModelConfig needs (B, {g}, {g})"
+        )
+    b = glyph.shape[0]
+    window = model.init_window_state(model_cfg)
+    window_B = jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape)), window)
+    return PlannerState(window=window_B, glyph_GxG=glyph)
+
+
+def safety_bounds(
+    paper_center_3=scene.PAPER_CENTER, paper_half: float = scene.PAPER_HALF
+) -> tuple[np.ndarray, np.ndarray]:
+    """(lo_3, hi_3): the box the target tip translation is clipped to, world frame, m."""
+    c = np.asarray(paper_center_3, np.float64)
+    half = paper_half + XY_MARGIN
+    lo = np.array([c[0] - half, c[1] - half, c[2] - Z_BELOW], np.float32)
+    hi = np.array([c[0] + half, c[1] + half, c[2] + Z_ABOVE], np.float32)
+    return lo, hi
+
+
+def make_planner(
+    params: nn.Params,
+    model_cfg: model.ModelConfig,
+    norm: normalize.Normalization,
+    control_hz: float,
+    paper_center_3=scene.PAPER_CENTER,
+) -> Callable[[PlannerState, sim.Observation], tuple[jax.Array, PlannerState]]:
+    """The policy as an engine planner (one seed; the engine vmaps it). Reuse the result.
+
+    Args:
+      params: policy parameters (`model.init_policy` or a checkpoint), closed over.
+      model_cfg: their config; `image_size` must equal the engine's render height and width.
+      norm: the normalization the policy was trained with.
+      control_hz: the engine's control rate, Hz (time = obs.step / control_hz seconds).
+      paper_center_3: nominal centre of the paper's top surface, world m (the safety box).
+
+    Returns:
+      planner(state: PlannerState, obs: sim.Observation) -> (target_pose_7, state): the world
+      target pen pose (tip m, unit quaternion wxyz with w >= 0, translation clamped to
+      `safety_bounds(paper_center_3)` grown to contain the measured tip) and the state with
+      the window advanced by one.
+    """
+    if not control_hz > 0:
+        raise ConfigError(f"control_hz={control_hz}: must be a positive rate in Hz")
+    lo_3, hi_3 = (jnp.asarray(v) for v in safety_bounds(paper_center_3))
+    size = model_cfg.image_size
+
+    def planner(state: PlannerState, obs: sim.Observation) -> tuple[jax.Array, PlannerState]:
+        if obs.image_HxWx3.shape != (size, size, 3):
+            raise ConfigError(
+                f"camera image {obs.image_HxWx3.shape} does not match ModelConfig.image_size="
+                f"{size}; render at RenderConfig(height={size}, width={size})"
+            )
+        seconds = obs.step.astype(jnp.float32) / control_hz
+        model_obs = model.Observation(
+            image_HxWx3=normalize.image_in(obs.image_HxWx3),
+            pose_7=normalize.pose_in(norm, obs.pose_7),
+            glyph_GxG=state.glyph_GxG,
+            time=normalize.time_in(norm, seconds),
+        )
+        pose_n_7, window = model.policy_step(params, model_cfg, state.window, model_obs)
+        pose_7 = normalize.pose_out(norm, pose_n_7)
+        tip_3 = obs.pose_7[:3]
+        trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
+        target_7 = jnp.concatenate([trans_3, pose_7[3:]])
+        target_7 = jnp.where(jnp.all(jnp.isfinite(target_7)), target_7, obs.pose_7)
+        return target_7, dataclasses.replace(state, window=window)
+
+    return planner

@@ -1,0 +1,213 @@
+"""The learned policy as an engine planner (calligrax.policy), with a tiny random model.
+
+References: `model.policy_step` on an observation normalized by hand here (NumPy), the safety
+box computed by hand from the paper's nominal placement, and the raw glyph rendering.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calligrax  # noqa: F401  (sets the CPU XLA flag before jax starts)
+from calligrax import glyphs, model, normalize, policy, sim
+from calligrax.errors import ConfigError
+
+HZ = 20.0
+B = 3
+CFG = model.ModelConfig(
+    image_size=16,
+    channels=(4, 8),
+    fpn_channels=4,
+    glyph_size=16,
+    glyph_channels=(4, 8),
+    glyph_dim=8,
+    encoder_hidden=16,
+    latent_dim=8,
+    lstm_hidden=8,
+    decoder_hidden=16,
+    window=3,
+)
+MEAN_3 = np.array([0.42, 0.0, 0.01], np.float32)
+STD_3 = np.array([0.04, 0.05, 0.008], np.float32)
+NORM = normalize.Normalization(pose_mean_3=jnp.asarray(MEAN_3), pose_std_3=jnp.asarray(STD_3))
+# The box by hand: paper centre (0.42, 0, 0.0005), half side 0.075 + 0.02 margin, z -4/+60 mm.
+LO_3 = np.array([0.325, -0.095, -0.0035], np.float32)
+HI_3 = np.array([0.515, 0.095, 0.0605], np.float32)
+
+
+@pytest.fixture(scope="module")
+def params():
+    """Random params with `init_policy`'s structure and shapes, filled by NumPy.
+
+    (`init_policy` itself compiles one eager op per leaf shape: 20-40 s on the shared CPU.)
+    Weights ~ N(0, 1/fan_in), biases ~ N(0, 0.1^2), norm scales 1 + N(0, 0.1^2); the pose
+    head as in `init_policy`: tiny last layer, identity-quaternion bias.
+    """
+    shapes = jax.eval_shape(lambda k: model.init_policy(k, CFG), jax.random.key(0))
+    rng = np.random.default_rng(0)
+
+    def fill(path, leaf):
+        n = rng.standard_normal(leaf.shape)
+        if leaf.ndim >= 2:
+            return n / np.sqrt(np.prod(leaf.shape[:-1]))
+        return 1.0 + 0.1 * n if path[-1].key == "scale" else 0.1 * n
+
+    params = jax.tree_util.tree_map_with_path(fill, shapes)
+    last = params["pose_decoder"][f"dense_{len(params['pose_decoder']) - 1}"]
+    last["w"] = 0.01 * last["w"]
+    last["b"] = np.array([0, 0, 0, 1, 0, 0, 0], np.float64)
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
+
+
+@jax.jit
+def _run(params, state, obs):
+    """The planner vmapped over seeds, params as an argument: one compile for every variant."""
+    return jax.vmap(policy.make_planner(params, CFG, NORM, HZ))(state, obs)
+
+
+def _observations(step: int, pose_Bx7=None) -> sim.Observation:
+    rng = np.random.default_rng(step)
+    if pose_Bx7 is None:
+        tip = np.array([0.40, 0.01, 0.02]) + rng.uniform(-0.02, 0.02, (B, 3))
+        quat = np.array([1.0, 0.05, -0.03, 0.02]) + rng.normal(0, 0.02, (B, 4))
+        quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        pose_Bx7 = np.concatenate([tip, quat], axis=1)
+    return sim.Observation(
+        image_HxWx3=jnp.asarray(rng.integers(0, 256, (B, 16, 16, 3), dtype=np.uint8)),
+        pose_7=jnp.asarray(pose_Bx7, jnp.float32),
+        step=jnp.full((B,), step, jnp.int32),
+    )
+
+
+def _glyphs_BxGxG() -> np.ndarray:
+    return np.stack([policy.glyph_image(c, CFG.glyph_size) for c in "一人永"])
+
+
+def _with_pose_bias(params, bias_7):
+    """Params whose pose head outputs exactly `bias_7` (last layer's weights zeroed)."""
+    dec = dict(params["pose_decoder"])
+    last = f"dense_{len(dec) - 1}"
+    dec[last] = {"w": jnp.zeros_like(dec[last]["w"]), "b": jnp.asarray(bias_7, jnp.float32)}
+    return {**params, "pose_decoder": dec}
+
+
+def test_planner_equals_policy_step_on_hand_normalized_observation(params):
+    planner = jax.jit(jax.vmap(policy.make_planner(params, CFG, NORM, HZ)))
+    reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(params, CFG, s, o)))
+    glyph = _glyphs_BxGxG()
+    state = policy.initial_state(CFG, glyph)
+    ref_window = state.window
+    for step in range(4):
+        obs = _observations(step)
+        target_Bx7, state = planner(state, obs)
+        pose = np.asarray(obs.pose_7)
+        hand = model.Observation(
+            image_HxWx3=jnp.asarray(np.asarray(obs.image_HxWx3, np.float32) / 255.0),
+            pose_7=jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1)),
+            glyph_GxG=jnp.asarray(glyph),
+            time=jnp.full((B,), step / HZ / 10.0, jnp.float32),
+        )
+        ref_n_Bx7, ref_window = reference(ref_window, hand)
+        ref_n_Bx7 = np.asarray(ref_n_Bx7)
+        ref_Bx7 = np.concatenate([ref_n_Bx7[:, :3] * STD_3 + MEAN_3, ref_n_Bx7[:, 3:]], 1)
+        target_Bx7 = np.asarray(target_Bx7)
+        # Inside the box (the random head barely moves the pen), so unclamped.
+        assert np.all((ref_Bx7[:, :3] > LO_3) & (ref_Bx7[:, :3] < HI_3))
+        np.testing.assert_allclose(target_Bx7, ref_Bx7, atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(target_Bx7[:, 3:], axis=1), 1.0, atol=1e-5)
+        assert np.all(target_Bx7[:, 3] >= 0) and np.all(np.isfinite(target_Bx7))
+        np.testing.assert_array_equal(np.asarray(state.window.count), np.full(B, step + 1))
+        np.testing.assert_allclose(state.window.mu_WxZ, ref_window.mu_WxZ, atol=1e-5)
+    # The seeds' glyphs differ, so their predictions must too (the glyph reaches the policy).
+    assert np.abs(target_Bx7[0] - target_Bx7[1]).max() > 1e-7
+
+
+def test_first_step_fills_the_window_then_it_slides(params):
+    state = policy.initial_state(CFG, _glyphs_BxGxG())
+    assert state.window.mu_WxZ.shape == (B, CFG.window, CFG.latent_dim)
+    _, s1 = _run(params, state, _observations(0))
+    mu1 = np.asarray(s1.window.mu_WxZ)
+    np.testing.assert_array_equal(mu1, np.repeat(mu1[:, -1:], CFG.window, axis=1))
+    _, s2 = _run(params, s1, _observations(1))
+    mu2 = np.asarray(s2.window.mu_WxZ)
+    np.testing.assert_array_equal(mu2[:, :-1], mu1[:, 1:])
+    assert np.abs(mu2[:, -1] - mu1[:, -1]).max() > 1e-6
+
+
+def test_safety_box_by_hand():
+    lo, hi = policy.safety_bounds()
+    np.testing.assert_allclose(lo, LO_3, atol=1e-7)
+    np.testing.assert_allclose(hi, HI_3, atol=1e-7)
+
+
+def test_diverging_translation_is_clamped_to_the_box(params):
+    # Residual head: next normalized translation = last + bias. +-1000 std is far outside.
+    far = _with_pose_bias(params, [1000.0, -1000.0, -1000.0, -2.0, 0.0, 0.0, 0.0])
+    target_Bx7, _ = _run(far, policy.initial_state(CFG, _glyphs_BxGxG()), _observations(0))
+    target_Bx7 = np.asarray(target_Bx7)
+    np.testing.assert_allclose(target_Bx7[:, :3], np.tile([HI_3[0], LO_3[1], LO_3[2]], (B, 1)))
+    # Quaternion (-2, 0, 0, 0) normalizes to -identity; canonicalized to +identity.
+    np.testing.assert_allclose(target_Bx7[:, 3:], np.tile([1.0, 0, 0, 0], (B, 1)), atol=1e-6)
+
+
+def test_box_grows_to_the_measured_tip_so_the_start_descends_instead_of_jumping(params):
+    pose = np.tile([0.40, 0.0, 0.28, 1.0, 0.0, 0.0, 0.0], (B, 1))  # the home tip, 28 cm up
+    for bias_z, want_z in ((1000.0, 0.28), (0.0, 0.28), (-1000.0, LO_3[2])):
+        p = _with_pose_bias(params, [0.0, 0.0, bias_z, 1.0, 0.0, 0.0, 0.0])
+        target, _ = _run(p, policy.initial_state(CFG, _glyphs_BxGxG()), _observations(0, pose))
+        np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(target)[:, :2], pose[:, :2], atol=1e-6)
+
+
+def test_non_finite_prediction_holds_the_measured_pose(params):
+    nan = _with_pose_bias(params, [np.nan, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    obs = _observations(2)
+    target, _ = _run(nan, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+    np.testing.assert_array_equal(np.asarray(target), np.asarray(obs.pose_7))
+
+
+def test_wrong_sizes_and_rates_raise(params):
+    with pytest.raises(ConfigError, match="image_size=16"):
+        planner = jax.vmap(policy.make_planner(params, CFG, NORM, HZ))
+        bad = _observations(0)
+        bad = sim.Observation(jnp.zeros((B, 24, 24, 3), jnp.uint8), bad.pose_7, bad.step)
+        jax.jit(planner)(policy.initial_state(CFG, _glyphs_BxGxG()), bad)
+    with pytest.raises(ConfigError, match=r"\(B, 16, 16\)"):
+        policy.initial_state(CFG, np.zeros((B, 32, 32), np.float32))
+    with pytest.raises(ConfigError, match="control_hz=0"):
+        policy.make_planner(params, CFG, NORM, 0.0)
+
+
+def test_glyph_image_is_ink_one_on_zero():
+    g = policy.glyph_image("一", 32)
+    assert g.shape == (32, 32) and g.dtype == np.float32
+    assert g.min() >= 0.0 and g.max() <= 1.0 and g.max() > 0.9
+    # Inverse of the raw rendering (dark ink 0 on white 255).
+    raw = glyphs.render_reference(glyphs.load_glyph("一"), 32)
+    np.testing.assert_allclose(g, 1.0 - raw / 255.0, atol=1e-6)
+    # 一 is one horizontal stroke: its ink lies in a band of rows and spans most columns.
+    rows = np.flatnonzero(g.max(axis=1) > 0.5)
+    cols = np.flatnonzero(g.max(axis=0) > 0.5)
+    assert rows.max() - rows.min() <= 6 and cols.max() - cols.min() >= 20
+
+
+@pytest.mark.slow
+def test_random_policy_plugs_into_the_engine(params):
+    from calligrax import render, scene  # noqa: PLC0415
+
+    engine = sim.Engine(
+        scene.load_model(),
+        sim.RolloutConfig(chunk=5, render=render.RenderConfig(16, 16, shadows=False)),
+    )
+    planner = policy.make_planner(params, CFG, NORM, engine.cfg.control_hz)
+    state = policy.initial_state(CFG, _glyphs_BxGxG()[:2])
+    out = engine.rollout(planner, state, engine.perturbations([0, 1], 0.0, 1.0), 6)
+    assert out.target_BxTx7.shape == (2, 6, 7) and out.image_BxTxHxWx3.shape == (2, 6, 16, 16, 3)
+    assert np.all(np.isfinite(out.pose_BxTx7)) and np.all(np.isfinite(out.target_BxTx7))
+    np.testing.assert_allclose(np.linalg.norm(out.target_BxTx7[..., 3:], axis=-1), 1.0, atol=1e-5)
+    tip, target = out.pose_BxTx7[:, :-1, :3], out.target_BxTx7[:, 1:, :3]
+    assert np.all(target >= np.minimum(LO_3, tip) - 1e-6)
+    assert np.all(target <= np.maximum(HI_3, tip) + 1e-6)
