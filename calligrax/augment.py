@@ -64,8 +64,14 @@ class AugmentConfig:
     image: bool = True
 
     def __post_init__(self):
-        for name in ("pose_noise_std", "quat_noise_std", "image_shift_px", "brightness", "hue",
-                     "saturation"):
+        for name in (
+            "pose_noise_std",
+            "quat_noise_std",
+            "image_shift_px",
+            "brightness",
+            "hue",
+            "saturation",
+        ):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"AugmentConfig.{name}={getattr(self, name)}: must be >= 0")
         if self.brightness > 1 or self.saturation > 1 or self.hue > 0.5:
@@ -108,7 +114,9 @@ def color_matrix(brightness: jax.Array, saturation: jax.Array, hue_turns: jax.Ar
     cos, sin = jnp.cos(angle), jnp.sin(angle)
     chroma = saturation * jnp.array([[cos, -sin], [sin, cos]])
     yiq = jnp.zeros((3, 3)).at[0, 0].set(1.0).at[1:, 1:].set(chroma)
-    return brightness * (jnp.asarray(YIQ_TO_RGB, jnp.float32) @ yiq @ jnp.asarray(RGB_TO_YIQ, jnp.float32))
+    return brightness * (
+        jnp.asarray(YIQ_TO_RGB, jnp.float32) @ yiq @ jnp.asarray(RGB_TO_YIQ, jnp.float32)
+    )
 
 
 def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch) -> Batch:

@@ -46,6 +46,7 @@ observations (the tests check this).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -104,8 +105,18 @@ class ModelConfig:
         object.__setattr__(self, "glyph_channels", tuple(int(c) for c in self.glyph_channels))
         if self.encoder not in ENCODERS:
             raise ConfigError(f"ModelConfig.encoder={self.encoder!r}: must be one of {ENCODERS}")
-        for name in ("image_size", "blocks_per_stage", "fpn_channels", "glyph_size", "glyph_dim",
-                     "encoder_hidden", "latent_dim", "lstm_hidden", "decoder_hidden", "window"):
+        for name in (
+            "image_size",
+            "blocks_per_stage",
+            "fpn_channels",
+            "glyph_size",
+            "glyph_dim",
+            "encoder_hidden",
+            "latent_dim",
+            "lstm_hidden",
+            "decoder_hidden",
+            "window",
+        ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"ModelConfig.{name}={getattr(self, name)}: must be >= 1")
         for name in ("channels", "glyph_channels"):
@@ -205,8 +216,13 @@ class WindowState:
 # Parameters.
 
 
+@functools.partial(jax.jit, static_argnames="cfg")
 def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
-    """All policy parameters as a nested dict (one key per leaf)."""
+    """All policy parameters as a nested dict (one key per leaf).
+
+    Jitted: one compile per config instead of one per eager op and leaf shape (about 100 of
+    them, each a separate XLA:CPU compile).
+    """
     (k_img, k_glyph, k_head, k_lstm, k_latent, k_pose, k_image_dec) = jax.random.split(key, 7)
     z = cfg.latent_dim
     if cfg.encoder == "fpn":
@@ -296,7 +312,11 @@ def _encode_with_glyph(
         frames = 2.0 * image_BxTxHxWx3.reshape(b * t, *image_BxTxHxWx3.shape[2:]) - 1.0
         encode_image = nn.fpn_encoder if cfg.encoder == "fpn" else nn.resnet_encoder
         feat_BxTxF = encode_image(params["image_encoder"], frames).reshape(b, t, -1)
-    parts = [feat_BxTxF, jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1])), pose_BxTx7]
+    parts = [
+        feat_BxTxF,
+        jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1])),
+        pose_BxTx7,
+    ]
     if cfg.use_time:
         parts.append(time_BxT[..., None])
     with jax.named_scope("encoder_head"):

@@ -140,7 +140,10 @@ def default_groups(channels: int) -> int:
 
 def init_group_norm(channels: int) -> Params:
     """GroupNorm affine parameters: `scale` ones (C,), `bias` zeros (C,)."""
-    return {"scale": jnp.ones((channels,), jnp.float32), "bias": jnp.zeros((channels,), jnp.float32)}
+    return {
+        "scale": jnp.ones((channels,), jnp.float32),
+        "bias": jnp.zeros((channels,), jnp.float32),
+    }
 
 
 def group_norm(
@@ -317,8 +320,14 @@ def init_fpn_encoder(
     smooth_keys = jax.random.split(k_smooth, n)
     return {
         "resnet": init_resnet_stages(k_res, in_ch, channels, blocks_per_stage),
-        "lateral": {f"level_{i}": init_conv2d(lat_keys[i], c, fpn_channels, 1) for i, c in enumerate(channels)},
-        "smooth": {f"level_{i}": init_conv2d(smooth_keys[i], fpn_channels, fpn_channels, 3) for i in range(n)},
+        "lateral": {
+            f"level_{i}": init_conv2d(lat_keys[i], c, fpn_channels, 1)
+            for i, c in enumerate(channels)
+        },
+        "smooth": {
+            f"level_{i}": init_conv2d(smooth_keys[i], fpn_channels, fpn_channels, 3)
+            for i in range(n)
+        },
     }
 
 
@@ -437,7 +446,10 @@ def lstm(
 def init_bilstm(key: jax.Array, in_dim: int, hidden: int) -> Params:
     """Two independent LSTM cells: `{"fwd": ..., "bwd": ...}`."""
     k_fwd, k_bwd = jax.random.split(key)
-    return {"fwd": init_lstm_cell(k_fwd, in_dim, hidden), "bwd": init_lstm_cell(k_bwd, in_dim, hidden)}
+    return {
+        "fwd": init_lstm_cell(k_fwd, in_dim, hidden),
+        "bwd": init_lstm_cell(k_bwd, in_dim, hidden),
+    }
 
 
 def bilstm(params: Params, x_TxBxD: jax.Array) -> jax.Array:

@@ -23,7 +23,7 @@ onto the paper geom: a hit on the paper is mapped into the paper body frame (`Da
 `ids.paper_body`), texel (i, j) having its centre at x = hx - (i + 0.5) res_x,
 y = hy - (j + 0.5) res_y where (hx, hy) are the paper geom's half sizes and res = 2 h / canvas shape
 (0.5 mm for the 300x300 canvas on the 0.15 m sheet), and the albedo is
-mix(paper colour, `ink_rgb`, ink). A 64x64 camera pixel spans about 15 texels on the paper, so
+mix(paper colour, `ink_rgb`, ink). A 64x64 `overview` pixel spans 7-10 texels on the paper, so
 point sampling would alias thin strokes into broken dots. The canvas is therefore area-filtered:
 each pixel averages the ink over the texel-space bounding box of its footprint (the pixel's
 projection onto the paper plane, from the analytic ray derivatives), at least one texel wide, read

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
 
+import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
 from calligrax import nn
 
 
@@ -33,7 +33,9 @@ def conv2d_reference(x, w, b, stride):
     out_h, out_w = -(-h // stride), -(-wd // stride)
     pad_h = max((out_h - 1) * stride + k - h, 0)
     pad_w = max((out_w - 1) * stride + k - wd, 0)
-    xp = np.pad(x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0)))
+    xp = np.pad(
+        x, ((0, 0), (pad_h // 2, pad_h - pad_h // 2), (pad_w // 2, pad_w - pad_w // 2), (0, 0))
+    )
     out = np.zeros((bsz, out_h, out_w, w.shape[-1]))
     for i in range(out_h):
         for j in range(out_w):
@@ -84,7 +86,9 @@ def keys():
     return jax.random.split(jax.random.key(0), 8)
 
 
-@pytest.mark.parametrize(("k", "stride", "size"), [(3, 1, 6), (3, 2, 6), (3, 2, 7), (1, 2, 5), (1, 1, 4)])
+@pytest.mark.parametrize(
+    ("k", "stride", "size"), [(3, 1, 6), (3, 2, 6), (3, 2, 7), (1, 2, 5), (1, 1, 4)]
+)
 def test_conv2d_matches_loop_reference(keys, k, stride, size):
     params = nn.init_conv2d(keys[0], 3, 5, k)
     params["b"] = randn(1, (5,))
@@ -167,7 +171,9 @@ def test_dense_and_mlp(keys):
     assert nn.count_params(params) == 5 * 7 + 7 + 7 * 3 + 3
 
 
-@pytest.mark.parametrize(("cin", "cout", "stride", "proj"), [(4, 4, 1, False), (4, 8, 1, True), (4, 4, 2, True)])
+@pytest.mark.parametrize(
+    ("cin", "cout", "stride", "proj"), [(4, 4, 1, False), (4, 8, 1, True), (4, 4, 2, True)]
+)
 def test_residual_block_shapes(keys, cin, cout, stride, proj):
     params = nn.init_residual_block(keys[0], cin, cout, stride)
     assert ("proj" in params) == proj

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 
-import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
 
+import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
 from calligrax import loss, model, nn
 from calligrax.errors import ConfigError
 
@@ -105,7 +105,12 @@ def test_eval_is_deterministic_and_train_samples():
 def test_param_structure_follows_config():
     params = model.init_policy(jax.random.key(0), TINY)
     assert set(params) == {
-        "image_encoder", "glyph_encoder", "encoder_head", "lstm", "latent_head", "pose_decoder",
+        "image_encoder",
+        "glyph_encoder",
+        "encoder_head",
+        "lstm",
+        "latent_head",
+        "pose_decoder",
         "image_decoder",
     }
     assert set(params["lstm"]) == {"fwd", "bwd"}

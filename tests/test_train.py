@@ -1,0 +1,352 @@
+"""Training: config, data windows, the jitted step (compiles once), NaN guard, exact resume,
+run folders, the offline report and the loss-curve PNG, on a tiny model and tiny fake data."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import calligrax  # noqa: F401  (XLA flags before jax)
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from calligrax import checkpoint, glyphs, loss, model, plots, recordings, train
+from calligrax.errors import CheckpointError, ConfigError
+
+CHARS = "一人"
+T = 12
+SIZE = 16
+
+
+def tiny_config(tmp_path, **overrides) -> train.TrainConfig:
+    cfg = train.TrainConfig(
+        data=train.DataConfig(
+            demos=str(tmp_path), characters=CHARS, per_character=3, val_per_character=1,
+            val_windows=8,
+        ),
+        model=model.ModelConfig(
+            image_size=SIZE, channels=(4, 8), fpn_channels=4, glyph_size=SIZE,
+            glyph_channels=(4,), glyph_dim=4, encoder_hidden=8, latent_dim=4, lstm_hidden=8,
+            decoder_hidden=8, window=3,
+        ),
+        optim=train.OptimConfig(lr=3e-3, warmup_steps=2),
+        steps=6, batch_size=4, log_every=1, ckpt_every=3, eval_every=3, keep_checkpoints=0,
+        name="tiny",
+    )  # fmt: skip
+    return train.apply_overrides(cfg, *overrides.values()) if overrides else cfg
+
+
+def fake_demo(char: str, index: int) -> recordings.Demo:
+    rng = np.random.default_rng(ord(char) + 7 * index)
+    xyz = np.array([0.42, 0.0, 0.01]) + np.cumsum(rng.normal(0, 0.002, (T, 3)), axis=0)
+    quat = rng.normal(0, 0.05, (T, 4)) + [1, 0, 0, 0]
+    quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    return recordings.Demo(
+        char=char, style_seed=index, perturbation_seed=0, lighting_scale=0.0, pose_scale=0.0,
+        control_hz=20.0,
+        pose_Tx7=np.concatenate([xyz, quat], axis=1).astype(np.float32),
+        image_TxHxWx3=rng.integers(0, 256, (T, SIZE, SIZE, 3), dtype=np.uint8),
+        qpos_Tx7=np.zeros((T, 7), np.float32), canvas_HxW=np.full((8, 8), 255, np.uint8),
+        version="test",
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def demos_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("demos")
+    for c in CHARS:
+        for i in range(3):
+            recordings.write_demo(recordings.demo_path(path, c, i), fake_demo(c, i))
+    return path
+
+
+@pytest.fixture(scope="module")
+def dataset(demos_dir):
+    return train.load_dataset(tiny_config(demos_dir), progress=False)
+
+
+@pytest.fixture(scope="module")
+def straight(demos_dir, dataset, tmp_path_factory):
+    """Six steps straight through."""
+    run_dir = tmp_path_factory.mktemp("runs") / "straight"
+    result = train.run(tiny_config(demos_dir), run_dir, progress=False, dataset=dataset)
+    return result
+
+
+# ------------------------------------------------------------------------------------- config
+
+
+def test_config_round_trip_through_json():
+    cfg = train.resolve_config(["full"], ["model.window=4", "augment.pose=false", "name=x"])
+    d = json.loads(json.dumps(train.config_to_dict(cfg)))
+    assert train.config_from_dict(d) == cfg
+    assert cfg.model.window == 4 and cfg.augment.pose is False and cfg.name == "x"
+    assert cfg.model.channels == (32, 64, 128, 256)
+
+
+def test_overrides_parse_with_the_field_type():
+    cfg = train.apply_overrides(
+        train.TrainConfig(),
+        "model.latent_dim=32",
+        "model.channels=4,8",
+        "model.glyph_channels=[2, 4, 8]",
+        "optim.lr=2e-4",
+        "model.bidirectional=0",
+        "data.characters=永",
+    )
+    assert cfg.model.latent_dim == 32 and cfg.model.channels == (4, 8)
+    assert cfg.model.glyph_channels == (2, 4, 8)
+    assert cfg.optim.lr == 2e-4 and cfg.model.bidirectional is False
+    assert cfg.data.characters == "永"
+    assert train.TrainConfig().model.latent_dim == model.ModelConfig().latent_dim  # untouched
+
+
+def test_bad_overrides_name_the_field():
+    base = train.TrainConfig()
+    with pytest.raises(ConfigError, match=r"'model\.latnt_dim'.*latent_dim"):
+        train.apply_overrides(base, "model.latnt_dim=3")
+    with pytest.raises(ConfigError, match=r"'stepz'.*steps"):
+        train.apply_overrides(base, "stepz=3")
+    with pytest.raises(ConfigError, match=r"model\.latent_dim='abc': expected an int"):
+        train.apply_overrides(base, "model.latent_dim=abc")
+    with pytest.raises(ConfigError, match=r"augment\.pose='maybe': expected true or false"):
+        train.apply_overrides(base, "augment.pose=maybe")
+    with pytest.raises(ConfigError, match=r"model is a section"):
+        train.apply_overrides(base, "model=3")
+    with pytest.raises(ConfigError, match=r"encoder='vit'.*fpn"):
+        train.apply_overrides(base, "model.encoder=vit")
+    with pytest.raises(ConfigError, match="field=value"):
+        train.parse_override("steps")
+    with pytest.raises(ConfigError, match=r"unknown config 'nope'.*ablation_no_vae.*default.*full"):
+        train.resolve_config(["nope"])
+
+
+def test_named_configs_are_the_paper_ablations():
+    names = set(train.available_configs())
+    assert {"default", "full", "ablation_uni_lstm", "ablation_no_vae", "ablation_resnet",
+            "ablation_no_image_aug", "ablation_no_pose_aug"} <= names  # fmt: skip
+    default = train.resolve_config(["default"])
+    assert dataclasses.replace(default, name="x") == dataclasses.replace(train.TrainConfig(), name="x")
+    assert train.resolve_config(["full"]).model == model.ModelConfig.full()
+    expect = {
+        "ablation_uni_lstm": ("model", "bidirectional", False),
+        "ablation_no_vae": ("model", "variational", False),
+        "ablation_resnet": ("model", "encoder", "resnet"),
+        "ablation_no_image_aug": ("augment", "image", False),
+        "ablation_no_pose_aug": ("augment", "pose", False),
+    }
+    for name, (section, field, value) in expect.items():
+        cfg = train.resolve_config([name])
+        assert getattr(getattr(cfg, section), field) == value, name
+        assert cfg.name == name
+        # Nothing else differs from the default but the ablated section (and the name).
+        for other in ("data", "model", "loss", "augment", "optim"):
+            if other != section and not (name == "ablation_no_vae" and other == "loss"):
+                assert getattr(cfg, other) == getattr(default, other), (name, other)
+    assert train.resolve_config(["ablation_no_vae"]).loss.kl == 0.0
+    stacked = train.resolve_config(["full", "ablation_uni_lstm"])
+    assert stacked.name == "full+ablation_uni_lstm" and not stacked.model.bidirectional
+    assert stacked.model.lstm_hidden == model.ModelConfig.full().lstm_hidden
+
+
+# --------------------------------------------------------------------------------------- data
+
+
+def test_windows_repeat_the_first_frame_before_the_start():
+    # Two demos of 4 frames (global frames 0-3 and 4-7); frame k has value k everywhere.
+    n = 8
+    data = train.DeviceData(
+        frames_NxHxWx3=jnp.broadcast_to(jnp.arange(n, dtype=jnp.uint8)[:, None, None, None], (n, 2, 2, 3)),
+        pose_Nx7=jnp.broadcast_to(jnp.arange(n, dtype=jnp.float32)[:, None], (n, 7)),
+        time_N=jnp.arange(n, dtype=jnp.float32),
+        start_N=jnp.array([0, 0, 0, 0, 4, 4, 4, 4], jnp.int32),
+        char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
+        glyph_CxGxG=jnp.stack([jnp.zeros((2, 2)), jnp.ones((2, 2))]),
+    )
+    batch = jax.jit(train.gather_batch, static_argnums=2)(data, jnp.array([0, 2, 5], jnp.int32), 3)
+    np.testing.assert_array_equal(batch.time_BxT, [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
+    np.testing.assert_array_equal(batch.pose_BxTx7[:, :, 0], [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
+    np.testing.assert_allclose(batch.image_BxTxHxWx3[2, :, 0, 0, 0], np.array([4, 4, 5]) / 255)
+    np.testing.assert_array_equal(batch.next_pose_Bx7[:, 0], [1, 3, 6])
+    np.testing.assert_allclose(batch.next_image_BxHxWx3[:, 0, 0, 0], np.array([1, 3, 6]) / 255)
+    np.testing.assert_array_equal(batch.glyph_BxGxG[:, 0, 0], [0, 0, 1])
+
+
+def test_dataset_split_normalization_and_indices(dataset):
+    refs = dataset.demos
+    assert [(r.char, r.index, r.split) for r in refs] == [
+        (c, i, "val" if i == 0 else "train") for c in CHARS for i in range(3)
+    ]
+    # Training samples end at t in [0, T-2] of the training demos only.
+    expect = np.concatenate([np.arange(r.start, r.start + T - 1) for r in refs if r.split == "train"])
+    np.testing.assert_array_equal(np.asarray(dataset.train_idx_M), expect)
+    train_poses = np.concatenate([fake_demo(c, i).pose_Tx7 for c in CHARS for i in (1, 2)])
+    np.testing.assert_allclose(dataset.norm.pose_mean_3, train_poses[:, :3].mean(0), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(dataset.device.time_N[:3]), np.array([0, 0.05, 0.1]) / 10, rtol=1e-6
+    )
+    glyph = np.asarray(dataset.device.glyph_CxGxG)
+    for c, g in zip(CHARS, glyph, strict=True):  # ink = 1 - paper brightness
+        ref = glyphs.render_reference(glyphs.load_glyph(c), size_px=SIZE).astype(np.float32)
+        np.testing.assert_allclose(g, 1 - ref / 255, atol=1e-6)
+        assert g.max() > 0.2 and g.min() == 0
+
+
+def test_image_size_mismatch_is_refused(demos_dir):
+    cfg = tiny_config(demos_dir, o="model.image_size=32")
+    with pytest.raises(ConfigError, match=r"16x16 images; model.image_size=32"):
+        train.load_dataset(cfg, progress=False)
+
+
+# --------------------------------------------------------------------------------------- step
+
+
+def test_train_step_compiles_once_and_donates(demos_dir, dataset):
+    cfg = tiny_config(demos_dir)
+    step = train.TrainStep(cfg, dataset)
+    state = train.init_state(jax.random.key(0), cfg)
+    key = jax.random.key(1)
+    losses = []
+    for _ in range(5):
+        old = state
+        state, metrics = step(state, key)
+        losses.append(float(metrics["loss"]))
+    assert step.trace_count == 1
+    assert step._jitted._cache_size() == 1
+    assert int(state.step) == 5
+    assert old.params["latent_head"]["w"].is_deleted()  # donated
+    assert np.all(np.isfinite(losses)) and len(set(losses)) == 5  # a fresh batch every step
+
+
+def test_nan_guard_stops_with_the_step_and_term(demos_dir, dataset, tmp_path):
+    poisoned = dataclasses.replace(
+        dataset,
+        device=dataclasses.replace(
+            dataset.device, pose_Nx7=dataset.device.pose_Nx7.at[:, 0].set(jnp.nan)
+        ),
+    )
+    with pytest.raises(train.TrainingDivergedError, match=r"at step 1: loss=nan.*mae_t=nan"):
+        train.run(tiny_config(demos_dir), tmp_path / "r", progress=False, dataset=poisoned)
+    assert not checkpoint.list_checkpoints(tmp_path / "r")
+
+
+# ---------------------------------------------------------------------------- run and resume
+
+
+def test_run_writes_its_folder(straight):
+    run_dir = straight.run_dir
+    assert straight.trace_count == 1 and straight.step == 6
+    assert json.loads((run_dir / "config.json").read_text())["name"] == "tiny"
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["split"] == "train"] == [1, 2, 3, 4, 5, 6]
+    assert [r["step"] for r in records if r["split"] == "val"] == [3, 6]
+    assert [p.name for p in checkpoint.list_checkpoints(run_dir)] == ["ckpt_00000003", "ckpt_00000006"]
+    png = cv2.imread(str(run_dir / "loss_curves.png"))
+    assert png is not None and png.shape[0] > 100 and png.std() > 0
+
+
+def test_report_per_character(straight):
+    report = json.loads((straight.run_dir / "report.json").read_text())
+    for split in ("val", "train"):
+        rows = report["offline"][split]
+        assert set(rows) == {*CHARS, "all"}
+        for row in rows.values():
+            assert row["windows"] > 0
+            assert row["trans_rmse_mm"] > 0 and 0 <= row["rot_err_deg"] < 180
+            assert 0 < row["image_mse"] < 1
+    # One validation demo per character, T - 1 windows each.
+    assert report["offline"]["val"]["一"]["windows"] == T - 1
+    assert report["offline"]["val"]["all"]["windows"] == 2 * (T - 1)
+    md = (straight.run_dir / "REPORT.md").read_text()
+    assert "| 一 |" in md and "| 人 |" in md and "translation RMSE [mm]" in md
+
+
+def test_resume_is_bit_identical(demos_dir, dataset, straight, tmp_path):
+    cfg = tiny_config(demos_dir)
+    first = train.run(cfg, tmp_path / "r", stop_at=3, progress=False, dataset=dataset)
+    assert first.step == 3 and first.report is None
+    resumed = train.run(cfg, resume=tmp_path / "r", progress=False, dataset=dataset)
+    assert resumed.step == 6
+    a = jax.tree.leaves(jax.device_get(straight.state.params))
+    b = jax.tree.leaves(jax.device_get(resumed.state.params))
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    opt_a = jax.tree.leaves(jax.device_get(straight.state.opt_state))
+    opt_b = jax.tree.leaves(jax.device_get(resumed.state.opt_state))
+    for x, y in zip(opt_a, opt_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+    def train_losses(run_dir):
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+        return [(r["step"], r["loss"]) for r in map(json.loads, lines) if r["split"] == "train"]
+
+    assert train_losses(tmp_path / "r") == train_losses(straight.run_dir)
+
+
+def test_resume_with_another_model_is_refused(demos_dir, dataset, straight):
+    cfg = tiny_config(demos_dir, a="model.latent_dim=6", b="model.window=2")
+    with pytest.raises(CheckpointError, match=r"model\.latent_dim=4 \(expected 6\).*model\.window=3"):
+        train.run(cfg, resume=straight.run_dir, progress=False, dataset=dataset)
+
+
+def test_existing_run_folder_is_refused(demos_dir, dataset, tmp_path):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match=r"not empty: pass --overwrite.*--resume"):
+        train.run(tiny_config(demos_dir), tmp_path / "r", progress=False, dataset=dataset)
+    assert (tmp_path / "r" / "notes.txt").read_text() == "mine"
+
+
+def test_cli_errors_are_one_line(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        from calligrax import cli
+
+        cli.run_main(train.main, ["--config", "nope"])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: unknown config 'nope'") and err.count("\n") == 1
+    with pytest.raises(ConfigError, match="drop --config"):
+        train.main(["--resume", "runs/x", "--config", "full"])
+
+
+# ----------------------------------------------------------------------------------- offline
+
+
+def test_rotation_angle_is_sign_invariant():
+    angles = np.radians([0.0, 0.5, 10.0, 90.0, 179.0])
+    q = np.stack([np.cos(angles / 2), 0 * angles, 0 * angles, np.sin(angles / 2)], axis=1)
+    ident = np.tile([1.0, 0, 0, 0], (len(angles), 1))
+    got = jax.jit(train._rotation_angle_deg)(jnp.asarray(q, jnp.float32), jnp.asarray(ident, jnp.float32))
+    np.testing.assert_allclose(got, np.degrees(angles), atol=2e-3)
+    flipped = train._rotation_angle_deg(jnp.asarray(-q, jnp.float32), jnp.asarray(ident, jnp.float32))
+    np.testing.assert_allclose(flipped, got, atol=1e-5)
+
+
+def test_evaluator_agrees_with_the_loss_definitions(demos_dir, dataset, straight):
+    cfg = tiny_config(demos_dir)
+    evaluator = train.Evaluator(cfg, dataset, chunk=5)
+    t = dataset.val_idx_V[:7]  # not a multiple of the chunk: padding must not leak in
+    e = evaluator.per_window(straight.state.params, t)
+    batch = train.gather_batch(dataset.device, jnp.asarray(t), cfg.model.window)
+    out = model.policy_apply(straight.state.params, cfg.model, batch, None, train=False)
+    terms = loss.pose_errors(out["next_pose_Bx7"], batch.next_pose_Bx7)
+    for k, v in terms.items():
+        np.testing.assert_allclose(e[k].mean(), v, rtol=1e-5)
+    np.testing.assert_allclose(
+        e["mse_image"].mean(), jnp.mean((out["next_image_BxHxWx3"] - batch.next_image_BxHxWx3) ** 2), rtol=1e-5
+    )
+    # Translation error in mm, by hand: de-normalize with the std and compare.
+    d = (out["next_pose_Bx7"][:, :3] - batch.next_pose_Bx7[:, :3]) * dataset.norm.pose_std_3
+    np.testing.assert_allclose(e["trans_err_mm"], 1e3 * np.linalg.norm(d, axis=1), rtol=1e-4)
+    assert evaluator._jitted._cache_size() == 1
+
+
+def test_loss_curves_png(tmp_path):
+    records = [{"step": s, "split": "train", "loss": 1.0 / s, "kl": 0.1} for s in range(1, 20)]
+    records.append({"step": 10, "split": "val", "loss": 0.2, "trans_rmse_mm": 3.0, "rot_err_deg": 1.0})
+    path = plots.loss_curves(records, tmp_path / "c.png", title="t")
+    img = cv2.imread(str(path))
+    assert img.shape == (400, 1120, 3)
