@@ -226,8 +226,9 @@ def _templates(config: Any) -> tuple[Any, Any]:
     """(params, opt_state) of `config` as pytrees of shape/dtype specs (nothing computed)."""
     train = _train()
     params = jax.eval_shape(functools.partial(model.init_policy, cfg=config.model), jax.random.key(0))
-    optimizer = train.make_optimizer(config.optim, config.steps)
-    opt_state = jax.eval_shape(optimizer.init, params)
+    layout = train.ParamLayout.of(params)
+    optimizer = train.make_optimizer(config.optim, config.steps, layout)
+    opt_state = jax.eval_shape(optimizer.init, jax.ShapeDtypeStruct((layout.size,), np.float32))
     return params, opt_state
 
 

@@ -31,8 +31,10 @@ demonstrations and, for comparison, on as many training demonstrations.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import datetime
+import functools
 import json
 import math
 import shutil
@@ -563,14 +565,64 @@ class TrainState:
     """What a step updates (and donates).
 
     Attributes:
-      params: policy parameters.
-      opt_state: optax state.
+      params: policy parameters (the `model.init_policy` pytree).
+      opt_state: optax state over the flat parameter vector (see `ParamLayout`).
       step: int32 scalar, updates done.
     """
 
     params: Any
     opt_state: Any
     step: jax.Array
+
+
+@dataclass(frozen=True, eq=False)
+class ParamLayout:
+    """The parameter pytree as one flat vector: weight matrices and kernels first, then the rest.
+
+    The optimizer works on that vector, not leaf by leaf: XLA:CPU (jax 0.10) compiles an optax
+    update over the 64 leaves of even the tiny test model about 6x slower than over one vector
+    (7.9 s against 1.3 s, measured), which dominated the compile of a step. Leaves with
+    ndim >= 2 come first, so the weight-decay mask is just `index < decayed`.
+
+    Attributes:
+      treedef: the pytree structure.
+      shapes: every leaf's shape, in tree order.
+      order: tree-order leaf indices in vector order.
+      decayed: number of vector entries (a prefix) under weight decay.
+    """
+
+    treedef: Any
+    shapes: tuple[tuple[int, ...], ...]
+    order: tuple[int, ...]
+    decayed: int
+
+    @classmethod
+    def of(cls, params: Any) -> ParamLayout:
+        """The layout of a parameter pytree (arrays or `jax.ShapeDtypeStruct`s)."""
+        leaves, treedef = jax.tree.flatten(params)
+        shapes = tuple(tuple(x.shape) for x in leaves)
+        order = tuple(sorted(range(len(leaves)), key=lambda i: len(shapes[i]) < 2))
+        decayed = sum(math.prod(shapes[i]) for i in order if len(shapes[i]) >= 2)
+        return cls(treedef, shapes, order, decayed)
+
+    @property
+    def size(self) -> int:
+        """Length of the flat vector."""
+        return sum(math.prod(s) for s in self.shapes)
+
+    def flatten(self, params: Any) -> jax.Array:
+        """Pytree -> flat_P."""
+        leaves = jax.tree.leaves(params)
+        return jnp.concatenate([jnp.ravel(leaves[i]) for i in self.order])
+
+    def unflatten(self, flat_P: jax.Array) -> Any:
+        """flat_P -> pytree."""
+        sizes = [math.prod(self.shapes[i]) for i in self.order]
+        parts = jnp.split(flat_P, np.cumsum(sizes)[:-1])
+        leaves = [None] * len(self.shapes)
+        for i, part in zip(self.order, parts, strict=True):
+            leaves[i] = part.reshape(self.shapes[i])
+        return jax.tree.unflatten(self.treedef, leaves)
 
 
 def lr_schedule(optim: OptimConfig, total_steps: int) -> optax.Schedule:
@@ -585,25 +637,75 @@ def lr_schedule(optim: OptimConfig, total_steps: int) -> optax.Schedule:
     )
 
 
-def make_optimizer(optim: OptimConfig, total_steps: int) -> optax.GradientTransformation:
-    """Global-norm clipping, then AdamW on the schedule (weight decay on ndim >= 2 leaves)."""
+def _decay_prefix(weight_decay: float, decayed: int) -> optax.GradientTransformation:
+    """AdamW's decoupled weight decay on the first `decayed` entries of a flat vector."""
+
+    def init(params):
+        del params
+        return optax.EmptyState()
+
+    def update(updates, state, params):
+        mask = jnp.arange(updates.shape[0]) < decayed
+        return updates + jnp.where(mask, weight_decay * params, 0.0), state
+
+    return optax.GradientTransformation(init, update)
+
+
+def make_optimizer(
+    optim: OptimConfig, total_steps: int, layout: ParamLayout
+) -> optax.GradientTransformation:
+    """AdamW on the flat parameter vector of `layout`: global-norm clipping, Adam, weight decay
+    of the weights and kernels (not biases and norm parameters), the learning-rate schedule
+    (the same chain as `optax.adamw` with a mask)."""
     return optax.chain(
         optax.clip_by_global_norm(optim.grad_clip),
-        optax.adamw(
-            lr_schedule(optim, total_steps),
-            b1=optim.b1,
-            b2=optim.b2,
-            weight_decay=optim.weight_decay,
-            mask=lambda params: jax.tree.map(lambda x: x.ndim >= 2, params),
-        ),
+        optax.scale_by_adam(b1=optim.b1, b2=optim.b2),
+        _decay_prefix(optim.weight_decay, layout.decayed),
+        optax.scale_by_learning_rate(lr_schedule(optim, total_steps)),
     )
 
 
 def init_state(key: jax.Array, cfg: TrainConfig) -> TrainState:
     """Fresh parameters and optimizer state at step 0."""
     params = model.init_policy(key, cfg.model)
-    opt_state = make_optimizer(cfg.optim, cfg.steps).init(params)
+    layout = ParamLayout.of(params)
+    opt_state = make_optimizer(cfg.optim, cfg.steps, layout).init(layout.flatten(params))
     return TrainState(params, opt_state, jnp.zeros((), jnp.int32))
+
+
+# Traces of the step function by its static config: a Python side effect runs only while jax
+# traces, so the count stays 1 however many steps run (the test of "compiles once").
+_TRACES: collections.Counter = collections.Counter()
+
+
+@functools.partial(jax.jit, static_argnames=("step_cfg",), donate_argnums=0)
+def _train_step(
+    state: TrainState,
+    key: jax.Array,
+    data: DeviceData,
+    train_idx_M: jax.Array,
+    *,
+    step_cfg: tuple,
+) -> tuple[TrainState, dict[str, jax.Array]]:
+    _TRACES[step_cfg] += 1
+    model_cfg, loss_cfg, augment_cfg, optim_cfg, steps, batch_size = step_cfg
+    k_batch, k_augment, k_latent = jax.random.split(jax.random.fold_in(key, state.step), 3)
+    pick_B = jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])
+    batch = gather_batch(data, train_idx_M[pick_B], model_cfg.window)
+    batch = augment.augment(k_augment, augment_cfg, batch)
+    grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
+    (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)
+    layout = ParamLayout.of(state.params)
+    flat_params, flat_grads = layout.flatten(state.params), layout.flatten(grads)
+    optimizer = make_optimizer(optim_cfg, steps, layout)
+    updates, opt_state = optimizer.update(flat_grads, state.opt_state, flat_params)
+    params = layout.unflatten(flat_params + updates)
+    metrics = {
+        **metrics,
+        "grad_norm": jnp.linalg.norm(flat_grads),
+        "lr": lr_schedule(optim_cfg, steps)(state.step),
+    }
+    return TrainState(params, opt_state, state.step + 1), metrics
 
 
 class TrainStep:
@@ -611,40 +713,24 @@ class TrainStep:
 
     Inside the one jit: per-step key `fold_in(key, state.step)` split into batch, augmentation
     and latent-sample keys; uniform sampling of training windows; the device gather;
-    `augment.augment`; `loss.loss_fn` and its gradient; the optax update. `trace_count`
-    counts traces of the step function (a Python side effect runs only while tracing), so it
-    stays 1 however many steps run.
+    `augment.augment`; `loss.loss_fn` and its gradient; the optax update. The jitted function
+    is module level with the config static, so runs of one config in one process (a resume,
+    the tests) share its compilation.
     """
 
     def __init__(self, cfg: TrainConfig, dataset: Dataset):
         self.cfg = cfg
-        self.trace_count = 0
+        self.step_cfg = (cfg.model, cfg.loss, cfg.augment, cfg.optim, cfg.steps, cfg.batch_size)
         self._data = dataset.device
         self._train_idx = dataset.train_idx_M
-        self._optimizer = make_optimizer(cfg.optim, cfg.steps)
-        self._schedule = lr_schedule(cfg.optim, cfg.steps)
-        self._jitted = jax.jit(self._step, donate_argnums=0)
 
-    def _step(self, state: TrainState, key: jax.Array, data: DeviceData, train_idx_M: jax.Array):
-        self.trace_count += 1
-        cfg = self.cfg
-        k_batch, k_augment, k_latent = jax.random.split(jax.random.fold_in(key, state.step), 3)
-        pick_B = jax.random.randint(k_batch, (cfg.batch_size,), 0, train_idx_M.shape[0])
-        batch = gather_batch(data, train_idx_M[pick_B], cfg.model.window)
-        batch = augment.augment(k_augment, cfg.augment, batch)
-        grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
-        (_, metrics), grads = grad_fn(state.params, cfg.model, cfg.loss, batch, k_latent)
-        updates, opt_state = self._optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        metrics = {
-            **metrics,
-            "grad_norm": optax.global_norm(grads),
-            "lr": self._schedule(state.step),
-        }
-        return TrainState(params, opt_state, state.step + 1), metrics
+    @property
+    def trace_count(self) -> int:
+        """How often the step of this config has been traced in this process."""
+        return _TRACES[self.step_cfg]
 
     def __call__(self, state: TrainState, key: jax.Array) -> tuple[TrainState, dict]:
-        return self._jitted(state, key, self._data, self._train_idx)
+        return _train_step(state, key, self._data, self._train_idx, step_cfg=self.step_cfg)
 
 
 def check_finite(step: int, metrics: dict[str, float], lr: float) -> None:
@@ -675,14 +761,51 @@ def _rotation_angle_deg(q_pred_Bx4: jax.Array, q_Bx4: jax.Array) -> jax.Array:
     return jnp.degrees(4.0 * jnp.arcsin(jnp.clip(d / 2.0, 0.0, 1.0)))
 
 
+@functools.partial(jax.jit, static_argnames=("model_cfg",))
+def _window_errors(
+    params: Any,
+    data: DeviceData,
+    norm: normalize.Normalization,
+    t_C: jax.Array,
+    *,
+    model_cfg: model.ModelConfig,
+) -> dict[str, jax.Array]:
+    batch = gather_batch(data, t_C, model_cfg.window)
+    out = model.policy_apply(params, model_cfg, batch, None, train=False)
+    pred, target = out["next_pose_Bx7"], batch.next_pose_Bx7
+    err_t = pred[:, :3] - target[:, :3]
+    err_r = pred[:, 3:] - loss.nearest_quaternion(pred[:, 3:], target[:, 3:])
+    world_pred = normalize.pose_out(norm, pred)
+    world_target = normalize.pose_out(norm, target)
+    world_last = normalize.pose_out(norm, batch.pose_BxTx7[:, -1])
+    kl = (
+        jnp.mean(loss.gaussian_kl(out["mu_BxTxZ"], out["logstd_BxTxZ"]), axis=-1)
+        if model_cfg.variational
+        else jnp.zeros(t_C.shape)
+    )
+    return {
+        "mae_t": jnp.mean(jnp.abs(err_t), axis=-1),
+        "mse_t": jnp.mean(err_t**2, axis=-1),
+        "mae_r": jnp.mean(jnp.abs(err_r), axis=-1),
+        "mse_r": jnp.mean(err_r**2, axis=-1),
+        "mse_image": jnp.mean(
+            (out["next_image_BxHxWx3"] - batch.next_image_BxHxWx3) ** 2, axis=(1, 2, 3)
+        ),
+        "kl": kl,
+        "trans_err_mm": 1e3 * jnp.linalg.norm(world_pred[:, :3] - world_target[:, :3], axis=-1),
+        "rot_err_deg": _rotation_angle_deg(world_pred[:, 3:], world_target[:, 3:]),
+        "hold_err_mm": 1e3 * jnp.linalg.norm(world_last[:, :3] - world_target[:, :3], axis=-1),
+    }
+
+
 class Evaluator:
     """Per-window offline errors of the policy in evaluation mode (z = mu, no augmentation).
 
-    One jit over a fixed chunk of windows (padded), so it compiles once. Per window: the
-    unweighted loss terms as `loss.loss_fn` defines them (means over components; the KL with
-    the encoder's mu and sigma), the translation error [mm] and the rotation angle [deg] of the
-    predicted next pose in the world frame, the image MSE, and the error of holding the last
-    pose (a no-motion baseline) [mm].
+    One jit over a fixed chunk of windows (the last one padded), so it compiles once. Per
+    window: the unweighted loss terms as `loss.loss_fn` defines them (means over components;
+    the KL with the encoder's mu and sigma), the translation error [mm] and the rotation
+    angle [deg] of the predicted next pose in the world frame, the image MSE, and the error of
+    holding the last pose (a no-motion baseline) [mm].
     """
 
     def __init__(self, cfg: TrainConfig, dataset: Dataset, chunk: int | None = None):
@@ -690,36 +813,11 @@ class Evaluator:
         self.chunk = chunk or cfg.batch_size
         self._data = dataset.device
         self._norm = dataset.norm
-        self._jitted = jax.jit(self._errors)
 
-    def _errors(self, params: Any, data: DeviceData, t_C: jax.Array) -> dict[str, jax.Array]:
-        mcfg = self.cfg.model
-        batch = gather_batch(data, t_C, mcfg.window)
-        out = model.policy_apply(params, mcfg, batch, None, train=False)
-        pred, target = out["next_pose_Bx7"], batch.next_pose_Bx7
-        err_t = pred[:, :3] - target[:, :3]
-        err_r = pred[:, 3:] - loss.nearest_quaternion(pred[:, 3:], target[:, 3:])
-        world_pred = normalize.pose_out(self._norm, pred)
-        world_target = normalize.pose_out(self._norm, target)
-        world_last = normalize.pose_out(self._norm, batch.pose_BxTx7[:, -1])
-        kl = (
-            jnp.mean(loss.gaussian_kl(out["mu_BxTxZ"], out["logstd_BxTxZ"]), axis=-1)
-            if mcfg.variational
-            else jnp.zeros(t_C.shape)
+    def _chunk(self, params: Any, t_C: np.ndarray) -> dict[str, jax.Array]:
+        return _window_errors(
+            params, self._data, self._norm, jnp.asarray(t_C), model_cfg=self.cfg.model
         )
-        return {
-            "mae_t": jnp.mean(jnp.abs(err_t), axis=-1),
-            "mse_t": jnp.mean(err_t**2, axis=-1),
-            "mae_r": jnp.mean(jnp.abs(err_r), axis=-1),
-            "mse_r": jnp.mean(err_r**2, axis=-1),
-            "mse_image": jnp.mean(
-                (out["next_image_BxHxWx3"] - batch.next_image_BxHxWx3) ** 2, axis=(1, 2, 3)
-            ),
-            "kl": kl,
-            "trans_err_mm": 1e3 * jnp.linalg.norm(world_pred[:, :3] - world_target[:, :3], axis=-1),
-            "rot_err_deg": _rotation_angle_deg(world_pred[:, 3:], world_target[:, 3:]),
-            "hold_err_mm": 1e3 * jnp.linalg.norm(world_last[:, :3] - world_target[:, :3], axis=-1),
-        }
 
     def per_window(self, params: Any, t_V: np.ndarray) -> dict[str, np.ndarray]:
         """The errors of every window ending at frames t_V, host arrays of shape (V,)."""
@@ -727,7 +825,7 @@ class Evaluator:
         n = len(t_V)
         padded = np.resize(t_V, -(-n // self.chunk) * self.chunk)  # repeats t_V to fill
         parts = [
-            self._jitted(params, self._data, jnp.asarray(padded[s : s + self.chunk]))
+            self._chunk(params, padded[s : s + self.chunk])
             for s in range(0, len(padded), self.chunk)
         ]
         parts = jax.device_get(parts)
@@ -827,7 +925,8 @@ class RunResult:
       step: updates done.
       report: the offline report (None when stopped early by `stop_at`).
       steps_per_s: measured over the steps after the first (compile) one.
-      trace_count: traces of the train step (1 when it compiled once).
+      trace_count: traces of the train step during this run (1 when it compiled once, 0 when
+        this process had already compiled it for the same config).
     """
 
     run_dir: Path
@@ -896,6 +995,7 @@ def run(
     metrics_path.write_text("".join(json.dumps(r) + "\n" for r in records))
 
     train_step = TrainStep(cfg, dataset)
+    traces_before = train_step.trace_count
     evaluator = Evaluator(cfg, dataset)
     val_t = dataset.val_idx_V
     if len(val_t) > cfg.data.val_windows:
@@ -908,7 +1008,8 @@ def run(
 
     def handle(step: int, metrics: dict) -> None:
         nonlocal sums, count
-        values = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        fetched = jax.device_get(metrics)
+        values = {k: float(fetched[k]) for k in ("loss", *LOSS_TERMS, "grad_norm", "lr")}
         check_finite(step, values, cfg.optim.lr)
         for k, v in values.items():
             sums[k] = sums.get(k, 0.0) + v
@@ -979,7 +1080,8 @@ def run(
         }
         _write_json(run_dir / "report.json", report)
         (run_dir / "REPORT.md").write_text(report_markdown(report, cfg))
-    return RunResult(run_dir, state, end, report, steps_per_s, train_step.trace_count)
+    traces = train_step.trace_count - traces_before
+    return RunResult(run_dir, state, end, report, steps_per_s, traces)
 
 
 def report_markdown(report: dict, cfg: TrainConfig) -> str:
