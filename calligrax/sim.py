@@ -240,8 +240,11 @@ class Engine:
             image = render.render(m, d, canvas, lighting, cam, ids, cfg.render)
             return Observation(image_HxWx3=image, pose_7=pen_pose(d, ids.tip_site), step=step)
 
+        # Only the perturbed fields (paper, table, camera) carry a seed axis; the rest is shared.
+        m_axes = perturb.model_axes(m0)
+
         def models(pert):
-            return jax.vmap(lambda p: perturb.apply_to_model(m0, p, ids))(pert)
+            return perturb.apply_to_batch(m0, pert, ids)
 
         def init(pert: perturb.Perturbation, planner_state):
             m_B = models(pert)
@@ -251,10 +254,12 @@ class Engine:
                 d = mjx.make_data(m).replace(qpos=q0, ctrl=q0)
                 return mjx.forward(m, d)
 
-            d_B = jax.vmap(init_data)(m_B, q0_Bx7)
+            d_B = jax.vmap(init_data, in_axes=(m_axes, 0))(m_B, q0_Bx7)
             canvas_B = jnp.zeros((q0_Bx7.shape[0], cfg.ink.size, cfg.ink.size), jnp.float32)
             step0 = jnp.zeros(q0_Bx7.shape[0], jnp.int32)
-            obs_B = jax.vmap(observe)(m_B, d_B, canvas_B, pert.lighting, step0)
+            obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0))(
+                m_B, d_B, canvas_B, pert.lighting, step0
+            )
             carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B)
             first = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=obs_B.pose_7)
             if cfg.record_images:
@@ -285,7 +290,9 @@ class Engine:
                 )(pert)
                 qsent_Bx7 = qnext_Bx7 + noise_Bx7
                 with jax.named_scope("physics"):
-                    d_B, tips_BxNx3 = jax.vmap(physics)(m_B, d_B, qsent_prev_Bx7, qsent_Bx7)
+                    d_B, tips_BxNx3 = jax.vmap(physics, in_axes=(m_axes, 0, 0, 0))(
+                        m_B, d_B, qsent_prev_Bx7, qsent_Bx7
+                    )
 
                 def inks(canvas, prev_tip_3, tips_Nx3, d):
                     pts = jnp.concatenate([prev_tip_3[None], tips_Nx3], axis=0)
@@ -295,7 +302,9 @@ class Engine:
                 with jax.named_scope("ink"):
                     canvas_B = jax.vmap(inks)(canvas_B, obs_B.pose_7[:, :3], tips_BxNx3, d_B)
                 with jax.named_scope("render"):
-                    obs_B = jax.vmap(observe)(m_B, d_B, canvas_B, pert.lighting, obs_B.step + 1)
+                    obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0))(
+                        m_B, d_B, canvas_B, pert.lighting, obs_B.step + 1
+                    )
                 out = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=target_Bx7)
                 if cfg.record_images:
                     out["image"] = obs_B.image_HxWx3

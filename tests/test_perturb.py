@@ -118,7 +118,7 @@ def test_scales_scale_along_the_same_direction():
 
 def test_golden_values_seed_0():
     """Computed once (jax 0.10.2, threefry); a change here changes every evaluation seed."""
-    pert = perturb.sample_perturbation(0, 1.0, 1.0, NOMINAL)
+    pert = sample(0, 1.0, 1.0, NOMINAL)
     golden = {
         "direction_3": [0.7201629281, 0.6732888222, -0.1674741805],
         "diffuse_3": [1.2822872400, 1.1669585705, 0.9990844131],

@@ -332,13 +332,12 @@ def test_jit_vmap_over_seeds_equals_unbatched(scene):
 
 
 def test_ray_batches_agree(scene):
-    """The loop over chunks of rays (with a padded last chunk) gives the all-at-once image."""
-    small = dataclasses.replace(CFG, height=20, width=30)
+    """Chunks of rays with a padded last chunk (3000 + 1096 of 4096) give the default image."""
+    assert render._ray_batch(CFG, H * W) == render.CPU_RAY_BATCH  # 32 chunks, none padded
     canvas = jnp.zeros((300, 300)).at[40:260, 140:160].set(1.0)
-    chunked = _image(scene, canvas, cfg=dataclasses.replace(small, ray_batch=97))
-    at_once = _image(scene, canvas, cfg=dataclasses.replace(small, ray_batch=600))
-    np.testing.assert_array_equal(chunked, at_once)
-    assert len(np.unique(at_once.reshape(-1, 3), axis=0)) > 5
+    padded = _image(scene, canvas, cfg=dataclasses.replace(CFG, ray_batch=3000))
+    np.testing.assert_array_equal(padded, _image(scene, canvas))
+    assert len(np.unique(padded.reshape(-1, 3), axis=0)) > 5
 
 
 def test_no_material_model_renders():
