@@ -14,6 +14,31 @@ CPU_FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _FLAG_NAME = "xla_cpu_use_fusion_emitters"
 
 
+def _version(dist: str) -> tuple[int, ...] | None:
+    from importlib import metadata  # noqa: PLC0415
+
+    try:
+        text = metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+    parts = []
+    for piece in text.split(".")[:3]:
+        digits = "".join(ch for ch in piece if ch.isdigit())
+        parts.append(int(digits or 0))
+    return tuple(parts)
+
+
+def flag_supported() -> bool:
+    """Whether the installed jaxlib's XLA knows the flag (it aborts on unknown XLA_FLAGS).
+
+    The flag exists in the XLA of jaxlib 0.10 (the CPU stack we test on); the XLA of jaxlib
+    0.11 (seen on the GPU machine) no longer accepts it and aborts the process. Read from the
+    package metadata, without importing jax (the flag must be set before jax starts).
+    """
+    version = _version("jaxlib")
+    return version is not None and version < (0, 11)
+
+
 def configure_xla(environ: dict[str, str] | None = None) -> str:
     """Adds the CPU fast-path flag to XLA_FLAGS unless the user already set it.
 
@@ -25,7 +50,7 @@ def configure_xla(environ: dict[str, str] | None = None) -> str:
     """
     env = os.environ if environ is None else environ
     flags = env.get("XLA_FLAGS", "")
-    if _FLAG_NAME not in flags:
+    if _FLAG_NAME not in flags and flag_supported():
         flags = f"{flags} {CPU_FAST_FLAG}".strip()
         env["XLA_FLAGS"] = flags
     return flags

@@ -6,16 +6,20 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from calligrax import _platform
 
 
-def test_adds_flag_to_empty_environment():
+def test_adds_flag_to_empty_environment(monkeypatch):
+    monkeypatch.setattr(_platform, "flag_supported", lambda: True)
     env: dict[str, str] = {}
     assert _platform.configure_xla(env) == _platform.CPU_FAST_FLAG
     assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=false"
 
 
-def test_keeps_other_flags():
+def test_keeps_other_flags(monkeypatch):
+    monkeypatch.setattr(_platform, "flag_supported", lambda: True)
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     _platform.configure_xla(env)
     assert env["XLA_FLAGS"].split() == [
@@ -41,3 +45,18 @@ def test_import_sets_flag_before_jax_backend_starts():
     )
     assert out.returncode == 0, out.stderr
     assert "--xla_cpu_use_fusion_emitters=false" in out.stdout
+
+
+def test_flag_is_left_out_where_xla_does_not_know_it(monkeypatch):
+    # jaxlib 0.11's XLA aborts on the unknown flag: never set it there.
+    monkeypatch.setattr(_platform, "_version", lambda dist: (0, 11, 2))
+    env: dict[str, str] = {}
+    _platform.configure_xla(env)
+    assert "XLA_FLAGS" not in env
+
+
+def test_installed_jaxlib_supports_the_flag():
+    # The tested CPU stack (jaxlib 0.10, the newest on PyPI here) gets the fast path.
+    if _platform._version("jaxlib") >= (0, 11):
+        pytest.skip("jaxlib >= 0.11: the flag no longer exists")
+    assert _platform.flag_supported()
