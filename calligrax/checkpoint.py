@@ -2,9 +2,10 @@
 
 A run folder holds `ckpt_<step:08d>/` directories, each with
 
-  `arrays.npz`  every array leaf, named by its key path: `params['lstm']['fwd']['w']`,
-                `opt_state[1][0].mu['lstm']...`, and `key` (the raw data of the training PRNG
-                key, `jax.random.key_data`; its implementation is in meta.json);
+  `arrays.npz`  every array leaf, named by its key path: `params['latent_head']['w']`, ...,
+                `opt_state[1].mu` (the optimizer works on the flat parameter vector, see
+                `train.ParamLayout`), ..., and `key` (the raw data of the training PRNG key,
+                `jax.random.key_data`; its implementation is in meta.json);
   `meta.json`   the whole training config (`train.config_to_dict`), the normalization, the
                 step, the calligrax version, the SHA-256 of arrays.npz and every leaf's shape
                 and dtype.
@@ -107,7 +108,9 @@ def resolve(path: str | os.PathLike) -> Path:
     if (path / META_FILE).is_file():
         return path
     if not path.exists():
-        raise CheckpointError(f"checkpoint {path} does not exist: pass a run folder or a ckpt_* dir")
+        raise CheckpointError(
+            f"checkpoint {path} does not exist: pass a run folder or a ckpt_* dir"
+        )
     found = list_checkpoints(path)
     if not found:
         raise CheckpointError(
@@ -167,7 +170,9 @@ def save_checkpoint(
             "normalization": norm.to_dict(),
             "key_impl": str(jax.random.key_impl(key)),
             "arrays_sha256": _sha256(tmp / ARRAYS_FILE),
-            "leaves": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()},
+            "leaves": {
+                k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()
+            },
         }
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1, ensure_ascii=False) + "\n")
         tmp.chmod(0o755)  # mkdtemp makes it private
@@ -201,11 +206,21 @@ def read_meta(path: str | os.PathLike) -> dict:
         raise CheckpointError(f"{path / META_FILE} is unreadable or not JSON: {err}") from None
     missing = [
         k
-        for k in ("format", "step", "config", "normalization", "key_impl", "arrays_sha256", "leaves")
+        for k in (
+            "format",
+            "step",
+            "config",
+            "normalization",
+            "key_impl",
+            "arrays_sha256",
+            "leaves",
+        )
         if k not in meta
     ]
     if missing:
-        raise CheckpointError(f"{path / META_FILE} lacks {', '.join(missing)}: not a calligrax checkpoint")
+        raise CheckpointError(
+            f"{path / META_FILE} lacks {', '.join(missing)}: not a calligrax checkpoint"
+        )
     if meta["format"] != FORMAT:
         raise CheckpointError(
             f"{path / META_FILE} has format {meta['format']!r}; this calligrax reads format {FORMAT}"
@@ -225,7 +240,9 @@ def model_differences(saved: model.ModelConfig, expected: model.ModelConfig) -> 
 def _templates(config: Any) -> tuple[Any, Any]:
     """(params, opt_state) of `config` as pytrees of shape/dtype specs (nothing computed)."""
     train = _train()
-    params = jax.eval_shape(functools.partial(model.init_policy, cfg=config.model), jax.random.key(0))
+    params = jax.eval_shape(
+        functools.partial(model.init_policy, cfg=config.model), jax.random.key(0)
+    )
     layout = train.ParamLayout.of(params)
     optimizer = train.make_optimizer(config.optim, config.steps, layout)
     opt_state = jax.eval_shape(optimizer.init, jax.ShapeDtypeStruct((layout.size,), np.float32))

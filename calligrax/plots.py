@@ -54,22 +54,27 @@ class Panel:
 
 
 def nice_ticks(lo: float, hi: float, target: int = 6) -> np.ndarray:
-    """Round tick values (1, 2 or 5 times a power of ten apart) covering [lo, hi]."""
+    """Round tick values in [lo, hi], about `target` of them: 1, 2 or 5 times a power of ten apart."""
     if not hi > lo:
         return np.array([lo])
     raw = (hi - lo) / max(target - 1, 1)
     mag = 10.0 ** math.floor(math.log10(raw))
-    step = next(m * mag for m in (1, 2, 5, 10) if m * mag >= raw)
+    step = min((m * mag for m in (1, 2, 5, 10)), key=lambda v: abs(math.log(v / raw)))
     first = math.ceil(lo / step - 1e-9) * step
     return np.arange(first, hi + step * 1e-9, step)
 
 
 def _log_ticks(lo: float, hi: float) -> np.ndarray:
-    """Ticks at decades in [lo, hi] (log10 units), with 2 and 5 when fewer than 3 decades."""
+    """Log10 tick positions in [lo, hi]: decades, with 2 and 5 below 3 decades, and round
+    linear values below about one decade."""
     decades = range(math.floor(lo), math.ceil(hi) + 1)
     mults = (1,) if hi - lo >= 3 else (1, 2, 5)
     ticks = [d + math.log10(m) for d in decades for m in mults]
-    return np.array([t for t in ticks if lo - 1e-9 <= t <= hi + 1e-9])
+    ticks = [t for t in ticks if lo - 1e-9 <= t <= hi + 1e-9]
+    if len(ticks) < 3:  # less than about a decade: round values, evenly spaced
+        linear = nice_ticks(10.0**lo, 10.0**hi, 5)
+        ticks = list(np.log10(linear[linear > 0]))
+    return np.array(ticks)
 
 
 def _fmt(value: float) -> str:
@@ -115,21 +120,29 @@ def _draw_panel(img: np.ndarray, panel: Panel, x0: int, y0: int, w: int, h: int)
         cv2.line(img, (px0, int(round(v))), (px1, int(round(v))), grey, 1)
         label = _fmt(10.0**t if panel.log_y else t)
         (tw, th), _ = cv2.getTextSize(label, _FONT, 0.4, 1)
-        cv2.putText(img, label, (px0 - tw - 6, int(round(v)) + th // 2), _FONT, 0.4, dark, 1, cv2.LINE_AA)
+        cv2.putText(
+            img, label, (px0 - tw - 6, int(round(v)) + th // 2), _FONT, 0.4, dark, 1, cv2.LINE_AA
+        )
     for t in nice_ticks(xlo, xhi):
         u, _ = to_px(t, ylo)
         cv2.line(img, (int(round(u)), py0), (int(round(u)), py1), grey, 1)
         label = _fmt(t)
         (tw, th), _ = cv2.getTextSize(label, _FONT, 0.4, 1)
-        cv2.putText(img, label, (int(round(u)) - tw // 2, py1 + th + 6), _FONT, 0.4, dark, 1, cv2.LINE_AA)
+        cv2.putText(
+            img, label, (int(round(u)) - tw // 2, py1 + th + 6), _FONT, 0.4, dark, 1, cv2.LINE_AA
+        )
     cv2.rectangle(img, (px0, py0), (px1, py1), dark, 1)
     cv2.putText(img, panel.title, (px0, y0 + 22), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     (tw, _), _ = cv2.getTextSize(panel.xlabel, _FONT, 0.4, 1)
-    cv2.putText(img, panel.xlabel, ((px0 + px1 - tw) // 2, y0 + h - 8), _FONT, 0.4, dark, 1, cv2.LINE_AA)
+    cv2.putText(
+        img, panel.xlabel, ((px0 + px1 - tw) // 2, y0 + h - 8), _FONT, 0.4, dark, 1, cv2.LINE_AA
+    )
 
-    legend_y = py0 + 14
-    for k, (s, (x, y, ok)) in enumerate(zip(panel.series, pts, strict=True)):
-        color = tuple(int(c) for c in (s.color or PALETTE[k % len(PALETTE)]))
+    colors = [
+        tuple(int(c) for c in (s.color or PALETTE[k % len(PALETTE)]))
+        for k, s in enumerate(panel.series)
+    ]
+    for s, (x, y, ok), color in zip(panel.series, pts, colors, strict=True):
         u, v = to_px(x, y)
         uv = np.stack([u, v], axis=-1)
         # Split at gaps so a missing point never draws a line across it.
@@ -140,11 +153,20 @@ def _draw_panel(img: np.ndarray, panel: Panel, x0: int, y0: int, w: int, h: int)
             elif len(run) > 1:
                 poly = np.round(uv[run] * 16).astype(np.int32)  # 4 fractional bits
                 cv2.polylines(img, [poly], False, color, 2, cv2.LINE_AA, shift=4)
-        (tw, th), _ = cv2.getTextSize(s.label, _FONT, 0.4, 1)
-        lx = px1 - tw - 36
-        cv2.line(img, (lx, legend_y - 4), (lx + 24, legend_y - 4), color, 2, cv2.LINE_AA)
-        cv2.putText(img, s.label, (lx + 28, legend_y), _FONT, 0.4, dark, 1, cv2.LINE_AA)
-        legend_y += th + 8
+
+    # The legend, top right, on a white box over the lines.
+    sizes = [cv2.getTextSize(s.label, _FONT, 0.4, 1)[0] for s in panel.series]
+    if sizes:
+        text_w = max(w for w, _ in sizes)
+        row = max(h for _, h in sizes) + 8
+        lx = px1 - text_w - 40
+        cv2.rectangle(
+            img, (lx - 4, py0 + 4), (px1 - 4, py0 + 8 + row * len(sizes)), (255, 255, 255), -1
+        )
+        for k, (s, color) in enumerate(zip(panel.series, colors, strict=True)):
+            ly = py0 + 4 + row * (k + 1)
+            cv2.line(img, (lx, ly - 4), (lx + 24, ly - 4), color, 2, cv2.LINE_AA)
+            cv2.putText(img, s.label, (lx + 30, ly), _FONT, 0.4, dark, 1, cv2.LINE_AA)
 
 
 def render(panels: Sequence[Panel], panel_size: tuple[int, int] = (560, 400)) -> np.ndarray:
@@ -187,7 +209,10 @@ def loss_curves(records: Sequence[dict], path: str | os.PathLike, title: str = "
     panels = [Panel(f"{title} loss terms (train; val: z = mu)".strip(), tuple(train))]
     errors = [
         Series(label, *column("val", key))
-        for key, label in (("trans_rmse_mm", "val translation RMSE [mm]"), ("rot_err_deg", "val rotation [deg]"))
+        for key, label in (
+            ("trans_rmse_mm", "val translation RMSE [mm]"),
+            ("rot_err_deg", "val rotation [deg]"),
+        )
         if column("val", key)[0].size
     ]
     if errors:

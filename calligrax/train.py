@@ -133,7 +133,9 @@ class OptimConfig:
         if self.warmup_steps < 0:
             raise ConfigError(f"optim.warmup_steps={self.warmup_steps}: must be >= 0")
         if not 0 <= self.final_lr_fraction <= 1:
-            raise ConfigError(f"optim.final_lr_fraction={self.final_lr_fraction}: must be in [0, 1]")
+            raise ConfigError(
+                f"optim.final_lr_fraction={self.final_lr_fraction}: must be in [0, 1]"
+            )
         if not self.grad_clip > 0:
             raise ConfigError(f"optim.grad_clip={self.grad_clip}: must be > 0")
         if not self.weight_decay >= 0:
@@ -160,12 +162,13 @@ class TrainConfig:
     """
 
     data: DataConfig = field(default_factory=DataConfig)
-    model: model.ModelConfig = field(default_factory=model.ModelConfig)
+    # The CPU default: a window of 4 (not the model's 8) halves the encoder's work per sample.
+    model: model.ModelConfig = field(default_factory=lambda: model.ModelConfig(window=4))
     loss: loss.LossConfig = field(default_factory=loss.LossConfig)
     augment: augment.AugmentConfig = field(default_factory=augment.AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    steps: int = 2000
-    batch_size: int = 32
+    steps: int = 2800
+    batch_size: int = 16
     log_every: int = 25
     ckpt_every: int = 500
     eval_every: int = 250
@@ -218,7 +221,7 @@ def _type_name(hint: Any) -> str:
     )
 
 
-def _coerce(value: Any, hint: Any, where: str) -> Any:
+def _coerce(value: Any, hint: Any, where: str) -> Any:  # noqa: PLR0911  (one return per type)
     """A JSON value or a CLI string -> the field's type (ConfigError naming the field)."""
     bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
     if dataclasses.is_dataclass(hint):
@@ -229,7 +232,9 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             value = [v for v in text.replace(" ", "").split(",") if v]
         if not isinstance(value, list | tuple):
             raise bad
-        return tuple(_coerce(v, typing.get_args(hint)[0], f"{where}[{i}]") for i, v in enumerate(value))
+        return tuple(
+            _coerce(v, typing.get_args(hint)[0], f"{where}[{i}]") for i, v in enumerate(value)
+        )
     if hint is bool:
         if isinstance(value, bool):
             return value
@@ -251,7 +256,11 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
                 value = float(value)
             except ValueError:
                 raise bad from None
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+        ):
             raise bad
         return float(value)
     if hint is str:
@@ -261,7 +270,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported config type {hint}")
 
 
-def config_from_dict(d: Any, cls: type = None, where: str = "") -> Any:
+def config_from_dict(d: Any, cls: type | None = None, where: str = "") -> Any:
     """Nested dict -> config dataclass (`TrainConfig` by default); missing fields keep defaults.
 
     Raises:
@@ -486,7 +495,9 @@ def build_dataset(
                 f"{size} must match (set model.image_size={demo.image_hw[0]} or record at {size})"
             )
         if demo.steps < 2:
-            raise ConfigError(f"{where} has {demo.steps} step(s): need >= 2 (an input and a target)")
+            raise ConfigError(
+                f"{where} has {demo.steps} step(s): need >= 2 (an input and a target)"
+            )
         if control_hz is None:
             control_hz = float(demo.control_hz)
         elif demo.control_hz != control_hz:
@@ -810,7 +821,7 @@ class Evaluator:
 
     def __init__(self, cfg: TrainConfig, dataset: Dataset, chunk: int | None = None):
         self.cfg = cfg
-        self.chunk = chunk or cfg.batch_size
+        self.chunk = chunk or max(cfg.batch_size, 64)
         self._data = dataset.device
         self._norm = dataset.norm
 
@@ -1074,6 +1085,10 @@ def run(
             "steps_per_s": steps_per_s,
             "samples_per_s": steps_per_s * cfg.batch_size,
             "wall_s": time.perf_counter() - t_start,
+            # CPU seconds of the process (all threads): on a shared machine, wall time alone
+            # says little about what the same run takes on an idle one.
+            "process_cpu_s": time.process_time(),
+            "train_step_traces": train_step.trace_count - traces_before,
             "device": str(jax.devices()[0].device_kind),
             "calligrax_version": calligrax.__version__,
             "offline": offline_report(evaluator, state.params, dataset),
@@ -1099,7 +1114,10 @@ def report_markdown(report: dict, cfg: TrainConfig) -> str:
         "MSE of the predicted next camera frame in [0, 1]. `hold` is the RMSE of predicting "
         "no motion (the last pose), for scale.",
     ]
-    for split, title in (("val", "Validation demonstrations"), ("train", "Training demonstrations")):
+    for split, title in (
+        ("val", "Validation demonstrations"),
+        ("train", "Training demonstrations"),
+    ):
         rows = report["offline"].get(split)
         if not rows:
             continue
@@ -1138,9 +1156,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--steps", type=int, help="total optimizer steps (overrides the config)")
     parser.add_argument("--out", help="run folder (default runs/<name>-<timestamp>)")
-    parser.add_argument("--resume", metavar="DIR", help="continue a run folder from its newest checkpoint")
+    parser.add_argument(
+        "--resume", metavar="DIR", help="continue a run folder from its newest checkpoint"
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
-    parser.add_argument("--stop-at", type=int, metavar="N", help="stop after N steps (with a checkpoint)")
+    parser.add_argument(
+        "--stop-at", type=int, metavar="N", help="stop after N steps (with a checkpoint)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument(
         "--set",
@@ -1157,7 +1179,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         sets.append(f"steps={args.steps}")
     if args.resume:
         if args.config:
-            raise ConfigError("--resume continues with the run's saved config: drop --config, use --set")
+            raise ConfigError(
+                "--resume continues with the run's saved config: drop --config, use --set"
+            )
         meta = checkpoint.read_meta(args.resume)
         cfg = apply_overrides(config_from_dict(meta["config"]), *sets)
     else:

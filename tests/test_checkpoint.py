@@ -7,12 +7,12 @@ import dataclasses
 import functools
 import json
 
-import calligrax  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import checkpoint, model, normalize, train
 from calligrax.errors import CheckpointError
 
@@ -43,7 +43,9 @@ def state_with_data(cfg):
             return jnp.asarray(rng.integers(0, 100, spec.shape), spec.dtype)
         return jnp.asarray(rng.standard_normal(spec.shape), spec.dtype)
 
-    params_spec = jax.eval_shape(functools.partial(model.init_policy, cfg=cfg.model), jax.random.key(0))
+    params_spec = jax.eval_shape(
+        functools.partial(model.init_policy, cfg=cfg.model), jax.random.key(0)
+    )
     layout = train.ParamLayout.of(params_spec)
     optimizer = train.make_optimizer(cfg.optim, cfg.steps, layout)
     opt_spec = jax.eval_shape(optimizer.init, jax.ShapeDtypeStruct((layout.size,), jnp.float32))
@@ -97,7 +99,10 @@ def test_latest_resolution_and_pruning(saved, tmp_path):
     assert checkpoint.resolve(tmp_path / "latest") == tmp_path / "ckpt_00000012"
     assert checkpoint.load_checkpoint(tmp_path / "ckpt_00000003").step == 3
     checkpoint.prune_checkpoints(tmp_path, keep=2)
-    assert [p.name for p in checkpoint.list_checkpoints(tmp_path)] == ["ckpt_00000007", "ckpt_00000012"]
+    assert [p.name for p in checkpoint.list_checkpoints(tmp_path)] == [
+        "ckpt_00000007",
+        "ckpt_00000012",
+    ]
 
 
 def test_saving_the_same_step_replaces_it(saved, tmp_path):

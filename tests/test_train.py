@@ -6,14 +6,14 @@ from __future__ import annotations
 import dataclasses
 import json
 
-import calligrax  # noqa: F401  (XLA flags before jax)
 import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calligrax import checkpoint, glyphs, loss, model, plots, recordings, train
+import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import checkpoint, cli, glyphs, loss, model, plots, recordings, train
 from calligrax.errors import CheckpointError, ConfigError
 
 CHARS = "一人"
@@ -129,7 +129,9 @@ def test_named_configs_are_the_paper_ablations():
     assert {"default", "full", "ablation_uni_lstm", "ablation_no_vae", "ablation_resnet",
             "ablation_no_image_aug", "ablation_no_pose_aug"} <= names  # fmt: skip
     default = train.resolve_config(["default"])
-    assert dataclasses.replace(default, name="x") == dataclasses.replace(train.TrainConfig(), name="x")
+    assert dataclasses.replace(default, name="x") == dataclasses.replace(
+        train.TrainConfig(), name="x"
+    )
     assert train.resolve_config(["full"]).model == model.ModelConfig.full()
     expect = {
         "ablation_uni_lstm": ("model", "bidirectional", False),
@@ -159,7 +161,9 @@ def test_windows_repeat_the_first_frame_before_the_start():
     # Two demos of 4 frames (global frames 0-3 and 4-7); frame k has value k everywhere.
     n = 8
     data = train.DeviceData(
-        frames_NxHxWx3=jnp.broadcast_to(jnp.arange(n, dtype=jnp.uint8)[:, None, None, None], (n, 2, 2, 3)),
+        frames_NxHxWx3=jnp.broadcast_to(
+            jnp.arange(n, dtype=jnp.uint8)[:, None, None, None], (n, 2, 2, 3)
+        ),
         pose_Nx7=jnp.broadcast_to(jnp.arange(n, dtype=jnp.float32)[:, None], (n, 7)),
         time_N=jnp.arange(n, dtype=jnp.float32),
         start_N=jnp.array([0, 0, 0, 0, 4, 4, 4, 4], jnp.int32),
@@ -181,7 +185,9 @@ def test_dataset_split_normalization_and_indices(dataset):
         (c, i, "val" if i == 0 else "train") for c in CHARS for i in range(3)
     ]
     # Training samples end at t in [0, T-2] of the training demos only.
-    expect = np.concatenate([np.arange(r.start, r.start + T - 1) for r in refs if r.split == "train"])
+    expect = np.concatenate(
+        [np.arange(r.start, r.start + T - 1) for r in refs if r.split == "train"]
+    )
     np.testing.assert_array_equal(np.asarray(dataset.train_idx_M), expect)
     train_poses = np.concatenate([fake_demo(c, i).pose_Tx7 for c in CHARS for i in (1, 2)])
     np.testing.assert_allclose(dataset.norm.pose_mean_3, train_poses[:, :3].mean(0), rtol=1e-5)
@@ -246,7 +252,10 @@ def test_run_writes_its_folder(straight):
     records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records if r["split"] == "train"] == [1, 2, 3, 4, 5, 6]
     assert [r["step"] for r in records if r["split"] == "val"] == [3, 6]
-    assert [p.name for p in checkpoint.list_checkpoints(run_dir)] == ["ckpt_00000003", "ckpt_00000006"]
+    assert [p.name for p in checkpoint.list_checkpoints(run_dir)] == [
+        "ckpt_00000003",
+        "ckpt_00000006",
+    ]
     png = cv2.imread(str(run_dir / "loss_curves.png"))
     assert png is not None and png.shape[0] > 100 and png.std() > 0
 
@@ -291,7 +300,9 @@ def test_resume_is_bit_identical(demos_dir, dataset, straight, tmp_path):
 
 def test_resume_with_another_model_is_refused(demos_dir, dataset, straight):
     cfg = tiny_config(demos_dir, a="model.latent_dim=6", b="model.window=2")
-    with pytest.raises(CheckpointError, match=r"model\.latent_dim=4 \(expected 6\).*model\.window=3"):
+    with pytest.raises(
+        CheckpointError, match=r"model\.latent_dim=4 \(expected 6\).*model\.window=3"
+    ):
         train.run(cfg, resume=straight.run_dir, progress=False, dataset=dataset)
 
 
@@ -305,8 +316,6 @@ def test_existing_run_folder_is_refused(demos_dir, dataset, tmp_path):
 
 def test_cli_errors_are_one_line(capsys):
     with pytest.raises(SystemExit) as exit_info:
-        from calligrax import cli
-
         cli.run_main(train.main, ["--config", "nope"])
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
@@ -322,15 +331,19 @@ def test_rotation_angle_is_sign_invariant():
     angles = np.radians([0.0, 0.5, 10.0, 90.0, 179.0])
     q = np.stack([np.cos(angles / 2), 0 * angles, 0 * angles, np.sin(angles / 2)], axis=1)
     ident = np.tile([1.0, 0, 0, 0], (len(angles), 1))
-    got = jax.jit(train._rotation_angle_deg)(jnp.asarray(q, jnp.float32), jnp.asarray(ident, jnp.float32))
+    got = jax.jit(train._rotation_angle_deg)(
+        jnp.asarray(q, jnp.float32), jnp.asarray(ident, jnp.float32)
+    )
     np.testing.assert_allclose(got, np.degrees(angles), atol=2e-3)
-    flipped = train._rotation_angle_deg(jnp.asarray(-q, jnp.float32), jnp.asarray(ident, jnp.float32))
+    flipped = train._rotation_angle_deg(
+        jnp.asarray(-q, jnp.float32), jnp.asarray(ident, jnp.float32)
+    )
     np.testing.assert_allclose(flipped, got, atol=1e-5)
 
 
 def test_evaluator_agrees_with_the_loss_definitions(demos_dir, dataset, straight):
     cfg = tiny_config(demos_dir)
-    evaluator = train.Evaluator(cfg, dataset)
+    evaluator = train.Evaluator(cfg, dataset, chunk=4)
     t = dataset.val_idx_V[:7]  # not a multiple of the chunk (4): padding must not leak in
     e = evaluator.per_window(straight.state.params, t)
 
@@ -344,7 +357,9 @@ def test_evaluator_agrees_with_the_loss_definitions(demos_dir, dataset, straight
     for k, v in terms.items():
         np.testing.assert_allclose(e[k].mean(), v, rtol=1e-5)
     np.testing.assert_allclose(
-        e["mse_image"].mean(), jnp.mean((out["next_image_BxHxWx3"] - batch.next_image_BxHxWx3) ** 2), rtol=1e-5
+        e["mse_image"].mean(),
+        jnp.mean((out["next_image_BxHxWx3"] - batch.next_image_BxHxWx3) ** 2),
+        rtol=1e-5,
     )
     # Translation error in mm, by hand: de-normalize with the std and compare.
     d = (out["next_pose_Bx7"][:, :3] - batch.next_pose_Bx7[:, :3]) * dataset.norm.pose_std_3
@@ -353,7 +368,55 @@ def test_evaluator_agrees_with_the_loss_definitions(demos_dir, dataset, straight
 
 def test_loss_curves_png(tmp_path):
     records = [{"step": s, "split": "train", "loss": 1.0 / s, "kl": 0.1} for s in range(1, 20)]
-    records.append({"step": 10, "split": "val", "loss": 0.2, "trans_rmse_mm": 3.0, "rot_err_deg": 1.0})
+    records.append(
+        {"step": 10, "split": "val", "loss": 0.2, "trans_rmse_mm": 3.0, "rot_err_deg": 1.0}
+    )
     path = plots.loss_curves(records, tmp_path / "c.png", title="t")
     img = cv2.imread(str(path))
     assert img.shape == (400, 1120, 3)
+
+
+def test_plot_puts_larger_values_higher_on_a_log_axis():
+    x = np.arange(10.0)
+    red, blue = (255, 0, 0), (0, 0, 255)
+    panel = plots.Panel(
+        "t",
+        (
+            plots.Series("one", x, np.ones(10), color=red),
+            plots.Series("hundred", x, np.full(10, 100.0), color=blue),
+            plots.Series("gaps", x, np.array([1, np.nan, 0, -1, 5, 5, 5, np.inf, 5, 5.0])),
+        ),
+    )
+    img = plots.render([panel], panel_size=(300, 200))
+    assert img.shape == (200, 300, 3)
+
+    def rows_of(color):
+        hit = np.all(img[:, :150] == color, axis=-1)  # left part: clear of the legend
+        return np.flatnonzero(hit.any(axis=1))
+
+    r_one, r_hundred = rows_of(red), rows_of(blue)
+    assert r_one.size and r_hundred.size
+    # Top margin 36 px, bottom 46: the plot spans rows 36..154; 1 and 100 are its ends, padded
+    # by 5 % of the (log) range, so 100 sits near row 36 + 0.05/1.1 * 118 and 1 near 154 - that.
+    assert abs(r_hundred.mean() - (36 + 118 * 0.05 / 1.1)) < 3
+    assert abs(r_one.mean() - (154 - 118 * 0.05 / 1.1)) < 3
+
+
+def test_nice_ticks():
+    np.testing.assert_allclose(plots.nice_ticks(0, 2800), [0, 500, 1000, 1500, 2000, 2500])
+    np.testing.assert_allclose(plots.nice_ticks(0.13, 0.61, 5), [0.2, 0.3, 0.4, 0.5, 0.6])
+
+
+def test_cli_trains_from_a_config_file_and_refuses_a_finished_resume(
+    demos_dir, straight, tmp_path, capsys
+):
+    # The tiny config as a config file (same step config as `straight`: no new compile).
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(train.config_to_dict(tiny_config(demos_dir))))
+    out = tmp_path / "cli_run"
+    assert train.main(["--config", str(path), "--out", str(out), "--no-progress"]) == 0
+    stdout = capsys.readouterr().out
+    assert f"run folder: {out}" in stdout and "val: translation RMSE" in stdout
+    assert (out / "report.json").is_file()
+    with pytest.raises(ConfigError, match=r"at step 6 >= steps=6: pass --steps N with N > 6"):
+        train.main(["--resume", str(out), "--no-progress"])
