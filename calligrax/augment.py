@@ -45,7 +45,7 @@ class AugmentConfig:
     Attributes:
       pose_noise_std: std of the noise on the window's translations, normalized units.
       quat_noise_std: std of the noise on the window's quaternion components before
-        renormalizing (a rotation of about 2 * this, in radians).
+        renormalizing (a rotation of about 2 * this per axis, in radians).
       image_shift_px: maximum shift, pixels, each axis (uniform integer in [-n, n]).
       brightness: B, brightness factor in [1 - B, 1 + B].
       hue: H, hue rotation in [-H, H] turns (<= 0.5).

@@ -60,7 +60,13 @@ ENCODERS = ("fpn", "resnet")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Architecture of the policy. The defaults are the small CPU model.
+    """Architecture of the policy. The defaults are the small CPU model, `full()` the GPU one.
+
+    The CPU defaults are narrow because the cost is at the stride-2 level: B x W frames (256 at
+    batch 32) of 32 x 32 feature maps. One jitted value_and_grad of the loss at batch 32 on the
+    2-core development CPU (measured): 0.26 s idle (0.44 s of CPU time over both cores), 0.45 to
+    0.6 s while other jobs share the cores; channels (8, 16, 32, 64) with fpn_channels 16 take
+    about 1 s. Nearly all of it is the per-frame image encoder (window 1: 0.08 s).
 
     Attributes:
       image_size: camera image height = width [px]; divisible by 2^len(channels).
@@ -80,12 +86,16 @@ class ModelConfig:
       variational: q(z|s) a Gaussian with reparameterized samples (the paper) or z = mu.
       use_time: feed the time input to the encoder.
       residual_pose: predict the next translation as a residual on the last pose's.
+      residual_scale: the residual is this times the decoder's output (normalized units).
+        One control step moves the pen a few mm, 0.1 normalized units with the isotropic
+        ~25 mm scale of `calligrax.normalize`; scaling lets the decoder output O(1) numbers
+        instead of learning a tiny one against an unscaled regression target.
     """
 
     image_size: int = 64
-    channels: tuple[int, ...] = (8, 16, 32, 64)
+    channels: tuple[int, ...] = (4, 8, 16, 32)
     blocks_per_stage: int = 1
-    fpn_channels: int = 16
+    fpn_channels: int = 8
     glyph_size: int = 64
     glyph_channels: tuple[int, ...] = (8, 16, 32)
     glyph_dim: int = 32
@@ -99,6 +109,7 @@ class ModelConfig:
     variational: bool = True
     use_time: bool = True
     residual_pose: bool = True
+    residual_scale: float = 0.1
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -372,7 +383,7 @@ def decode_pose(
     out = nn.mlp(params["pose_decoder"], z_BxZ)
     trans = out[..., :3]
     if cfg.residual_pose:
-        trans = trans + last_pose_Bx7[..., :3]
+        trans = cfg.residual_scale * trans + last_pose_Bx7[..., :3]
     quat = out[..., 3:]
     quat = quat * jax.lax.rsqrt(jnp.sum(quat * quat, axis=-1, keepdims=True) + 1e-12)
     return jnp.concatenate([trans, quat], axis=-1)

@@ -167,11 +167,21 @@ def group_norm(
     """
     b, h, w, c = x_BxHxWxC.shape
     g = default_groups(c) if num_groups is None else num_groups
-    x = x_BxHxWxC.reshape(b, h, w, g, c // g)
-    mean = jnp.mean(x, axis=(1, 2, 4), keepdims=True)
-    var = jnp.var(x, axis=(1, 2, 4), keepdims=True)
-    x = ((x - mean) * jax.lax.rsqrt(var + eps)).reshape(b, h, w, c)
-    return x * params["scale"] + params["bias"]
+
+    def group_mean(v_BxC):
+        # Per-channel means -> their group average, broadcast back to every channel.
+        v_BxG = jnp.mean(v_BxC.reshape(b, g, c // g), axis=-1)
+        return jnp.repeat(v_BxG, c // g, axis=1)[:, None, None, :]
+
+    # Statistics as reductions over the spatial axes with the channels kept minor, then a
+    # (tiny) average over each group's channels: XLA:CPU reduces NHWC over (H, W) far faster
+    # than over a (H, W, C/G) split of the channel axis (a third of the default policy's train
+    # step, measured, before this). Two passes (mean, then the centred square), not
+    # E[x^2] - E[x]^2, which cancels catastrophically when |mean| >> std.
+    mean = group_mean(jnp.mean(x_BxHxWxC, axis=(1, 2)))
+    centred = x_BxHxWxC - mean
+    var = group_mean(jnp.mean(jnp.square(centred), axis=(1, 2)))
+    return centred * (jax.lax.rsqrt(var + eps) * params["scale"]) + params["bias"]
 
 
 def global_avg_pool(x_BxHxWxC: jax.Array) -> jax.Array:

@@ -1,7 +1,7 @@
 """Normalization of the policy's inputs and outputs, saved with every checkpoint.
 
 Pen poses are (tip translation in metres (3), unit quaternion wxyz (4)). The translation is
-standardized with per-axis statistics of the training demonstrations; the quaternion is
+centred on the training demonstrations' mean and divided by one isotropic scale; the quaternion is
 left as it is (already of unit scale). Images are uint8 -> float32 in [0, 1]; time is
 seconds since the start of the demonstration / `time_scale`.
 """
@@ -22,7 +22,8 @@ class Normalization:
 
     Attributes:
       pose_mean_3: mean tip translation, m.
-      pose_std_3: standard deviation of the tip translation per axis, m (floored at 1 mm).
+      pose_std_3: the translation scale per axis, m: one isotropic value, the in-plane spread
+        of the demonstrations (floored at 1 mm).
       time_scale: seconds per unit of the policy's time input.
     """
 
@@ -49,9 +50,13 @@ class Normalization:
 def fit(poses_Nx7: np.ndarray, time_scale: float = 10.0) -> Normalization:
     """Statistics of a stack of pen poses (all steps of all training demonstrations)."""
     t = np.asarray(poses_Nx7, np.float64)[:, :3]
+    # One isotropic scale from the in-plane spread (the writing, ~25 mm): the height's spread
+    # is dominated by the approach from the home pose (~90 mm) and would make the millimetres
+    # that decide pen-down and pen-up nearly invisible to the loss.
+    scale = max(float(np.sqrt(t[:, :2].var(axis=0).mean())), 1e-3)
     return Normalization(
         pose_mean_3=jnp.asarray(t.mean(axis=0), jnp.float32),
-        pose_std_3=jnp.asarray(np.maximum(t.std(axis=0), 1e-3), jnp.float32),
+        pose_std_3=jnp.full(3, scale, jnp.float32),
         time_scale=time_scale,
     )
 

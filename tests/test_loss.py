@@ -15,18 +15,19 @@ import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
 from calligrax import loss, model
 from calligrax.errors import ConfigError
 
+# The same tiny config as tests/test_policy.py (equal configs share jit compiles in one run).
 TINY = model.ModelConfig(
-    image_size=8,
-    channels=(2, 4),
-    fpn_channels=2,
-    glyph_size=4,
-    glyph_channels=(2,),
-    glyph_dim=2,
-    encoder_hidden=4,
-    latent_dim=3,
-    lstm_hidden=4,
-    decoder_hidden=4,
-    window=2,
+    image_size=16,
+    channels=(4, 8),
+    fpn_channels=4,
+    glyph_size=8,
+    glyph_channels=(4,),
+    glyph_dim=4,
+    encoder_hidden=16,
+    latent_dim=4,
+    lstm_hidden=8,
+    decoder_hidden=16,
+    window=3,
 )
 LOSS = loss.LossConfig(mae_t=1.0, mse_t=2.0, mae_r=3.0, mse_r=4.0, mse_image=5.0, kl=0.5)
 
@@ -51,12 +52,15 @@ def make_batch(seed, cfg, b=2, dtype=np.float32):
     return model.Batch(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
 
 
+APPLY = jax.jit(model.policy_apply, static_argnums=(1, 4))
+
+
 @pytest.fixture(scope="module")
 def setup():
     params = model.init_policy(jax.random.key(0), TINY)
     batch = make_batch(1, TINY)
     key = jax.random.key(2)
-    out = jax.jit(model.policy_apply, static_argnums=(1, 4))(params, TINY, batch, key, True)
+    out = APPLY(params, TINY, batch, key, True)
     return params, batch, key, out
 
 
@@ -140,19 +144,28 @@ def test_flipped_target_quaternion_same_loss_random(setup):
     np.testing.assert_allclose(value_flipped, value, rtol=1e-6)
 
 
-def test_not_variational_has_no_kl():
+def test_not_variational_has_no_kl(setup):
+    params, batch, key, _ = setup
     cfg = dataclasses.replace(TINY, variational=False)
-    params = model.init_policy(jax.random.key(0), cfg)
-    batch = make_batch(1, cfg)
-    out = jax.jit(model.policy_apply, static_argnums=(1, 4))(params, cfg, batch, None, False)
-    batch = dataclasses.replace(
-        batch, next_pose_Bx7=out["next_pose_Bx7"], next_image_BxHxWx3=out["next_image_BxHxWx3"]
-    )
-    value, metrics = jit_loss(params, cfg, LOSS, batch, jax.random.key(3))
+    # The deterministic encoder head is the variational one without its log-std half.
+    head = params["encoder_head"]["dense_1"]
+    z = TINY.latent_dim
+    params = {
+        **params,
+        "encoder_head": {
+            **params["encoder_head"],
+            "dense_1": {"w": head["w"][:, :z], "b": head["b"][:z]},
+        },
+    }
+    value, metrics = jit_loss(params, cfg, LOSS, batch, key)
     assert float(metrics["kl"]) == 0.0
-    assert float(value) == pytest.approx(0.0, abs=1e-6)
+    weighted = sum(
+        getattr(LOSS, n) * metrics[n] for n in ("mae_t", "mse_t", "mae_r", "mse_r", "mse_image")
+    )
+    np.testing.assert_allclose(value, weighted, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_loss_gradients_float64():
     with jax.enable_x64(True):
         # Jitter every parameter: with zero-initialized biases, a layer whose inputs are all

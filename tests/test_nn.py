@@ -192,11 +192,23 @@ def test_residual_block_identity_skip(keys):
 
 
 def test_resnet_and_fpn_shapes(keys):
+    # Shapes of the 4-stage pyramid by abstract evaluation (no compile).
     channels = (4, 8, 8, 8)
-    x = randu(0, (2, 32, 32, 3))
-    params = nn.init_fpn_encoder(keys[1], 3, channels, 6)
+    x = jax.ShapeDtypeStruct((2, 32, 32, 3), jnp.float32)
+    params = jax.eval_shape(lambda k: nn.init_fpn_encoder(k, 3, channels, 6), keys[1])
+    plain = jax.eval_shape(lambda k: nn.init_resnet_encoder(k, 3, channels), keys[1])
+    feats = jax.eval_shape(nn.resnet_stages, params["resnet"], x)
+    assert [f.shape for f in feats] == [(2, 16, 16, 4), (2, 8, 8, 8), (2, 4, 4, 8), (2, 2, 2, 8)]
+    levels = jax.eval_shape(nn.fpn_levels, params, x)
+    assert [p.shape for p in levels] == [(2, 16, 16, 6), (2, 8, 8, 6), (2, 4, 4, 6), (2, 2, 2, 6)]
+    assert jax.eval_shape(nn.fpn_encoder, params, x).shape == (2, 4 * 6)
+    assert jax.eval_shape(nn.resnet_encoder, plain, x).shape == (2, 8)
+
+
+def test_fpn_encoder_pools_every_level(keys):
+    params = nn.init_fpn_encoder(keys[1], 3, (4, 8), 3)
     plain = {"resnet": params["resnet"]}  # The ablation encoder on the same stages.
-    assert set(nn.init_resnet_encoder(keys[1], 3, channels)) == {"resnet"}
+    x = randu(0, (2, 8, 8, 3))
 
     @jax.jit
     def run(params, plain, x):
@@ -208,12 +220,8 @@ def test_resnet_and_fpn_shapes(keys):
         )
 
     feats, levels, feat, plain_feat = run(params, plain, x)
-    assert [f.shape for f in feats] == [(2, 16, 16, 4), (2, 8, 8, 8), (2, 4, 4, 8), (2, 2, 2, 8)]
-    assert [p.shape for p in levels] == [(2, 16, 16, 6), (2, 8, 8, 6), (2, 4, 4, 6), (2, 2, 2, 6)]
-    assert feat.shape == (2, 4 * 6)
-    np.testing.assert_allclose(feat[:, :6], nn.global_avg_pool(levels[0]), atol=1e-6)
-    np.testing.assert_allclose(feat[:, 18:], nn.global_avg_pool(levels[3]), atol=1e-6)
-    assert plain_feat.shape == (2, 8)
+    np.testing.assert_allclose(feat[:, :3], nn.global_avg_pool(levels[0]), atol=1e-6)
+    np.testing.assert_allclose(feat[:, 3:], nn.global_avg_pool(levels[1]), atol=1e-6)
     np.testing.assert_allclose(plain_feat, nn.global_avg_pool(feats[-1]), atol=1e-6)
 
 
@@ -221,15 +229,15 @@ def test_resnet_blocks_per_stage(keys):
     params = nn.init_resnet_stages(keys[0], 3, (4, 6), blocks_per_stage=2)
     assert set(params["stage_1"]) == {"block_0", "block_1"}
     assert "proj" in params["stage_1"]["block_0"] and "proj" not in params["stage_1"]["block_1"]
-    feats = jax.jit(nn.resnet_stages)(params, jnp.ones((1, 8, 8, 3)))
+    feats = jax.eval_shape(nn.resnet_stages, params, jnp.ones((1, 8, 8, 3)))
     assert [f.shape for f in feats] == [(1, 4, 4, 4), (1, 2, 2, 6)]
 
 
 def test_fpn_top_down_path(keys):
     # P_0 must see the top stage through the top-down path: its gradient w.r.t. the top
     # lateral is non-zero, and P_top does not depend on the finer laterals.
-    params = nn.init_fpn_encoder(keys[0], 3, (4, 8), 4)
-    x = randu(1, (1, 8, 8, 3))
+    params = nn.init_fpn_encoder(keys[1], 3, (4, 8), 3)
+    x = randu(0, (2, 8, 8, 3))
     g0, g1 = jax.jit(
         lambda p: [jax.grad(lambda p: jnp.sum(nn.fpn_levels(p, x)[i]))(p) for i in (0, 1)]
     )(params)

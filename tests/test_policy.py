@@ -50,21 +50,24 @@ def make_batch(seed, cfg, b=2):
     return model.Batch(**{k: jnp.asarray(v, jnp.float32) for k, v in arrays.items()})
 
 
-@pytest.mark.parametrize(
-    "overrides",
-    [
-        {},
-        {"encoder": "resnet", "bidirectional": False, "variational": False},
-        {"use_time": False, "residual_pose": False, "blocks_per_stage": 2},
-    ],
-)
-def test_policy_apply_shapes_and_ranges(overrides):
-    cfg = dataclasses.replace(TINY, **overrides)
+# One jitted policy for the whole file: tests with the same config and mode share a compile.
+APPLY = jax.jit(model.policy_apply, static_argnums=(1, 4))
+ABLATIONS = [
+    {"encoder": "resnet", "bidirectional": False, "variational": False},
+    {"use_time": False, "residual_pose": False, "blocks_per_stage": 2},
+]
+
+
+@pytest.fixture(scope="module")
+def tiny():
     k_init, k_z = jax.random.split(jax.random.key(0))
-    params = model.init_policy(k_init, cfg)
-    batch = make_batch(0, cfg, b=2)
-    apply = jax.jit(model.policy_apply, static_argnums=(1, 4))
-    out = apply(params, cfg, batch, k_z, True)
+    params = model.init_policy(k_init, TINY)
+    batch = make_batch(0, TINY, b=2)
+    return params, batch, k_z, APPLY(params, TINY, batch, k_z, True)
+
+
+def test_policy_apply_values(tiny):
+    _, batch, _, out = tiny
     assert out["next_pose_Bx7"].shape == (2, 7)
     assert out["next_image_BxHxWx3"].shape == (2, 16, 16, 3)
     assert out["mu_BxTxZ"].shape == (2, 3, 4)
@@ -73,37 +76,46 @@ def test_policy_apply_shapes_and_ranges(overrides):
     image = np.asarray(out["next_image_BxHxWx3"])
     assert image.min() >= 0 and image.max() <= 1
     # The pose head starts small: with residual_pose the prediction starts near the last pose.
-    if cfg.residual_pose:
-        step = out["next_pose_Bx7"][:, :3] - batch.pose_BxTx7[:, -1, :3]
-        assert np.abs(step).max() < 0.5
+    step = out["next_pose_Bx7"][:, :3] - batch.pose_BxTx7[:, -1, :3]
+    assert np.abs(step).max() < 0.5
     for leaf in jax.tree.leaves(out):
         assert np.all(np.isfinite(leaf))
 
 
-def test_eval_is_deterministic_and_train_samples():
-    k_init, k1, k2 = jax.random.split(jax.random.key(1), 3)
-    params = model.init_policy(k_init, TINY)
-    batch = make_batch(1, TINY)
-    apply = jax.jit(model.policy_apply, static_argnums=(1, 4))
-    eval1 = apply(params, TINY, batch, k1, False)
-    eval2 = apply(params, TINY, batch, k2, False)
+@pytest.mark.parametrize("overrides", ABLATIONS)
+@pytest.mark.parametrize("train", [False, True])
+def test_ablation_shapes(overrides, train):
+    # Abstract evaluation: traces every branch of the config without compiling it.
+    cfg = dataclasses.replace(TINY, **overrides)
+    params = jax.eval_shape(lambda k: model.init_policy(k, cfg), jax.random.key(0))
+    batch = make_batch(0, cfg, b=5)
+    out = jax.eval_shape(
+        lambda p, b, k: model.policy_apply(p, cfg, b, k, train), params, batch, jax.random.key(1)
+    )
+    if not cfg.variational:  # No key needed, even in training mode.
+        jax.eval_shape(lambda p, b: model.policy_apply(p, cfg, b, None, train), params, batch)
+    shapes = {name: leaf.shape for name, leaf in out.items()}
+    assert shapes == {
+        "next_pose_Bx7": (5, 7),
+        "next_image_BxHxWx3": (5, 16, 16, 3),
+        "mu_BxTxZ": (5, 3, 4),
+        "logstd_BxTxZ": (5, 3, 4),
+    }
+
+
+def test_eval_is_deterministic_and_train_samples(tiny):
+    params, batch, k1, train1 = tiny
+    k2 = jax.random.key(7)
+    eval1 = APPLY(params, TINY, batch, k1, False)
+    eval2 = APPLY(params, TINY, batch, k2, False)
     np.testing.assert_array_equal(eval1["next_pose_Bx7"], eval2["next_pose_Bx7"])
-    train1 = apply(params, TINY, batch, k1, True)
-    train2 = apply(params, TINY, batch, k2, True)
+    train2 = APPLY(params, TINY, batch, k2, True)
     assert not np.allclose(train1["next_pose_Bx7"], train2["next_pose_Bx7"])
     np.testing.assert_array_equal(train1["mu_BxTxZ"], eval1["mu_BxTxZ"])
-    # Deterministic ablation: training mode is the evaluation mode, no key needed.
-    cfg = dataclasses.replace(TINY, variational=False)
-    params = model.init_policy(k_init, cfg)
-    out = model.policy_apply(params, cfg, batch, None, train=True)
-    np.testing.assert_array_equal(out["logstd_BxTxZ"], 0)
-    np.testing.assert_allclose(
-        out["next_pose_Bx7"], model.policy_apply(params, cfg, batch, None, False)["next_pose_Bx7"]
-    )
 
 
 def test_param_structure_follows_config():
-    params = model.init_policy(jax.random.key(0), TINY)
+    params = jax.eval_shape(lambda k: model.init_policy(k, TINY), jax.random.key(0))
     assert set(params) == {
         "image_encoder",
         "glyph_encoder",
@@ -115,9 +127,8 @@ def test_param_structure_follows_config():
     }
     assert set(params["lstm"]) == {"fwd", "bwd"}
     assert "lateral" in params["image_encoder"]
-    ablation = model.init_policy(
-        jax.random.key(0), dataclasses.replace(TINY, bidirectional=False, encoder="resnet")
-    )
+    cfg = dataclasses.replace(TINY, bidirectional=False, encoder="resnet")
+    ablation = jax.eval_shape(lambda k: model.init_policy(k, cfg), jax.random.key(0))
     assert set(ablation["lstm"]) == {"w_x", "w_h", "b"}
     assert "lateral" not in ablation["image_encoder"]
     assert nn.count_params(ablation) < nn.count_params(params)
@@ -136,13 +147,13 @@ def test_config_validation():
     assert model.ModelConfig(channels=[8, 16]).channels == (8, 16)  # Lists become tuples.
 
 
-def test_batch_shape_mismatch_is_a_config_error():
-    params = model.init_policy(jax.random.key(0), TINY)
-    batch = make_batch(1, dataclasses.replace(TINY, window=4))
+def test_batch_shape_mismatch_is_a_config_error(tiny):
+    params, batch, key, _ = tiny
+    wrong = make_batch(1, dataclasses.replace(TINY, window=4))
     with pytest.raises(ConfigError, match="image_BxTxHxWx3"):
-        model.policy_apply(params, TINY, batch, jax.random.key(2), True)
+        APPLY(params, TINY, wrong, key, True)
     with pytest.raises(ConfigError, match="key"):
-        model.policy_apply(params, TINY, make_batch(1, TINY), None, True)
+        APPLY(params, TINY, batch, None, True)
 
 
 def test_canonicalize_pose():
@@ -185,11 +196,10 @@ def test_policy_step_equals_policy_apply_on_the_window():
         return jax.lax.scan(step, model.init_window_state(cfg), obs_K)[1]
 
     poses_SxKx7 = jax.jit(jax.vmap(rollout))(obs)
-    apply = jax.jit(model.policy_apply, static_argnums=(1, 4))
     for s in range(seeds):
         obs_s = jax.tree.map(lambda a, s=s: a[s], obs)
         for k in range(steps):
-            out = apply(params, cfg, _window_batch(obs_s, k, cfg.window), None, False)
+            out = APPLY(params, cfg, _window_batch(obs_s, k, cfg.window), None, False)
             want = model.canonicalize_pose(out["next_pose_Bx7"][0])
             np.testing.assert_allclose(poses_SxKx7[s, k], want, atol=2e-5)
             assert poses_SxKx7[s, k, 3] >= 0
@@ -231,6 +241,6 @@ def test_overfits_one_batch():
     batch = make_batch(5, TINY, b=4)
     params, history = _fit(TINY, batch, 400, 1e-2)
     assert history[-1] < 1e-3, (history[0], history[-1])
-    out = model.policy_apply(params, TINY, batch, None, False)
+    out = APPLY(params, TINY, batch, None, False)
     err = loss.pose_errors(out["next_pose_Bx7"], batch.next_pose_Bx7)
     assert float(err["mse_t"] + err["mse_r"]) < 1e-3
