@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup train test test-all demo lint clean
+.PHONY: setup train demos eval test test-all demo lint clean
 
 setup: $(STAMP)
 
@@ -15,8 +15,16 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# Generates the default demonstrations when they are missing, then trains the default model.
 train: $(STAMP)
 	$(BIN)/python -m calligrax.train
+
+demos: $(STAMP)
+	$(BIN)/python -m calligrax.demos
+
+# Closed-loop evaluation of the latest run under runs/.
+eval: $(STAMP)
+	$(BIN)/python -m calligrax.eval --seeds 64
 
 demo: $(STAMP)
 	$(BIN)/python -m calligrax.expert 永 --out written.png
