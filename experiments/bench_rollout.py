@@ -23,12 +23,12 @@ import platform
 import statistics
 import time
 
-import calligrax  # noqa: F401  (CPU XLA flag before jax starts)
 import jax
 import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+import calligrax  # noqa: F401  (CPU XLA flag before jax starts)
 from calligrax import cell, expert, glyphs, ink, render, scene, servo, sim
 
 

@@ -104,7 +104,7 @@ def test_cli_unknown_character_is_one_line_error():
 
 
 def test_cli_bad_box_size(tmp_path):
-    from calligrax.errors import ConfigError
+    from calligrax.errors import ConfigError  # noqa: PLC0415
 
     with pytest.raises(ConfigError, match="box-size"):
         expert.main(["永", "--box-size", "0.5", "--out", str(tmp_path / "w.png")])
