@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from calligrax import expert, glyphs, ik, ink, scene, servo
+from calligrax import expert, figures, glyphs, ik, ink, scene, servo
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,20 +155,6 @@ def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConf
     )
 
 
-def write_png(path: str | Path, image: np.ndarray) -> None:
-    """Writes an image atomically (temporary file + rename), so no half-written PNG is left."""
-    import cv2  # noqa: PLC0415
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".png", image if image.ndim == 2 else image[..., ::-1])
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)
-
-
 def plot_xy(execution: Execution, box: glyphs.WritingBox, size_px: int = 400) -> np.ndarray:
     """An x-y plot (as the character reads) of commanded (blue) and measured (red) tip paths."""
     import cv2  # noqa: PLC0415
@@ -213,7 +198,7 @@ def run_cli(args) -> int:
     ids = scene.scene_ids(model)
     paper_xy = tuple(model.body_pos[ids.paper_body][:2])
     image = ink.box_image(result.canvas_HxW, box.center_xy, box.size, paper_xy, cfg.ink)
-    write_png(args.out, image)
+    figures.save_png(args.out, image)
     track = result.tracking_error_m() * 1e3
     writing = result.writing_error_m() * 1e3
     depth = result.depth_T[plan.pen_down_T] * 1e3
@@ -234,6 +219,6 @@ def run_cli(args) -> int:
         f"wrote {args.out} ({image.shape[1]}x{image.shape[0]} px, the {box.size * 1e3:.0f} mm writing box)"
     )
     if args.plot:
-        write_png(args.plot, plot_xy(result, box))
+        figures.save_png(args.plot, plot_xy(result, box))
         print(f"wrote {args.plot}")
     return 0

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from calligrax import figures
 from calligrax.cli import ArgumentParser, run_main
 from calligrax.errors import ConfigError, RecordingError
 from calligrax.recordings import Demo, check_dir, file_codepoint, list_demos, read_demo
@@ -89,22 +89,6 @@ def render_sheet(
     return sheet
 
 
-def _write_png(path: Path, image_HxWx3: np.ndarray) -> None:
-    """Writes an RGB image as PNG atomically (temp file in the same folder, then rename)."""
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image_HxWx3[..., ::-1]))
-    if not ok:
-        raise ConfigError(f"{path}: cv2 could not encode the sheet as PNG")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def make_sheet(
     directory: str | os.PathLike, out: str | os.PathLike, per_character: int = 4, cell: int = 128
 ) -> tuple[int, int]:
@@ -136,7 +120,7 @@ def make_sheet(
         if len(group) < per_character:
             group.append((path.stem, demo))
     rows = [groups[c] for c in sorted(groups)]
-    _write_png(out, render_sheet(rows, per_character, cell))
+    figures.save_png(out, render_sheet(rows, per_character, cell))
     return len(rows), sum(len(r) for r in rows)
 
 

@@ -16,6 +16,7 @@ cv2's Hershey fonts have only ASCII glyphs, so captions name characters by codep
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -35,18 +36,29 @@ _CAPTION_PX = 18
 
 
 def save_png(path: str | os.PathLike, image: np.ndarray) -> Path:
-    """Writes a grey (H, W) or RGB (H, W, 3) uint8 image as PNG, atomically (temp + rename)."""
+    """Writes a grey (H, W) or RGB (H, W, 3) uint8 image as PNG, atomically.
+
+    The bytes go to a temporary file in the same folder, renamed over `path` only when
+    complete, so an interrupted write never leaves a half-written PNG.
+    """
     path = Path(path)
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
         raise ConfigError(f"{path}: expected a uint8 HxW or HxWx3 image, got {image.dtype}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    ok, buf = cv2.imencode(".png", image if image.ndim == 2 else image[..., ::-1])
+    ok, buf = cv2.imencode(
+        ".png", image if image.ndim == 2 else np.ascontiguousarray(image[..., ::-1])
+    )
     if not ok:
         raise ConfigError(f"could not encode {path} as PNG")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    tmp.replace(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(buf.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
     return path
 
 
