@@ -9,26 +9,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import TINY_MODEL
 from jax.test_util import check_grads
 
 import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
 from calligrax import loss, model
 from calligrax.errors import ConfigError
 
-# The same tiny config as tests/test_policy.py (equal configs share jit compiles in one run).
-TINY = model.ModelConfig(
-    image_size=16,
-    channels=(4, 8),
-    fpn_channels=4,
-    glyph_size=8,
-    glyph_channels=(4,),
-    glyph_dim=4,
-    encoder_hidden=16,
-    latent_dim=4,
-    lstm_hidden=8,
-    decoder_hidden=16,
-    window=3,
-)
+TINY = TINY_MODEL
 LOSS = loss.LossConfig(mae_t=1.0, mse_t=2.0, mae_r=3.0, mse_r=4.0, mse_image=5.0, kl=0.5)
 
 

@@ -9,24 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import TINY_MODEL
 
 import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
 from calligrax import loss, model, nn
 from calligrax.errors import ConfigError
 
-TINY = model.ModelConfig(
-    image_size=16,
-    channels=(4, 8),
-    fpn_channels=4,
-    glyph_size=8,
-    glyph_channels=(4,),
-    glyph_dim=4,
-    encoder_hidden=16,
-    latent_dim=4,
-    lstm_hidden=8,
-    decoder_hidden=16,
-    window=3,
-)
+TINY = TINY_MODEL
 
 
 def make_batch(seed, cfg, b=2):
