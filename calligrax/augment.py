@@ -5,7 +5,12 @@ The paper's two augmentations (its ablations show both matter for closed-loop su
 - Pose: Gaussian noise on the window's input poses, not on the target. With the residual pose
   head the policy then learns to steer a perturbed pen back to the expert's next pose instead
   of only continuing its own drift: the noise stands in for the tracking error and the
-  distribution shift of closed-loop execution.
+  distribution shift of closed-loop execution. Two parts: a small independent noise per frame
+  (the tracking jitter) and one offset shared by every frame of the window (the drift: a
+  closed loop that is off is off for many steps, and a per-frame noise large enough to cover
+  millimetres of drift would drown the window's velocity). Measured: with the per-frame
+  noise alone (0.4 mm) a policy that drifted 6 mm up during a stroke slid along at that
+  height and never pressed (`experiments/diagnose_closed_loop.py`).
 - Image: a random shift (pad by edge replication, random crop; Kostrikov et al., 2020, DrQ) and
   colour jitter of brightness, hue and saturation, against camera and lighting changes between
   recording and inference. Per sample, one shift and one colour transform are drawn and
@@ -43,7 +48,10 @@ class AugmentConfig:
     """Augmentation ranges and switches.
 
     Attributes:
-      pose_noise_std: std of the noise on the window's translations, normalized units.
+      pose_noise_std: std of the per-frame noise on the window's translations, normalized
+        units (one unit is `normalize.Normalization.pose_std_3`, ~20 mm).
+      pose_drift_std: std of the translation offset shared by all frames of a window,
+        normalized units.
       quat_noise_std: std of the noise on the window's quaternion components before
         renormalizing (a rotation of about 2 * this per axis, in radians).
       image_shift_px: maximum shift, pixels, each axis (uniform integer in [-n, n]).
@@ -55,6 +63,7 @@ class AugmentConfig:
     """
 
     pose_noise_std: float = 0.02
+    pose_drift_std: float = 0.15
     quat_noise_std: float = 0.01
     image_shift_px: int = 4
     brightness: float = 0.2
@@ -66,6 +75,7 @@ class AugmentConfig:
     def __post_init__(self):
         for name in (
             "pose_noise_std",
+            "pose_drift_std",
             "quat_noise_std",
             "image_shift_px",
             "brightness",
@@ -81,13 +91,21 @@ class AugmentConfig:
             )
 
 
-def noisy_poses(key: jax.Array, pose_x7: jax.Array, trans_std: float, quat_std: float):
-    """Adds Gaussian noise to poses (..., 7); the quaternion is renormalized to unit length."""
-    k_t, k_q = jax.random.split(key)
-    trans = pose_x7[..., :3] + trans_std * nn.normal(k_t, pose_x7[..., :3].shape)
-    quat = pose_x7[..., 3:] + quat_std * nn.normal(k_q, pose_x7[..., 3:].shape)
+def noisy_poses(
+    key: jax.Array, pose_BxTx7: jax.Array, trans_std: float, quat_std: float, drift_std=0.0
+):
+    """Adds Gaussian noise to windows of poses; the quaternion is renormalized to unit length.
+
+    Translations get per-frame noise of std `trans_std` plus one offset per window (shared
+    over T) of std `drift_std`; quaternion components get per-frame noise of std `quat_std`.
+    """
+    k_t, k_q, k_d = jax.random.split(key, 3)
+    b, t = pose_BxTx7.shape[:2]
+    drift_Bx1x3 = drift_std * nn.normal(k_d, (b, 1, 3))
+    trans = pose_BxTx7[..., :3] + trans_std * nn.normal(k_t, (b, t, 3)) + drift_Bx1x3
+    quat = pose_BxTx7[..., 3:] + quat_std * nn.normal(k_q, (b, t, 4))
     quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
-    return jnp.concatenate([trans, quat], axis=-1).astype(pose_x7.dtype)
+    return jnp.concatenate([trans, quat], axis=-1).astype(pose_BxTx7.dtype)
 
 
 def shift_images(images_NxHxWxC: jax.Array, shift_2: jax.Array, pad: int) -> jax.Array:
@@ -134,7 +152,7 @@ def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch) -> Batch:
     changes = {}
     if cfg.pose:
         changes["pose_BxTx7"] = noisy_poses(
-            k_pose, batch.pose_BxTx7, cfg.pose_noise_std, cfg.quat_noise_std
+            k_pose, batch.pose_BxTx7, cfg.pose_noise_std, cfg.quat_noise_std, cfg.pose_drift_std
         )
     if cfg.image:
         b, t = batch.image_BxTxHxWx3.shape[:2]

@@ -12,7 +12,8 @@ The paper's planning policy pi(s_{t+1} | s_t) (Xie et al., "variational imitatio
    the predicted next latent z_{T+1}.
 3. Decoders p(s'|z) from z_{T+1}: the next pen pose (MLP -> translation, as a residual on the
    last pose's translation when `residual_pose`, and a unit quaternion) and the next camera
-   image (transposed convolutions -> HxWx3 in [0, 1]).
+   image (transposed convolutions -> HxWx3 in [0, 1]). With `pose_skip` the pose MLP also sees
+   the last pose itself, not only through the latent (see `ModelConfig`).
 
 The reference glyph (a rendered image of the target character, 1 = ink) is the character
 conditioning. A small CNN embeds it once per sample; the embedding enters the encoder and,
@@ -90,6 +91,14 @@ class ModelConfig:
         One control step moves the pen a few mm, 0.1 normalized units with the isotropic
         ~25 mm scale of `calligrax.normalize`; scaling lets the decoder output O(1) numbers
         instead of learning a tiny one against an unscaled regression target.
+      pose_skip: the pose decoder's input is [z_{T+1}, last pose] instead of z_{T+1} alone.
+        Why: through the KL-regularized latent the position is known only to a few mm, so a
+        policy trained with shifted input poses cannot tell the shift and learns to ignore
+        it (measured: a shift of d mm comes out as d mm, feedback gain 0); it then never
+        steers back when the closed loop drifts. The exact last pose lets the decoder
+        compare where the pen is with where the path goes. (Not the last step's motion as
+        well: tried, the policy then copies its own velocity, stops at the hover point above
+        a stroke and never presses; the "copycat" failure of Wen et al., 2020.)
     """
 
     image_size: int = 64
@@ -110,6 +119,7 @@ class ModelConfig:
     use_time: bool = True
     residual_pose: bool = True
     residual_scale: float = 0.1
+    pose_skip: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -255,7 +265,10 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     # The pose head starts near "no motion, pen straight down": tiny last-layer weights, and the
     # quaternion bias at the identity (the pen-down orientation, see common conventions), so
     # the unit normalization never starts near the zero vector, where its gradient blows up.
-    pose_decoder = nn.init_mlp(k_pose, (z, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
+    pose_in = z + (7 if cfg.pose_skip else 0)
+    pose_decoder = nn.init_mlp(
+        k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01
+    )
     last = f"dense_{len(pose_decoder) - 1}"
     pose_decoder[last]["b"] = jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32)
 
@@ -380,7 +393,8 @@ def decode_pose(
     The quaternion is NOT sign-canonicalized here: the loss is sign-invariant, and flipping at
     w = 0 would make the output discontinuous. `canonicalize_pose` does it at output time.
     """
-    out = nn.mlp(params["pose_decoder"], z_BxZ)
+    x = jnp.concatenate([z_BxZ, last_pose_Bx7], axis=-1) if cfg.pose_skip else z_BxZ
+    out = nn.mlp(params["pose_decoder"], x)
     trans = out[..., :3]
     if cfg.residual_pose:
         trans = cfg.residual_scale * trans + last_pose_Bx7[..., :3]

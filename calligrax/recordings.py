@@ -706,6 +706,40 @@ def _parse(data: bytes) -> Demo:
     )
 
 
+def expert_command(demo: Demo) -> np.ndarray:
+    """The expert's commanded pen pose per step, (T, 7) float32: the action of imitation.
+
+    `pose_Tx7` is what the pen did; the command is what the expert asked for. At control
+    step k the expert commands pose k + 1 and the servo reaches only about 80 % of that step
+    by the next frame (the tracking lag), so a policy trained to predict the *measured* next
+    pose and then commanding it moves at about 80 % of the expert's speed and never presses.
+    The demonstrations keep the command in the metadata key "expert_pose_Tx7" (JSON).
+
+    Raises:
+      RecordingError: the key is missing or is not T finite poses with unit quaternions.
+    """
+    text = demo.extra.get("expert_pose_Tx7")
+    if text is None:
+        raise RecordingError(
+            f"demonstration of {demo.char!r} (style seed {demo.style_seed}) has no expert "
+            "command (metadata 'expert_pose_Tx7'): regenerate it with python -m calligrax.demos"
+            " --force, or train on data.target=measured"
+        )
+    try:
+        command = np.asarray(json.loads(text), np.float64)
+    except (ValueError, TypeError) as e:
+        raise RecordingError(f"metadata 'expert_pose_Tx7' is not a JSON array: {e}") from None
+    ok = command.shape == (demo.steps, 7) and bool(np.isfinite(command).all())
+    if ok:
+        ok = bool(np.all(np.abs(np.linalg.norm(command[:, 3:], axis=1) - 1) <= QUAT_NORM_TOL))
+    if not ok:
+        raise RecordingError(
+            f"metadata 'expert_pose_Tx7' has shape {command.shape}: expected ({demo.steps}, 7)"
+            " finite poses with unit quaternions"
+        )
+    return command.astype(np.float32)
+
+
 def read_demo(path: str | os.PathLike) -> Demo:
     """Reads and checks one demonstration file.
 

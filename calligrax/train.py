@@ -71,6 +71,10 @@ class TrainingDivergedError(CalligraxError):
 # Config.
 
 
+TARGETS = ("command", "measured")
+"""The choices of `DataConfig.target`."""
+
+
 @dataclass(frozen=True)
 class DataConfig:
     """Which demonstrations, and how they are split.
@@ -81,6 +85,10 @@ class DataConfig:
       per_character: demonstrations per character (indices 0 .. per_character - 1).
       val_per_character: per character, the first this many are validation.
       val_windows: windows of the fixed validation subset scored during training.
+      target: what the policy learns to predict for step t + 1: "command", the pose the
+        expert commanded (`recordings.expert_command`; the policy's output is executed as a
+        command, so this is the action to imitate), or "measured", the pose the pen reached
+        (the lagging servo makes a policy trained on it crawl at ~80 % of the expert's speed).
     """
 
     demos: str = "data/demos"
@@ -88,8 +96,13 @@ class DataConfig:
     per_character: int = 20
     val_per_character: int = 2
     val_windows: int = 256
+    target: str = "command"
 
     def __post_init__(self):
+        if self.target not in TARGETS:
+            raise ConfigError(
+                f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}"
+            )
         if not self.characters or len(set(self.characters)) != len(self.characters):
             raise ConfigError(
                 f"data.characters={self.characters!r}: must be non-empty, each character once"
@@ -380,7 +393,9 @@ class DeviceData:
 
     Attributes:
       frames_NxHxWx3: camera frames, uint8 RGB.
-      pose_Nx7: normalized poses (`normalize.pose_in`).
+      pose_Nx7: normalized poses (`normalize.pose_in`), as measured: the policy's inputs.
+      target_Nx7: normalized target poses: frame n's is the pose commanded for step n (the
+        expert's command issued at step n - 1; `DataConfig.target`), or pose_Nx7's.
       time_N: time inputs (`normalize.time_in` of k / control_hz).
       start_N: int32, index of the first frame of the frame's demonstration.
       char_N: int32, index of the frame's character into glyph_CxGxG.
@@ -389,6 +404,7 @@ class DeviceData:
 
     frames_NxHxWx3: jax.Array
     pose_Nx7: jax.Array
+    target_Nx7: jax.Array
     time_N: jax.Array
     start_N: jax.Array
     char_N: jax.Array
@@ -484,7 +500,7 @@ def build_dataset(
     """
     size = cfg.model.image_size
     chars = list(cfg.data.characters)
-    refs, frames, poses, times, starts, char_ids = [], [], [], [], [], []
+    refs, frames, poses, targets, times, starts, char_ids = [], [], [], [], [], [], []
     control_hz = None
     start = 0
     for c, i, demo in demos:
@@ -506,6 +522,12 @@ def build_dataset(
         refs.append(DemoRef(c, i, split, start, demo.steps))
         frames.append(demo.image_TxHxWx3)
         poses.append(demo.pose_Tx7)
+        try:
+            targets.append(
+                recordings.expert_command(demo) if cfg.data.target == "command" else demo.pose_Tx7
+            )
+        except recordings.RecordingError as e:
+            raise ConfigError(f"{where}: {e}") from None
         times.append(np.arange(demo.steps, dtype=np.float64) / control_hz)
         starts.append(np.full(demo.steps, start, np.int32))
         char_ids.append(np.full(demo.steps, chars.index(c), np.int32))
@@ -524,6 +546,7 @@ def build_dataset(
     device = DeviceData(
         frames_NxHxWx3=jnp.asarray(np.concatenate(frames)),
         pose_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(poses))),
+        target_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(targets))),
         time_N=normalize.time_in(norm, np.concatenate(times)),
         start_N=jnp.asarray(np.concatenate(starts)),
         char_N=jnp.asarray(np.concatenate(char_ids)),
@@ -561,7 +584,7 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
         pose_BxTx7=data.pose_Nx7[idx_BxW],
         glyph_BxGxG=data.glyph_CxGxG[data.char_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
-        next_pose_Bx7=data.pose_Nx7[t_B + 1],
+        next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
     )
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import checkpoint, cli, glyphs, loss, model, plots, recordings, train
+from calligrax import checkpoint, cli, glyphs, loss, model, normalize, plots, recordings, train
 from calligrax.errors import CheckpointError, ConfigError
 
 CHARS = "一人"
@@ -44,13 +44,15 @@ def fake_demo(char: str, index: int) -> recordings.Demo:
     xyz = np.array([0.42, 0.0, 0.01]) + np.cumsum(rng.normal(0, 0.002, (T, 3)), axis=0)
     quat = rng.normal(0, 0.05, (T, 4)) + [1, 0, 0, 0]
     quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+    pose = np.concatenate([xyz, quat], axis=1).astype(np.float32)
+    command = pose + np.array([0.001, 0, 0, 0, 0, 0, 0], np.float32)  # a lead of 1 mm in x
     return recordings.Demo(
         char=char, style_seed=index, perturbation_seed=0, lighting_scale=0.0, pose_scale=0.0,
         control_hz=20.0,
-        pose_Tx7=np.concatenate([xyz, quat], axis=1).astype(np.float32),
+        pose_Tx7=pose,
         image_TxHxWx3=rng.integers(0, 256, (T, SIZE, SIZE, 3), dtype=np.uint8),
         qpos_Tx7=np.zeros((T, 7), np.float32), canvas_HxW=np.full((8, 8), 255, np.uint8),
-        version="test",
+        version="test", extra={"expert_pose_Tx7": json.dumps(command.tolist())},
     )  # fmt: skip
 
 
@@ -165,6 +167,7 @@ def test_windows_repeat_the_first_frame_before_the_start():
             jnp.arange(n, dtype=jnp.uint8)[:, None, None, None], (n, 2, 2, 3)
         ),
         pose_Nx7=jnp.broadcast_to(jnp.arange(n, dtype=jnp.float32)[:, None], (n, 7)),
+        target_Nx7=jnp.broadcast_to(100 + jnp.arange(n, dtype=jnp.float32)[:, None], (n, 7)),
         time_N=jnp.arange(n, dtype=jnp.float32),
         start_N=jnp.array([0, 0, 0, 0, 4, 4, 4, 4], jnp.int32),
         char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
@@ -174,9 +177,30 @@ def test_windows_repeat_the_first_frame_before_the_start():
     np.testing.assert_array_equal(batch.time_BxT, [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_array_equal(batch.pose_BxTx7[:, :, 0], [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_allclose(batch.image_BxTxHxWx3[2, :, 0, 0, 0], np.array([4, 4, 5]) / 255)
-    np.testing.assert_array_equal(batch.next_pose_Bx7[:, 0], [1, 3, 6])
+    np.testing.assert_array_equal(batch.next_pose_Bx7[:, 0], [101, 103, 106])  # the targets
     np.testing.assert_allclose(batch.next_image_BxHxWx3[:, 0, 0, 0], np.array([1, 3, 6]) / 255)
     np.testing.assert_array_equal(batch.glyph_BxGxG[:, 0, 0], [0, 0, 1])
+
+
+def test_targets_are_the_expert_command_or_the_measured_pose(demos_dir, dataset):
+    norm = dataset.norm
+    command = normalize.pose_out(norm, dataset.device.target_Nx7)
+    measured = normalize.pose_out(norm, dataset.device.pose_Nx7)
+    np.testing.assert_allclose(command[:, 0] - measured[:, 0], 0.001, atol=1e-6)
+    np.testing.assert_allclose(command[:, 1:], measured[:, 1:], atol=1e-6)
+    same = train.load_dataset(tiny_config(demos_dir, target="data.target=measured"), progress=False)
+    np.testing.assert_array_equal(same.device.target_Nx7, same.device.pose_Nx7)
+
+
+def test_a_demonstration_without_the_command_is_refused_by_name(tmp_path):
+    demo = dataclasses.replace(fake_demo("一", 0), extra={})
+    with pytest.raises(ConfigError, match="no expert command.*data.target=measured"):
+        train.build_dataset([("一", 0, demo)], tiny_config(tmp_path))
+    bad = dataclasses.replace(fake_demo("一", 0), extra={"expert_pose_Tx7": "[[1, 2]]"})
+    with pytest.raises(ConfigError, match="expected \\(12, 7\\)"):
+        train.build_dataset([("一", 0, bad)], tiny_config(tmp_path))
+    with pytest.raises(ConfigError, match="data.target='plan': must be one of command, measured"):
+        train.DataConfig(target="plan")
 
 
 def test_dataset_split_normalization_and_indices(dataset):

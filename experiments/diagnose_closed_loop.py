@@ -1,0 +1,60 @@
+"""Where a policy's closed loop leaves the expert: the tip, step by step, against the plan.
+
+    python experiments/diagnose_closed_loop.py runs/<run> --character 一 [--steps 160]
+
+Rolls the checkpoint's policy out once under the nominal condition (one seed, no
+perturbation) next to the scripted expert's nominal plan, and prints every `--every` steps the
+policy's measured tip, the expert's commanded tip, their x-y distance, the heights above the
+paper and the policy's speed as a fraction of the expert's. The questions it answers: does the
+policy move at the expert's pace, does it come down to the paper and press, and where does
+it drift.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import cell, checkpoint, eval as ev, glyphs, scene, sim
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", help="a run folder or a ckpt_* folder")
+    parser.add_argument("--character", default="一")
+    parser.add_argument("--steps", type=int, default=None, help="default: the plan's length")
+    parser.add_argument("--every", type=int, default=10)
+    args = parser.parse_args()
+
+    ckpt = checkpoint.load_checkpoint(args.checkpoint)
+    engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=False))
+    agent = ev.policy_agent(ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz)
+    plan = ev.expert_reference(engine.model, glyphs.load_glyph(args.character), glyphs.WritingBox())
+    steps = args.steps or plan.num_steps
+    pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)
+    result = engine.rollout(agent.planner, agent.initial_state(args.character, 1), pert, steps)
+    tip = np.asarray(result.pose_BxTx7[0, :, :3], np.float64)
+    ref = plan.pose_Tx7[np.minimum(np.arange(steps), plan.num_steps - 1), :3].astype(np.float64)
+    paper_z = cell.paper_z(engine.model)
+    v_pol = np.linalg.norm(np.diff(tip, axis=0), axis=1)
+    v_ref = np.linalg.norm(np.diff(ref, axis=0), axis=1)
+    print(f"{'step':>4} {'policy x,y [mm]':>18} {'expert x,y [mm]':>18} {'dxy':>6} "
+          f"{'z pol':>7} {'z exp':>7} {'speed ratio':>11}")  # fmt: skip
+    for t in range(0, steps, args.every):
+        s = slice(max(t - args.every, 0), max(t, 1))
+        ratio = v_pol[s].sum() / max(v_ref[s].sum(), 1e-9)
+        print(
+            f"{t:4d} {tip[t, 0] * 1e3:8.2f},{tip[t, 1] * 1e3:8.2f} "
+            f"{ref[t, 0] * 1e3:8.2f},{ref[t, 1] * 1e3:8.2f} "
+            f"{np.linalg.norm(tip[t, :2] - ref[t, :2]) * 1e3:6.2f} "
+            f"{(tip[t, 2] - paper_z) * 1e3:7.2f} {(ref[t, 2] - paper_z) * 1e3:7.2f} {ratio:11.2f}"
+        )
+    down = tip[:, 2] < paper_z
+    print(f"pen down (tip below the paper) at {int(down.sum())} of {steps} steps; expert plans "
+          f"{int(plan.pen_down_T.sum())}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
