@@ -6,7 +6,8 @@ t: the next pen-tip translation (3, normalized units); R: the next pen orientati
 quaternion (4); I: the next camera image (HxWx3 in [0, 1]); KL: the KL divergence of the
 encoder's diagonal Gaussian q(z|s) from the prior N(0, I). The paper replaces the negative
 log-likelihood reconstruction term of the VAE bound by the MAE + MSE mix (after Zhang et al.,
-2018) and weights the KL by l6.
+2018) and weights the KL by l6. calligrax adds `pen` x BCE(pen-down logit) for models with a
+pen head (`model.ModelConfig.pen_head`, not in the paper).
 
 Quaternion sign: q and -q are the same rotation, and the demonstrations' quaternions carry
 an arbitrary sign convention (w >= 0), which jumps when w crosses 0. Per sample, the target
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from calligrax import model, nn
 from calligrax.errors import ConfigError
@@ -36,6 +38,8 @@ class LossConfig:
       mse_r: lambda_4, mean squared error of the quaternion.
       mse_image: lambda_5, mean squared error of the predicted image.
       kl: lambda_6, weight of the KL term (ignored when the model is not variational).
+      pen: weight of the pen-down binary cross-entropy (models with `pen_head`; not in the
+        paper, see `model.ModelConfig.pen_head`).
     """
 
     mae_t: float = 1.0
@@ -44,9 +48,10 @@ class LossConfig:
     mse_r: float = 1.0
     mse_image: float = 1.0
     kl: float = 1e-3
+    pen: float = 0.1
 
     def __post_init__(self):
-        for name in ("mae_t", "mse_t", "mae_r", "mse_r", "mse_image", "kl"):
+        for name in ("mae_t", "mse_t", "mae_r", "mse_r", "mse_image", "kl", "pen"):
             value = getattr(self, name)
             if not value >= 0:
                 raise ConfigError(f"LossConfig.{name}={value}: weights must be >= 0")
@@ -84,6 +89,11 @@ def pose_errors(pred_Bx7: jax.Array, target_Bx7: jax.Array) -> dict[str, jax.Arr
     }
 
 
+def pen_bce(logit_B: jax.Array, label_B: jax.Array) -> jax.Array:
+    """Binary cross-entropy of logits against {0, 1} labels, stable for any logit (optax's)."""
+    return optax.sigmoid_binary_cross_entropy(logit_B, label_B)
+
+
 def loss_fn(
     params: nn.Params,
     cfg: model.ModelConfig,
@@ -103,10 +113,13 @@ def loss_fn(
     Returns:
       (loss, metrics): the scalar loss and the unweighted terms "mae_t", "mse_t", "mae_r",
       "mse_r", "mse_image", "kl" (mean over batch and window steps of the per-step KL summed
-      over latent dims; 0 when not variational) and "loss".
+      over latent dims; 0 when not variational), "pen" (mean binary cross-entropy of the
+      pen-down logit; 0 without `cfg.pen_head`) and "loss".
     """
     if batch.next_pose_Bx7 is None or batch.next_image_BxHxWx3 is None:
         raise ConfigError("loss_fn needs a Batch with next_pose_Bx7 and next_image_BxHxWx3 set")
+    if cfg.pen_head and batch.next_pen_down_B is None:
+        raise ConfigError("loss_fn of a pen_head model needs a Batch with next_pen_down_B set")
     out = model.policy_apply(params, cfg, batch, key, train=True)
     terms = pose_errors(out["next_pose_Bx7"], batch.next_pose_Bx7)
     terms["mse_image"] = jnp.mean((out["next_image_BxHxWx3"] - batch.next_image_BxHxWx3) ** 2)
@@ -114,5 +127,9 @@ def loss_fn(
         terms["kl"] = jnp.mean(gaussian_kl(out["mu_BxTxZ"], out["logstd_BxTxZ"]))
     else:
         terms["kl"] = jnp.zeros((), terms["mse_t"].dtype)
+    if cfg.pen_head:
+        terms["pen"] = jnp.mean(pen_bce(out["pen_logit_B"], batch.next_pen_down_B))
+    else:
+        terms["pen"] = jnp.zeros((), terms["mse_t"].dtype)
     loss = sum(getattr(loss_cfg, name) * value for name, value in terms.items())
     return loss, {**terms, "loss": loss}

@@ -13,7 +13,9 @@ The paper's planning policy pi(s_{t+1} | s_t) (Xie et al., "variational imitatio
 3. Decoders p(s'|z) from z_{T+1}: the next pen pose (MLP -> translation, as a residual on the
    last pose's translation when `residual_pose`, and a unit quaternion) and the next camera
    image (transposed convolutions -> HxWx3 in [0, 1]). With `pose_skip` the pose MLP also sees
-   the last pose itself, not only through the latent (see `ModelConfig`).
+   the last pose itself, not only through the latent (see `ModelConfig`). With `pen_head` a
+   third decoder, from the same input as the pose MLP, gives the logit of "the pen is pressed
+   at the next step" (see `ModelConfig.pen_head`).
 
 The reference glyph (a rendered image of the target character, 1 = ink) is the character
 conditioning. A small CNN embeds it once per sample; the embedding enters the encoder and,
@@ -36,7 +38,7 @@ The policy sees the last W = `cfg.window` observations, oldest first. At control
 3. Run the policy on the window (evaluation mode: z = mu) -> the predicted next pose, with its
    quaternion canonicalized to w >= 0. The controller (IK) tracks it; repeat.
 
-`policy_step(params, cfg, state, obs) -> (pose_7, state)` does exactly that for one rollout
+`policy_step(params, cfg, state, obs) -> (pose_7, pen_logit, state)` does exactly that for one rollout
 (vmap it over seeds; all of it jits and scans). Because the encoder is per frame and
 batch-independent (GroupNorm), the window state stores the encoder means mu_t of the last W
 observations instead of the observations themselves: each step encodes one new frame, not W,
@@ -99,6 +101,14 @@ class ModelConfig:
         compare where the pen is with where the path goes. (Not the last step's motion as
         well: tried, the policy then copies its own velocity, stops at the hover point above
         a stroke and never presses; the "copycat" failure of Wen et al., 2020.)
+      pen_head: also predict whether the pen is pressed at the next step (a logit, trained
+        with binary cross-entropy on the expert's pen-down flags). Why: pressing is a
+        discrete event at an uncertain time (the styles' speeds differ), and a regression
+        of the height averages over it: measured, a policy that tracked the in-plane path
+        to within a millimetre hovered 3 to 5 mm above the paper and never wrote; the same
+        policy with the press depth forced where the expert presses wrote its character
+        completely. The planner (`calligrax.policy`) presses to the demonstrations' press
+        height where the head says so.
     """
 
     image_size: int = 64
@@ -120,6 +130,7 @@ class ModelConfig:
     residual_pose: bool = True
     residual_scale: float = 0.1
     pose_skip: bool = True
+    pen_head: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -191,6 +202,7 @@ class Batch:
       time_BxT: seconds since the start of the demonstration / 10.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
+      next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
     """
 
     image_BxTxHxWx3: jax.Array
@@ -199,6 +211,7 @@ class Batch:
     time_BxT: jax.Array
     next_pose_Bx7: jax.Array | None = None
     next_image_BxHxWx3: jax.Array | None = None
+    next_pen_down_B: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -266,6 +279,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     # quaternion bias at the identity (the pen-down orientation, see common conventions), so
     # the unit normalization never starts near the zero vector, where its gradient blows up.
     pose_in = z + (7 if cfg.pose_skip else 0)
+    k_pose, k_pen = jax.random.split(k_pose)
     pose_decoder = nn.init_mlp(
         k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01
     )
@@ -280,7 +294,11 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
         "latent_head": nn.init_dense(k_latent, lstm_out, z),
         "pose_decoder": pose_decoder,
         "image_decoder": _init_image_decoder(k_image_dec, cfg),
-    }
+    } | (
+        {"pen_decoder": nn.init_mlp(k_pen, (pose_in, cfg.decoder_hidden, 1), 0.01)}
+        if cfg.pen_head
+        else {}
+    )
 
 
 def _init_glyph_encoder(key: jax.Array, cfg: ModelConfig) -> nn.Params:
@@ -403,6 +421,14 @@ def decode_pose(
     return jnp.concatenate([trans, quat], axis=-1)
 
 
+def decode_pen(
+    params: nn.Params, cfg: ModelConfig, z_BxZ: jax.Array, last_pose_Bx7: jax.Array
+) -> jax.Array:
+    """Logit_B of "the pen is pressed at the next step" (`cfg.pen_head` models only)."""
+    x = jnp.concatenate([z_BxZ, last_pose_Bx7], axis=-1) if cfg.pose_skip else z_BxZ
+    return nn.mlp(params["pen_decoder"], x)[..., 0]
+
+
 def decode_image(params: nn.Params, cfg: ModelConfig, z_BxZ: jax.Array) -> jax.Array:
     """Next image_BxHxWx3 in [0, 1] from the latent (dense -> transposed convs -> sigmoid)."""
     p = params["image_decoder"]
@@ -452,7 +478,7 @@ def policy_apply(
 
     Returns:
       dict with next_pose_Bx7 (quaternion unit, not sign-canonicalized), next_image_BxHxWx3 in
-      [0, 1], mu_BxTxZ, logstd_BxTxZ.
+      [0, 1], mu_BxTxZ, logstd_BxTxZ, and with `cfg.pen_head` pen_logit_B.
     """
     _check_batch(cfg, batch)
     glyph_BxE = embed_glyph(params, cfg, batch.glyph_BxGxG)
@@ -470,12 +496,15 @@ def policy_apply(
     with jax.named_scope("decoders"):
         next_pose = decode_pose(params, cfg, z_next, batch.pose_BxTx7[:, -1])
         next_image = decode_image(params, cfg, z_next)
-    return {
-        "next_pose_Bx7": next_pose,
-        "next_image_BxHxWx3": next_image,
-        "mu_BxTxZ": mu,
-        "logstd_BxTxZ": logstd,
-    }
+        out = {
+            "next_pose_Bx7": next_pose,
+            "next_image_BxHxWx3": next_image,
+            "mu_BxTxZ": mu,
+            "logstd_BxTxZ": logstd,
+        }
+        if cfg.pen_head:
+            out["pen_logit_B"] = decode_pen(params, cfg, z_next, batch.pose_BxTx7[:, -1])
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -501,8 +530,9 @@ def policy_step(
       obs: this step's observation.
 
     Returns:
-      (pose_7, state): the predicted next pose (normalized translation, unit quaternion with
-      w >= 0) and the window including `obs`.
+      (pose_7, pen_logit, state): the predicted next pose (normalized translation, unit
+      quaternion with w >= 0), the pen-down logit (NaN without `cfg.pen_head`) and the window
+      including `obs`.
     """
     glyph_1xE = embed_glyph(params, cfg, obs.glyph_GxG[None])
     mu, _ = _encode_with_glyph(
@@ -519,4 +549,8 @@ def policy_step(
     mu_WxZ = jnp.where(state.count == 0, jnp.broadcast_to(mu_Z, slid.shape), slid)
     z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
     pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None])[0])
-    return pose_7, dataclasses.replace(state, mu_WxZ=mu_WxZ, count=state.count + 1)
+    if cfg.pen_head:
+        pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None])[0]
+    else:
+        pen_logit = jnp.full((), jnp.nan, pose_7.dtype)
+    return pose_7, pen_logit, dataclasses.replace(state, mu_WxZ=mu_WxZ, count=state.count + 1)

@@ -25,17 +25,22 @@ class Normalization:
       pose_std_3: the translation scale per axis, m: one isotropic value, the in-plane spread
         of the demonstrations (floored at 1 mm).
       time_scale: seconds per unit of the policy's time input.
+      press_z: mean commanded tip height of the pen-down steps, world m (None: not known);
+        where a pen-head policy says "pressed" it presses to this height. (None, not NaN:
+        a static field must equal itself, or every jit call would recompile.)
     """
 
     pose_mean_3: jax.Array
     pose_std_3: jax.Array
     time_scale: float = dataclasses.field(default=10.0, metadata=dict(static=True))
+    press_z: float | None = dataclasses.field(default=None, metadata=dict(static=True))
 
     def to_dict(self) -> dict:
         return dict(
             pose_mean_3=np.asarray(self.pose_mean_3).tolist(),
             pose_std_3=np.asarray(self.pose_std_3).tolist(),
             time_scale=self.time_scale,
+            press_z=self.press_z,
         )
 
     @classmethod
@@ -44,20 +49,34 @@ class Normalization:
             pose_mean_3=jnp.asarray(d["pose_mean_3"], jnp.float32),
             pose_std_3=jnp.asarray(d["pose_std_3"], jnp.float32),
             time_scale=float(d["time_scale"]),
+            press_z=None if d.get("press_z") is None else float(d["press_z"]),
         )
 
 
-def fit(poses_Nx7: np.ndarray, time_scale: float = 10.0) -> Normalization:
-    """Statistics of a stack of pen poses (all steps of all training demonstrations)."""
+def fit(
+    poses_Nx7: np.ndarray,
+    time_scale: float = 10.0,
+    targets_Nx7: np.ndarray | None = None,
+    pen_down_N: np.ndarray | None = None,
+) -> Normalization:
+    """Statistics of a stack of pen poses (all steps of all training demonstrations).
+
+    `targets_Nx7` (the commanded poses) and `pen_down_N` (their pen-down flags), when given,
+    set `press_z`, the mean commanded height of the pressed steps.
+    """
     t = np.asarray(poses_Nx7, np.float64)[:, :3]
     # One isotropic scale from the in-plane spread (the writing, ~25 mm): the height's spread
     # is dominated by the approach from the home pose (~90 mm) and would make the millimetres
     # that decide pen-down and pen-up nearly invisible to the loss.
     scale = max(float(np.sqrt(t[:, :2].var(axis=0).mean())), 1e-3)
+    press_z = None
+    if targets_Nx7 is not None and pen_down_N is not None and np.any(pen_down_N):
+        press_z = float(np.asarray(targets_Nx7, np.float64)[np.asarray(pen_down_N, bool), 2].mean())
     return Normalization(
         pose_mean_3=jnp.asarray(t.mean(axis=0), jnp.float32),
         pose_std_3=jnp.full(3, scale, jnp.float32),
         time_scale=time_scale,
+        press_z=press_z,
     )
 
 

@@ -8,8 +8,11 @@ and vmaps it over the seeds. `make_planner` builds that function from trained pa
    time = obs.step / control_hz seconds -> the time input;
 2. `model.policy_step` slides the new frame into the window and predicts the next pose
    (evaluation mode, z = mu, quaternion with w >= 0);
-3. the prediction goes back to world units (`normalize.pose_out`) and through the safety
-   clamp below; that is the target the engine's IK tracks.
+3. the prediction goes back to world units (`normalize.pose_out`); with a pen head
+   (`model.ModelConfig.pen_head`), where its logit is > 0 (p > 1/2) the target height is
+   lowered to the demonstrations' press height `norm.press_z` if it is above it (the policy
+   decides *when* to press, the press itself is what the expert always did: its commanded
+   depth); then the safety clamp below; that is the target the engine's IK tracks.
 
 Parameters are closed over, not carried in the planner state: the engine vmaps the planner
 over the state's leading (seed) axis, so parameters in the state would have to be tiled B
@@ -142,6 +145,7 @@ def make_planner(
     if not control_hz > 0:
         raise ConfigError(f"control_hz={control_hz}: must be a positive rate in Hz")
     lo_3, hi_3 = (jnp.asarray(v) for v in safety_bounds(paper_center_3))
+    press = model_cfg.pen_head and norm.press_z is not None
     size = model_cfg.image_size
 
     def planner(state: PlannerState, obs: sim.Observation) -> tuple[jax.Array, PlannerState]:
@@ -157,8 +161,13 @@ def make_planner(
             glyph_GxG=state.glyph_GxG,
             time=normalize.time_in(norm, seconds),
         )
-        pose_n_7, window = model.policy_step(params, model_cfg, state.window, model_obs)
+        pose_n_7, pen_logit, window = model.policy_step(
+            params, model_cfg, state.window, model_obs
+        )
         pose_7 = normalize.pose_out(norm, pose_n_7)
+        if press:
+            z = jnp.where(pen_logit > 0, jnp.minimum(pose_7[2], norm.press_z), pose_7[2])
+            pose_7 = pose_7.at[2].set(z)
         tip_3 = obs.pose_7[:3]
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
         target_7 = jnp.concatenate([trans_3, pose_7[3:]])

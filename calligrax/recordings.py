@@ -740,6 +740,27 @@ def expert_command(demo: Demo) -> np.ndarray:
     return command.astype(np.float32)
 
 
+def expert_pen_down(demo: Demo) -> np.ndarray:
+    """The expert's commanded pen-down flag per step, (T,) bool (metadata "expert_pen_down_T").
+
+    Raises:
+      RecordingError: the key is missing or is not T characters of "0" and "1".
+    """
+    text = demo.extra.get("expert_pen_down_T")
+    if text is None:
+        raise RecordingError(
+            f"demonstration of {demo.char!r} (style seed {demo.style_seed}) has no expert "
+            "pen-down flags (metadata 'expert_pen_down_T'): regenerate it with python -m "
+            "calligrax.demos --force, or train with model.pen_head=false"
+        )
+    if len(text) != demo.steps or set(text) - {"0", "1"}:
+        raise RecordingError(
+            f"metadata 'expert_pen_down_T' has {len(text)} characters: expected {demo.steps}"
+            " characters, each 0 or 1"
+        )
+    return np.frombuffer(text.encode(), np.uint8) == ord("1")
+
+
 def read_demo(path: str | os.PathLike) -> Demo:
     """Reads and checks one demonstration file.
 

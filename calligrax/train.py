@@ -60,7 +60,7 @@ CONFIG_DIR = Path(__file__).resolve().parent.parent / "experiments" / "configs"
 """Where the named configs live (the repository's experiments/configs)."""
 
 RUNS_DIR = Path("runs")
-LOSS_TERMS = ("mae_t", "mse_t", "mae_r", "mse_r", "mse_image", "kl")
+LOSS_TERMS = ("mae_t", "mse_t", "mae_r", "mse_r", "mse_image", "kl", "pen")
 
 
 class TrainingDivergedError(CalligraxError):
@@ -396,6 +396,8 @@ class DeviceData:
       pose_Nx7: normalized poses (`normalize.pose_in`), as measured: the policy's inputs.
       target_Nx7: normalized target poses: frame n's is the pose commanded for step n (the
         expert's command issued at step n - 1; `DataConfig.target`), or pose_Nx7's.
+      pen_down_N: float32, 1.0 where the expert's command at frame n presses the pen (zeros
+        for models without a pen head).
       time_N: time inputs (`normalize.time_in` of k / control_hz).
       start_N: int32, index of the first frame of the frame's demonstration.
       char_N: int32, index of the frame's character into glyph_CxGxG.
@@ -405,6 +407,7 @@ class DeviceData:
     frames_NxHxWx3: jax.Array
     pose_Nx7: jax.Array
     target_Nx7: jax.Array
+    pen_down_N: jax.Array
     time_N: jax.Array
     start_N: jax.Array
     char_N: jax.Array
@@ -500,7 +503,7 @@ def build_dataset(
     """
     size = cfg.model.image_size
     chars = list(cfg.data.characters)
-    refs, frames, poses, targets, times, starts, char_ids = [], [], [], [], [], [], []
+    refs, frames, poses, targets, pens, times, starts, char_ids = ([] for _ in range(8))
     control_hz = None
     start = 0
     for c, i, demo in demos:
@@ -526,6 +529,11 @@ def build_dataset(
             targets.append(
                 recordings.expert_command(demo) if cfg.data.target == "command" else demo.pose_Tx7
             )
+            pens.append(
+                recordings.expert_pen_down(demo)
+                if cfg.model.pen_head
+                else np.zeros(demo.steps, bool)
+            )
         except recordings.RecordingError as e:
             raise ConfigError(f"{where}: {e}") from None
         times.append(np.arange(demo.steps, dtype=np.float64) / control_hz)
@@ -536,8 +544,12 @@ def build_dataset(
         if split == "train" or cfg.data.val_per_character:
             if not any(r.split == split for r in refs):
                 raise ConfigError(f"no {split} demonstrations among the {len(refs)} given")
-    train_poses = np.concatenate([p for p, r in zip(poses, refs) if r.split == "train"])
-    norm = norm or normalize.fit(train_poses)
+    def train_concat(arrays):
+        return np.concatenate([a for a, r in zip(arrays, refs) if r.split == "train"])
+
+    norm = norm or normalize.fit(
+        train_concat(poses), targets_Nx7=train_concat(targets), pen_down_N=train_concat(pens)
+    )
 
     def indices(split: str) -> np.ndarray:
         found = [np.arange(r.start, r.start + r.steps - 1) for r in refs if r.split == split]
@@ -547,6 +559,7 @@ def build_dataset(
         frames_NxHxWx3=jnp.asarray(np.concatenate(frames)),
         pose_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(poses))),
         target_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(targets))),
+        pen_down_N=jnp.asarray(np.concatenate(pens), jnp.float32),
         time_N=normalize.time_in(norm, np.concatenate(times)),
         start_N=jnp.asarray(np.concatenate(starts)),
         char_N=jnp.asarray(np.concatenate(char_ids)),
@@ -586,6 +599,7 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
         time_BxT=data.time_N[idx_BxW],
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
+        next_pen_down_B=data.pen_down_N[t_B + 1],
     )
 
 
@@ -829,6 +843,19 @@ def _window_errors(
         "trans_err_mm": 1e3 * jnp.linalg.norm(world_pred[:, :3] - world_target[:, :3], axis=-1),
         "rot_err_deg": _rotation_angle_deg(world_pred[:, 3:], world_target[:, 3:]),
         "hold_err_mm": 1e3 * jnp.linalg.norm(world_last[:, :3] - world_target[:, :3], axis=-1),
+        **_pen_errors(out, batch, model_cfg),
+    }
+
+
+def _pen_errors(out: dict, batch: model.Batch, model_cfg: model.ModelConfig) -> dict:
+    """Per window: the pen-down BCE and whether the head's decision (logit > 0) is right."""
+    if not model_cfg.pen_head:
+        zeros = jnp.zeros(batch.next_pose_Bx7.shape[0])
+        return {"pen": zeros, "pen_correct": jnp.full_like(zeros, jnp.nan)}
+    logit, label = out["pen_logit_B"], batch.next_pen_down_B
+    return {
+        "pen": loss.pen_bce(logit, label),
+        "pen_correct": ((logit > 0) == (label > 0.5)).astype(jnp.float32),
     }
 
 
@@ -879,6 +906,7 @@ def _summarize(e: dict[str, np.ndarray], loss_cfg: loss.LossConfig) -> dict[str,
     out["rot_err_p95_deg"] = float(np.percentile(e["rot_err_deg"], 95))
     out["image_mse"] = out["mse_image"]
     out["hold_rmse_mm"] = float(np.sqrt(np.mean(np.square(e["hold_err_mm"], dtype=np.float64))))
+    out["pen_accuracy"] = float(np.mean(e["pen_correct"], dtype=np.float64))  # NaN: no head
     out["windows"] = len(e["trans_err_mm"])
     return out
 
@@ -1149,14 +1177,14 @@ def report_markdown(report: dict, cfg: TrainConfig) -> str:
             f"## {title}",
             "",
             "| character | demos | windows | translation RMSE [mm] | rotation mean [deg] "
-            "| rotation p95 [deg] | image MSE | hold RMSE [mm] |",
-            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+            "| rotation p95 [deg] | image MSE | hold RMSE [mm] | pen-down accuracy |",
+            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for c, r in rows.items():
             lines.append(
                 f"| {c} | {r['demos']} | {r['windows']} | {r['trans_rmse_mm']:.2f} | "
                 f"{r['rot_err_deg']:.2f} | {r['rot_err_p95_deg']:.2f} | {r['image_mse']:.5f} | "
-                f"{r['hold_rmse_mm']:.2f} |"
+                f"{r['hold_rmse_mm']:.2f} | {r.get('pen_accuracy', float('nan')):.3f} |"
             )
     lines += ["", "Loss curves: loss_curves.png; per-step metrics: metrics.jsonl.", ""]
     return "\n".join(lines)

@@ -78,6 +78,7 @@ def synthetic_batch(key: jax.Array, cfg: model.ModelConfig, batch_size: int) -> 
         time_BxT=jnp.broadcast_to(jnp.arange(t, dtype=jnp.float32) / 200.0, (b, t)),
         next_pose_Bx7=poses(k_tn, k_qn, (b,)),
         next_image_BxHxWx3=jax.random.randint(k_next, (b, s, s, 3), 0, 256).astype(jnp.uint8),
+        next_pen_down_B=(jax.random.uniform(k_glyph, (b,)) < 0.3).astype(jnp.float32),
     )
 
 

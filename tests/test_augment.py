@@ -68,13 +68,30 @@ def test_off_is_identity():
 
 def test_pose_only_changes_window_poses():
     batch = make_batch()
-    cfg = dataclasses.replace(OFF, pose=True, pose_noise_std=0.1, quat_noise_std=0.0)
+    cfg = dataclasses.replace(
+        OFF, pose=True, pose_noise_std=0.1, pose_drift_std=0.0, quat_noise_std=0.0
+    )
     out = jit_augment(jax.random.key(2), cfg, batch)
     np.testing.assert_array_equal(out.image_BxTxHxWx3, batch.image_BxTxHxWx3)
     np.testing.assert_array_equal(out.next_image_BxHxWx3, batch.next_image_BxHxWx3)
     noise = np.asarray(out.pose_BxTx7 - batch.pose_BxTx7)
     np.testing.assert_allclose(noise[..., 3:], 0, atol=1e-6)  # quat_noise_std = 0
     assert 0.03 < noise[..., :3].std() < 0.2
+
+
+def test_pose_drift_is_one_offset_per_window():
+    batch = make_batch(b=2000, t=3, s=2)
+    cfg = dataclasses.replace(
+        OFF, pose=True, pose_noise_std=0.0, pose_drift_std=0.3, quat_noise_std=0.0
+    )
+    noise_BxTx3 = np.asarray(jit_augment(jax.random.key(3), cfg, batch).pose_BxTx7)[..., :3]
+    noise_BxTx3 = noise_BxTx3 - np.asarray(batch.pose_BxTx7)[..., :3]
+    # The same offset on every frame of a sample (the window's motion is kept) ...
+    np.testing.assert_allclose(noise_BxTx3, np.broadcast_to(noise_BxTx3[:, :1], noise_BxTx3.shape), atol=1e-6)
+    # ... and independent N(0, 0.3^2) offsets across samples and axes.
+    offsets = noise_BxTx3[:, 0]
+    assert abs(offsets.std() - 0.3) < 0.015 and abs(offsets.mean()) < 0.02
+    assert abs(np.corrcoef(offsets.T)[0, 1]) < 0.08
 
 
 def test_shift_images_moves_content():

@@ -17,7 +17,8 @@ from calligrax import loss, model
 from calligrax.errors import ConfigError
 
 TINY = TINY_MODEL
-LOSS = loss.LossConfig(mae_t=1.0, mse_t=2.0, mae_r=3.0, mse_r=4.0, mse_image=5.0, kl=0.5)
+# The paper's terms only (pen = 0); the pen term has its own test.
+LOSS = loss.LossConfig(mae_t=1.0, mse_t=2.0, mae_r=3.0, mse_r=4.0, mse_image=5.0, kl=0.5, pen=0.0)
 
 
 def make_batch(seed, cfg, b=2, dtype=np.float32):
@@ -36,6 +37,7 @@ def make_batch(seed, cfg, b=2, dtype=np.float32):
         time_BxT=np.sort(rng.uniform(size=(b, t)), axis=1),
         next_pose_Bx7=np.concatenate([rng.normal(size=(b, 3)), unit(rng.normal(size=(b, 4)))], -1),
         next_image_BxHxWx3=rng.uniform(size=(b, s, s, 3)),
+        next_pen_down_B=rng.integers(0, 2, size=b),
     )
     return model.Batch(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
 
@@ -101,6 +103,21 @@ def test_zero_prediction_error_leaves_only_kl(setup):
         params, TINY, LOSS, dataclasses.replace(batch, next_pose_Bx7=flipped), key
     )
     np.testing.assert_allclose(value_flipped, value, rtol=1e-6)
+
+
+def test_pen_term_is_the_binary_cross_entropy_by_hand(setup):
+    params, batch, key, out = setup
+    logit = np.asarray(out["pen_logit_B"], np.float64)
+    label = np.asarray(batch.next_pen_down_B, np.float64)
+    # -y log s(l) - (1 - y) log(1 - s(l)), written in the overflow-free form.
+    bce = np.maximum(logit, 0) - logit * label + np.log1p(np.exp(-np.abs(logit)))
+    with_pen = dataclasses.replace(LOSS, pen=2.0)
+    value, metrics = jit_loss(params, TINY, with_pen, batch, key)
+    value0, _ = jit_loss(params, TINY, LOSS, batch, key)
+    np.testing.assert_allclose(metrics["pen"], bce.mean(), rtol=1e-5)
+    np.testing.assert_allclose(value - value0, 2.0 * bce.mean(), rtol=1e-4)
+    with pytest.raises(ConfigError, match="next_pen_down_B"):
+        loss.loss_fn(params, TINY, LOSS, dataclasses.replace(batch, next_pen_down_B=None), key)
 
 
 def test_weighted_sum_golden(setup):

@@ -35,6 +35,7 @@ def make_batch(seed, cfg, b=2):
         time_BxT=np.sort(rng.uniform(size=(b, t)), axis=1),
         next_pose_Bx7=next_pose,
         next_image_BxHxWx3=rng.uniform(size=(b, s, s, 3)),
+        next_pen_down_B=rng.integers(0, 2, size=b),
     )
     return model.Batch(**{k: jnp.asarray(v, jnp.float32) for k, v in arrays.items()})
 
@@ -89,6 +90,7 @@ def test_ablation_shapes(overrides, train):
         "next_image_BxHxWx3": (5, 16, 16, 3),
         "mu_BxTxZ": (5, 3, 4),
         "logstd_BxTxZ": (5, 3, 4),
+        "pen_logit_B": (5,),
     }
 
 
@@ -113,6 +115,7 @@ def test_param_structure_follows_config():
         "latent_head",
         "pose_decoder",
         "image_decoder",
+        "pen_decoder",
     }
     assert set(params["lstm"]) == {"fwd", "bwd"}
     assert "lateral" in params["image_encoder"]
@@ -121,6 +124,26 @@ def test_param_structure_follows_config():
     assert set(ablation["lstm"]) == {"w_x", "w_h", "b"}
     assert "lateral" not in ablation["image_encoder"]
     assert nn.count_params(ablation) < nn.count_params(params)
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_pose_skip_lets_the_decoder_see_the_last_pose(skip):
+    cfg = dataclasses.replace(TINY, pose_skip=skip)
+    params = model.init_policy(jax.random.key(0), cfg)
+    assert params["pose_decoder"]["dense_0"]["w"].shape[0] == cfg.latent_dim + 7 * skip
+    # Make the decoder's own output matter (init has tiny last-layer weights).
+    last = f"dense_{len(params['pose_decoder']) - 1}"
+    params["pose_decoder"][last]["w"] = params["pose_decoder"][last]["w"] * 300
+    rng = np.random.default_rng(0)
+    z = jnp.asarray(rng.normal(size=(4, cfg.latent_dim)), jnp.float32)
+    pose = jnp.asarray(np.concatenate([rng.normal(size=(4, 3)), [[1.0, 0, 0, 0]] * 4], 1))
+    shift = jnp.asarray([0.5, -0.2, 0.3, 0, 0, 0, 0], jnp.float32)
+    moved = model.decode_pose(params, cfg, z, pose + shift) - model.decode_pose(params, cfg, z, pose)
+    if skip:  # the residual is a function of the pose too: not a plain translation
+        assert not np.allclose(moved[:, :3], shift[:3], atol=1e-3)
+    else:  # through the residual alone, the output moves exactly with the last pose
+        np.testing.assert_allclose(moved[:, :3], np.broadcast_to(shift[:3], (4, 3)), atol=1e-5)
+        np.testing.assert_allclose(moved[:, 3:], 0, atol=1e-6)
 
 
 def test_config_validation():
@@ -179,7 +202,7 @@ def test_policy_step_equals_policy_apply_on_the_window():
 
     def rollout(obs_K):
         def step(state, o):
-            pose, state = model.policy_step(params, cfg, state, o)
+            pose, _, state = model.policy_step(params, cfg, state, o)
             return state, pose
 
         return jax.lax.scan(step, model.init_window_state(cfg), obs_K)[1]

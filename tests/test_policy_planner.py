@@ -6,6 +6,8 @@ box computed by hand from the paper's nominal placement, and the raw glyph rende
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -96,7 +98,7 @@ def _with_pose_bias(params, bias_7):
 
 def test_planner_equals_policy_step_on_hand_normalized_observation(params):
     planner = jax.jit(jax.vmap(policy.make_planner(params, CFG, NORM, HZ)))
-    reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(params, CFG, s, o)))
+    reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(params, CFG, s, o)[::2]))
     glyph = _glyphs_BxGxG()
     state = policy.initial_state(CFG, glyph)
     ref_window = state.window
@@ -160,6 +162,22 @@ def test_box_grows_to_the_measured_tip_so_the_start_descends_instead_of_jumping(
         target, _ = _run(p, policy.initial_state(CFG, _glyphs_BxGxG()), _observations(0, pose))
         np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
         np.testing.assert_allclose(np.asarray(target)[:, :2], pose[:, :2], atol=1e-6)
+
+
+def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
+    press_z = -0.001
+    norm = dataclasses.replace(NORM, press_z=press_z)
+    run = jax.jit(lambda prm, st, ob: jax.vmap(policy.make_planner(prm, CFG, norm, HZ))(st, ob))
+    still = _with_pose_bias(params, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # next = last pose
+    obs = _observations(1)
+    last_z = np.asarray(obs.pose_7)[:, 2]  # 0 to 40 mm: above the press height
+    for logit, want_z in ((5.0, np.full(B, press_z)), (-5.0, last_z)):
+        pen = dict(still["pen_decoder"])
+        top = f"dense_{len(pen) - 1}"
+        pen[top] = {"w": jnp.zeros_like(pen[top]["w"]), "b": jnp.full((1,), logit)}
+        target, _ = run({**still, "pen_decoder": pen}, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+        np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(target)[:, :2], np.asarray(obs.pose_7)[:, :2], atol=1e-6)
 
 
 def test_non_finite_prediction_holds_the_measured_pose(params):

@@ -52,7 +52,11 @@ def fake_demo(char: str, index: int) -> recordings.Demo:
         pose_Tx7=pose,
         image_TxHxWx3=rng.integers(0, 256, (T, SIZE, SIZE, 3), dtype=np.uint8),
         qpos_Tx7=np.zeros((T, 7), np.float32), canvas_HxW=np.full((8, 8), 255, np.uint8),
-        version="test", extra={"expert_pose_Tx7": json.dumps(command.tolist())},
+        version="test",
+        extra={
+            "expert_pose_Tx7": json.dumps(command.tolist()),
+            "expert_pen_down_T": "".join("1" if 3 <= k < 8 else "0" for k in range(T)),
+        },
     )  # fmt: skip
 
 
@@ -168,6 +172,7 @@ def test_windows_repeat_the_first_frame_before_the_start():
         ),
         pose_Nx7=jnp.broadcast_to(jnp.arange(n, dtype=jnp.float32)[:, None], (n, 7)),
         target_Nx7=jnp.broadcast_to(100 + jnp.arange(n, dtype=jnp.float32)[:, None], (n, 7)),
+        pen_down_N=jnp.asarray([0, 1, 0, 0, 0, 0, 1, 0], jnp.float32),
         time_N=jnp.arange(n, dtype=jnp.float32),
         start_N=jnp.array([0, 0, 0, 0, 4, 4, 4, 4], jnp.int32),
         char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
@@ -178,6 +183,7 @@ def test_windows_repeat_the_first_frame_before_the_start():
     np.testing.assert_array_equal(batch.pose_BxTx7[:, :, 0], [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_allclose(batch.image_BxTxHxWx3[2, :, 0, 0, 0], np.array([4, 4, 5]) / 255)
     np.testing.assert_array_equal(batch.next_pose_Bx7[:, 0], [101, 103, 106])  # the targets
+    np.testing.assert_array_equal(batch.next_pen_down_B, [1, 0, 1])
     np.testing.assert_allclose(batch.next_image_BxHxWx3[:, 0, 0, 0], np.array([1, 3, 6]) / 255)
     np.testing.assert_array_equal(batch.glyph_BxGxG[:, 0, 0], [0, 0, 1])
 
@@ -190,12 +196,24 @@ def test_targets_are_the_expert_command_or_the_measured_pose(demos_dir, dataset)
     np.testing.assert_allclose(command[:, 1:], measured[:, 1:], atol=1e-6)
     same = train.load_dataset(tiny_config(demos_dir, target="data.target=measured"), progress=False)
     np.testing.assert_array_equal(same.device.target_Nx7, same.device.pose_Nx7)
+    # Pen-down labels from the metadata; the press height is the commanded one where pressed.
+    np.testing.assert_array_equal(dataset.device.pen_down_N[:T], [3 <= k < 8 for k in range(T)])
+    train_cmd = [
+        recordings.expert_command(fake_demo(c, i))[3:8, 2] for c in CHARS for i in (1, 2)
+    ]
+    assert dataset.norm.press_z == pytest.approx(float(np.mean(train_cmd)), rel=1e-6)
 
 
 def test_a_demonstration_without_the_command_is_refused_by_name(tmp_path):
     demo = dataclasses.replace(fake_demo("一", 0), extra={})
     with pytest.raises(ConfigError, match="no expert command.*data.target=measured"):
         train.build_dataset([("一", 0, demo)], tiny_config(tmp_path))
+    no_pen = dict(fake_demo("一", 0).extra)
+    del no_pen["expert_pen_down_T"]
+    with pytest.raises(ConfigError, match="no expert pen-down flags.*model.pen_head=false"):
+        train.build_dataset(
+            [("一", 0, dataclasses.replace(demo, extra=no_pen))], tiny_config(tmp_path)
+        )
     bad = dataclasses.replace(fake_demo("一", 0), extra={"expert_pose_Tx7": "[[1, 2]]"})
     with pytest.raises(ConfigError, match="expected \\(12, 7\\)"):
         train.build_dataset([("一", 0, bad)], tiny_config(tmp_path))
