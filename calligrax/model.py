@@ -93,12 +93,15 @@ class ModelConfig:
         One control step moves the pen a few mm, 0.1 normalized units with the isotropic
         ~25 mm scale of `calligrax.normalize`; scaling lets the decoder output O(1) numbers
         instead of learning a tiny one against an unscaled regression target.
-      pose_skip: the pose decoder's input is [z_{T+1}, last pose] instead of z_{T+1} alone.
+      pose_skip: the pose (and pen) decoder's input is [z_{T+1}, last pose, glyph embedding]
+        instead of z_{T+1} alone.
         Why: through the KL-regularized latent the position is known only to a few mm, so a
         policy trained with shifted input poses cannot tell the shift and learns to ignore
         it (measured: a shift of d mm comes out as d mm, feedback gain 0); it then never
         steers back when the closed loop drifts. The exact last pose lets the decoder
-        compare where the pen is with where the path goes. (Not the last step's motion as
+        compare where the pen is with where the path goes; the glyph embedding tells it which
+        path (measured: without it a five-character model wrote the same stroke, 人's first,
+        for every character). (Not the last step's motion as
         well: tried, the policy then copies its own velocity, stops at the hover point above
         a stroke and never presses; the "copycat" failure of Wen et al., 2020.)
       pen_head: also predict whether the pen is pressed at the next step (a logit, trained
@@ -278,7 +281,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     # The pose head starts near "no motion, pen straight down": tiny last-layer weights, and the
     # quaternion bias at the identity (the pen-down orientation, see common conventions), so
     # the unit normalization never starts near the zero vector, where its gradient blows up.
-    pose_in = z + (7 if cfg.pose_skip else 0)
+    pose_in = z + (7 + cfg.glyph_dim if cfg.pose_skip else 0)
     k_pose, k_pen = jax.random.split(k_pose)
     pose_decoder = nn.init_mlp(
         k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01
@@ -403,16 +406,27 @@ def predict_latent(
     return nn.dense(params["latent_head"], h_TxBxH[-1])
 
 
+def _decoder_input(cfg: ModelConfig, z_BxZ, last_pose_Bx7, glyph_BxE) -> jax.Array:
+    if cfg.pose_skip:
+        return jnp.concatenate([z_BxZ, last_pose_Bx7, glyph_BxE], axis=-1)
+    return z_BxZ
+
+
 def decode_pose(
-    params: nn.Params, cfg: ModelConfig, z_BxZ: jax.Array, last_pose_Bx7: jax.Array
+    params: nn.Params,
+    cfg: ModelConfig,
+    z_BxZ: jax.Array,
+    last_pose_Bx7: jax.Array,
+    glyph_BxE: jax.Array,
 ) -> jax.Array:
     """Next pose_Bx7: translation (residual on last_pose's if `cfg.residual_pose`) + unit quat.
+
+    `glyph_BxE` (the glyph embedding) is used with `cfg.pose_skip`.
 
     The quaternion is NOT sign-canonicalized here: the loss is sign-invariant, and flipping at
     w = 0 would make the output discontinuous. `canonicalize_pose` does it at output time.
     """
-    x = jnp.concatenate([z_BxZ, last_pose_Bx7], axis=-1) if cfg.pose_skip else z_BxZ
-    out = nn.mlp(params["pose_decoder"], x)
+    out = nn.mlp(params["pose_decoder"], _decoder_input(cfg, z_BxZ, last_pose_Bx7, glyph_BxE))
     trans = out[..., :3]
     if cfg.residual_pose:
         trans = cfg.residual_scale * trans + last_pose_Bx7[..., :3]
@@ -422,10 +436,14 @@ def decode_pose(
 
 
 def decode_pen(
-    params: nn.Params, cfg: ModelConfig, z_BxZ: jax.Array, last_pose_Bx7: jax.Array
+    params: nn.Params,
+    cfg: ModelConfig,
+    z_BxZ: jax.Array,
+    last_pose_Bx7: jax.Array,
+    glyph_BxE: jax.Array,
 ) -> jax.Array:
     """Logit_B of "the pen is pressed at the next step" (`cfg.pen_head` models only)."""
-    x = jnp.concatenate([z_BxZ, last_pose_Bx7], axis=-1) if cfg.pose_skip else z_BxZ
+    x = _decoder_input(cfg, z_BxZ, last_pose_Bx7, glyph_BxE)
     return nn.mlp(params["pen_decoder"], x)[..., 0]
 
 
@@ -494,7 +512,8 @@ def policy_apply(
     with jax.named_scope("latent_prediction"):
         z_next = predict_latent(params, cfg, z, glyph_BxE)
     with jax.named_scope("decoders"):
-        next_pose = decode_pose(params, cfg, z_next, batch.pose_BxTx7[:, -1])
+        last_pose = batch.pose_BxTx7[:, -1]
+        next_pose = decode_pose(params, cfg, z_next, last_pose, glyph_BxE)
         next_image = decode_image(params, cfg, z_next)
         out = {
             "next_pose_Bx7": next_pose,
@@ -503,7 +522,7 @@ def policy_apply(
             "logstd_BxTxZ": logstd,
         }
         if cfg.pen_head:
-            out["pen_logit_B"] = decode_pen(params, cfg, z_next, batch.pose_BxTx7[:, -1])
+            out["pen_logit_B"] = decode_pen(params, cfg, z_next, last_pose, glyph_BxE)
     return out
 
 
@@ -548,9 +567,9 @@ def policy_step(
     # The first observation fills every slot: the window's start is padded by repeating it.
     mu_WxZ = jnp.where(state.count == 0, jnp.broadcast_to(mu_Z, slid.shape), slid)
     z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
-    pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None])[0])
+    pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], glyph_1xE)[0])
     if cfg.pen_head:
-        pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None])[0]
+        pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None], glyph_1xE)[0]
     else:
         pen_logit = jnp.full((), jnp.nan, pose_7.dtype)
     return pose_7, pen_logit, dataclasses.replace(state, mu_WxZ=mu_WxZ, count=state.count + 1)

@@ -130,7 +130,9 @@ def test_param_structure_follows_config():
 def test_pose_skip_lets_the_decoder_see_the_last_pose(skip):
     cfg = dataclasses.replace(TINY, pose_skip=skip)
     params = model.init_policy(jax.random.key(0), cfg)
-    assert params["pose_decoder"]["dense_0"]["w"].shape[0] == cfg.latent_dim + 7 * skip
+    assert params["pose_decoder"]["dense_0"]["w"].shape[0] == cfg.latent_dim + skip * (
+        7 + cfg.glyph_dim
+    )
     # Make the decoder's own output matter (init has tiny last-layer weights).
     last = f"dense_{len(params['pose_decoder']) - 1}"
     params["pose_decoder"][last]["w"] = params["pose_decoder"][last]["w"] * 300
@@ -138,7 +140,10 @@ def test_pose_skip_lets_the_decoder_see_the_last_pose(skip):
     z = jnp.asarray(rng.normal(size=(4, cfg.latent_dim)), jnp.float32)
     pose = jnp.asarray(np.concatenate([rng.normal(size=(4, 3)), [[1.0, 0, 0, 0]] * 4], 1))
     shift = jnp.asarray([0.5, -0.2, 0.3, 0, 0, 0, 0], jnp.float32)
-    moved = model.decode_pose(params, cfg, z, pose + shift) - model.decode_pose(params, cfg, z, pose)
+    glyph = jnp.asarray(rng.normal(size=(4, cfg.glyph_dim)), jnp.float32)
+    moved = model.decode_pose(params, cfg, z, pose + shift, glyph) - model.decode_pose(
+        params, cfg, z, pose, glyph
+    )
     if skip:  # the residual is a function of the pose too: not a plain translation
         assert not np.allclose(moved[:, :3], shift[:3], atol=1e-3)
     else:  # through the residual alone, the output moves exactly with the last pose
