@@ -4,7 +4,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup train demos eval test test-all demo lint clean
+.PHONY: setup train demos eval ablations test test-all demo lint clean
 
 setup: $(STAMP)
 
@@ -25,6 +25,11 @@ demos: $(STAMP)
 # Closed-loop evaluation of the latest run under runs/.
 eval: $(STAMP)
 	$(BIN)/python -m calligrax.eval --seeds 64
+
+# The paper's ablation study: the model and its five ablations, same data, budget and seeds;
+# writes experiments/ablations/RESULTS.md and its figures. ABLATION_ARGS="--base full" on a GPU.
+ablations: $(STAMP)
+	$(BIN)/python experiments/ablations/run.py $(ABLATION_ARGS)
 
 demo: $(STAMP)
 	$(BIN)/python -m calligrax.expert 永 --out written.png

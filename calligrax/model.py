@@ -283,9 +283,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     # the unit normalization never starts near the zero vector, where its gradient blows up.
     pose_in = z + (7 + cfg.glyph_dim if cfg.pose_skip else 0)
     k_pose, k_pen = jax.random.split(k_pose)
-    pose_decoder = nn.init_mlp(
-        k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01
-    )
+    pose_decoder = nn.init_mlp(k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
     last = f"dense_{len(pose_decoder) - 1}"
     pose_decoder[last]["b"] = jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32)
 
@@ -442,7 +440,13 @@ def decode_pen(
     last_pose_Bx7: jax.Array,
     glyph_BxE: jax.Array,
 ) -> jax.Array:
-    """Logit_B of "the pen is pressed at the next step" (`cfg.pen_head` models only)."""
+    """Logit_B of "the pen is pressed at the next step" (`cfg.pen_head` models only).
+
+    The head sees the pen's height. (Tried without it, against its copying "pressed now":
+    it then never fired in closed loop, since away from the height the press is ambiguous
+    for the ~10 steps of the descent. The planner lets the height decoder lift instead,
+    see `calligrax.policy`.)
+    """
     x = _decoder_input(cfg, z_BxZ, last_pose_Bx7, glyph_BxE)
     return nn.mlp(params["pen_decoder"], x)[..., 0]
 

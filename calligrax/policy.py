@@ -9,10 +9,16 @@ and vmaps it over the seeds. `make_planner` builds that function from trained pa
 2. `model.policy_step` slides the new frame into the window and predicts the next pose
    (evaluation mode, z = mu, quaternion with w >= 0);
 3. the prediction goes back to world units (`normalize.pose_out`); with a pen head
-   (`model.ModelConfig.pen_head`), where its logit is > 0 (p > 1/2) the target height is
-   lowered to the demonstrations' press height `norm.press_z` if it is above it (the policy
-   decides *when* to press, the press itself is what the expert always did: its commanded
-   depth); then the safety clamp below; that is the target the engine's IK tracks.
+   (`model.ModelConfig.pen_head`) the head decides contact: where its logit is > 0
+   (p > 1/2) the target height is lowered to the demonstrations' press height
+   `norm.press_z` if it is above it (the policy decides *when* to press; the press itself is
+   what the expert always did, its commanded depth), unless the height decoder asks to rise
+   by more than `LIFT_RISE` this step: a lift. Elsewhere the target is raised to at least
+   `LIFT_ABOVE_PRESS` above the press height (1.5 mm over the nominal paper: off the paper).
+   Why the lift goes to the height decoder: a head that sees the pen pressed predicts
+   "pressed" (it is right 95 % of the time), and alone it kept the pen down after the first
+   stroke, dragging ink to the next one (measured); the height decoder does see the stroke
+   end coming. Then the safety clamp below; that is the target the engine's IK tracks.
 
 Parameters are closed over, not carried in the planner state: the engine vmaps the planner
 over the state's leading (seed) axis, so parameters in the state would have to be tiled B
@@ -72,6 +78,13 @@ class PlannerState:
 
     window: model.WindowState
     glyph_GxG: jax.Array
+
+
+LIFT_ABOVE_PRESS = 0.003
+"""Where the pen head says "up", the target is at least this far above `press_z`, m."""
+LIFT_RISE = 0.0003
+"""A predicted height this far above the measured one (m) is a lift, whatever the head says.
+Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft contact)."""
 
 
 def glyph_image(char: str, size: int) -> np.ndarray:
@@ -161,13 +174,13 @@ def make_planner(
             glyph_GxG=state.glyph_GxG,
             time=normalize.time_in(norm, seconds),
         )
-        pose_n_7, pen_logit, window = model.policy_step(
-            params, model_cfg, state.window, model_obs
-        )
+        pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)
         if press:
-            z = jnp.where(pen_logit > 0, jnp.minimum(pose_7[2], norm.press_z), pose_7[2])
-            pose_7 = pose_7.at[2].set(z)
+            rising = pose_7[2] > obs.pose_7[2] + LIFT_RISE
+            down = (pen_logit > 0) & ~rising
+            z_up = jnp.maximum(pose_7[2], norm.press_z + LIFT_ABOVE_PRESS)
+            pose_7 = pose_7.at[2].set(jnp.where(down, jnp.minimum(pose_7[2], norm.press_z), z_up))
         tip_3 = obs.pose_7[:3]
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
         target_7 = jnp.concatenate([trans_3, pose_7[3:]])

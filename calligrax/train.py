@@ -100,9 +100,7 @@ class DataConfig:
 
     def __post_init__(self):
         if self.target not in TARGETS:
-            raise ConfigError(
-                f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}"
-            )
+            raise ConfigError(f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}")
         if not self.characters or len(set(self.characters)) != len(self.characters):
             raise ConfigError(
                 f"data.characters={self.characters!r}: must be non-empty, each character once"
@@ -544,6 +542,7 @@ def build_dataset(
         if split == "train" or cfg.data.val_per_character:
             if not any(r.split == split for r in refs):
                 raise ConfigError(f"no {split} demonstrations among the {len(refs)} given")
+
     def train_concat(arrays):
         return np.concatenate([a for a, r in zip(arrays, refs) if r.split == "train"])
 

@@ -17,7 +17,8 @@ import argparse
 import numpy as np
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import cell, checkpoint, eval as ev, glyphs, scene, sim
+from calligrax import cell, checkpoint, glyphs, scene, sim
+from calligrax import eval as ev
 
 
 def main() -> None:

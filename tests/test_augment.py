@@ -87,7 +87,9 @@ def test_pose_drift_is_one_offset_per_window():
     noise_BxTx3 = np.asarray(jit_augment(jax.random.key(3), cfg, batch).pose_BxTx7)[..., :3]
     noise_BxTx3 = noise_BxTx3 - np.asarray(batch.pose_BxTx7)[..., :3]
     # The same offset on every frame of a sample (the window's motion is kept) ...
-    np.testing.assert_allclose(noise_BxTx3, np.broadcast_to(noise_BxTx3[:, :1], noise_BxTx3.shape), atol=1e-6)
+    np.testing.assert_allclose(
+        noise_BxTx3, np.broadcast_to(noise_BxTx3[:, :1], noise_BxTx3.shape), atol=1e-6
+    )
     # ... and independent N(0, 0.3^2) offsets across samples and axes.
     offsets = noise_BxTx3[:, 0]
     assert abs(offsets.std() - 0.3) < 0.015 and abs(offsets.mean()) < 0.02

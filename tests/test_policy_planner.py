@@ -170,14 +170,37 @@ def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
     run = jax.jit(lambda prm, st, ob: jax.vmap(policy.make_planner(prm, CFG, norm, HZ))(st, ob))
     still = _with_pose_bias(params, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # next = last pose
     obs = _observations(1)
-    last_z = np.asarray(obs.pose_7)[:, 2]  # 0 to 40 mm: above the press height
-    for logit, want_z in ((5.0, np.full(B, press_z)), (-5.0, last_z)):
+    pose = np.asarray(obs.pose_7).copy()
+    pose[0, 2] = 0.0  # the first seed's pen on the paper, below the lift floor
+    obs = dataclasses.replace(obs, pose_7=jnp.asarray(pose))
+    last_z = pose[:, 2]
+    lifted_z = np.maximum(last_z, press_z + policy.LIFT_ABOVE_PRESS)  # "up": off the paper
+    for logit, want_z in ((5.0, np.full(B, press_z)), (-5.0, lifted_z)):
         pen = dict(still["pen_decoder"])
         top = f"dense_{len(pen) - 1}"
         pen[top] = {"w": jnp.zeros_like(pen[top]["w"]), "b": jnp.full((1,), logit)}
-        target, _ = run({**still, "pen_decoder": pen}, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+        target, _ = run(
+            {**still, "pen_decoder": pen}, policy.initial_state(CFG, _glyphs_BxGxG()), obs
+        )
         np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
-        np.testing.assert_allclose(np.asarray(target)[:, :2], np.asarray(obs.pose_7)[:, :2], atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(target)[:, :2], np.asarray(obs.pose_7)[:, :2], atol=1e-6
+        )
+
+
+def test_a_predicted_rise_lifts_the_pen_whatever_the_head_says(params):
+    norm = dataclasses.replace(NORM, press_z=-0.001)
+    run = jax.jit(lambda prm, st, ob: jax.vmap(policy.make_planner(prm, CFG, norm, HZ))(st, ob))
+    # Residual head: next z = last z + 0.1 * 10 normalized units = last + 8 mm (STD z 8 mm).
+    rise = _with_pose_bias(params, [0.0, 0.0, 10.0, 1.0, 0.0, 0.0, 0.0])
+    pen = dict(rise["pen_decoder"])
+    top = f"dense_{len(pen) - 1}"
+    pen[top] = {"w": jnp.zeros_like(pen[top]["w"]), "b": jnp.full((1,), 5.0)}  # "pressed"
+    obs = _observations(1)
+    target, _ = run({**rise, "pen_decoder": pen}, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+    np.testing.assert_allclose(
+        np.asarray(target)[:, 2], np.asarray(obs.pose_7)[:, 2] + 0.008, atol=1e-5
+    )
 
 
 def test_non_finite_prediction_holds_the_measured_pose(params):

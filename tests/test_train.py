@@ -198,9 +198,7 @@ def test_targets_are_the_expert_command_or_the_measured_pose(demos_dir, dataset)
     np.testing.assert_array_equal(same.device.target_Nx7, same.device.pose_Nx7)
     # Pen-down labels from the metadata; the press height is the commanded one where pressed.
     np.testing.assert_array_equal(dataset.device.pen_down_N[:T], [3 <= k < 8 for k in range(T)])
-    train_cmd = [
-        recordings.expert_command(fake_demo(c, i))[3:8, 2] for c in CHARS for i in (1, 2)
-    ]
+    train_cmd = [recordings.expert_command(fake_demo(c, i))[3:8, 2] for c in CHARS for i in (1, 2)]
     assert dataset.norm.press_z == pytest.approx(float(np.mean(train_cmd)), rel=1e-6)
 
 

@@ -6,7 +6,8 @@
 `make ablations` runs it. Each variant is the base config plus one ablation config of
 `experiments/configs/` (`ablation_uni_lstm`, `ablation_no_vae`, `ablation_resnet`,
 `ablation_no_image_aug`, `ablation_no_pose_aug`), trained with the same steps, batch and seed
-on the same demonstrations into `<runs>/<variant>/`, then evaluated in closed loop on the same
+on the same demonstrations of `--characters` (one character: the paper's per-character mode)
+into `<runs>/<variant>/`, then evaluated in closed loop on the same
 perturbation seeds (`calligrax.eval`, both conditions) into `<runs>/<variant>/eval/`. A
 variant whose run or evaluation is already complete is not redone, so an interrupted study
 resumes. Then `experiments/ablations/RESULTS.md` gets the tables (completion with 95% Wilson
@@ -28,9 +29,9 @@ import sys
 import time
 from pathlib import Path
 
-import calligrax  # noqa: F401, I001  (XLA flags before jax)
 import jax
 
+import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import checkpoint, glyphs, train
 from calligrax import eval as ev
 from calligrax.errors import CalligraxError
@@ -58,7 +59,8 @@ def run_variant(name, ablation, args) -> dict:
     """Trains (unless done) and evaluates (unless done) one variant; returns its report.json."""
     run_dir = Path(args.runs) / name
     names = [args.base] + ([ablation] if ablation else [])
-    sets = [f"name={name}"] + ([f"steps={args.steps}"] if args.steps else [])
+    sets = [f"name={name}", f"data.characters={args.characters}"]
+    sets += [f"steps={args.steps}"] if args.steps else []
     cfg = train.resolve_config(names, sets)
     if not _complete_run(run_dir, cfg.steps):
         resume = run_dir if (run_dir / "latest").exists() or any(run_dir.glob("ckpt_*")) else None
@@ -167,7 +169,9 @@ def main() -> int:
     parser.add_argument("--base", default="default", help="base named config (GPU: full)")
     parser.add_argument("--seeds", type=int, default=16)
     parser.add_argument("--steps", type=int, default=None, help="override the base's steps")
-    parser.add_argument("--characters", default="一人あ永書")
+    parser.add_argument(
+        "--characters", default="一人あ永書", help="trained and evaluated (one: per-character mode)"
+    )
     parser.add_argument("--runs", default="runs/ablations")
     parser.add_argument("--results", default=str(HERE / "RESULTS.md"))
     args = parser.parse_args()
