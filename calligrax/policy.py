@@ -12,7 +12,8 @@ and vmaps it over the seeds. `make_planner` builds that function from trained pa
    (`model.ModelConfig.pen_head`) the head decides contact: where its logit is > 0
    (p > 1/2) the target height is lowered to the demonstrations' press height
    `norm.press_z` if it is above it (the policy decides *when* to press; the press itself is
-   what the expert always did, its commanded depth), unless the height decoder asks to rise
+   what the expert always did, its commanded depth, descending at most `PRESS_STEP` a step),
+   unless the height decoder asks to rise
    by more than `LIFT_RISE` this step: a lift. Elsewhere the target is raised to at least
    `LIFT_ABOVE_PRESS` above the press height (1.5 mm over the nominal paper: off the paper).
    Why the lift goes to the height decoder: a head that sees the pen pressed predicts
@@ -82,6 +83,10 @@ class PlannerState:
 
 LIFT_ABOVE_PRESS = 0.003
 """Where the pen head says "up", the target is at least this far above `press_z`, m."""
+PRESS_STEP = 0.0015
+"""The deepest a press goes in one control step, m (the expert's press: ~1.3 mm per step).
+A one-step jump from the hover to the press depth overshoots into the soft paper and leaves
+a blob twice the stroke's width (measured: it alone put the stray ink of a 一 over the limit)."""
 LIFT_RISE = 0.0003
 """A predicted height this far above the measured one (m) is a lift, whatever the head says.
 Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft contact)."""
@@ -180,7 +185,9 @@ def make_planner(
             rising = pose_7[2] > obs.pose_7[2] + LIFT_RISE
             down = (pen_logit > 0) & ~rising
             z_up = jnp.maximum(pose_7[2], norm.press_z + LIFT_ABOVE_PRESS)
-            pose_7 = pose_7.at[2].set(jnp.where(down, jnp.minimum(pose_7[2], norm.press_z), z_up))
+            # The press descends at most PRESS_STEP per step, as the expert's does.
+            z_down = jnp.maximum(jnp.minimum(pose_7[2], norm.press_z), obs.pose_7[2] - PRESS_STEP)
+            pose_7 = pose_7.at[2].set(jnp.where(down, z_down, z_up))
         tip_3 = obs.pose_7[:3]
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
         target_7 = jnp.concatenate([trans_3, pose_7[3:]])

@@ -175,7 +175,9 @@ def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
     obs = dataclasses.replace(obs, pose_7=jnp.asarray(pose))
     last_z = pose[:, 2]
     lifted_z = np.maximum(last_z, press_z + policy.LIFT_ABOVE_PRESS)  # "up": off the paper
-    for logit, want_z in ((5.0, np.full(B, press_z)), (-5.0, lifted_z)):
+    pressed_z = np.maximum(press_z, last_z - policy.PRESS_STEP)  # at most PRESS_STEP down
+    assert np.any(pressed_z == press_z) and np.any(pressed_z > press_z)
+    for logit, want_z in ((5.0, pressed_z), (-5.0, lifted_z)):
         pen = dict(still["pen_decoder"])
         top = f"dense_{len(pen) - 1}"
         pen[top] = {"w": jnp.zeros_like(pen[top]["w"]), "b": jnp.full((1,), logit)}
