@@ -3,7 +3,14 @@
 With jax 0.10 on the CPU, XLA's fusion emitters make MJX graphs pathologically slow
 (`mjx.kinematics` vmapped over 64: 1628 ms with them, 0.67 ms without; compile of a
 100-step scan: 225 s vs 12 s). The flag only affects XLA's CPU backend, so setting it
-leaves the GPU path untouched. A user's own choice in XLA_FLAGS always wins.
+leaves the GPU path untouched.
+
+On the GPU (jaxlib 0.11.2, H100) XLA's Triton GEMM fusion aborts the process while compiling
+the policy's rollout ("triton_tiling_propagation.cc: Check failed: subdim_size_accumulator ==
+dim_size (256 vs. 32)"), so `--xla_gpu_enable_triton_gemm=false` is set as well (cuBLAS
+does those matmuls; the flag is known to, and ignored by, the CPU backend).
+
+A user's own choice of either flag in XLA_FLAGS always wins.
 """
 
 from __future__ import annotations
@@ -12,6 +19,8 @@ import os
 
 CPU_FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _FLAG_NAME = "xla_cpu_use_fusion_emitters"
+GPU_SAFE_FLAG = "--xla_gpu_enable_triton_gemm=false"
+_GPU_FLAG_NAME = "xla_gpu_enable_triton_gemm"
 
 
 def _version(dist: str) -> tuple[int, ...] | None:
@@ -40,7 +49,7 @@ def flag_supported() -> bool:
 
 
 def configure_xla(environ: dict[str, str] | None = None) -> str:
-    """Adds the CPU fast-path flag to XLA_FLAGS unless the user already set it.
+    """Adds the CPU fast-path and GPU flags to XLA_FLAGS unless the user already set them.
 
     Args:
       environ: the environment to edit (default `os.environ`).
@@ -52,7 +61,9 @@ def configure_xla(environ: dict[str, str] | None = None) -> str:
     flags = env.get("XLA_FLAGS", "")
     if _FLAG_NAME not in flags and flag_supported():
         flags = f"{flags} {CPU_FAST_FLAG}".strip()
-        env["XLA_FLAGS"] = flags
+    if _GPU_FLAG_NAME not in flags:
+        flags = f"{flags} {GPU_SAFE_FLAG}".strip()
+    env["XLA_FLAGS"] = flags
     return flags
 
 

@@ -14,8 +14,11 @@ from calligrax import _platform
 def test_adds_flag_to_empty_environment(monkeypatch):
     monkeypatch.setattr(_platform, "flag_supported", lambda: True)
     env: dict[str, str] = {}
-    assert _platform.configure_xla(env) == _platform.CPU_FAST_FLAG
-    assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=false"
+    assert _platform.configure_xla(env) == env["XLA_FLAGS"]
+    assert env["XLA_FLAGS"].split() == [
+        "--xla_cpu_use_fusion_emitters=false",
+        "--xla_gpu_enable_triton_gemm=false",
+    ]
 
 
 def test_keeps_other_flags(monkeypatch):
@@ -25,13 +28,16 @@ def test_keeps_other_flags(monkeypatch):
     assert env["XLA_FLAGS"].split() == [
         "--xla_force_host_platform_device_count=4",
         "--xla_cpu_use_fusion_emitters=false",
+        "--xla_gpu_enable_triton_gemm=false",
     ]
 
 
 def test_user_choice_wins():
-    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
+    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true --xla_gpu_enable_triton_gemm=true"}
     _platform.configure_xla(env)
-    assert env["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
+    assert env["XLA_FLAGS"] == (
+        "--xla_cpu_use_fusion_emitters=true --xla_gpu_enable_triton_gemm=true"
+    )
 
 
 def test_import_sets_flag_before_jax_backend_starts():
@@ -45,6 +51,7 @@ def test_import_sets_flag_before_jax_backend_starts():
     )
     assert out.returncode == 0, out.stderr
     assert "--xla_cpu_use_fusion_emitters=false" in out.stdout
+    assert "--xla_gpu_enable_triton_gemm=false" in out.stdout
 
 
 def test_flag_is_left_out_where_xla_does_not_know_it(monkeypatch):
@@ -52,7 +59,7 @@ def test_flag_is_left_out_where_xla_does_not_know_it(monkeypatch):
     monkeypatch.setattr(_platform, "_version", lambda dist: (0, 11, 2))
     env: dict[str, str] = {}
     _platform.configure_xla(env)
-    assert "XLA_FLAGS" not in env
+    assert env["XLA_FLAGS"] == "--xla_gpu_enable_triton_gemm=false"
 
 
 def test_installed_jaxlib_supports_the_flag():
