@@ -82,6 +82,11 @@ def run_variant(name, ablation, args) -> dict:
     return ev.evaluate_checkpoint(run_dir, cfg_eval, args.characters, eval_dir).report
 
 
+def _strokes(char: str) -> str:
+    n = len(glyphs.load_glyph(char).strokes)
+    return f"{n} stroke" + ("s" if n != 1 else "")
+
+
 def _rate(summary: dict) -> str:
     lo, hi = summary["completion_ci95"]
     n = summary["n"]
@@ -126,8 +131,7 @@ def results_markdown(reports: dict, args, wall_s: float) -> str:
         "of the ink farther than 3 mm from the reference (`calligrax/metrics.py`). Strokes: "
         "mean strokes covered / strokes. Chamfer: ink skeleton against the KanjiVG centrelines.",
         "",
-        f"## The most complex character, {hardest} ({len(glyphs.load_glyph(hardest).strokes)} "
-        "strokes)",
+        f"## The most complex character, {hardest} ({_strokes(hardest)})",
         "",
         head,
     ]
