@@ -16,14 +16,13 @@ cv2's Hershey fonts have only ASCII glyphs, so captions name characters by codep
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from calligrax import glyphs
+from calligrax import glyphs, recordings
 from calligrax.errors import ConfigError
 
 EXPERT_RGB = (31, 119, 180)  # the paper's ground truth: blue
@@ -50,16 +49,7 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> Path:
     )
     if not ok:
         raise ConfigError(f"could not encode {path} as PNG")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return path
+    return recordings.write_atomic(path, lambda f: f.write(buf.tobytes()))
 
 
 def to_rgb(image: np.ndarray) -> np.ndarray:
@@ -216,28 +206,32 @@ def grid(
     return image
 
 
-def hstack(images: Sequence[np.ndarray], pad: int = 0) -> np.ndarray:
-    """Images side by side (RGB), top-aligned, padded with white to the tallest."""
+def _stack(images: Sequence[np.ndarray], pad: int, axis: int) -> np.ndarray:
+    """Images joined along `axis` (1: side by side, 0: one above the other), RGB, aligned at
+    the start of the other axis and padded with white to the largest, `pad` white px between."""
     rgb = [to_rgb(i) for i in images]
-    height = max(i.shape[0] for i in rgb)
+    other = 1 - axis
+    size = max(i.shape[other] for i in rgb)
     parts = []
     for k, i in enumerate(rgb):
         if k and pad:
-            parts.append(np.full((height, pad, 3), 255, np.uint8))
-        parts.append(np.pad(i, ((0, height - i.shape[0]), (0, 0), (0, 0)), constant_values=255))
-    return np.concatenate(parts, axis=1)
+            gap = [0, 0, 3]
+            gap[axis], gap[other] = pad, size
+            parts.append(np.full(gap, 255, np.uint8))
+        widths = [(0, 0), (0, 0), (0, 0)]
+        widths[other] = (0, size - i.shape[other])
+        parts.append(np.pad(i, widths, constant_values=255))
+    return np.concatenate(parts, axis=axis)
+
+
+def hstack(images: Sequence[np.ndarray], pad: int = 0) -> np.ndarray:
+    """Images side by side (RGB), top-aligned, padded with white to the tallest."""
+    return _stack(images, pad, axis=1)
 
 
 def vstack(images: Sequence[np.ndarray], pad: int = 0) -> np.ndarray:
     """Images one above the other (RGB), left-aligned, padded with white to the widest."""
-    rgb = [to_rgb(i) for i in images]
-    width = max(i.shape[1] for i in rgb)
-    parts = []
-    for k, i in enumerate(rgb):
-        if k and pad:
-            parts.append(np.full((pad, width, 3), 255, np.uint8))
-        parts.append(np.pad(i, ((0, 0), (0, width - i.shape[1]), (0, 0)), constant_values=255))
-    return np.concatenate(parts, axis=0)
+    return _stack(images, pad, axis=0)
 
 
 def resize(image: np.ndarray, size_px: int, nearest: bool = False) -> np.ndarray:

@@ -433,13 +433,24 @@ def write_demo(path: str | os.PathLike, demo: Demo) -> Path:
     path = Path(path)
     if not isinstance(demo, Demo):
         raise RecordingError(f"write_demo {path}: expected a Demo, got {type(demo).__name__}")
+    return write_atomic(path, lambda f: _write_stream(f, demo), fsync=True)
+
+
+def write_atomic(path: str | os.PathLike, write, fsync: bool = False) -> Path:
+    """Writes a file through `write(binary_file)` into a temp file beside it, then renames it.
+
+    Readers see the old file or the whole new one, never a half-written one; on any failure
+    the temp file is removed and the target is untouched. `fsync` flushes to disk first.
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            _write_stream(f, demo)
-            f.flush()
-            os.fsync(f.fileno())
+            write(f)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)

@@ -88,12 +88,28 @@ def _glyphs_BxGxG() -> np.ndarray:
     return np.stack([policy.glyph_image(c, CFG.glyph_size) for c in "一人永"])
 
 
-def _with_pose_bias(params, bias_7):
-    """Params whose pose head outputs exactly `bias_7` (last layer's weights zeroed)."""
-    dec = dict(params["pose_decoder"])
+def _with_head_bias(params, head, bias):
+    """Params whose `head` ("pose_decoder", "pen_decoder") outputs exactly `bias` (its last
+    layer's weights zeroed)."""
+    dec = dict(params[head])
     last = f"dense_{len(dec) - 1}"
-    dec[last] = {"w": jnp.zeros_like(dec[last]["w"]), "b": jnp.asarray(bias_7, jnp.float32)}
-    return {**params, "pose_decoder": dec}
+    dec[last] = {"w": jnp.zeros_like(dec[last]["w"]), "b": jnp.asarray(bias, jnp.float32)}
+    return {**params, head: dec}
+
+
+def _with_pose_bias(params, bias_7):
+    """Params whose pose head outputs exactly `bias_7`."""
+    return _with_head_bias(params, "pose_decoder", bias_7)
+
+
+PRESS_Z = -0.001
+NORM_PRESS = dataclasses.replace(NORM, press_z=PRESS_Z)
+
+
+@jax.jit
+def _run_press(params, state, obs):
+    """`_run` with a known press height, so the pen-head rules apply."""
+    return jax.vmap(policy.make_planner(params, CFG, NORM_PRESS, HZ))(state, obs)
 
 
 def test_planner_equals_policy_step_on_hand_normalized_observation(params):
@@ -165,9 +181,7 @@ def test_box_grows_to_the_measured_tip_so_the_start_descends_instead_of_jumping(
 
 
 def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
-    press_z = -0.001
-    norm = dataclasses.replace(NORM, press_z=press_z)
-    run = jax.jit(lambda prm, st, ob: jax.vmap(policy.make_planner(prm, CFG, norm, HZ))(st, ob))
+    press_z = PRESS_Z
     still = _with_pose_bias(params, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # next = last pose
     obs = _observations(1)
     pose = np.asarray(obs.pose_7).copy()
@@ -178,12 +192,8 @@ def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
     pressed_z = np.maximum(press_z, last_z - policy.PRESS_STEP)  # at most PRESS_STEP down
     assert np.any(pressed_z == press_z) and np.any(pressed_z > press_z)
     for logit, want_z in ((5.0, pressed_z), (-5.0, lifted_z)):
-        pen = dict(still["pen_decoder"])
-        top = f"dense_{len(pen) - 1}"
-        pen[top] = {"w": jnp.zeros_like(pen[top]["w"]), "b": jnp.full((1,), logit)}
-        target, _ = run(
-            {**still, "pen_decoder": pen}, policy.initial_state(CFG, _glyphs_BxGxG()), obs
-        )
+        p = _with_head_bias(still, "pen_decoder", [logit])
+        target, _ = _run_press(p, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
         np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
         np.testing.assert_allclose(
             np.asarray(target)[:, :2], np.asarray(obs.pose_7)[:, :2], atol=1e-6
@@ -191,15 +201,11 @@ def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
 
 
 def test_a_predicted_rise_lifts_the_pen_whatever_the_head_says(params):
-    norm = dataclasses.replace(NORM, press_z=-0.001)
-    run = jax.jit(lambda prm, st, ob: jax.vmap(policy.make_planner(prm, CFG, norm, HZ))(st, ob))
     # Residual head: next z = last z + 0.1 * 10 normalized units = last + 8 mm (STD z 8 mm).
     rise = _with_pose_bias(params, [0.0, 0.0, 10.0, 1.0, 0.0, 0.0, 0.0])
-    pen = dict(rise["pen_decoder"])
-    top = f"dense_{len(pen) - 1}"
-    pen[top] = {"w": jnp.zeros_like(pen[top]["w"]), "b": jnp.full((1,), 5.0)}  # "pressed"
+    rise = _with_head_bias(rise, "pen_decoder", [5.0])  # "pressed"
     obs = _observations(1)
-    target, _ = run({**rise, "pen_decoder": pen}, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+    target, _ = _run_press(rise, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
     np.testing.assert_allclose(
         np.asarray(target)[:, 2], np.asarray(obs.pose_7)[:, 2] + 0.008, atol=1e-5
     )
