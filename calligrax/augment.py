@@ -50,8 +50,13 @@ class AugmentConfig:
     Attributes:
       pose_noise_std: std of the per-frame noise on the window's translations, normalized
         units (one unit is `normalize.Normalization.pose_std_3`, ~20 mm).
-      pose_drift_std: std of the translation offset shared by all frames of a window,
+      pose_drift_std: std of the in-plane (x, y) offset shared by all frames of a window,
         normalized units.
+      pose_drift_z_std: the same for the height. Smaller, why: the height decides the press,
+        the closed loop measures it well (nothing drifts it but the soft contact), and a
+        3.75 mm height drift taught the policy not to trust the height it is shown:
+        measured, a five-character policy placed over 一's start within 0.4 mm hovered
+        there at 8 mm and never pressed.
       quat_noise_std: std of the noise on the window's quaternion components before
         renormalizing (a rotation of about 2 * this per axis, in radians).
       image_shift_px: maximum shift, pixels, each axis (uniform integer in [-n, n]).
@@ -64,6 +69,7 @@ class AugmentConfig:
 
     pose_noise_std: float = 0.02
     pose_drift_std: float = 0.15
+    pose_drift_z_std: float = 0.02
     quat_noise_std: float = 0.01
     image_shift_px: int = 4
     brightness: float = 0.2
@@ -76,6 +82,7 @@ class AugmentConfig:
         for name in (
             "pose_noise_std",
             "pose_drift_std",
+            "pose_drift_z_std",
             "quat_noise_std",
             "image_shift_px",
             "brightness",
@@ -92,16 +99,23 @@ class AugmentConfig:
 
 
 def noisy_poses(
-    key: jax.Array, pose_BxTx7: jax.Array, trans_std: float, quat_std: float, drift_std=0.0
+    key: jax.Array,
+    pose_BxTx7: jax.Array,
+    trans_std: float,
+    quat_std: float,
+    drift_std=0.0,
+    drift_z_std=None,
 ):
     """Adds Gaussian noise to windows of poses; the quaternion is renormalized to unit length.
 
     Translations get per-frame noise of std `trans_std` plus one offset per window (shared
-    over T) of std `drift_std`; quaternion components get per-frame noise of std `quat_std`.
+    over T) of std `drift_std` in x and y and `drift_z_std` (default: `drift_std`) in z;
+    quaternion components get per-frame noise of std `quat_std`.
     """
     k_t, k_q, k_d = jax.random.split(key, 3)
     b, t = pose_BxTx7.shape[:2]
-    drift_Bx1x3 = drift_std * nn.normal(k_d, (b, 1, 3))
+    drift_z_std = drift_std if drift_z_std is None else drift_z_std
+    drift_Bx1x3 = jnp.asarray([drift_std, drift_std, drift_z_std]) * nn.normal(k_d, (b, 1, 3))
     trans = pose_BxTx7[..., :3] + trans_std * nn.normal(k_t, (b, t, 3)) + drift_Bx1x3
     quat = pose_BxTx7[..., 3:] + quat_std * nn.normal(k_q, (b, t, 4))
     quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
@@ -152,7 +166,12 @@ def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch) -> Batch:
     changes = {}
     if cfg.pose:
         changes["pose_BxTx7"] = noisy_poses(
-            k_pose, batch.pose_BxTx7, cfg.pose_noise_std, cfg.quat_noise_std, cfg.pose_drift_std
+            k_pose,
+            batch.pose_BxTx7,
+            cfg.pose_noise_std,
+            cfg.quat_noise_std,
+            cfg.pose_drift_std,
+            cfg.pose_drift_z_std,
         )
     if cfg.image:
         b, t = batch.image_BxTxHxWx3.shape[:2]

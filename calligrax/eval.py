@@ -109,6 +109,7 @@ from calligrax import (
     normalize,
     perturb,
     policy,
+    recordings,
     render,
     scene,
     sim,
@@ -710,7 +711,7 @@ def evaluate(
         }
     )
     _write_json(out / "report.json", report)
-    (out / "REPORT.md").write_text(report_markdown(report, offline))
+    recordings.write_text_atomic(out / "REPORT.md", report_markdown(report, offline))
     timing.update(scoring_s=t_score, figures_s=t_fig, total_s=time.perf_counter() - t_start)
     _write_json(out / "timing.json", timing)
     return EvalResult(report=report, timing=timing, out_dir=out)
@@ -723,9 +724,9 @@ def _config_dict(cfg: EvalConfig) -> dict:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=False) + "\n")
-    tmp.replace(path)
+    recordings.write_text_atomic(
+        path, json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
+    )
 
 
 def _shift_table(chars: list[str], per_char: dict, offline: dict | None) -> dict:

@@ -112,6 +112,20 @@ class ModelConfig:
         policy with the press depth forced where the expert presses wrote its character
         completely. The planner (`calligrax.policy`) presses to the demonstrations' press
         height where the head says so.
+      glimpse: the pose and pen decoders also see a glimpse of the reference glyph around the
+        pen: glimpse_size x glimpse_size bilinear samples of the glyph image, glimpse_stride
+        glyph pixels apart, centred where the tip is over the glyph (`Batch.pen_uv_Bx2`),
+        through an MLP to glimpse_dim features. Why: the glyph embedding is global (it
+        tells which character, not where its strokes are to a millimetre), and completion
+        needs the ink within about 1.5 mm of the centreline. Measured on a five-character
+        model without it: 一 was written parallel to its stroke, 8 mm off, with nothing that
+        pulled it back. The glimpse shows the decoder the stroke beside the pen directly, in
+        the pen's own frame (a local, character-independent cue); with the pose drift
+        augmentation it learns to steer onto it. Not the paper's (an extension; False is
+        the paper's model).
+      glimpse_size, glimpse_stride, glimpse_dim: the glimpse's samples per side, their
+        spacing in glyph pixels (1.56 mm for the 64 px glyph of the 0.1 m box) and its
+        feature size.
     """
 
     image_size: int = 64
@@ -134,6 +148,10 @@ class ModelConfig:
     residual_scale: float = 0.1
     pose_skip: bool = True
     pen_head: bool = True
+    glimpse: bool = False
+    glimpse_size: int = 16
+    glimpse_stride: float = 1.0
+    glimpse_dim: int = 64
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -151,9 +169,15 @@ class ModelConfig:
             "lstm_hidden",
             "decoder_hidden",
             "window",
+            "glimpse_size",
+            "glimpse_dim",
         ):
             if getattr(self, name) < 1:
                 raise ConfigError(f"ModelConfig.{name}={getattr(self, name)}: must be >= 1")
+        if not self.glimpse_stride > 0:
+            raise ConfigError(f"ModelConfig.glimpse_stride={self.glimpse_stride}: must be > 0")
+        if self.glimpse and not self.pose_skip:
+            raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
         for name in ("channels", "glyph_channels"):
             value = getattr(self, name)
             if not value or min(value) < 1:
@@ -203,6 +227,8 @@ class Batch:
       pose_BxTx7: the pen poses at those frames: normalized translation (3) + unit quat wxyz (4).
       glyph_BxGxG: the reference glyph of the target character, float32 in [0, 1], 1 = ink.
       time_BxT: seconds since the start of the demonstration / 10.
+      pen_uv_Bx2: where the last pose's tip is over the glyph (`normalize.glyph_uv`); needed
+        by `ModelConfig.glimpse` models.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
       next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
@@ -212,6 +238,7 @@ class Batch:
     pose_BxTx7: jax.Array
     glyph_BxGxG: jax.Array
     time_BxT: jax.Array
+    pen_uv_Bx2: jax.Array | None = None
     next_pose_Bx7: jax.Array | None = None
     next_image_BxHxWx3: jax.Array | None = None
     next_pen_down_B: jax.Array | None = None
@@ -227,12 +254,14 @@ class Observation:
       pose_7: pen pose, normalized translation (3) + unit quaternion wxyz (4).
       glyph_GxG: reference glyph, float32 in [0, 1], 1 = ink.
       time: scalar, seconds since the episode's start / 10.
+      pen_uv_2: where the tip is over the glyph (`normalize.glyph_uv`); `glimpse` models.
     """
 
     image_HxWx3: jax.Array
     pose_7: jax.Array
     glyph_GxG: jax.Array
     time: jax.Array
+    pen_uv_2: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -260,7 +289,9 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     Jitted: one compile per config instead of one per eager op and leaf shape (about 100 of
     them, each a separate XLA:CPU compile).
     """
-    (k_img, k_glyph, k_head, k_lstm, k_latent, k_pose, k_image_dec) = jax.random.split(key, 7)
+    (k_img, k_glyph, k_head, k_lstm, k_latent, k_pose, k_image_dec, k_glimpse) = jax.random.split(
+        key, 8
+    )
     z = cfg.latent_dim
     if cfg.encoder == "fpn":
         image_encoder = nn.init_fpn_encoder(
@@ -281,24 +312,36 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     # The pose head starts near "no motion, pen straight down": tiny last-layer weights, and the
     # quaternion bias at the identity (the pen-down orientation, see common conventions), so
     # the unit normalization never starts near the zero vector, where its gradient blows up.
-    pose_in = z + (7 + cfg.glyph_dim if cfg.pose_skip else 0)
+    pose_in = z + (7 + cfg.glyph_dim if cfg.pose_skip else 0) + cfg.glimpse * cfg.glimpse_dim
     k_pose, k_pen = jax.random.split(k_pose)
     pose_decoder = nn.init_mlp(k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
     last = f"dense_{len(pose_decoder) - 1}"
     pose_decoder[last]["b"] = jnp.array([0, 0, 0, 1, 0, 0, 0], jnp.float32)
 
-    return {
-        "image_encoder": image_encoder,
-        "glyph_encoder": _init_glyph_encoder(k_glyph, cfg),
-        "encoder_head": nn.init_mlp(k_head, (head_in, cfg.encoder_hidden, head_out), 0.1),
-        "lstm": lstm,
-        "latent_head": nn.init_dense(k_latent, lstm_out, z),
-        "pose_decoder": pose_decoder,
-        "image_decoder": _init_image_decoder(k_image_dec, cfg),
-    } | (
-        {"pen_decoder": nn.init_mlp(k_pen, (pose_in, cfg.decoder_hidden, 1), 0.01)}
-        if cfg.pen_head
-        else {}
+    return (
+        {
+            "image_encoder": image_encoder,
+            "glyph_encoder": _init_glyph_encoder(k_glyph, cfg),
+            "encoder_head": nn.init_mlp(k_head, (head_in, cfg.encoder_hidden, head_out), 0.1),
+            "lstm": lstm,
+            "latent_head": nn.init_dense(k_latent, lstm_out, z),
+            "pose_decoder": pose_decoder,
+            "image_decoder": _init_image_decoder(k_image_dec, cfg),
+        }
+        | (
+            {"pen_decoder": nn.init_mlp(k_pen, (pose_in, cfg.decoder_hidden, 1), 0.01)}
+            if cfg.pen_head
+            else {}
+        )
+        | (
+            {
+                "glimpse_encoder": nn.init_mlp(
+                    k_glimpse, (cfg.glimpse_size**2, cfg.decoder_hidden, cfg.glimpse_dim)
+                )
+            }
+            if cfg.glimpse
+            else {}
+        )
     )
 
 
@@ -340,6 +383,47 @@ def embed_glyph(params: nn.Params, cfg: ModelConfig, glyph_BxGxG: jax.Array) -> 
     for i in range(len(p) // 2):
         x = jax.nn.relu(nn.group_norm(p[f"norm_{i}"], nn.conv2d(p[f"conv_{i}"], x, 2)))
     return nn.dense(p["out"], nn.global_avg_pool(x))
+
+
+def glimpse_samples(cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array) -> jax.Array:
+    """The glyph around the pen: glimpse_BxKxK bilinear samples (K = cfg.glimpse_size).
+
+    Sample (i, j) is at glyph pixel (row, column) = (v G - 1/2, u G - 1/2) + ((i, j) -
+    (K - 1) / 2) * glimpse_stride; 0 (no ink) off the glyph. Row i grows towards the
+    character's bottom, column j towards its right, as in the glyph image.
+    """
+    g = glyph_BxGxG.shape[-1]
+    offsets_K = (jnp.arange(cfg.glimpse_size, dtype=jnp.float32) - (cfg.glimpse_size - 1) / 2) * (
+        cfg.glimpse_stride
+    )
+
+    def one(glyph_GxG, uv_2):
+        rows_KxK = (uv_2[1] * g - 0.5 + offsets_K)[:, None] + jnp.zeros_like(offsets_K)
+        cols_KxK = (uv_2[0] * g - 0.5 + offsets_K)[None, :] + jnp.zeros_like(offsets_K)[:, None]
+        return jax.scipy.ndimage.map_coordinates(
+            glyph_GxG, [rows_KxK, cols_KxK], order=1, mode="constant", cval=0.0
+        )
+
+    return jax.vmap(one)(glyph_BxGxG, uv_Bx2)
+
+
+def _condition(
+    params: nn.Params,
+    cfg: ModelConfig,
+    glyph_BxE: jax.Array,
+    glyph_BxGxG: jax.Array,
+    pen_uv_Bx2: jax.Array | None,
+) -> jax.Array:
+    """The decoders' conditioning: the glyph embedding, and with `cfg.glimpse` the glimpse's."""
+    if not cfg.glimpse:
+        return glyph_BxE
+    if pen_uv_Bx2 is None:
+        raise ConfigError("a ModelConfig.glimpse model needs the pen's glyph position (pen_uv)")
+    patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)
+    feature = nn.mlp(
+        params["glimpse_encoder"], 2.0 * patch_BxKxK.reshape(patch_BxKxK.shape[0], -1) - 1.0
+    )
+    return jnp.concatenate([glyph_BxE, feature], axis=-1)
 
 
 def _encode_with_glyph(
@@ -419,7 +503,8 @@ def decode_pose(
 ) -> jax.Array:
     """Next pose_Bx7: translation (residual on last_pose's if `cfg.residual_pose`) + unit quat.
 
-    `glyph_BxE` (the glyph embedding) is used with `cfg.pose_skip`.
+    `glyph_BxE` (the decoders' conditioning, `_condition`: the glyph embedding, and the
+    glimpse feature with `cfg.glimpse`) is used with `cfg.pose_skip`.
 
     The quaternion is NOT sign-canonicalized here: the loss is sign-invariant, and flipping at
     w = 0 would make the output discontinuous. `canonicalize_pose` does it at output time.
@@ -517,7 +602,8 @@ def policy_apply(
         z_next = predict_latent(params, cfg, z, glyph_BxE)
     with jax.named_scope("decoders"):
         last_pose = batch.pose_BxTx7[:, -1]
-        next_pose = decode_pose(params, cfg, z_next, last_pose, glyph_BxE)
+        cond_BxE = _condition(params, cfg, glyph_BxE, batch.glyph_BxGxG, batch.pen_uv_Bx2)
+        next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
         out = {
             "next_pose_Bx7": next_pose,
@@ -526,7 +612,7 @@ def policy_apply(
             "logstd_BxTxZ": logstd,
         }
         if cfg.pen_head:
-            out["pen_logit_B"] = decode_pen(params, cfg, z_next, last_pose, glyph_BxE)
+            out["pen_logit_B"] = decode_pen(params, cfg, z_next, last_pose, cond_BxE)
     return out
 
 
@@ -571,9 +657,11 @@ def policy_step(
     # The first observation fills every slot: the window's start is padded by repeating it.
     mu_WxZ = jnp.where(state.count == 0, jnp.broadcast_to(mu_Z, slid.shape), slid)
     z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
-    pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], glyph_1xE)[0])
+    uv = None if obs.pen_uv_2 is None else obs.pen_uv_2[None]
+    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv)
+    pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0])
     if cfg.pen_head:
-        pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None], glyph_1xE)[0]
+        pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0]
     else:
         pen_logit = jnp.full((), jnp.nan, pose_7.dtype)
     return pose_7, pen_logit, dataclasses.replace(state, mu_WxZ=mu_WxZ, count=state.count + 1)

@@ -28,12 +28,18 @@ class Normalization:
       press_z: mean commanded tip height of the pen-down steps, world m (None: not known);
         where a pen-head policy says "pressed" it presses to this height. (None, not NaN:
         a static field must equal itself, or every jit call would recompile.)
+      box_center_xy, box_size: the writing box of the demonstrations (`glyphs.WritingBox`),
+        world m: where the reference glyph lies on the paper, for `glyph_uv`.
     """
 
     pose_mean_3: jax.Array
     pose_std_3: jax.Array
     time_scale: float = dataclasses.field(default=10.0, metadata=dict(static=True))
     press_z: float | None = dataclasses.field(default=None, metadata=dict(static=True))
+    box_center_xy: tuple[float, float] = dataclasses.field(
+        default=(0.42, 0.0), metadata=dict(static=True)
+    )
+    box_size: float = dataclasses.field(default=0.1, metadata=dict(static=True))
 
     def to_dict(self) -> dict:
         return dict(
@@ -41,6 +47,8 @@ class Normalization:
             pose_std_3=np.asarray(self.pose_std_3).tolist(),
             time_scale=self.time_scale,
             press_z=self.press_z,
+            box_center_xy=list(self.box_center_xy),
+            box_size=self.box_size,
         )
 
     @classmethod
@@ -50,6 +58,9 @@ class Normalization:
             pose_std_3=jnp.asarray(d["pose_std_3"], jnp.float32),
             time_scale=float(d["time_scale"]),
             press_z=None if d.get("press_z") is None else float(d["press_z"]),
+            # Checkpoints from before the box was saved used the default box.
+            box_center_xy=tuple(float(v) for v in d.get("box_center_xy", (0.42, 0.0))),
+            box_size=float(d.get("box_size", 0.1)),
         )
 
 
@@ -58,6 +69,8 @@ def fit(
     time_scale: float = 10.0,
     targets_Nx7: np.ndarray | None = None,
     pen_down_N: np.ndarray | None = None,
+    box_center_xy: tuple[float, float] = (0.42, 0.0),
+    box_size: float = 0.1,
 ) -> Normalization:
     """Statistics of a stack of pen poses (all steps of all training demonstrations).
 
@@ -77,6 +90,8 @@ def fit(
         pose_std_3=jnp.full(3, scale, jnp.float32),
         time_scale=time_scale,
         press_z=press_z,
+        box_center_xy=(float(box_center_xy[0]), float(box_center_xy[1])),
+        box_size=float(box_size),
     )
 
 
@@ -100,3 +115,17 @@ def image_in(image_uint8: jax.Array) -> jax.Array:
 def time_in(norm: Normalization, seconds: jax.Array) -> jax.Array:
     """Seconds since the start of the episode -> the policy's time input."""
     return jnp.asarray(seconds, jnp.float32) / norm.time_scale
+
+
+def glyph_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
+    """Normalized pen pose(s) (..., 7) -> where the tip is over the reference glyph, (..., 2).
+
+    (u, v) as fractions of the glyph image: u = column / width (0 = the character's left,
+    world +y side of the box), v = row / height (0 = the character's top, world +x side),
+    the convention of `glyphs.WritingBox` and `glyphs.render_reference`; outside [0, 1] the
+    tip is off the box.
+    """
+    xy = pose_n_x7[..., :2] * norm.pose_std_3[:2] + norm.pose_mean_3[:2]
+    u = 0.5 - (xy[..., 1] - norm.box_center_xy[1]) / norm.box_size
+    v = 0.5 - (xy[..., 0] - norm.box_center_xy[0]) / norm.box_size
+    return jnp.stack([u, v], axis=-1)

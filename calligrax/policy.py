@@ -173,11 +173,13 @@ def make_planner(
                 f"{size}; render at RenderConfig(height={size}, width={size})"
             )
         seconds = obs.step.astype(jnp.float32) / control_hz
+        obs_pose_n_7 = normalize.pose_in(norm, obs.pose_7)
         model_obs = model.Observation(
             image_HxWx3=normalize.image_in(obs.image_HxWx3),
-            pose_7=normalize.pose_in(norm, obs.pose_7),
+            pose_7=obs_pose_n_7,
             glyph_GxG=state.glyph_GxG,
             time=normalize.time_in(norm, seconds),
+            pen_uv_2=normalize.glyph_uv(norm, obs_pose_n_7),
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)

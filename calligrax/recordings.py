@@ -458,6 +458,11 @@ def write_atomic(path: str | os.PathLike, write, fsync: bool = False) -> Path:
     return path
 
 
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """`write_atomic` of a UTF-8 text (reports, configs, JSON)."""
+    return write_atomic(path, lambda f: f.write(text.encode("utf-8")))
+
+
 # ---------------------------------------------------------------------------------------- read
 
 
@@ -715,6 +720,26 @@ def _parse(data: bytes) -> Demo:
         version=_meta_value(meta, "version", str),
         extra=dict(metadata.get(EXTRA_METADATA_NAME, {})),
     )
+
+
+def writing_box(demo: Demo) -> tuple[tuple[float, float], float]:
+    """((cx, cy), size) of the writing box the demonstration wrote in, world m.
+
+    From the metadata keys "box_center_xy" (JSON) and "box_size_m"; the default box
+    (`glyphs.WritingBox()`: (0.42, 0), 0.1 m) when they are absent.
+
+    Raises:
+      RecordingError: a key is there but is not a finite centre or a positive size.
+    """
+    try:
+        center = json.loads(demo.extra.get("box_center_xy", "[0.42, 0.0]"))
+        size = float(demo.extra.get("box_size_m", "0.1"))
+        cx, cy = (float(v) for v in center)
+    except (ValueError, TypeError) as e:
+        raise RecordingError(f"metadata box_center_xy/box_size_m is not a box: {e}") from None
+    if not (np.isfinite([cx, cy, size]).all() and size > 0):
+        raise RecordingError(f"metadata box ({cx}, {cy}) size {size}: not a finite box")
+    return (cx, cy), size
 
 
 def expert_command(demo: Demo) -> np.ndarray:

@@ -173,8 +173,11 @@ class TrainConfig:
     """
 
     data: DataConfig = field(default_factory=DataConfig)
-    # The CPU default: a window of 4 (not the model's 8) halves the encoder's work per sample.
-    model: model.ModelConfig = field(default_factory=lambda: model.ModelConfig(window=4))
+    # The CPU default: a window of 4 (not the model's 8) halves the encoder's work per sample;
+    # the glyph glimpse (an extension of the paper's model, see ModelConfig.glimpse) is on.
+    model: model.ModelConfig = field(
+        default_factory=lambda: model.ModelConfig(window=4, glimpse=True)
+    )
     loss: loss.LossConfig = field(default_factory=loss.LossConfig)
     augment: augment.AugmentConfig = field(default_factory=augment.AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -400,6 +403,7 @@ class DeviceData:
       start_N: int32, index of the first frame of the frame's demonstration.
       char_N: int32, index of the frame's character into glyph_CxGxG.
       glyph_CxGxG: reference glyphs, float32 in [0, 1], 1 = ink.
+      norm: the normalization (for `normalize.glyph_uv`, the tip over the glyph).
     """
 
     frames_NxHxWx3: jax.Array
@@ -410,6 +414,7 @@ class DeviceData:
     start_N: jax.Array
     char_N: jax.Array
     glyph_CxGxG: jax.Array
+    norm: normalize.Normalization
 
 
 @dataclass(frozen=True, eq=False)
@@ -503,6 +508,7 @@ def build_dataset(
     chars = list(cfg.data.characters)
     refs, frames, poses, targets, pens, times, starts, char_ids = ([] for _ in range(8))
     control_hz = None
+    box = None
     start = 0
     for c, i, demo in demos:
         where = f"demonstration {i} of {c!r} ({recordings.demo_path(cfg.data.demos, c, i)})"
@@ -515,6 +521,14 @@ def build_dataset(
             raise ConfigError(
                 f"{where} has {demo.steps} step(s): need >= 2 (an input and a target)"
             )
+        try:
+            demo_box = recordings.writing_box(demo)
+        except recordings.RecordingError as e:
+            raise ConfigError(f"{where}: {e}") from None
+        if box is None:
+            box = demo_box
+        elif demo_box != box:
+            raise ConfigError(f"{where} was written in the box {demo_box}, the others in {box}")
         if control_hz is None:
             control_hz = float(demo.control_hz)
         elif demo.control_hz != control_hz:
@@ -547,7 +561,11 @@ def build_dataset(
         return np.concatenate([a for a, r in zip(arrays, refs) if r.split == "train"])
 
     norm = norm or normalize.fit(
-        train_concat(poses), targets_Nx7=train_concat(targets), pen_down_N=train_concat(pens)
+        train_concat(poses),
+        targets_Nx7=train_concat(targets),
+        pen_down_N=train_concat(pens),
+        box_center_xy=box[0],
+        box_size=box[1],
     )
 
     def indices(split: str) -> np.ndarray:
@@ -563,6 +581,7 @@ def build_dataset(
         start_N=jnp.asarray(np.concatenate(starts)),
         char_N=jnp.asarray(np.concatenate(char_ids)),
         glyph_CxGxG=jnp.asarray(np.stack([glyph_image(c, cfg.model.glyph_size) for c in chars])),
+        norm=norm,
     )
     return Dataset(
         device=device,
@@ -591,11 +610,13 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
     """
     offsets_W = jnp.arange(window, dtype=jnp.int32) - (window - 1)
     idx_BxW = jnp.maximum(t_B[:, None] + offsets_W, data.start_N[t_B][:, None])
+    pose_BxTx7 = data.pose_Nx7[idx_BxW]
     return model.Batch(
         image_BxTxHxWx3=normalize.image_in(data.frames_NxHxWx3[idx_BxW]),
-        pose_BxTx7=data.pose_Nx7[idx_BxW],
+        pose_BxTx7=pose_BxTx7,
         glyph_BxGxG=data.glyph_CxGxG[data.char_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
+        pen_uv_Bx2=normalize.glyph_uv(data.norm, pose_BxTx7[:, -1]),
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
         next_pen_down_B=data.pen_down_N[t_B + 1],
@@ -740,6 +761,11 @@ def _train_step(
     pick_B = jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])
     batch = gather_batch(data, train_idx_M[pick_B], model_cfg.window)
     batch = augment.augment(k_augment, augment_cfg, batch)
+    # The glimpse follows the pose the policy is shown: a drifted pose sees the glyph shifted,
+    # as a closed loop that has drifted does.
+    batch = dataclasses.replace(
+        batch, pen_uv_Bx2=normalize.glyph_uv(data.norm, batch.pose_BxTx7[:, -1])
+    )
     grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)
     layout = ParamLayout.of(state.params)
@@ -971,9 +997,9 @@ def _read_metrics(path: Path, max_step: int | None = None) -> list[dict]:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=True) + "\n")
-    tmp.replace(path)
+    recordings.write_text_atomic(
+        path, json.dumps(obj, indent=1, ensure_ascii=False, allow_nan=True) + "\n"
+    )
 
 
 @dataclass(frozen=True)
@@ -1053,7 +1079,7 @@ def run(
     _write_json(run_dir / "config.json", config_to_dict(cfg))
     metrics_path = run_dir / "metrics.jsonl"
     records = _read_metrics(metrics_path, max_step=start)  # drop what came after the checkpoint
-    metrics_path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    recordings.write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
 
     train_step = TrainStep(cfg, dataset)
     traces_before = train_step.trace_count
@@ -1144,7 +1170,7 @@ def run(
             "offline": offline_report(evaluator, state.params, dataset),
         }
         _write_json(run_dir / "report.json", report)
-        (run_dir / "REPORT.md").write_text(report_markdown(report, cfg))
+        recordings.write_text_atomic(run_dir / "REPORT.md", report_markdown(report, cfg))
     traces = train_step.trace_count - traces_before
     return RunResult(run_dir, state, end, report, steps_per_s, traces)
 

@@ -82,7 +82,12 @@ def test_pose_only_changes_window_poses():
 def test_pose_drift_is_one_offset_per_window():
     batch = make_batch(b=2000, t=3, s=2)
     cfg = dataclasses.replace(
-        OFF, pose=True, pose_noise_std=0.0, pose_drift_std=0.3, quat_noise_std=0.0
+        OFF,
+        pose=True,
+        pose_noise_std=0.0,
+        pose_drift_std=0.3,
+        pose_drift_z_std=0.05,
+        quat_noise_std=0.0,
     )
     noise_BxTx3 = np.asarray(jit_augment(jax.random.key(3), cfg, batch).pose_BxTx7)[..., :3]
     noise_BxTx3 = noise_BxTx3 - np.asarray(batch.pose_BxTx7)[..., :3]
@@ -90,9 +95,11 @@ def test_pose_drift_is_one_offset_per_window():
     np.testing.assert_allclose(
         noise_BxTx3, np.broadcast_to(noise_BxTx3[:, :1], noise_BxTx3.shape), atol=1e-6
     )
-    # ... and independent N(0, 0.3^2) offsets across samples and axes.
+    # ... and independent offsets across samples and axes: N(0, 0.3^2) in x and y, N(0, 0.05^2)
+    # in the height.
     offsets = noise_BxTx3[:, 0]
-    assert abs(offsets.std() - 0.3) < 0.015 and abs(offsets.mean()) < 0.02
+    np.testing.assert_allclose(offsets.std(axis=0), [0.3, 0.3, 0.05], rtol=0.05)
+    assert np.all(np.abs(offsets.mean(axis=0)) < 0.02)
     assert abs(np.corrcoef(offsets.T)[0, 1]) < 0.08
 
 
