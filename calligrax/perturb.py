@@ -19,7 +19,7 @@ z is its own standard normal):
 | paper position | x, y: 5 mm z each; height: 0.5 mm z (the table moves with it) |
 | camera position | 1 cm z per world axis (in the camera's parent frame) |
 | camera rotation | axis-angle 2 deg z per axis, in the camera's own frame |
-| tracking noise | std 0.002 rad per joint per control step (the rollout draws it from `noise_key`) |
+| tracking noise | std 0.0002 rad per joint per control step (the rollout draws it from `noise_key`) |
 
 Colour temperature tint: tint_c = exp(a_c dm + b_c dm^2), dm = 1e6 (6500 - T) / (6500 T) the shift
 in mired, a = (3.277e-3, -3.681e-4, -6.277e-3), b = (-2.086e-6, -2.492e-6, -6.974e-6). The
@@ -54,7 +54,14 @@ QPOS_STD = 0.05  # rad
 PAPER_STD_3 = (0.005, 0.005, 0.0005)  # m
 CAMERA_POS_STD = 0.01  # m
 CAMERA_ROT_STD = np.deg2rad(2.0)  # rad
-TRACKING_NOISE_STD = 0.002  # rad
+TRACKING_NOISE_STD = 0.0002  # rad
+"""Why this size: while writing the tip moves ||J|| = 1.0 m per rad of joint motion (the
+Frobenius norm of the tip's translation Jacobian over the seven joints; median over 永's
+pen-down steps, 0.97 to 1.07), so 0.0002 rad per joint is 0.2 mm RMS of commanded tip jitter
+per step, about UFACTORY's published repeatability of the xArm7
+(+-0.1 mm). The earlier 0.002 rad (2 mm a step, over 1 mm of it in the press depth) blotted the
+expert's own writing (stray ink 0.27: no seed complete), so the condition measured the noise,
+not the policy."""
 N_JOINTS = 7
 
 _TINT_A_3 = (3.277e-3, -3.681e-4, -6.277e-3)  # per mired

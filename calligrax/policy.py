@@ -10,9 +10,9 @@ and vmaps it over the seeds. `make_planner` builds that function from trained pa
    (evaluation mode, z = mu, quaternion with w >= 0);
 3. the prediction goes back to world units (`normalize.pose_out`); with a pen head
    (`model.ModelConfig.pen_head`) the head decides contact: where its logit is > 0
-   (p > 1/2) the target height is lowered to the demonstrations' press height
-   `norm.press_z` if it is above it (the policy decides *when* to press; the press itself is
-   what the expert always did, its commanded depth, descending at most `PRESS_STEP` a step),
+   (p > 1/2) the target height is the demonstrations' press height `norm.press_z` (the
+   policy decides *when* to press; the press itself is what the expert always did, its
+   commanded depth, never deeper, descending at most `PRESS_STEP` a step),
    unless the height decoder asks to rise
    by more than `LIFT_RISE` this step: a lift. Elsewhere the target is raised to at least
    `LIFT_ABOVE_PRESS` above the press height (1.5 mm over the nominal paper: off the paper).
@@ -187,8 +187,11 @@ def make_planner(
             rising = pose_7[2] > obs.pose_7[2] + LIFT_RISE
             down = (pen_logit > 0) & ~rising
             z_up = jnp.maximum(pose_7[2], norm.press_z + LIFT_ABOVE_PRESS)
-            # The press descends at most PRESS_STEP per step, as the expert's does.
-            z_down = jnp.maximum(jnp.minimum(pose_7[2], norm.press_z), obs.pose_7[2] - PRESS_STEP)
+            # The press goes to the press height, not below it (the height decoder's own press
+            # went deeper, and ink grows with depth: measured, a five-character policy's 一 was
+            # placed within 0.7 mm but inked too wide, stray 0.17), and descends at most
+            # PRESS_STEP per step, as the expert's does.
+            z_down = jnp.maximum(norm.press_z, obs.pose_7[2] - PRESS_STEP)
             pose_7 = pose_7.at[2].set(jnp.where(down, z_down, z_up))
         tip_3 = obs.pose_7[:3]
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))

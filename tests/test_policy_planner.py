@@ -191,8 +191,14 @@ def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
     lifted_z = np.maximum(last_z, press_z + policy.LIFT_ABOVE_PRESS)  # "up": off the paper
     pressed_z = np.maximum(press_z, last_z - policy.PRESS_STEP)  # at most PRESS_STEP down
     assert np.any(pressed_z == press_z) and np.any(pressed_z > press_z)
-    for logit, want_z in ((5.0, pressed_z), (-5.0, lifted_z)):
-        p = _with_head_bias(still, "pen_decoder", [logit])
+    # A height decoder that asks for 8 mm below the pen does not press deeper than press_z.
+    sink = _with_pose_bias(params, [0.0, 0.0, -10.0, 1.0, 0.0, 0.0, 0.0])
+    for model_p, logit, want_z in (
+        (still, 5.0, pressed_z),
+        (still, -5.0, lifted_z),
+        (sink, 5.0, pressed_z),
+    ):
+        p = _with_head_bias(model_p, "pen_decoder", [logit])
         target, _ = _run_press(p, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
         np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
         np.testing.assert_allclose(

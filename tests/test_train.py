@@ -138,7 +138,8 @@ def test_named_configs_are_the_paper_ablations():
     assert dataclasses.replace(default, name="x") == dataclasses.replace(
         train.TrainConfig(), name="x"
     )
-    assert train.resolve_config(["full"]).model == model.ModelConfig.full()
+    # The full preset with the default's glimpse (TrainConfig's model turns it on).
+    assert train.resolve_config(["full"]).model == model.ModelConfig.full(glimpse=True)
     expect = {
         "ablation_uni_lstm": ("model", "bidirectional", False),
         "ablation_no_vae": ("model", "variational", False),
@@ -177,8 +178,13 @@ def test_windows_repeat_the_first_frame_before_the_start():
         start_N=jnp.array([0, 0, 0, 0, 4, 4, 4, 4], jnp.int32),
         char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
         glyph_CxGxG=jnp.stack([jnp.zeros((2, 2)), jnp.ones((2, 2))]),
+        norm=normalize.Normalization(pose_mean_3=jnp.zeros(3), pose_std_3=jnp.full(3, 0.01)),
     )
     batch = jax.jit(train.gather_batch, static_argnums=2)(data, jnp.array([0, 2, 5], jnp.int32), 3)
+    # The glimpse's position is the last input pose's, over the box (x = 0.01 k m here).
+    np.testing.assert_allclose(
+        batch.pen_uv_Bx2, normalize.glyph_uv(data.norm, batch.pose_BxTx7[:, -1]), atol=1e-6
+    )
     np.testing.assert_array_equal(batch.time_BxT, [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_array_equal(batch.pose_BxTx7[:, :, 0], [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_allclose(batch.image_BxTxHxWx3[2, :, 0, 0, 0], np.array([4, 4, 5]) / 255)
