@@ -15,7 +15,9 @@ The paper's planning policy pi(s_{t+1} | s_t) (Xie et al., "variational imitatio
    image (transposed convolutions -> HxWx3 in [0, 1]). With `pose_skip` the pose MLP also sees
    the last pose itself, not only through the latent (see `ModelConfig`). With `pen_head` a
    third decoder, from the same input as the pose MLP, gives the logit of "the pen is pressed
-   at the next step" (see `ModelConfig.pen_head`).
+   at the next step" (see `ModelConfig.pen_head`). With `glimpse` both also see a patch of
+   the reference glyph sampled around where the pen is over it (`glimpse_samples`; an
+   extension of the paper's model, see `ModelConfig.glimpse`).
 
 The reference glyph (a rendered image of the target character, 1 = ink) is the character
 conditioning. A small CNN embeds it once per sample; the embedding enters the encoder and,
