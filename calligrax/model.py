@@ -229,8 +229,9 @@ class Batch:
       pose_BxTx7: the pen poses at those frames: normalized translation (3) + unit quat wxyz (4).
       glyph_BxGxG: the reference glyph of the target character, float32 in [0, 1], 1 = ink.
       time_BxT: seconds since the start of the demonstration / 10.
-      pen_uv_Bx2: where the last pose's tip is over the glyph (`normalize.glyph_uv`); needed
-        by `ModelConfig.glimpse` models.
+      pen_uv_Bx2: where the glimpse looks: where the last pose's tip is over the glyph, or off
+        it when the pen is high (`normalize.glimpse_uv`); needed by `ModelConfig.glimpse`
+        models.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
       next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
@@ -256,7 +257,7 @@ class Observation:
       pose_7: pen pose, normalized translation (3) + unit quaternion wxyz (4).
       glyph_GxG: reference glyph, float32 in [0, 1], 1 = ink.
       time: scalar, seconds since the episode's start / 10.
-      pen_uv_2: where the tip is over the glyph (`normalize.glyph_uv`); `glimpse` models.
+      pen_uv_2: where the glimpse looks (`normalize.glimpse_uv`); `glimpse` models.
     """
 
     image_HxWx3: jax.Array

@@ -129,3 +129,24 @@ def glyph_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
     u = 0.5 - (xy[..., 1] - norm.box_center_xy[1]) / norm.box_size
     v = 0.5 - (xy[..., 0] - norm.box_center_xy[0]) / norm.box_size
     return jnp.stack([u, v], axis=-1)
+
+
+GLIMPSE_MAX_HEIGHT = 0.02
+"""Above `press_z` + this (m; 18.5 mm over the paper, the expert travels at 12 mm) the glimpse
+sees nothing (`glimpse_uv`)."""
+
+
+def glimpse_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
+    """Where the glimpse looks, (..., 2): `glyph_uv`, or off the glyph when the pen is high.
+
+    Why: on the approach from the home pose, 28 cm up, the pen passes over other strokes on
+    its way to the first; a glimpse of them pulled the policy towards them (measured on 人:
+    it headed for the middle of the box, where its strokes meet, instead of the first
+    stroke's start). The strokes beside the pen matter only near the paper. Without a known
+    `press_z` the glimpse always looks.
+    """
+    uv = glyph_uv(norm, pose_n_x7)
+    if norm.press_z is None:
+        return uv
+    z = pose_n_x7[..., 2:3] * norm.pose_std_3[2] + norm.pose_mean_3[2]
+    return jnp.where(z > norm.press_z + GLIMPSE_MAX_HEIGHT, jnp.full_like(uv, -10.0), uv)

@@ -179,7 +179,7 @@ def make_planner(
             pose_7=obs_pose_n_7,
             glyph_GxG=state.glyph_GxG,
             time=normalize.time_in(norm, seconds),
-            pen_uv_2=normalize.glyph_uv(norm, obs_pose_n_7),
+            pen_uv_2=normalize.glimpse_uv(norm, obs_pose_n_7),
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)

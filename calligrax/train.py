@@ -616,7 +616,7 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
         pose_BxTx7=pose_BxTx7,
         glyph_BxGxG=data.glyph_CxGxG[data.char_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
-        pen_uv_Bx2=normalize.glyph_uv(data.norm, pose_BxTx7[:, -1]),
+        pen_uv_Bx2=normalize.glimpse_uv(data.norm, pose_BxTx7[:, -1]),
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
         next_pen_down_B=data.pen_down_N[t_B + 1],
@@ -764,7 +764,7 @@ def _train_step(
     # The glimpse follows the pose the policy is shown: a drifted pose sees the glyph shifted,
     # as a closed loop that has drifted does.
     batch = dataclasses.replace(
-        batch, pen_uv_Bx2=normalize.glyph_uv(data.norm, batch.pose_BxTx7[:, -1])
+        batch, pen_uv_Bx2=normalize.glimpse_uv(data.norm, batch.pose_BxTx7[:, -1])
     )
     grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)

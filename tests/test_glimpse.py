@@ -99,3 +99,16 @@ def test_normalization_keeps_the_box_and_reads_old_checkpoints():
     default = normalize.Normalization.from_dict(old)
     box = glyphs.WritingBox()
     assert (default.box_center_xy, default.box_size) == (box.center_xy, box.size)
+
+
+def test_the_glimpse_looks_only_near_the_paper():
+    norm = dataclasses.replace(NORM, press_z=-0.0015)
+    low = _world_pose_n(norm, np.array([[0.42, 0.0], [0.42, 0.0]]))
+    high = low.at[1, 2].set((0.05 - norm.pose_mean_3[2]) / norm.pose_std_3[2])  # 5 cm up
+    low = low.at[0, 2].set((0.01 - norm.pose_mean_3[2]) / norm.pose_std_3[2])  # 1 cm up
+    uv = normalize.glimpse_uv(norm, jnp.stack([low[0], high[1]]))
+    np.testing.assert_allclose(uv[0], normalize.glyph_uv(norm, low[0]), atol=1e-6)
+    patch = model.glimpse_samples(GLIMPSE, jnp.ones((2, 8, 8)), uv)
+    assert float(patch[0].min()) > 0.99 and float(patch[1].max()) == 0.0  # high: sees nothing
+    # Without a known press height the glimpse always looks.
+    np.testing.assert_allclose(normalize.glimpse_uv(NORM, high), normalize.glyph_uv(NORM, high))

@@ -183,7 +183,7 @@ def test_windows_repeat_the_first_frame_before_the_start():
     batch = jax.jit(train.gather_batch, static_argnums=2)(data, jnp.array([0, 2, 5], jnp.int32), 3)
     # The glimpse's position is the last input pose's, over the box (x = 0.01 k m here).
     np.testing.assert_allclose(
-        batch.pen_uv_Bx2, normalize.glyph_uv(data.norm, batch.pose_BxTx7[:, -1]), atol=1e-6
+        batch.pen_uv_Bx2, normalize.glimpse_uv(data.norm, batch.pose_BxTx7[:, -1]), atol=1e-6
     )
     np.testing.assert_array_equal(batch.time_BxT, [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_array_equal(batch.pose_BxTx7[:, :, 0], [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
