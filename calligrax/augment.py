@@ -104,17 +104,16 @@ def noisy_poses(
     trans_std: float,
     quat_std: float,
     drift_std=0.0,
-    drift_z_std=None,
+    drift_z_std=0.0,
 ):
     """Adds Gaussian noise to windows of poses; the quaternion is renormalized to unit length.
 
     Translations get per-frame noise of std `trans_std` plus one offset per window (shared
-    over T) of std `drift_std` in x and y and `drift_z_std` (default: `drift_std`) in z;
+    over T) of std `drift_std` in x and y and `drift_z_std` in z;
     quaternion components get per-frame noise of std `quat_std`.
     """
     k_t, k_q, k_d = jax.random.split(key, 3)
     b, t = pose_BxTx7.shape[:2]
-    drift_z_std = drift_std if drift_z_std is None else drift_z_std
     drift_Bx1x3 = jnp.asarray([drift_std, drift_std, drift_z_std]) * nn.normal(k_d, (b, 1, 3))
     trans = pose_BxTx7[..., :3] + trans_std * nn.normal(k_t, (b, t, 3)) + drift_Bx1x3
     quat = pose_BxTx7[..., 3:] + quat_std * nn.normal(k_q, (b, t, 4))

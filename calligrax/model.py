@@ -401,8 +401,9 @@ def glimpse_samples(cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array)
     )
 
     def one(glyph_GxG, uv_2):
-        rows_KxK = (uv_2[1] * g - 0.5 + offsets_K)[:, None] + jnp.zeros_like(offsets_K)
-        cols_KxK = (uv_2[0] * g - 0.5 + offsets_K)[None, :] + jnp.zeros_like(offsets_K)[:, None]
+        rows_KxK, cols_KxK = jnp.meshgrid(
+            uv_2[1] * g - 0.5 + offsets_K, uv_2[0] * g - 0.5 + offsets_K, indexing="ij"
+        )
         return jax.scipy.ndimage.map_coordinates(
             glyph_GxG, [rows_KxK, cols_KxK], order=1, mode="constant", cval=0.0
         )

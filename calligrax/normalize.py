@@ -14,6 +14,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from calligrax import glyphs
+
+_BOX = glyphs.WritingBox()
+"""The default writing box (also what checkpoints from before the box was saved used)."""
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -37,9 +42,9 @@ class Normalization:
     time_scale: float = dataclasses.field(default=10.0, metadata=dict(static=True))
     press_z: float | None = dataclasses.field(default=None, metadata=dict(static=True))
     box_center_xy: tuple[float, float] = dataclasses.field(
-        default=(0.42, 0.0), metadata=dict(static=True)
+        default=_BOX.center_xy, metadata=dict(static=True)
     )
-    box_size: float = dataclasses.field(default=0.1, metadata=dict(static=True))
+    box_size: float = dataclasses.field(default=_BOX.size, metadata=dict(static=True))
 
     def to_dict(self) -> dict:
         return dict(
@@ -59,8 +64,8 @@ class Normalization:
             time_scale=float(d["time_scale"]),
             press_z=None if d.get("press_z") is None else float(d["press_z"]),
             # Checkpoints from before the box was saved used the default box.
-            box_center_xy=tuple(float(v) for v in d.get("box_center_xy", (0.42, 0.0))),
-            box_size=float(d.get("box_size", 0.1)),
+            box_center_xy=tuple(float(v) for v in d.get("box_center_xy", _BOX.center_xy)),
+            box_size=float(d.get("box_size", _BOX.size)),
         )
 
 
@@ -69,8 +74,8 @@ def fit(
     time_scale: float = 10.0,
     targets_Nx7: np.ndarray | None = None,
     pen_down_N: np.ndarray | None = None,
-    box_center_xy: tuple[float, float] = (0.42, 0.0),
-    box_size: float = 0.1,
+    box_center_xy: tuple[float, float] = _BOX.center_xy,
+    box_size: float = _BOX.size,
 ) -> Normalization:
     """Statistics of a stack of pen poses (all steps of all training demonstrations).
 
@@ -125,7 +130,7 @@ def glyph_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
     the convention of `glyphs.WritingBox` and `glyphs.render_reference`; outside [0, 1] the
     tip is off the box.
     """
-    xy = pose_n_x7[..., :2] * norm.pose_std_3[:2] + norm.pose_mean_3[:2]
+    xy = pose_out(norm, pose_n_x7)[..., :2]
     u = 0.5 - (xy[..., 1] - norm.box_center_xy[1]) / norm.box_size
     v = 0.5 - (xy[..., 0] - norm.box_center_xy[0]) / norm.box_size
     return jnp.stack([u, v], axis=-1)
@@ -148,5 +153,5 @@ def glimpse_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
     uv = glyph_uv(norm, pose_n_x7)
     if norm.press_z is None:
         return uv
-    z = pose_n_x7[..., 2:3] * norm.pose_std_3[2] + norm.pose_mean_3[2]
+    z = pose_out(norm, pose_n_x7)[..., 2:3]
     return jnp.where(z > norm.press_z + GLIMPSE_MAX_HEIGHT, jnp.full_like(uv, -10.0), uv)

@@ -49,7 +49,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 import calligrax
-from calligrax.errors import RecordingError
+from calligrax import glyphs
+from calligrax.errors import ConfigError, RecordingError
 
 TOPIC_POSE = "/pen/pose"
 TOPIC_IMAGE = "/camera/image"
@@ -731,15 +732,13 @@ def writing_box(demo: Demo) -> tuple[tuple[float, float], float]:
     Raises:
       RecordingError: a key is there but is not a finite centre or a positive size.
     """
+    default = glyphs.WritingBox()
     try:
-        center = json.loads(demo.extra.get("box_center_xy", "[0.42, 0.0]"))
-        size = float(demo.extra.get("box_size_m", "0.1"))
-        cx, cy = (float(v) for v in center)
-    except (ValueError, TypeError) as e:
+        center = json.loads(demo.extra.get("box_center_xy", json.dumps(default.center_xy)))
+        box = glyphs.WritingBox(center, float(demo.extra.get("box_size_m", default.size)))
+    except (ValueError, TypeError, ConfigError) as e:
         raise RecordingError(f"metadata box_center_xy/box_size_m is not a box: {e}") from None
-    if not (np.isfinite([cx, cy, size]).all() and size > 0):
-        raise RecordingError(f"metadata box ({cx}, {cy}) size {size}: not a finite box")
-    return (cx, cy), size
+    return box.center_xy, box.size
 
 
 def expert_command(demo: Demo) -> np.ndarray:

@@ -576,3 +576,12 @@ def test_check_dir(tmp_path: Path) -> None:
     bad.write_bytes(b"\x89MCAP0\r\n")
     with pytest.raises(RecordingError, match=rf"^{bad}: truncated"):
         check_dir(tmp_path)
+
+
+def test_writing_box_from_metadata_default_and_refused() -> None:
+    assert recordings.writing_box(make_demo()) == ((0.42, 0.0), 0.1)  # no keys: the default
+    box = {"box_center_xy": "[0.4, -0.01]", "box_size_m": "0.08"}
+    assert recordings.writing_box(make_demo(extra=box)) == ((0.4, -0.01), 0.08)
+    for bad in ({"box_size_m": "-0.1"}, {"box_center_xy": "[0.4]"}, {"box_center_xy": "x"}):
+        with pytest.raises(RecordingError, match="not a box"):
+            recordings.writing_box(make_demo(extra=bad))
