@@ -113,6 +113,7 @@ from calligrax import (
     render,
     scene,
     sim,
+    strokes,
 )
 from calligrax.errors import CheckpointError, ConfigError
 
@@ -203,14 +204,25 @@ class Agent:
 
 
 def policy_agent(
-    params: Any, model_cfg: model.ModelConfig, norm: normalize.Normalization, control_hz: float
+    params: Any,
+    model_cfg: model.ModelConfig,
+    norm: normalize.Normalization,
+    control_hz: float,
+    characters: Sequence[str] = (),
 ) -> Agent:
-    """The learned policy as an `Agent` (one planner, closed over the parameters)."""
+    """The learned policy as an `Agent` (one planner, closed over the parameters).
+
+    A stroke-guided policy's guide stacks are padded to the most strokes among `characters`
+    (+ 1 blank), so that every character's rollout has the same state shapes and the engine
+    compiles once; a character with more strokes than that gets its own, larger stack.
+    """
     planner = policy.make_planner(params, model_cfg, norm, control_hz)
+    slots = strokes.guide_slots(characters, model_cfg.stroke_guide) if characters else None
 
     def initial_state(char: str, batch: int) -> policy.PlannerState:
-        glyph = policy.glyph_image(char, model_cfg.glyph_size)
-        return policy.initial_state(model_cfg, np.broadcast_to(glyph, (batch, *glyph.shape)))
+        need = strokes.guide_slots([char], model_cfg.stroke_guide)
+        guides = policy.guide_stack(model_cfg, char, max(need, slots or 0))
+        return policy.initial_state(model_cfg, np.broadcast_to(guides, (batch, *guides.shape)))
 
     return Agent("policy", planner, initial_state)
 
@@ -957,7 +969,7 @@ def evaluate_checkpoint(
     out = Path(out) if out is not None else run_dir / f"eval-{_timestamp()}"
     prepare_out_dir(out)  # refuse before the engine is built
     engine = engine or sim.Engine(scene.load_model(), rollout_cfg)
-    agent = policy_agent(ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz)
+    agent = policy_agent(ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars)
     source = {
         "path": str(ckpt.path),
         "step": ckpt.step,

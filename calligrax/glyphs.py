@@ -511,3 +511,38 @@ def stroke_masks(glyph: Glyph, size_px: int = 200, width_units: float = 4.0) -> 
         their union is exactly where `render_reference` is darker than mid-grey (< 128).
     """
     return _coverages(glyph, size_px, width_units) >= 0.5
+
+
+def render_stroke_guides(
+    glyph: Glyph, size_px: int, width_units: float = 4.0, fade: float = 0.5
+) -> np.ndarray:
+    """One image per stroke that also shows which way the stroke goes.
+
+    The stroke's ink coverage (as `render_reference` draws it) times 1 - fade * s, where s
+    in [0, 1] is the arc-length position along the stroke of the centreline point nearest the
+    pixel: full ink at the start, 1 - fade at the end. Why the fade: the policy conditioned on
+    one stroke (`calligrax.model.ModelConfig.stroke_guide`) must know at which end to press
+    and which way to move, and a stroke's outline alone does not say.
+
+    Args:
+        glyph: the glyph.
+        size_px: image side, pixels (the pixel convention of `render_reference`).
+        width_units: full stroke width, KanjiVG units.
+        fade: how much darker the start is than the end, in [0, 1).
+
+    Returns:
+        (S, size_px, size_px) float32 in [0, 1], 1 = ink at a stroke's start, 0 = paper.
+    """
+    if not 0.0 <= fade < 1.0:
+        raise ConfigError(f"fade={fade}: must be in [0, 1)")
+    coverage_SxHxW = _coverages(glyph, size_px, width_units)
+    centers = (np.arange(size_px, dtype=np.float64) + 0.5) * (KANJIVG_SIZE / size_px)
+    u_P, v_P = (a.ravel() for a in np.meshgrid(centers, centers))  # pixel (row v, column u)
+    out = np.empty_like(coverage_SxHxW)
+    for s, stroke in enumerate(glyph.strokes):
+        pts = stroke.points_Nx2  # evenly spaced by arc length: point i sits at i / (N - 1)
+        d2_PxN = (u_P[:, None] - pts[None, :, 0]) ** 2 + (v_P[:, None] - pts[None, :, 1]) ** 2
+        along_P = np.argmin(d2_PxN, axis=1) / (len(pts) - 1)
+        shade = (1.0 - fade * along_P).reshape(size_px, size_px)
+        out[s] = coverage_SxHxW[s] * shade.astype(np.float32)
+    return out

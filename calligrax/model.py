@@ -128,6 +128,13 @@ class ModelConfig:
       glimpse_size, glimpse_stride, glimpse_dim: the glimpse's samples per side, their
         spacing in glyph pixels (1.56 mm for the 64 px glyph of the 0.1 m box) and its
         feature size.
+      stroke_guide: the conditioning image (`Batch.glyph_BxGxG`, and so the glyph embedding
+        and the glimpse) is the one stroke being written or approached, shaded from its
+        start, and the time input counts from when that stroke's turn began; which stroke it
+        is, the planner counts from its own presses (`calligrax.strokes`). Why: conditioned
+        on the whole character, a five-character policy wrote the first stroke and then lost
+        the stroke order. Needs `pen_head` (the count is of presses). Not the paper's (an
+        extension; False is the paper's whole-character conditioning).
     """
 
     image_size: int = 64
@@ -154,6 +161,7 @@ class ModelConfig:
     glimpse_size: int = 16
     glimpse_stride: float = 1.0
     glimpse_dim: int = 64
+    stroke_guide: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -178,6 +186,10 @@ class ModelConfig:
                 raise ConfigError(f"ModelConfig.{name}={getattr(self, name)}: must be >= 1")
         if not self.glimpse_stride > 0:
             raise ConfigError(f"ModelConfig.glimpse_stride={self.glimpse_stride}: must be > 0")
+        if self.stroke_guide and not self.pen_head:
+            raise ConfigError(
+                "ModelConfig.stroke_guide counts the pen head's presses: set pen_head"
+            )
         if self.glimpse and not self.pose_skip:
             raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
         for name in ("channels", "glyph_channels"):

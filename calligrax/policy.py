@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
-from calligrax import glyphs, model, nn, normalize, scene, sim
+from calligrax import model, nn, normalize, scene, sim, strokes
 from calligrax.errors import ConfigError
 
 # Safety box around the paper (see the module docstring), m.
@@ -74,11 +74,19 @@ class PlannerState:
 
     Attributes:
       window: the online window of encoder means (`model.WindowState`).
-      glyph_GxG: the reference glyph of the character to write, float32 in [0, 1], 1 = ink.
+      guides_SxGxG: the conditioning images of the character to write
+        (`strokes.guide_images`), float32 in [0, 1], 1 = ink: the whole glyph (S = 1), or,
+        with `ModelConfig.stroke_guide`, one per stroke and blanks after the last.
+      clock: which stroke's turn it is (`strokes.StrokeClock`; only stroke-guided models
+        read it).
+      pen_down: bool, the planner's press decision of the last step (the pen flag the clock
+        counts: the command that produced this step's frame).
     """
 
     window: model.WindowState
-    glyph_GxG: jax.Array
+    guides_SxGxG: jax.Array
+    clock: strokes.StrokeClock
+    pen_down: jax.Array
 
 
 LIFT_ABOVE_PRESS = 0.003
@@ -92,39 +100,52 @@ LIFT_RISE = 0.0003
 Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft contact)."""
 
 
-def glyph_image(char: str, size: int) -> np.ndarray:
-    """The policy's reference glyph of `char`: size x size float32 in [0, 1], 1 = ink.
+def guide_stack(model_cfg: model.ModelConfig, char: str, slots: int | None = None) -> np.ndarray:
+    """The conditioning images of `char` for this policy, (S, G, G) float32, 1 = ink.
 
-    Row 0 is the character's top, column 0 its left (`glyphs.render_reference`).
+    Row 0 is the character's top, column 0 its left (`glyphs.render_reference`). S is 1 (the
+    whole glyph) or, for a stroke-guided model, `slots` (default: the strokes + 1 blank); pad
+    every character of one rollout batch to the same S so the engine compiles once.
 
     Raises:
       UnknownCharacterError: `char` has no KanjiVG file.
     """
-    image = glyphs.render_reference(glyphs.load_glyph(char), size_px=size)
-    return (1.0 - image.astype(np.float32) / 255.0).astype(np.float32)
+    guided = model_cfg.stroke_guide
+    if slots is None or not guided:
+        slots = strokes.guide_slots([char], guided)
+    return strokes.guide_images(char, model_cfg.glyph_size, guided, slots)
 
 
-def initial_state(model_cfg: model.ModelConfig, glyph_images_BxGxG) -> PlannerState:
-    """The batched planner state at the start of an episode: empty windows and the glyphs.
+def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG) -> PlannerState:
+    """The batched planner state at the start of an episode: empty windows and the guides.
 
     Args:
       model_cfg: the policy's config (window length, latent size, glyph size).
-      glyph_images_BxGxG: one reference glyph per seed, float32 in [0, 1], 1 = ink
-        (e.g. stacked `glyph_image(char, model_cfg.glyph_size)`).
+      guides_BxSxGxG: one guide stack per seed, float32 in [0, 1], 1 = ink (e.g. stacked
+        `guide_stack(model_cfg, char)`).
 
     Returns:
       A `PlannerState` whose leaves have a leading axis B.
     """
-    glyph = jnp.asarray(glyph_images_BxGxG, jnp.float32)
+    guides = jnp.asarray(guides_BxSxGxG, jnp.float32)
     g = model_cfg.glyph_size
-    if glyph.ndim != 3 or glyph.shape[1:] != (g, g):
+    if guides.ndim != 4 or guides.shape[2:] != (g, g):
         raise ConfigError(
-            f"glyph images have shape {glyph.shape}; the ModelConfig needs (B, {g}, {g})"
+            f"guide images have shape {guides.shape}; the ModelConfig needs (B, S, {g}, {g})"
         )
-    b = glyph.shape[0]
-    window = model.init_window_state(model_cfg)
-    window_B = jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape)), window)
-    return PlannerState(window=window_B, glyph_GxG=glyph)
+    if not model_cfg.stroke_guide and guides.shape[1] != 1:
+        raise ConfigError(f"a whole-glyph policy takes 1 guide per seed, not {guides.shape[1]}")
+    b = guides.shape[0]
+
+    def batched(tree):
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape)), tree)
+
+    return PlannerState(
+        window=batched(model.init_window_state(model_cfg)),
+        guides_SxGxG=guides,
+        clock=batched(strokes.init_clock()),
+        pen_down=jnp.zeros(b, bool),
+    )
 
 
 def safety_bounds(
@@ -165,24 +186,34 @@ def make_planner(
     lo_3, hi_3 = (jnp.asarray(v) for v in safety_bounds(paper_center_3))
     press = model_cfg.pen_head and norm.press_z is not None
     size = model_cfg.image_size
+    guided = model_cfg.stroke_guide
 
     def planner(state: PlannerState, obs: sim.Observation) -> tuple[jax.Array, PlannerState]:
+        last_slot = state.guides_SxGxG.shape[0] - 1
         if obs.image_HxWx3.shape != (size, size, 3):
             raise ConfigError(
                 f"camera image {obs.image_HxWx3.shape} does not match ModelConfig.image_size="
                 f"{size}; render at RenderConfig(height={size}, width={size})"
             )
-        seconds = obs.step.astype(jnp.float32) / control_hz
+        # The stroke clock sees the press that produced this frame (calligrax.strokes).
+        clock = strokes.advance(state.clock, state.pen_down, obs.step)
+        if guided:
+            guide_GxG = state.guides_SxGxG[jnp.minimum(clock.index, last_slot)]
+            seconds = (obs.step - clock.start_step).astype(jnp.float32) / control_hz
+        else:
+            guide_GxG = state.guides_SxGxG[0]
+            seconds = obs.step.astype(jnp.float32) / control_hz
         obs_pose_n_7 = normalize.pose_in(norm, obs.pose_7)
         model_obs = model.Observation(
             image_HxWx3=normalize.image_in(obs.image_HxWx3),
             pose_7=obs_pose_n_7,
-            glyph_GxG=state.glyph_GxG,
+            glyph_GxG=guide_GxG,
             time=normalize.time_in(norm, seconds),
             pen_uv_2=normalize.glimpse_uv(norm, obs_pose_n_7),
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)
+        down = pen_logit > 0
         if press:
             rising = pose_7[2] > obs.pose_7[2] + LIFT_RISE
             down = (pen_logit > 0) & ~rising
@@ -197,6 +228,6 @@ def make_planner(
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
         target_7 = jnp.concatenate([trans_3, pose_7[3:]])
         target_7 = jnp.where(jnp.all(jnp.isfinite(target_7)), target_7, obs.pose_7)
-        return target_7, dataclasses.replace(state, window=window)
+        return target_7, dataclasses.replace(state, window=window, clock=clock, pen_down=down)
 
     return planner

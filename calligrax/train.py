@@ -53,7 +53,17 @@ import optax
 from tqdm.auto import tqdm
 
 import calligrax
-from calligrax import augment, checkpoint, cli, glyphs, loss, model, normalize, plots, recordings
+from calligrax import (
+    augment,
+    checkpoint,
+    cli,
+    loss,
+    model,
+    normalize,
+    plots,
+    recordings,
+    strokes,
+)
 from calligrax.errors import CalligraxError, ConfigError
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "experiments" / "configs"
@@ -174,9 +184,10 @@ class TrainConfig:
 
     data: DataConfig = field(default_factory=DataConfig)
     # The CPU default: a window of 4 (not the model's 8) halves the encoder's work per sample;
-    # the glyph glimpse (an extension of the paper's model, see ModelConfig.glimpse) is on.
+    # the glyph glimpse and the stroke guide (extensions of the paper's model, see
+    # ModelConfig.glimpse and .stroke_guide) are on.
     model: model.ModelConfig = field(
-        default_factory=lambda: model.ModelConfig(window=4, glimpse=True)
+        default_factory=lambda: model.ModelConfig(window=4, glimpse=True, stroke_guide=True)
     )
     loss: loss.LossConfig = field(default_factory=loss.LossConfig)
     augment: augment.AugmentConfig = field(default_factory=augment.AugmentConfig)
@@ -399,10 +410,14 @@ class DeviceData:
         expert's command issued at step n - 1; `DataConfig.target`), or pose_Nx7's.
       pen_down_N: float32, 1.0 where the expert's command at frame n presses the pen (zeros
         for models without a pen head).
-      time_N: time inputs (`normalize.time_in` of k / control_hz).
+      time_N: time inputs (`normalize.time_in` of k / control_hz; with
+        `ModelConfig.stroke_guide`, of the seconds since the frame's stroke turn began).
       start_N: int32, index of the first frame of the frame's demonstration.
-      char_N: int32, index of the frame's character into glyph_CxGxG.
-      glyph_CxGxG: reference glyphs, float32 in [0, 1], 1 = ink.
+      char_N: int32, index of the frame's character into guides_CxSxGxG.
+      guide_N: int32, the frame's conditioning slot into guides_CxSxGxG (0 for whole-glyph
+        models; the stroke clock's index, `calligrax.strokes`, for stroke-guided ones).
+      guides_CxSxGxG: conditioning images per character (`strokes.guide_images`), float32 in
+        [0, 1], 1 = ink.
       norm: the normalization (for `normalize.glyph_uv`, the tip over the glyph).
     """
 
@@ -413,7 +428,8 @@ class DeviceData:
     time_N: jax.Array
     start_N: jax.Array
     char_N: jax.Array
-    glyph_CxGxG: jax.Array
+    guide_N: jax.Array
+    guides_CxSxGxG: jax.Array
     norm: normalize.Normalization
 
 
@@ -482,11 +498,6 @@ def ensure_demos(data: DataConfig, progress: bool = True) -> None:
     demos.generate(data.characters, data.per_character, data.demos, progress=progress)
 
 
-def glyph_image(char: str, size: int) -> np.ndarray:
-    """The reference glyph of `char`, (size, size) float32 in [0, 1], 1 = ink."""
-    return 1.0 - glyphs.render_reference(glyphs.load_glyph(char), size_px=size) / np.float32(255)
-
-
 def build_dataset(
     demos: Sequence[tuple[str, int, recordings.Demo]],
     cfg: TrainConfig,
@@ -506,7 +517,8 @@ def build_dataset(
     """
     size = cfg.model.image_size
     chars = list(cfg.data.characters)
-    refs, frames, poses, targets, pens, times, starts, char_ids = ([] for _ in range(8))
+    guided = cfg.model.stroke_guide
+    refs, frames, poses, targets, pens, times, starts, char_ids, guide_ids = ([] for _ in range(9))
     control_hz = None
     box = None
     start = 0
@@ -548,7 +560,15 @@ def build_dataset(
             )
         except recordings.RecordingError as e:
             raise ConfigError(f"{where}: {e}") from None
-        times.append(np.arange(demo.steps, dtype=np.float64) / control_hz)
+        steps = np.arange(demo.steps)
+        if guided:
+            # The stroke clock as the planner will hold it at each step (calligrax.strokes).
+            stroke_T, turn_start_T = strokes.count_strokes(pens[-1])
+            guide_ids.append(stroke_T)
+            times.append((steps - turn_start_T) / control_hz)
+        else:
+            guide_ids.append(np.zeros(demo.steps, np.int32))
+            times.append(steps / control_hz)
         starts.append(np.full(demo.steps, start, np.int32))
         char_ids.append(np.full(demo.steps, chars.index(c), np.int32))
         start += demo.steps
@@ -568,6 +588,8 @@ def build_dataset(
         box_size=box[1],
     )
 
+    slots = strokes.guide_slots(chars, guided)
+
     def indices(split: str) -> np.ndarray:
         found = [np.arange(r.start, r.start + r.steps - 1) for r in refs if r.split == split]
         return np.concatenate(found).astype(np.int32) if found else np.zeros(0, np.int32)
@@ -580,7 +602,10 @@ def build_dataset(
         time_N=normalize.time_in(norm, np.concatenate(times)),
         start_N=jnp.asarray(np.concatenate(starts)),
         char_N=jnp.asarray(np.concatenate(char_ids)),
-        glyph_CxGxG=jnp.asarray(np.stack([glyph_image(c, cfg.model.glyph_size) for c in chars])),
+        guide_N=jnp.asarray(np.minimum(np.concatenate(guide_ids), slots - 1), jnp.int32),
+        guides_CxSxGxG=jnp.asarray(
+            np.stack([strokes.guide_images(c, cfg.model.glyph_size, guided, slots) for c in chars])
+        ),
         norm=norm,
     )
     return Dataset(
@@ -614,7 +639,7 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
     return model.Batch(
         image_BxTxHxWx3=normalize.image_in(data.frames_NxHxWx3[idx_BxW]),
         pose_BxTx7=pose_BxTx7,
-        glyph_BxGxG=data.glyph_CxGxG[data.char_N[t_B]],
+        glyph_BxGxG=data.guides_CxSxGxG[data.char_N[t_B], data.guide_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
         pen_uv_Bx2=normalize.glimpse_uv(data.norm, pose_BxTx7[:, -1]),
         next_pose_Bx7=data.target_Nx7[t_B + 1],

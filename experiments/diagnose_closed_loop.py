@@ -31,7 +31,9 @@ def main() -> None:
 
     ckpt = checkpoint.load_checkpoint(args.checkpoint)
     engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=False))
-    agent = ev.policy_agent(ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz)
+    agent = ev.policy_agent(
+        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, [args.character]
+    )
     plan = ev.expert_reference(engine.model, glyphs.load_glyph(args.character), glyphs.WritingBox())
     steps = args.steps or plan.num_steps
     pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)

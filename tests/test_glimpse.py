@@ -11,7 +11,7 @@ import pytest
 from conftest import TINY_MODEL
 
 import calligrax  # noqa: F401  (sets the CPU XLA flags before jax starts)
-from calligrax import glyphs, model, normalize, policy
+from calligrax import glyphs, model, normalize, strokes
 from calligrax.errors import ConfigError
 
 NORM = normalize.Normalization(
@@ -39,7 +39,7 @@ def test_glyph_uv_inverts_the_writing_box():
 def test_glimpse_sees_the_stroke_under_the_pen_and_moves_with_it():
     g = 64
     glyph = glyphs.load_glyph("一")
-    image = jnp.asarray(policy.glyph_image("一", g))[None]
+    image = jnp.asarray(strokes.guide_images("一", g, False, 1))
     cfg = dataclasses.replace(GLIMPSE, glyph_size=g, glimpse_size=9)
     mid_uv = jnp.asarray(glyph.strokes[0].points_Nx2[len(glyph.strokes[0].points_Nx2) // 2] / 109)
     on = model.glimpse_samples(cfg, image, mid_uv[None])[0]

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import calligrax  # noqa: F401  (sets the CPU XLA flag before jax starts)
-from calligrax import glyphs, model, normalize, policy, sim
+from calligrax import glyphs, model, normalize, policy, sim, strokes
 from calligrax.errors import ConfigError
 
 HZ = 20.0
@@ -84,8 +84,8 @@ def _observations(step: int, pose_Bx7=None) -> sim.Observation:
     )
 
 
-def _glyphs_BxGxG() -> np.ndarray:
-    return np.stack([policy.glyph_image(c, CFG.glyph_size) for c in "一人永"])
+def _guides_BxSxGxG() -> np.ndarray:
+    return np.stack([policy.guide_stack(CFG, c) for c in "一人永"])
 
 
 def _with_head_bias(params, head, bias):
@@ -115,8 +115,9 @@ def _run_press(params, state, obs):
 def test_planner_equals_policy_step_on_hand_normalized_observation(params):
     planner = jax.jit(jax.vmap(policy.make_planner(params, CFG, NORM, HZ)))
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(params, CFG, s, o)[::2]))
-    glyph = _glyphs_BxGxG()
-    state = policy.initial_state(CFG, glyph)
+    guides = _guides_BxSxGxG()
+    glyph = guides[:, 0]
+    state = policy.initial_state(CFG, guides)
     ref_window = state.window
     for step in range(4):
         obs = _observations(step)
@@ -144,7 +145,7 @@ def test_planner_equals_policy_step_on_hand_normalized_observation(params):
 
 
 def test_first_step_fills_the_window_then_it_slides(params):
-    state = policy.initial_state(CFG, _glyphs_BxGxG())
+    state = policy.initial_state(CFG, _guides_BxSxGxG())
     assert state.window.mu_WxZ.shape == (B, CFG.window, CFG.latent_dim)
     _, s1 = _run(params, state, _observations(0))
     mu1 = np.asarray(s1.window.mu_WxZ)
@@ -164,7 +165,7 @@ def test_safety_box_by_hand():
 def test_diverging_translation_is_clamped_to_the_box(params):
     # Residual head: next normalized translation = last + bias. +-1000 std is far outside.
     far = _with_pose_bias(params, [1000.0, -1000.0, -1000.0, -2.0, 0.0, 0.0, 0.0])
-    target_Bx7, _ = _run(far, policy.initial_state(CFG, _glyphs_BxGxG()), _observations(0))
+    target_Bx7, _ = _run(far, policy.initial_state(CFG, _guides_BxSxGxG()), _observations(0))
     target_Bx7 = np.asarray(target_Bx7)
     np.testing.assert_allclose(target_Bx7[:, :3], np.tile([HI_3[0], LO_3[1], LO_3[2]], (B, 1)))
     # Quaternion (-2, 0, 0, 0) normalizes to -identity; canonicalized to +identity.
@@ -175,7 +176,7 @@ def test_box_grows_to_the_measured_tip_so_the_start_descends_instead_of_jumping(
     pose = np.tile([0.40, 0.0, 0.28, 1.0, 0.0, 0.0, 0.0], (B, 1))  # the home tip, 28 cm up
     for bias_z, want_z in ((1000.0, 0.28), (0.0, 0.28), (-1000.0, LO_3[2])):
         p = _with_pose_bias(params, [0.0, 0.0, bias_z, 1.0, 0.0, 0.0, 0.0])
-        target, _ = _run(p, policy.initial_state(CFG, _glyphs_BxGxG()), _observations(0, pose))
+        target, _ = _run(p, policy.initial_state(CFG, _guides_BxSxGxG()), _observations(0, pose))
         np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
         np.testing.assert_allclose(np.asarray(target)[:, :2], pose[:, :2], atol=1e-6)
 
@@ -199,7 +200,7 @@ def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
         (sink, 5.0, pressed_z),
     ):
         p = _with_head_bias(model_p, "pen_decoder", [logit])
-        target, _ = _run_press(p, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+        target, _ = _run_press(p, policy.initial_state(CFG, _guides_BxSxGxG()), obs)
         np.testing.assert_allclose(np.asarray(target)[:, 2], want_z, atol=1e-6)
         np.testing.assert_allclose(
             np.asarray(target)[:, :2], np.asarray(obs.pose_7)[:, :2], atol=1e-6
@@ -211,7 +212,7 @@ def test_a_predicted_rise_lifts_the_pen_whatever_the_head_says(params):
     rise = _with_pose_bias(params, [0.0, 0.0, 10.0, 1.0, 0.0, 0.0, 0.0])
     rise = _with_head_bias(rise, "pen_decoder", [5.0])  # "pressed"
     obs = _observations(1)
-    target, _ = _run_press(rise, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+    target, _ = _run_press(rise, policy.initial_state(CFG, _guides_BxSxGxG()), obs)
     np.testing.assert_allclose(
         np.asarray(target)[:, 2], np.asarray(obs.pose_7)[:, 2] + 0.008, atol=1e-5
     )
@@ -220,7 +221,7 @@ def test_a_predicted_rise_lifts_the_pen_whatever_the_head_says(params):
 def test_non_finite_prediction_holds_the_measured_pose(params):
     nan = _with_pose_bias(params, [np.nan, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
     obs = _observations(2)
-    target, _ = _run(nan, policy.initial_state(CFG, _glyphs_BxGxG()), obs)
+    target, _ = _run(nan, policy.initial_state(CFG, _guides_BxSxGxG()), obs)
     np.testing.assert_array_equal(np.asarray(target), np.asarray(obs.pose_7))
 
 
@@ -229,15 +230,17 @@ def test_wrong_sizes_and_rates_raise(params):
         planner = jax.vmap(policy.make_planner(params, CFG, NORM, HZ))
         bad = _observations(0)
         bad = sim.Observation(jnp.zeros((B, 24, 24, 3), jnp.uint8), bad.pose_7, bad.step)
-        jax.jit(planner)(policy.initial_state(CFG, _glyphs_BxGxG()), bad)
-    with pytest.raises(ConfigError, match=r"\(B, 16, 16\)"):
-        policy.initial_state(CFG, np.zeros((B, 32, 32), np.float32))
+        jax.jit(planner)(policy.initial_state(CFG, _guides_BxSxGxG()), bad)
+    with pytest.raises(ConfigError, match=r"\(B, S, 16, 16\)"):
+        policy.initial_state(CFG, np.zeros((B, 1, 32, 32), np.float32))
+    with pytest.raises(ConfigError, match="takes 1 guide per seed, not 2"):
+        policy.initial_state(CFG, np.zeros((B, 2, 16, 16), np.float32))
     with pytest.raises(ConfigError, match="control_hz=0"):
         policy.make_planner(params, CFG, NORM, 0.0)
 
 
 def test_glyph_image_is_ink_one_on_zero():
-    g = policy.glyph_image("一", 32)
+    (g,) = policy.guide_stack(dataclasses.replace(CFG, glyph_size=32), "一")
     assert g.shape == (32, 32) and g.dtype == np.float32
     assert g.min() >= 0.0 and g.max() <= 1.0 and g.max() > 0.9
     # Inverse of the raw rendering (dark ink 0 on white 255).
@@ -258,7 +261,7 @@ def test_random_policy_plugs_into_the_engine(params):
         sim.RolloutConfig(chunk=5, render=render.RenderConfig(16, 16, shadows=False)),
     )
     planner = policy.make_planner(params, CFG, NORM, engine.cfg.control_hz)
-    state = policy.initial_state(CFG, _glyphs_BxGxG()[:2])
+    state = policy.initial_state(CFG, _guides_BxSxGxG()[:2])
     out = engine.rollout(planner, state, engine.perturbations([0, 1], 0.0, 1.0), 6)
     assert out.target_BxTx7.shape == (2, 6, 7) and out.image_BxTxHxWx3.shape == (2, 6, 16, 16, 3)
     assert np.all(np.isfinite(out.pose_BxTx7)) and np.all(np.isfinite(out.target_BxTx7))
@@ -266,3 +269,42 @@ def test_random_policy_plugs_into_the_engine(params):
     tip, target = out.pose_BxTx7[:, :-1, :3], out.target_BxTx7[:, 1:, :3]
     assert np.all(target >= np.minimum(LO_3, tip) - 1e-6)
     assert np.all(target <= np.maximum(HI_3, tip) + 1e-6)
+
+
+def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(params):
+    cfg = dataclasses.replace(CFG, stroke_guide=True)
+    # The pose head keeps its random weights (its xy depends on the guide) but sinks in z, so
+    # no "rise" overrides the forced pen head.
+    dec = dict(params["pose_decoder"])
+    last = f"dense_{len(dec) - 1}"
+    dec[last] = {**dec[last], "b": dec[last]["b"].at[2].set(-10.0)}
+    sinking = {**params, "pose_decoder": dec}
+    down, up = (_with_head_bias(sinking, "pen_decoder", [v]) for v in (10.0, -10.0))
+    forced = [0, 1, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 0, 0, 0]  # a 1-step blip at 9
+    slots = 6
+    guides = np.stack([policy.guide_stack(cfg, c, slots) for c in "一人永"])
+    planner = jax.jit(lambda p, s, o: jax.vmap(policy.make_planner(p, cfg, NORM_PRESS, HZ))(s, o))
+    reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(sinking, cfg, s, o)[::2]))
+    state = policy.initial_state(cfg, guides)
+    ref_window = state.window
+    flags = [False]  # the clock sees the press that produced the frame: the last decision
+    for step, d in enumerate(forced):
+        obs = _observations(step)
+        target, state = planner(down if d else up, state, obs)
+        flags.append(bool(np.asarray(state.pen_down)[0]))
+        assert np.all(np.asarray(state.pen_down) == bool(d))
+        index, start = (a[step] for a in strokes.count_strokes(flags[: step + 1]))
+        np.testing.assert_array_equal(state.clock.index, index)
+        np.testing.assert_array_equal(state.clock.start_step, start)
+        pose = np.asarray(obs.pose_7)
+        hand = model.Observation(
+            image_HxWx3=jnp.asarray(np.asarray(obs.image_HxWx3, np.float32) / 255.0),
+            pose_7=jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1)),
+            glyph_GxG=jnp.asarray(guides[:, min(index, slots - 1)]),
+            time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
+        )
+        want, ref_window = reference(ref_window, hand)
+        got_xy = np.asarray(target)[:, :2]
+        np.testing.assert_allclose(got_xy, normalize.pose_out(NORM, want)[:, :2], atol=2e-5)
+    # Two strokes counted (the first from frame 8, the blip ignored, the second ends at 19).
+    assert int(np.asarray(state.clock.index)[0]) == 2

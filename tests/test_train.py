@@ -138,8 +138,11 @@ def test_named_configs_are_the_paper_ablations():
     assert dataclasses.replace(default, name="x") == dataclasses.replace(
         train.TrainConfig(), name="x"
     )
-    # The full preset with the default's glimpse (TrainConfig's model turns it on).
-    assert train.resolve_config(["full"]).model == model.ModelConfig.full(glimpse=True)
+    # The full preset with the default's glimpse and stroke guide (TrainConfig's model turns
+    # them on).
+    assert train.resolve_config(["full"]).model == model.ModelConfig.full(
+        glimpse=True, stroke_guide=True
+    )
     expect = {
         "ablation_uni_lstm": ("model", "bidirectional", False),
         "ablation_no_vae": ("model", "variational", False),
@@ -177,7 +180,8 @@ def test_windows_repeat_the_first_frame_before_the_start():
         time_N=jnp.arange(n, dtype=jnp.float32),
         start_N=jnp.array([0, 0, 0, 0, 4, 4, 4, 4], jnp.int32),
         char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
-        glyph_CxGxG=jnp.stack([jnp.zeros((2, 2)), jnp.ones((2, 2))]),
+        guide_N=jnp.zeros(n, jnp.int32),
+        guides_CxSxGxG=jnp.stack([jnp.zeros((1, 2, 2)), jnp.ones((1, 2, 2))]),
         norm=normalize.Normalization(pose_mean_3=jnp.zeros(3), pose_std_3=jnp.full(3, 0.01)),
     )
     batch = jax.jit(train.gather_batch, static_argnums=2)(data, jnp.array([0, 2, 5], jnp.int32), 3)
@@ -240,11 +244,32 @@ def test_dataset_split_normalization_and_indices(dataset):
     np.testing.assert_allclose(
         np.asarray(dataset.device.time_N[:3]), np.array([0, 0.05, 0.1]) / 10, rtol=1e-6
     )
-    glyph = np.asarray(dataset.device.glyph_CxGxG)
-    for c, g in zip(CHARS, glyph, strict=True):  # ink = 1 - paper brightness
+    glyph = np.asarray(dataset.device.guides_CxSxGxG)
+    assert glyph.shape == (len(CHARS), 1, SIZE, SIZE)  # whole-glyph model: one guide
+    np.testing.assert_array_equal(dataset.device.guide_N, 0)
+    for c, g in zip(CHARS, glyph[:, 0], strict=True):  # ink = 1 - paper brightness
         ref = glyphs.render_reference(glyphs.load_glyph(c), size_px=SIZE).astype(np.float32)
         np.testing.assert_allclose(g, 1 - ref / 255, atol=1e-6)
         assert g.max() > 0.2 and g.min() == 0
+
+
+def test_stroke_guided_dataset_conditions_each_frame_on_its_stroke(demos_dir):
+    data = train.load_dataset(
+        tiny_config(demos_dir, o="model.stroke_guide=true", p="model.pen_head=true"),
+        progress=False,
+    ).device
+    # Pressed at frames 3-7, up from 8: the second stroke's turn begins at the third lifted
+    # frame, 10 (strokes.UP_STEPS = 3), and the time input restarts there.
+    np.testing.assert_array_equal(data.guide_N[:T], [0] * 10 + [1, 1])
+    seconds = np.r_[np.arange(10), 0, 1] / 20.0
+    np.testing.assert_allclose(np.asarray(data.time_N[:T]), seconds / 10, rtol=1e-6, atol=1e-9)
+    # Guides: 人 has 2 strokes -> 3 slots each; 一's second and third are blank.
+    guides = np.asarray(data.guides_CxSxGxG)
+    assert guides.shape == (2, 3, SIZE, SIZE)
+    assert guides[0, 0].max() > 0.1 and guides[0, 1:].max() == 0  # thin at 16 px
+    assert guides[1, 1].max() > 0.1 and guides[1, 2].max() == 0
+    batch = jax.jit(train.gather_batch, static_argnums=2)(data, jnp.asarray([9, 10]), 3)
+    np.testing.assert_array_equal(batch.glyph_BxGxG, guides[0, [0, 1]])
 
 
 def test_image_size_mismatch_is_refused(demos_dir):

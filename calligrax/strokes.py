@@ -1,0 +1,154 @@
+"""Which stroke the pen is on: the stroke clock and the images the policy is conditioned on.
+
+A policy with `ModelConfig.stroke_guide` is shown, instead of the whole reference glyph, the
+one stroke it is writing or about to write (`glyphs.render_stroke_guides`: the stroke alone,
+shaded from its start to its end), and its time input counts from when that stroke's turn
+began instead of from the episode's start. Why: conditioned on the whole character, a
+five-character policy wrote the first stroke and then lost the order; it went to strokes
+already written or between two (measured, `experiments/diagnose_closed_loop.py`). Global time
+says which stroke is due only while the closed loop keeps the expert's pace, and it does not
+once a stroke has gone slower. Counting strokes from the pen's own presses keeps the order
+whatever the pace. (An extension of the paper's model, which sees the whole character.)
+
+The count, the same in training and online
+------------------------------------------
+`advance` takes one pen flag a step: in training the expert's commanded pen-down flag of
+frame t (`recordings.expert_pen_down`), online the planner's own press decision of the step
+before (the command that produced frame t). A stroke's turn ends, and the next one's begins,
+once the pen has been down for at least `MIN_DOWN_STEPS` steps in a row and then up for
+`UP_STEPS` steps in a row. The two thresholds ignore a one-step flicker of the pen head: a
+blip down while hovering must not count as a stroke written, a blip up inside a stroke must
+not skip the rest of it. The expert's strokes are pressed for at least 9 steps and its
+travel between strokes lasts at least 8, so on its flags the count is exactly its stroke
+order (tested against the expert plan's stroke ids).
+
+The guide stack of a character holds its S strokes and then blanks: index S (after the last
+stroke: nothing left to write) and beyond are all zeros, so the policy learns to stay up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calligrax import glyphs
+from calligrax.errors import ConfigError
+
+MIN_DOWN_STEPS = 3
+"""Consecutive pressed steps before a press counts as writing the stroke."""
+UP_STEPS = 3
+"""Consecutive lifted steps after writing before the next stroke's turn begins."""
+GUIDE_FADE = 0.5
+"""A guide's ink goes from 1 at the stroke's start to 1 - GUIDE_FADE at its end."""
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StrokeClock:
+    """Where the writing is (int32 scalars; leading axes when batched).
+
+    Attributes:
+      index: the stroke being written or approached, from 0 (== S after the last stroke).
+      start_step: the step at which this stroke's turn began (0 for the first stroke).
+      down_steps: consecutive pressed steps up to now.
+      up_steps: consecutive lifted steps up to now.
+      wrote: 1 once this stroke has been pressed for MIN_DOWN_STEPS steps in a row.
+    """
+
+    index: jax.Array
+    start_step: jax.Array
+    down_steps: jax.Array
+    up_steps: jax.Array
+    wrote: jax.Array
+
+
+def init_clock() -> StrokeClock:
+    """The clock at the start of an episode: stroke 0, from step 0, pen up."""
+    zero = jnp.zeros((), jnp.int32)
+    return StrokeClock(zero, zero, zero, zero, zero)
+
+
+def advance(clock: StrokeClock, pen_down: jax.Array, step: jax.Array) -> StrokeClock:
+    """The clock after seeing the pen flag of control step `step` (see the module docstring).
+
+    Args:
+      clock: the clock after step - 1.
+      pen_down: bool scalar, the pen is pressed at this step.
+      step: int scalar, this step's index (where a new stroke's turn starts).
+    """
+    down = jnp.asarray(pen_down, bool)
+    down_steps = jnp.where(down, clock.down_steps + 1, 0)
+    up_steps = jnp.where(down, 0, clock.up_steps + 1)
+    wrote = jnp.where(down_steps >= MIN_DOWN_STEPS, 1, clock.wrote)
+    turn = (wrote == 1) & (up_steps >= UP_STEPS)
+    return StrokeClock(
+        index=clock.index + turn.astype(jnp.int32),
+        start_step=jnp.where(turn, jnp.asarray(step, jnp.int32), clock.start_step),
+        down_steps=down_steps.astype(jnp.int32),
+        up_steps=up_steps.astype(jnp.int32),
+        wrote=jnp.where(turn, 0, wrote).astype(jnp.int32),
+    )
+
+
+@jax.jit
+def _count(pen_down_T: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def body(clock, xs):
+        down, step = xs
+        clock = advance(clock, down, step)
+        return clock, (clock.index, clock.start_step)
+
+    steps_T = jnp.arange(pen_down_T.shape[0], dtype=jnp.int32)
+    _, out = jax.lax.scan(body, init_clock(), (pen_down_T, steps_T))
+    return out
+
+
+def count_strokes(pen_down_T) -> tuple[np.ndarray, np.ndarray]:
+    """The clock over a recorded episode: (index_T, start_step_T), int32.
+
+    index_T[t] and start_step_T[t] are the clock after frame t's flag, what the planner holds
+    when it acts at step t (`calligrax.policy`).
+    """
+    flags = np.asarray(pen_down_T, bool)
+    if flags.ndim != 1:
+        raise ConfigError(f"pen_down_T has shape {flags.shape}: expected (T,)")
+    if flags.size == 0:
+        return np.zeros(0, np.int32), np.zeros(0, np.int32)
+    index, start = _count(jnp.asarray(flags))
+    return np.asarray(index), np.asarray(start)
+
+
+def guide_slots(chars, stroke_guide: bool) -> int:
+    """S: guide images per character for `chars`: the most strokes + 1 blank, or 1 (glyph)."""
+    if not stroke_guide:
+        return 1
+    return 1 + max(glyphs.load_glyph(c).num_strokes for c in chars)
+
+
+def guide_images(char: str, size: int, stroke_guide: bool, slots: int) -> np.ndarray:
+    """The conditioning images of `char`: (slots, size, size) float32 in [0, 1], 1 = ink.
+
+    stroke_guide False: slot 0 is the whole reference glyph (`glyphs.render_reference`), the
+    paper-style conditioning, and `slots` must be 1. True: slot i is stroke i's guide
+    (`glyphs.render_stroke_guides`), the slots after the last stroke are blank.
+
+    Raises:
+      UnknownCharacterError: `char` has no KanjiVG file.
+      ConfigError: fewer slots than the character's strokes + 1.
+    """
+    glyph = glyphs.load_glyph(char)
+    if not stroke_guide:
+        if slots != 1:
+            raise ConfigError(f"a whole-glyph conditioning has 1 slot, not {slots}")
+        image = glyphs.render_reference(glyph, size_px=size)
+        return (1.0 - image.astype(np.float32) / 255.0)[None].astype(np.float32)
+    if slots < glyph.num_strokes + 1:
+        raise ConfigError(
+            f"{char!r} has {glyph.num_strokes} strokes: its guides need >= "
+            f"{glyph.num_strokes + 1} slots, not {slots}"
+        )
+    out = np.zeros((slots, size, size), np.float32)
+    out[: glyph.num_strokes] = glyphs.render_stroke_guides(glyph, size, fade=GUIDE_FADE)
+    return out
