@@ -18,9 +18,13 @@ before (the command that produced frame t). A stroke's turn ends, and the next o
 once the pen has been down for at least `MIN_DOWN_STEPS` steps in a row and then up for
 `UP_STEPS` steps in a row. The two thresholds ignore a one-step flicker of the pen head: a
 blip down while hovering must not count as a stroke written, a blip up inside a stroke must
-not skip the rest of it. The expert's strokes are pressed for at least 9 steps and its
-travel between strokes lasts at least 8, so on its flags the count is exactly its stroke
-order (tested against the expert plan's stroke ids).
+not skip the rest of it. In the 100 default demonstrations every stroke is pressed for at
+least 10 steps and the pen is up for at least 16 between two, so on the expert's flags the
+count is exactly its stroke order (tested against the expert plan's stroke ids).
+
+The window's older encoder means were computed, online, with the guide and time of their own
+step, while a training window encodes every frame with its last frame's guide; the two
+differ only in the W - 1 steps after a turn begins, with the pen in the air.
 
 The guide stack of a character holds its S strokes and then blanks: index S (after the last
 stroke: nothing left to write) and beyond are all zeros, so the policy learns to stay up.
