@@ -135,6 +135,9 @@ class ModelConfig:
         on the whole character, a five-character policy wrote the first stroke and then lost
         the stroke order. Needs `pen_head` (the count is of presses). Not the paper's (an
         extension; False is the paper's whole-character conditioning).
+      stroke_time: what a stroke-guided policy's time input counts: "turn" (since the
+        stroke's turn began) or "phase" (since the pen was last pressed or lifted); see
+        `strokes.TIME_MODES`.
     """
 
     image_size: int = 64
@@ -162,6 +165,7 @@ class ModelConfig:
     glimpse_stride: float = 1.0
     glimpse_dim: int = 64
     stroke_guide: bool = False
+    stroke_time: str = "turn"
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -186,6 +190,10 @@ class ModelConfig:
                 raise ConfigError(f"ModelConfig.{name}={getattr(self, name)}: must be >= 1")
         if not self.glimpse_stride > 0:
             raise ConfigError(f"ModelConfig.glimpse_stride={self.glimpse_stride}: must be > 0")
+        if self.stroke_time not in ("turn", "phase"):  # strokes.TIME_MODES
+            raise ConfigError(
+                f"ModelConfig.stroke_time={self.stroke_time!r}: must be one of turn, phase"
+            )
         if self.stroke_guide and not self.pen_head:
             raise ConfigError(
                 "ModelConfig.stroke_guide counts the pen head's presses: set pen_head"

@@ -199,7 +199,8 @@ def make_planner(
         clock = strokes.advance(state.clock, state.pen_down, obs.step)
         if guided:
             guide_GxG = state.guides_SxGxG[jnp.minimum(clock.index, last_slot)]
-            seconds = (obs.step - clock.start_step).astype(jnp.float32) / control_hz
+            steps = strokes.clock_steps(clock, obs.step, model_cfg.stroke_time)
+            seconds = steps.astype(jnp.float32) / control_hz
         else:
             guide_GxG = state.guides_SxGxG[0]
             seconds = obs.step.astype(jnp.float32) / control_hz

@@ -97,31 +97,46 @@ def advance(clock: StrokeClock, pen_down: jax.Array, step: jax.Array) -> StrokeC
     )
 
 
+TIME_MODES = ("turn", "phase")
+"""What a stroke-guided policy's time input counts (`ModelConfig.stroke_time`): "turn", the
+steps since this stroke's turn began; "phase", the steps the pen has been in its current
+state, pressed or lifted (while pressed: since the press began, where the expert's motion
+along the stroke is a function of that time; while lifted: since the lift, or since the
+episode's start before the first stroke)."""
+
+
+def clock_steps(clock: StrokeClock, step, mode: str):
+    """The time input of a stroke-guided policy at `step`, in control steps (see TIME_MODES)."""
+    if mode == "turn":
+        return step - clock.start_step
+    if mode == "phase":
+        return clock.down_steps + clock.up_steps  # one of the two is 0
+    raise ConfigError(f"stroke time mode {mode!r}: must be one of {', '.join(TIME_MODES)}")
+
+
 @jax.jit
-def _count(pen_down_T: jax.Array) -> tuple[jax.Array, jax.Array]:
+def _count(pen_down_T: jax.Array) -> StrokeClock:
     def body(clock, xs):
         down, step = xs
         clock = advance(clock, down, step)
-        return clock, (clock.index, clock.start_step)
+        return clock, clock
 
     steps_T = jnp.arange(pen_down_T.shape[0], dtype=jnp.int32)
-    _, out = jax.lax.scan(body, init_clock(), (pen_down_T, steps_T))
-    return out
+    return jax.lax.scan(body, init_clock(), (pen_down_T, steps_T))[1]
 
 
-def count_strokes(pen_down_T) -> tuple[np.ndarray, np.ndarray]:
-    """The clock over a recorded episode: (index_T, start_step_T), int32.
+def count_strokes(pen_down_T) -> StrokeClock:
+    """The clock over a recorded episode: a `StrokeClock` of (T,) int32 NumPy arrays.
 
-    index_T[t] and start_step_T[t] are the clock after frame t's flag, what the planner holds
-    when it acts at step t (`calligrax.policy`).
+    Entry t is the clock after frame t's flag, what the planner holds when it acts at step t
+    (`calligrax.policy`).
     """
     flags = np.asarray(pen_down_T, bool)
     if flags.ndim != 1:
         raise ConfigError(f"pen_down_T has shape {flags.shape}: expected (T,)")
     if flags.size == 0:
-        return np.zeros(0, np.int32), np.zeros(0, np.int32)
-    index, start = _count(jnp.asarray(flags))
-    return np.asarray(index), np.asarray(start)
+        return jax.tree.map(lambda _: np.zeros(0, np.int32), init_clock())
+    return jax.tree.map(np.asarray, _count(jnp.asarray(flags)))
 
 
 def guide_slots(chars, stroke_guide: bool) -> int:

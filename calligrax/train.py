@@ -411,7 +411,7 @@ class DeviceData:
       pen_down_N: float32, 1.0 where the expert's command at frame n presses the pen (zeros
         for models without a pen head).
       time_N: time inputs (`normalize.time_in` of k / control_hz; with
-        `ModelConfig.stroke_guide`, of the seconds since the frame's stroke turn began).
+        `ModelConfig.stroke_guide`, of the stroke clock's time, `strokes.clock_steps`).
       start_N: int32, index of the first frame of the frame's demonstration.
       char_N: int32, index of the frame's character into guides_CxSxGxG.
       guide_N: int32, the frame's conditioning slot into guides_CxSxGxG (0 for whole-glyph
@@ -563,9 +563,9 @@ def build_dataset(
         steps = np.arange(demo.steps)
         if guided:
             # The stroke clock as the planner will hold it at each step (calligrax.strokes).
-            stroke_T, turn_start_T = strokes.count_strokes(pens[-1])
-            guide_ids.append(stroke_T)
-            times.append((steps - turn_start_T) / control_hz)
+            clock_T = strokes.count_strokes(pens[-1])
+            guide_ids.append(clock_T.index)
+            times.append(strokes.clock_steps(clock_T, steps, cfg.model.stroke_time) / control_hz)
         else:
             guide_ids.append(np.zeros(demo.steps, np.int32))
             times.append(steps / control_hz)

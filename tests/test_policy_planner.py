@@ -293,7 +293,8 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(para
         target, state = planner(down if d else up, state, obs)
         flags.append(bool(np.asarray(state.pen_down)[0]))
         assert np.all(np.asarray(state.pen_down) == bool(d))
-        index, start = (a[step] for a in strokes.count_strokes(flags[: step + 1]))
+        clock = strokes.count_strokes(flags[: step + 1])
+        index, start = clock.index[step], clock.start_step[step]
         np.testing.assert_array_equal(state.clock.index, index)
         np.testing.assert_array_equal(state.clock.start_step, start)
         pose = np.asarray(obs.pose_7)

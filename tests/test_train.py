@@ -263,6 +263,13 @@ def test_stroke_guided_dataset_conditions_each_frame_on_its_stroke(demos_dir):
     np.testing.assert_array_equal(data.guide_N[:T], [0] * 10 + [1, 1])
     seconds = np.r_[np.arange(10), 0, 1] / 20.0
     np.testing.assert_allclose(np.asarray(data.time_N[:T]), seconds / 10, rtol=1e-6, atol=1e-9)
+    # The "phase" clock: how long the pen has been up (frames 0-2, 8-11) or down (3-7).
+    phase = train.load_dataset(
+        tiny_config(demos_dir, o="model.stroke_guide=true", t="model.stroke_time=phase"),
+        progress=False,
+    ).device.time_N[:T]
+    seconds = np.r_[1, 2, 3, 1, 2, 3, 4, 5, 1, 2, 3, 4] / 20.0
+    np.testing.assert_allclose(np.asarray(phase), seconds / 10, rtol=1e-6, atol=1e-9)
     # Guides: 人 has 2 strokes -> 3 slots each; 一's second and third are blank.
     guides = np.asarray(data.guides_CxSxGxG)
     assert guides.shape == (2, 3, SIZE, SIZE)
