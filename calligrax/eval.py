@@ -221,8 +221,12 @@ def policy_agent(
 
     def initial_state(char: str, batch: int) -> policy.PlannerState:
         need = strokes.guide_slots([char], model_cfg.stroke_guide)
-        guides = policy.guide_stack(model_cfg, char, max(need, slots or 0))
-        return policy.initial_state(model_cfg, np.broadcast_to(guides, (batch, *guides.shape)))
+        guides, starts = policy.guide_stack(model_cfg, char, max(need, slots or 0))
+        return policy.initial_state(
+            model_cfg,
+            np.broadcast_to(guides, (batch, *guides.shape)),
+            np.broadcast_to(starts, (batch, *starts.shape)),
+        )
 
     return Agent("policy", planner, initial_state)
 

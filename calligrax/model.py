@@ -138,6 +138,13 @@ class ModelConfig:
       stroke_time: what a stroke-guided policy's time input counts: "turn" (since the
         stroke's turn began) or "phase" (since the pen was last pressed or lifted); see
         `strokes.TIME_MODES`.
+      stroke_start: the pose and pen decoders also see the offset from the pen to the start
+        of the guide's stroke over the glyph (`Batch.to_start_Bx2`,
+        `normalize.offset_to_uv`). Why: with the stroke guide alone a five-character policy
+        kept the order but went to the wrong place to begin some strokes (あ's third: it
+        began in the middle of the loop). The guide image tells the start only through a
+        global embedding of 21 training images; the offset is a local, character-independent
+        cue. Needs `stroke_guide`; not the paper's.
     """
 
     image_size: int = 64
@@ -166,6 +173,7 @@ class ModelConfig:
     glimpse_dim: int = 64
     stroke_guide: bool = False
     stroke_time: str = "turn"
+    stroke_start: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -194,6 +202,8 @@ class ModelConfig:
             raise ConfigError(
                 f"ModelConfig.stroke_time={self.stroke_time!r}: must be one of turn, phase"
             )
+        if self.stroke_start and not (self.stroke_guide and self.pose_skip):
+            raise ConfigError("ModelConfig.stroke_start needs stroke_guide and pose_skip")
         if self.stroke_guide and not self.pen_head:
             raise ConfigError(
                 "ModelConfig.stroke_guide counts the pen head's presses: set pen_head"
@@ -252,6 +262,8 @@ class Batch:
       pen_uv_Bx2: where the glimpse looks: where the last pose's tip is over the glyph, or off
         it when the pen is high (`normalize.glimpse_uv`); needed by `ModelConfig.glimpse`
         models.
+      to_start_Bx2: the offset from the last pose's tip to the start of the guide's stroke over
+        the glyph (`normalize.offset_to_uv`); needed by `ModelConfig.stroke_start` models.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
       next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
@@ -262,6 +274,7 @@ class Batch:
     glyph_BxGxG: jax.Array
     time_BxT: jax.Array
     pen_uv_Bx2: jax.Array | None = None
+    to_start_Bx2: jax.Array | None = None
     next_pose_Bx7: jax.Array | None = None
     next_image_BxHxWx3: jax.Array | None = None
     next_pen_down_B: jax.Array | None = None
@@ -278,6 +291,8 @@ class Observation:
       glyph_GxG: reference glyph, float32 in [0, 1], 1 = ink.
       time: scalar, seconds since the episode's start / 10.
       pen_uv_2: where the glimpse looks (`normalize.glimpse_uv`); `glimpse` models.
+      to_start_2: the offset to the stroke's start (`Batch.to_start_Bx2`); `stroke_start`
+        models.
     """
 
     image_HxWx3: jax.Array
@@ -285,6 +300,7 @@ class Observation:
     glyph_GxG: jax.Array
     time: jax.Array
     pen_uv_2: jax.Array | None = None
+    to_start_2: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -335,7 +351,12 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     # The pose head starts near "no motion, pen straight down": tiny last-layer weights, and the
     # quaternion bias at the identity (the pen-down orientation, see common conventions), so
     # the unit normalization never starts near the zero vector, where its gradient blows up.
-    pose_in = z + (7 + cfg.glyph_dim if cfg.pose_skip else 0) + cfg.glimpse * cfg.glimpse_dim
+    pose_in = (
+        z
+        + (7 + cfg.glyph_dim if cfg.pose_skip else 0)
+        + cfg.glimpse * cfg.glimpse_dim
+        + 2 * cfg.stroke_start
+    )
     k_pose, k_pen = jax.random.split(k_pose)
     pose_decoder = nn.init_mlp(k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
     last = f"dense_{len(pose_decoder) - 1}"
@@ -437,17 +458,26 @@ def _condition(
     glyph_BxE: jax.Array,
     glyph_BxGxG: jax.Array,
     pen_uv_Bx2: jax.Array | None,
+    to_start_Bx2: jax.Array | None = None,
 ) -> jax.Array:
-    """The decoders' conditioning: the glyph embedding, and with `cfg.glimpse` the glimpse's."""
-    if not cfg.glimpse:
-        return glyph_BxE
-    if pen_uv_Bx2 is None:
-        raise ConfigError("a ModelConfig.glimpse model needs the pen's glyph position (pen_uv)")
-    patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)
-    feature = nn.mlp(
-        params["glimpse_encoder"], 2.0 * patch_BxKxK.reshape(patch_BxKxK.shape[0], -1) - 1.0
-    )
-    return jnp.concatenate([glyph_BxE, feature], axis=-1)
+    """The decoders' conditioning: the glyph embedding, with `cfg.glimpse` the glimpse's
+    feature, with `cfg.stroke_start` the offset to the stroke's start."""
+    parts = [glyph_BxE]
+    if cfg.glimpse:
+        if pen_uv_Bx2 is None:
+            raise ConfigError("a ModelConfig.glimpse model needs the pen's glyph position (pen_uv)")
+        patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)
+        parts.append(
+            nn.mlp(
+                params["glimpse_encoder"],
+                2.0 * patch_BxKxK.reshape(patch_BxKxK.shape[0], -1) - 1.0,
+            )
+        )
+    if cfg.stroke_start:
+        if to_start_Bx2 is None:
+            raise ConfigError("a ModelConfig.stroke_start model needs the offset to_start")
+        parts.append(to_start_Bx2)
+    return jnp.concatenate(parts, axis=-1) if len(parts) > 1 else glyph_BxE
 
 
 def _encode_with_glyph(
@@ -626,7 +656,9 @@ def policy_apply(
         z_next = predict_latent(params, cfg, z, glyph_BxE)
     with jax.named_scope("decoders"):
         last_pose = batch.pose_BxTx7[:, -1]
-        cond_BxE = _condition(params, cfg, glyph_BxE, batch.glyph_BxGxG, batch.pen_uv_Bx2)
+        cond_BxE = _condition(
+            params, cfg, glyph_BxE, batch.glyph_BxGxG, batch.pen_uv_Bx2, batch.to_start_Bx2
+        )
         next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
         out = {
@@ -682,7 +714,8 @@ def policy_step(
     mu_WxZ = jnp.where(state.count == 0, jnp.broadcast_to(mu_Z, slid.shape), slid)
     z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
     uv = None if obs.pen_uv_2 is None else obs.pen_uv_2[None]
-    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv)
+    to_start = None if obs.to_start_2 is None else obs.to_start_2[None]
+    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start)
     pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0])
     if cfg.pen_head:
         pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0]

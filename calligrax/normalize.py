@@ -136,6 +136,19 @@ def glyph_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
     return jnp.stack([u, v], axis=-1)
 
 
+OFFSET_SCALE = 10.0
+"""`offset_to_uv` is in units of a tenth of the writing box (10 mm for the default box)."""
+
+
+def offset_to_uv(norm: Normalization, pose_n_x7: jax.Array, target_uv_x2: jax.Array) -> jax.Array:
+    """From the tip over the glyph (`glyph_uv`) to `target_uv_x2`, (..., 2), O(1) numbers.
+
+    (target_uv - glyph_uv(pose)) * OFFSET_SCALE: (du, dv) in tenths of the box, u towards the
+    character's right, v towards its bottom.
+    """
+    return (jnp.asarray(target_uv_x2) - glyph_uv(norm, pose_n_x7)) * OFFSET_SCALE
+
+
 GLIMPSE_MAX_HEIGHT = 0.02
 """Above `press_z` + this (m; 18.5 mm over the paper, the expert travels at 12 mm) the glimpse
 sees nothing (`glimpse_uv`)."""

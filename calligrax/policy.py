@@ -77,6 +77,8 @@ class PlannerState:
       guides_SxGxG: the conditioning images of the character to write
         (`strokes.guide_images`), float32 in [0, 1], 1 = ink: the whole glyph (S = 1), or,
         with `ModelConfig.stroke_guide`, one per stroke and blanks after the last.
+      starts_Sx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
+        read by `ModelConfig.stroke_start` models).
       clock: which stroke's turn it is (`strokes.StrokeClock`; only stroke-guided models
         read it).
       pen_down: bool, the planner's press decision of the last step (the pen flag the clock
@@ -85,6 +87,7 @@ class PlannerState:
 
     window: model.WindowState
     guides_SxGxG: jax.Array
+    starts_Sx2: jax.Array
     clock: strokes.StrokeClock
     pen_down: jax.Array
 
@@ -100,12 +103,16 @@ LIFT_RISE = 0.0003
 Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft contact)."""
 
 
-def guide_stack(model_cfg: model.ModelConfig, char: str, slots: int | None = None) -> np.ndarray:
-    """The conditioning images of `char` for this policy, (S, G, G) float32, 1 = ink.
+def guide_stack(
+    model_cfg: model.ModelConfig, char: str, slots: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2), float32.
 
-    Row 0 is the character's top, column 0 its left (`glyphs.render_reference`). S is 1 (the
-    whole glyph) or, for a stroke-guided model, `slots` (default: the strokes + 1 blank); pad
-    every character of one rollout batch to the same S so the engine compiles once.
+    guides_SxGxG: 1 = ink; row 0 is the character's top, column 0 its left
+    (`glyphs.render_reference`). S is 1 (the whole glyph) or, for a stroke-guided model,
+    `slots` (default: the strokes + 1 blank); pad every character of one rollout batch to the
+    same S so the engine compiles once. starts_Sx2: where each slot's stroke starts over the
+    glyph (`strokes.guide_starts`; zeros for a whole-glyph model).
 
     Raises:
       UnknownCharacterError: `char` has no KanjiVG file.
@@ -113,16 +120,20 @@ def guide_stack(model_cfg: model.ModelConfig, char: str, slots: int | None = Non
     guided = model_cfg.stroke_guide
     if slots is None or not guided:
         slots = strokes.guide_slots([char], guided)
-    return strokes.guide_images(char, model_cfg.glyph_size, guided, slots)
+    guides = strokes.guide_images(char, model_cfg.glyph_size, guided, slots)
+    starts = strokes.guide_starts(char, slots) if guided else np.zeros((1, 2), np.float32)
+    return guides, starts
 
 
-def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG) -> PlannerState:
+def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=None) -> PlannerState:
     """The batched planner state at the start of an episode: empty windows and the guides.
 
     Args:
       model_cfg: the policy's config (window length, latent size, glyph size).
       guides_BxSxGxG: one guide stack per seed, float32 in [0, 1], 1 = ink (e.g. stacked
-        `guide_stack(model_cfg, char)`).
+        `guide_stack(model_cfg, char)[0]`).
+      starts_BxSx2: where each guide's stroke starts (`guide_stack(...)[1]`); needed by
+        `ModelConfig.stroke_start` models, zeros when None.
 
     Returns:
       A `PlannerState` whose leaves have a leading axis B.
@@ -136,6 +147,15 @@ def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG) -> PlannerState:
     if not model_cfg.stroke_guide and guides.shape[1] != 1:
         raise ConfigError(f"a whole-glyph policy takes 1 guide per seed, not {guides.shape[1]}")
     b = guides.shape[0]
+    if starts_BxSx2 is None:
+        if model_cfg.stroke_start:
+            raise ConfigError("a ModelConfig.stroke_start policy needs the strokes' starts")
+        starts_BxSx2 = np.zeros((*guides.shape[:2], 2), np.float32)
+    starts = jnp.asarray(starts_BxSx2, jnp.float32)
+    if starts.shape != (*guides.shape[:2], 2):
+        raise ConfigError(
+            f"stroke starts have shape {starts.shape}: expected {guides.shape[:2]} + (2,)"
+        )
 
     def batched(tree):
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape)), tree)
@@ -143,6 +163,7 @@ def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG) -> PlannerState:
     return PlannerState(
         window=batched(model.init_window_state(model_cfg)),
         guides_SxGxG=guides,
+        starts_Sx2=starts,
         clock=batched(strokes.init_clock()),
         pen_down=jnp.zeros(b, bool),
     )
@@ -197,8 +218,9 @@ def make_planner(
             )
         # The stroke clock sees the press that produced this frame (calligrax.strokes).
         clock = strokes.advance(state.clock, state.pen_down, obs.step)
+        slot = jnp.minimum(clock.index, last_slot) if guided else 0
         if guided:
-            guide_GxG = state.guides_SxGxG[jnp.minimum(clock.index, last_slot)]
+            guide_GxG = state.guides_SxGxG[slot]
             steps = strokes.clock_steps(clock, obs.step, model_cfg.stroke_time)
             seconds = steps.astype(jnp.float32) / control_hz
         else:
@@ -211,6 +233,7 @@ def make_planner(
             glyph_GxG=guide_GxG,
             time=normalize.time_in(norm, seconds),
             pen_uv_2=normalize.glimpse_uv(norm, obs_pose_n_7),
+            to_start_2=normalize.offset_to_uv(norm, obs_pose_n_7, state.starts_Sx2[slot]),
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)

@@ -146,6 +146,31 @@ def guide_slots(chars, stroke_guide: bool) -> int:
     return 1 + max(glyphs.load_glyph(c).num_strokes for c in chars)
 
 
+def _check_slots(glyph: glyphs.Glyph, slots: int) -> None:
+    if slots < glyph.num_strokes + 1:
+        raise ConfigError(
+            f"{glyph.char!r} has {glyph.num_strokes} strokes: its guides need >= "
+            f"{glyph.num_strokes + 1} slots, not {slots}"
+        )
+
+
+def guide_starts(char: str, slots: int) -> np.ndarray:
+    """Where each guide slot's stroke starts over the glyph: (slots, 2) float32 (u, v) in
+    [0, 1] (the `normalize.glyph_uv` convention). The blank slots after the last stroke hold
+    the last stroke's end, where the expert lifts and stays.
+
+    Raises:
+      UnknownCharacterError: `char` has no KanjiVG file.
+      ConfigError: fewer slots than the character's strokes + 1.
+    """
+    glyph = glyphs.load_glyph(char)
+    _check_slots(glyph, slots)
+    out = np.empty((slots, 2), np.float32)
+    out[: glyph.num_strokes] = [s.points_Nx2[0] for s in glyph.strokes]
+    out[glyph.num_strokes :] = glyph.strokes[-1].points_Nx2[-1]
+    return out / np.float32(glyphs.KANJIVG_SIZE)
+
+
 def guide_images(char: str, size: int, stroke_guide: bool, slots: int) -> np.ndarray:
     """The conditioning images of `char`: (slots, size, size) float32 in [0, 1], 1 = ink.
 
@@ -163,11 +188,7 @@ def guide_images(char: str, size: int, stroke_guide: bool, slots: int) -> np.nda
             raise ConfigError(f"a whole-glyph conditioning has 1 slot, not {slots}")
         image = glyphs.render_reference(glyph, size_px=size)
         return (1.0 - image.astype(np.float32) / 255.0)[None].astype(np.float32)
-    if slots < glyph.num_strokes + 1:
-        raise ConfigError(
-            f"{char!r} has {glyph.num_strokes} strokes: its guides need >= "
-            f"{glyph.num_strokes + 1} slots, not {slots}"
-        )
+    _check_slots(glyph, slots)
     out = np.zeros((slots, size, size), np.float32)
     out[: glyph.num_strokes] = glyphs.render_stroke_guides(glyph, size, fade=GUIDE_FADE)
     return out

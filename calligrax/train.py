@@ -418,6 +418,8 @@ class DeviceData:
         models; the stroke clock's index, `calligrax.strokes`, for stroke-guided ones).
       guides_CxSxGxG: conditioning images per character (`strokes.guide_images`), float32 in
         [0, 1], 1 = ink.
+      starts_CxSx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
+        zeros for whole-glyph models).
       norm: the normalization (for `normalize.glyph_uv`, the tip over the glyph).
     """
 
@@ -430,6 +432,7 @@ class DeviceData:
     char_N: jax.Array
     guide_N: jax.Array
     guides_CxSxGxG: jax.Array
+    starts_CxSx2: jax.Array
     norm: normalize.Normalization
 
 
@@ -606,6 +609,11 @@ def build_dataset(
         guides_CxSxGxG=jnp.asarray(
             np.stack([strokes.guide_images(c, cfg.model.glyph_size, guided, slots) for c in chars])
         ),
+        starts_CxSx2=jnp.asarray(
+            np.stack([strokes.guide_starts(c, slots) for c in chars])
+            if guided
+            else np.zeros((len(chars), 1, 2), np.float32)
+        ),
         norm=norm,
     )
     return Dataset(
@@ -635,16 +643,28 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
     """
     offsets_W = jnp.arange(window, dtype=jnp.int32) - (window - 1)
     idx_BxW = jnp.maximum(t_B[:, None] + offsets_W, data.start_N[t_B][:, None])
-    pose_BxTx7 = data.pose_Nx7[idx_BxW]
-    return model.Batch(
+    batch = model.Batch(
         image_BxTxHxWx3=normalize.image_in(data.frames_NxHxWx3[idx_BxW]),
-        pose_BxTx7=pose_BxTx7,
+        pose_BxTx7=data.pose_Nx7[idx_BxW],
         glyph_BxGxG=data.guides_CxSxGxG[data.char_N[t_B], data.guide_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
-        pen_uv_Bx2=normalize.glimpse_uv(data.norm, pose_BxTx7[:, -1]),
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
         next_pen_down_B=data.pen_down_N[t_B + 1],
+    )
+    return with_pen_inputs(data, batch, t_B)
+
+
+def with_pen_inputs(data: DeviceData, batch: model.Batch, t_B: jax.Array) -> model.Batch:
+    """`batch` with the inputs that follow from its last pose: where the glimpse looks and
+    the offset to the stroke's start (recomputed after augmentation: a drifted pose sees the
+    glyph shifted, as a closed loop that has drifted does)."""
+    last_pose_Bx7 = batch.pose_BxTx7[:, -1]
+    start_Bx2 = data.starts_CxSx2[data.char_N[t_B], data.guide_N[t_B]]
+    return dataclasses.replace(
+        batch,
+        pen_uv_Bx2=normalize.glimpse_uv(data.norm, last_pose_Bx7),
+        to_start_Bx2=normalize.offset_to_uv(data.norm, last_pose_Bx7, start_Bx2),
     )
 
 
@@ -783,14 +803,9 @@ def _train_step(
     _TRACES[step_cfg] += 1
     model_cfg, loss_cfg, augment_cfg, optim_cfg, steps, batch_size = step_cfg
     k_batch, k_augment, k_latent = jax.random.split(jax.random.fold_in(key, state.step), 3)
-    pick_B = jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])
-    batch = gather_batch(data, train_idx_M[pick_B], model_cfg.window)
-    batch = augment.augment(k_augment, augment_cfg, batch)
-    # The glimpse follows the pose the policy is shown: a drifted pose sees the glyph shifted,
-    # as a closed loop that has drifted does.
-    batch = dataclasses.replace(
-        batch, pen_uv_Bx2=normalize.glimpse_uv(data.norm, batch.pose_BxTx7[:, -1])
-    )
+    t_B = train_idx_M[jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])]
+    batch = gather_batch(data, t_B, model_cfg.window)
+    batch = with_pen_inputs(data, augment.augment(k_augment, augment_cfg, batch), t_B)
     grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)
     layout = ParamLayout.of(state.params)

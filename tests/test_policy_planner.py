@@ -42,13 +42,18 @@ HI_3 = np.array([0.515, 0.095, 0.0605], np.float32)
 
 @pytest.fixture(scope="module")
 def params():
+    """Random params of CFG (`_random_params`)."""
+    return _random_params(CFG)
+
+
+def _random_params(cfg: model.ModelConfig):
     """Random params with `init_policy`'s structure and shapes, filled by NumPy.
 
     (`init_policy` itself compiles one eager op per leaf shape: 20-40 s on the shared CPU.)
     Weights ~ N(0, 1/fan_in), biases ~ N(0, 0.1^2), norm scales 1 + N(0, 0.1^2); the pose
     head as in `init_policy`: tiny last layer, identity-quaternion bias.
     """
-    shapes = jax.eval_shape(lambda k: model.init_policy(k, CFG), jax.random.key(0))
+    shapes = jax.eval_shape(lambda k: model.init_policy(k, cfg), jax.random.key(0))
     rng = np.random.default_rng(0)
 
     def fill(path, leaf):
@@ -85,7 +90,7 @@ def _observations(step: int, pose_Bx7=None) -> sim.Observation:
 
 
 def _guides_BxSxGxG() -> np.ndarray:
-    return np.stack([policy.guide_stack(CFG, c) for c in "一人永"])
+    return np.stack([policy.guide_stack(CFG, c)[0] for c in "一人永"])
 
 
 def _with_head_bias(params, head, bias):
@@ -240,7 +245,7 @@ def test_wrong_sizes_and_rates_raise(params):
 
 
 def test_glyph_image_is_ink_one_on_zero():
-    (g,) = policy.guide_stack(dataclasses.replace(CFG, glyph_size=32), "一")
+    (g,), _ = policy.guide_stack(dataclasses.replace(CFG, glyph_size=32), "一")
     assert g.shape == (32, 32) and g.dtype == np.float32
     assert g.min() >= 0.0 and g.max() <= 1.0 and g.max() > 0.9
     # Inverse of the raw rendering (dark ink 0 on white 255).
@@ -271,8 +276,9 @@ def test_random_policy_plugs_into_the_engine(params):
     assert np.all(target <= np.maximum(HI_3, tip) + 1e-6)
 
 
-def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(params):
-    cfg = dataclasses.replace(CFG, stroke_guide=True)
+def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
+    cfg = dataclasses.replace(CFG, stroke_guide=True, stroke_start=True)
+    params = _random_params(cfg)
     # The pose head keeps its random weights (its xy depends on the guide) but sinks in z, so
     # no "rise" overrides the forced pen head.
     dec = dict(params["pose_decoder"])
@@ -282,10 +288,13 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(para
     down, up = (_with_head_bias(sinking, "pen_decoder", [v]) for v in (10.0, -10.0))
     forced = [0, 1, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 0, 0, 0]  # a 1-step blip at 9
     slots = 6
-    guides = np.stack([policy.guide_stack(cfg, c, slots) for c in "一人永"])
+    stacks = [policy.guide_stack(cfg, c, slots) for c in "一人永"]
+    guides, starts = (np.stack(a) for a in zip(*stacks, strict=True))
     planner = jax.jit(lambda p, s, o: jax.vmap(policy.make_planner(p, cfg, NORM_PRESS, HZ))(s, o))
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(sinking, cfg, s, o)[::2]))
-    state = policy.initial_state(cfg, guides)
+    with pytest.raises(ConfigError, match="needs the strokes' starts"):
+        policy.initial_state(cfg, guides)
+    state = policy.initial_state(cfg, guides, starts)
     ref_window = state.window
     flags = [False]  # the clock sees the press that produced the frame: the last decision
     for step, d in enumerate(forced):
@@ -303,6 +312,15 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(para
             pose_7=jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1)),
             glyph_GxG=jnp.asarray(guides[:, min(index, slots - 1)]),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
+            # From the tip over the 0.1 m box at (0.42, 0) to the stroke's start, in tenths.
+            to_start_2=jnp.asarray(
+                10.0
+                * (
+                    starts[:, min(index, slots - 1)]
+                    - np.stack([0.5 - pose[:, 1] / 0.1, 0.5 - (pose[:, 0] - 0.42) / 0.1], 1)
+                ),
+                jnp.float32,
+            ),
         )
         want, ref_window = reference(ref_window, hand)
         got_xy = np.asarray(target)[:, :2]

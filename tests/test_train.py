@@ -182,6 +182,7 @@ def test_windows_repeat_the_first_frame_before_the_start():
         char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
         guide_N=jnp.zeros(n, jnp.int32),
         guides_CxSxGxG=jnp.stack([jnp.zeros((1, 2, 2)), jnp.ones((1, 2, 2))]),
+        starts_CxSx2=jnp.zeros((2, 1, 2)),
         norm=normalize.Normalization(pose_mean_3=jnp.zeros(3), pose_std_3=jnp.full(3, 0.01)),
     )
     batch = jax.jit(train.gather_batch, static_argnums=2)(data, jnp.array([0, 2, 5], jnp.int32), 3)
@@ -277,6 +278,16 @@ def test_stroke_guided_dataset_conditions_each_frame_on_its_stroke(demos_dir):
     assert guides[1, 1].max() > 0.1 and guides[1, 2].max() == 0
     batch = jax.jit(train.gather_batch, static_argnums=2)(data, jnp.asarray([9, 10]), 3)
     np.testing.assert_array_equal(batch.glyph_BxGxG, guides[0, [0, 1]])
+    # The offset to the stroke's start, by hand: 一's stroke, then (blank slot) its end.
+    stroke = glyphs.load_glyph("一").strokes[0].points_Nx2 / 109.0
+    x, y = np.asarray(normalize.pose_out(data.norm, batch.pose_BxTx7[:, -1]))[:, :2].T
+    box = glyphs.WritingBox()
+    tip_uv = np.stack(
+        [0.5 - (y - box.center_xy[1]) / box.size, 0.5 - (x - box.center_xy[0]) / box.size], 1
+    )
+    want = (np.stack([stroke[0], stroke[-1]]) - tip_uv) * 10.0
+    np.testing.assert_allclose(batch.to_start_Bx2, want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(data.starts_CxSx2[0], [stroke[0], stroke[-1], stroke[-1]], atol=1e-6)
 
 
 def test_image_size_mismatch_is_refused(demos_dir):
