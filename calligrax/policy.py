@@ -19,7 +19,13 @@ and vmaps it over the seeds. `make_planner` builds that function from trained pa
    Why the lift goes to the height decoder: a head that sees the pen pressed predicts
    "pressed" (it is right 95 % of the time), and alone it kept the pen down after the first
    stroke, dragging ink to the next one (measured); the height decoder does see the stroke
-   end coming. Then the safety clamp below; that is the target the engine's IK tracks.
+   end coming. After a lift the pen must rise `RISE_BEFORE_PRESS` above the press height
+   before it may press again (the up target is held at least that high until it has):
+   measured on あ (`experiments/diagnose_closed_loop.py`), a stroke-guided policy lifted
+   from the end of one stroke only 1.7 mm and, skimming over the next stroke's ink 5 steps
+   later, pressed there, 25 mm from that stroke's start; the expert lifts 12 mm between
+   strokes, so a press that follows a lift always comes from above.
+   Then the safety clamp below; that is the target the engine's IK tracks.
 
 Parameters are closed over, not carried in the planner state: the engine vmaps the planner
 over the state's leading (seed) axis, so parameters in the state would have to be tiled B
@@ -83,6 +89,8 @@ class PlannerState:
         read it).
       pen_down: bool, the planner's press decision of the last step (the pen flag the clock
         counts: the command that produced this step's frame).
+      risen: bool, the pen has been `RISE_BEFORE_PRESS` above the press height since its last
+        lift (True at the start), so it may press.
     """
 
     window: model.WindowState
@@ -90,6 +98,7 @@ class PlannerState:
     starts_Sx2: jax.Array
     clock: strokes.StrokeClock
     pen_down: jax.Array
+    risen: jax.Array
 
 
 LIFT_ABOVE_PRESS = 0.003
@@ -98,6 +107,9 @@ PRESS_STEP = 0.0015
 """The deepest a press goes in one control step, m (the expert's press: ~1.3 mm per step).
 A one-step jump from the hover to the press depth overshoots into the soft paper and leaves
 a blob twice the stroke's width (measured: it alone put the stray ink of a 一 over the limit)."""
+RISE_BEFORE_PRESS = 0.006
+"""After a lift, the measured tip must have been this far above `press_z` (m; 4.5 mm over the
+nominal paper) before the pen may press again (see the module docstring)."""
 LIFT_RISE = 0.0003
 """A predicted height this far above the measured one (m) is a lift, whatever the head says.
 Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft contact)."""
@@ -166,6 +178,7 @@ def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=Non
         starts_Sx2=starts,
         clock=batched(strokes.init_clock()),
         pen_down=jnp.zeros(b, bool),
+        risen=jnp.ones(b, bool),
     )
 
 
@@ -238,10 +251,15 @@ def make_planner(
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)
         down = pen_logit > 0
+        risen = state.risen
         if press:
+            risen = risen | (obs.pose_7[2] > norm.press_z + RISE_BEFORE_PRESS)
             rising = pose_7[2] > obs.pose_7[2] + LIFT_RISE
-            down = (pen_logit > 0) & ~rising
-            z_up = jnp.maximum(pose_7[2], norm.press_z + LIFT_ABOVE_PRESS)
+            # A press continues, or begins from above (`RISE_BEFORE_PRESS`).
+            down = (pen_logit > 0) & ~rising & (risen | state.pen_down)
+            risen = risen & (down | ~state.pen_down)  # a lift: rise again before pressing
+            floor = jnp.where(risen, LIFT_ABOVE_PRESS, RISE_BEFORE_PRESS + 0.001)
+            z_up = jnp.maximum(pose_7[2], norm.press_z + floor)
             # The press goes to the press height, not below it (the height decoder's own press
             # went deeper, and ink grows with depth: measured, a five-character policy's 一 was
             # placed within 0.7 mm but inked too wide, stray 0.17), and descends at most
@@ -252,6 +270,8 @@ def make_planner(
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
         target_7 = jnp.concatenate([trans_3, pose_7[3:]])
         target_7 = jnp.where(jnp.all(jnp.isfinite(target_7)), target_7, obs.pose_7)
-        return target_7, dataclasses.replace(state, window=window, clock=clock, pen_down=down)
+        return target_7, dataclasses.replace(
+            state, window=window, clock=clock, pen_down=down, risen=risen
+        )
 
     return planner

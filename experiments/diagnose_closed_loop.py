@@ -5,15 +5,19 @@
 Rolls the checkpoint's policy out once under the nominal condition (one seed, no
 perturbation) next to the scripted expert's nominal plan, and prints every `--every` steps the
 policy's measured tip, the expert's commanded tip, their x-y distance, the heights above the
-paper and the policy's speed as a fraction of the expert's. The questions it answers: does the
-policy move at the expert's pace, does it come down to the paper and press, and where does
-it drift.
+paper, the policy's speed as a fraction of the expert's and, for a stroke-guided policy, the
+stroke its clock is on and whether it pressed (replayed from the recorded observations: the
+planner is deterministic). The questions it answers: does the policy move at the expert's
+pace, does it come down to the paper and press, where does it drift, and which stroke does
+it think it is writing.
 """
 
 from __future__ import annotations
 
 import argparse
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 import calligrax  # noqa: F401  (XLA flags before jax)
@@ -30,7 +34,7 @@ def main() -> None:
     args = parser.parse_args()
 
     ckpt = checkpoint.load_checkpoint(args.checkpoint)
-    engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=False))
+    engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=True))
     agent = ev.policy_agent(
         ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, [args.character]
     )
@@ -39,12 +43,25 @@ def main() -> None:
     pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)
     result = engine.rollout(agent.planner, agent.initial_state(args.character, 1), pert, steps)
     tip = np.asarray(result.pose_BxTx7[0, :, :3], np.float64)
+    # The planner again over what it observed: its clock and press decision per step.
+    obs_T = sim.Observation(
+        image_HxWx3=jnp.asarray(result.image_BxTxHxWx3[0]),
+        pose_7=jnp.asarray(result.pose_BxTx7[0], jnp.float32),
+        step=jnp.arange(steps, dtype=jnp.int32),
+    )
+    state0 = jax.tree.map(lambda x: x[0], agent.initial_state(args.character, 1))
+
+    def replay(state, obs):
+        _, state = agent.planner(state, obs)
+        return state, (state.clock.index, state.pen_down)
+
+    stroke_T, press_T = (np.asarray(a) for a in jax.lax.scan(replay, state0, obs_T)[1])
     ref = plan.pose_Tx7[np.minimum(np.arange(steps), plan.num_steps - 1), :3].astype(np.float64)
     paper_z = cell.paper_z(engine.model)
     v_pol = np.linalg.norm(np.diff(tip, axis=0), axis=1)
     v_ref = np.linalg.norm(np.diff(ref, axis=0), axis=1)
     print(f"{'step':>4} {'policy x,y [mm]':>18} {'expert x,y [mm]':>18} {'dxy':>6} "
-          f"{'z pol':>7} {'z exp':>7} {'speed ratio':>11}")  # fmt: skip
+          f"{'z pol':>7} {'z exp':>7} {'speed ratio':>11} {'stroke':>6} {'press':>5}")  # fmt: skip
     for t in range(0, steps, args.every):
         s = slice(max(t - args.every, 0), max(t, 1))
         ratio = v_pol[s].sum() / max(v_ref[s].sum(), 1e-9)
@@ -53,6 +70,7 @@ def main() -> None:
             f"{ref[t, 0] * 1e3:8.2f},{ref[t, 1] * 1e3:8.2f} "
             f"{np.linalg.norm(tip[t, :2] - ref[t, :2]) * 1e3:6.2f} "
             f"{(tip[t, 2] - paper_z) * 1e3:7.2f} {(ref[t, 2] - paper_z) * 1e3:7.2f} {ratio:11.2f}"
+            f" {stroke_T[t]:6d} {int(press_T[t]):5d}"
         )
     down = tip[:, 2] < paper_z
     print(f"pen down (tip below the paper) at {int(down.sum())} of {steps} steps; expert plans "

@@ -327,3 +327,34 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         np.testing.assert_allclose(got_xy, normalize.pose_out(NORM, want)[:, :2], atol=2e-5)
     # Two strokes counted (the first from frame 8, the blip ignored, the second ends at 19).
     assert int(np.asarray(state.clock.index)[0]) == 2
+
+
+def test_after_a_lift_the_pen_rises_before_it_presses_again(params):
+    still = _with_pose_bias(params, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # next = last pose
+    down, up = (_with_head_bias(still, "pen_decoder", [v]) for v in (5.0, -5.0))
+    low = _observations(1)
+    pose = np.asarray(low.pose_7).copy()
+    pose[:, 2] = PRESS_Z + 0.002  # 2 mm above the press height: low, near the paper
+    low = dataclasses.replace(low, pose_7=jnp.asarray(pose))
+    pressed = dataclasses.replace(
+        policy.initial_state(CFG, _guides_BxSxGxG()), pen_down=jnp.ones(B, bool)
+    )
+    # A lift from a press: the pen must now rise; the head's "down" at the low pen is refused
+    # and the up target is held above RISE_BEFORE_PRESS.
+    _, lifted = _run_press(up, pressed, low)
+    assert not np.any(lifted.risen) and not np.any(lifted.pen_down)
+    target, state = _run_press(down, lifted, low)
+    assert not np.any(state.pen_down)
+    np.testing.assert_allclose(
+        np.asarray(target)[:, 2], PRESS_Z + policy.RISE_BEFORE_PRESS + 0.001, atol=1e-6
+    )
+    # Once the tip has been up there, the head's "down" presses again.
+    high = dataclasses.replace(low, pose_7=low.pose_7.at[:, 2].set(PRESS_Z + 0.0065))
+    target, state = _run_press(down, state, high)
+    assert np.all(state.risen) and np.all(state.pen_down)
+    np.testing.assert_allclose(
+        np.asarray(target)[:, 2], PRESS_Z + 0.0065 - policy.PRESS_STEP, atol=1e-6
+    )
+    # A press that continues is never refused (no lift in between).
+    target, state = _run_press(down, pressed, low)
+    assert np.all(state.pen_down)
