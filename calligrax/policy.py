@@ -5,7 +5,9 @@ and vmaps it over the seeds. `make_planner` builds that function from trained pa
 
 1. the observation is normalized the way the training data were (`calligrax.normalize`):
    uint8 image -> [0, 1]; measured world pen pose -> normalized translation + unit quaternion;
-   time = obs.step / control_hz seconds -> the time input;
+   time = obs.step / control_hz seconds -> the time input (a stroke-guided policy,
+   `model.ModelConfig.stroke_guide`: the stroke clock's time, and the guide of the stroke
+   the clock is on instead of the whole glyph);
 2. `model.policy_step` slides the new frame into the window and predicts the next pose
    (evaluation mode, z = mu, quaternion with w >= 0);
 3. the prediction goes back to world units (`normalize.pose_out`); with a pen head
@@ -30,7 +32,8 @@ and vmaps it over the seeds. `make_planner` builds that function from trained pa
 Parameters are closed over, not carried in the planner state: the engine vmaps the planner
 over the state's leading (seed) axis, so parameters in the state would have to be tiled B
 times and carried (and donated) through every chunk of the rollout. The state holds only what
-differs per seed: the window (`model.WindowState`) and the reference glyph.
+differs per seed: the window (`model.WindowState`), the character's guide images and stroke
+starts, the stroke clock (`calligrax.strokes`) and the last press decision.
 
 The engine caches its compiled functions per planner object (`Engine._compiled[planner]`), so
 build ONE planner per (params, config) and reuse it for every rollout; a fresh
