@@ -137,14 +137,16 @@ class ModelConfig:
         extension; False is the paper's whole-character conditioning).
       stroke_time: what a stroke-guided policy's time input counts: "turn" (since the
         stroke's turn began) or "phase" (since the pen was last pressed or lifted); see
-        `strokes.TIME_MODES`.
+        `strokes.TIME_MODES`. "phase" measured no better (one training seed, `--seeds 1`).
       stroke_start: the pose and pen decoders also see the offset from the pen to the start
         of the guide's stroke over the glyph (`Batch.to_start_Bx2`,
         `normalize.offset_to_uv`). Why: with the stroke guide alone a five-character policy
         kept the order but went to the wrong place to begin some strokes (あ's third: it
         began in the middle of the loop). The guide image tells the start only through a
         global embedding of 21 training images; the offset is a local, character-independent
-        cue. Needs `stroke_guide`; not the paper's.
+        cue. Measured (one training seed, `eval --seeds 1`): no better than without (the
+        perturbed 一 wrote nothing), so it is off in `TrainConfig`'s default; a switch to
+        study. Needs `stroke_guide`; not the paper's.
     """
 
     image_size: int = 64
