@@ -214,14 +214,14 @@ def policy_agent(
 
     A stroke-guided policy's guide stacks are padded to the most strokes among `characters`
     (+ 1 blank), so that every character's rollout has the same state shapes and the engine
-    compiles once; a character with more strokes than that gets its own, larger stack.
+    compiles once; a character with more strokes than that gets its own, larger stack
+    (`policy.guide_stack`).
     """
     planner = policy.make_planner(params, model_cfg, norm, control_hz)
     slots = strokes.guide_slots(characters, model_cfg.stroke_guide) if characters else None
 
     def initial_state(char: str, batch: int) -> policy.PlannerState:
-        need = strokes.guide_slots([char], model_cfg.stroke_guide)
-        guides, starts = policy.guide_stack(model_cfg, char, max(need, slots or 0))
+        guides, starts = policy.guide_stack(model_cfg, char, slots)
         return policy.initial_state(
             model_cfg,
             np.broadcast_to(guides, (batch, *guides.shape)),

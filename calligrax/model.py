@@ -61,6 +61,8 @@ from calligrax import nn
 from calligrax.errors import ConfigError
 
 ENCODERS = ("fpn", "resnet")
+STROKE_TIME_MODES = ("turn", "phase")
+"""`ModelConfig.stroke_time`'s values (what they count: `calligrax.strokes.TIME_MODES`)."""
 
 
 @dataclass(frozen=True)
@@ -200,9 +202,10 @@ class ModelConfig:
                 raise ConfigError(f"ModelConfig.{name}={getattr(self, name)}: must be >= 1")
         if not self.glimpse_stride > 0:
             raise ConfigError(f"ModelConfig.glimpse_stride={self.glimpse_stride}: must be > 0")
-        if self.stroke_time not in ("turn", "phase"):  # strokes.TIME_MODES
+        if self.stroke_time not in STROKE_TIME_MODES:
             raise ConfigError(
-                f"ModelConfig.stroke_time={self.stroke_time!r}: must be one of turn, phase"
+                f"ModelConfig.stroke_time={self.stroke_time!r}: must be one of "
+                + ", ".join(STROKE_TIME_MODES)
             )
         if self.stroke_start and not (self.stroke_guide and self.pose_skip):
             raise ConfigError("ModelConfig.stroke_start needs stroke_guide and pose_skip")

@@ -124,20 +124,20 @@ def guide_stack(
     """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2), float32.
 
     guides_SxGxG: 1 = ink; row 0 is the character's top, column 0 its left
-    (`glyphs.render_reference`). S is 1 (the whole glyph) or, for a stroke-guided model,
-    `slots` (default: the strokes + 1 blank); pad every character of one rollout batch to the
-    same S so the engine compiles once. starts_Sx2: where each slot's stroke starts over the
-    glyph (`strokes.guide_starts`; zeros for a whole-glyph model).
+    (`glyphs.render_reference`). S is 1 (the whole glyph) or, for a stroke-guided model, the
+    character's strokes + 1 blank, padded with blanks to `slots` where that is more; pad every
+    character of one rollout batch to the same S so the engine compiles once. starts_Sx2:
+    where each slot's stroke starts over the glyph (`strokes.guide_starts`; zeros for a
+    whole-glyph model).
 
     Raises:
       UnknownCharacterError: `char` has no KanjiVG file.
     """
     guided = model_cfg.stroke_guide
-    if slots is None or not guided:
-        slots = strokes.guide_slots([char], guided)
+    need = strokes.guide_slots([char], guided)
+    slots = max(need, slots or 0) if guided else need
     guides = strokes.guide_images(char, model_cfg.glyph_size, guided, slots)
-    starts = strokes.guide_starts(char, slots) if guided else np.zeros((1, 2), np.float32)
-    return guides, starts
+    return guides, strokes.guide_starts(char, guided, slots)
 
 
 def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=None) -> PlannerState:
@@ -234,19 +234,17 @@ def make_planner(
             )
         # The stroke clock sees the press that produced this frame (calligrax.strokes).
         clock = strokes.advance(state.clock, state.pen_down, obs.step)
-        slot = jnp.minimum(clock.index, last_slot) if guided else 0
         if guided:
-            guide_GxG = state.guides_SxGxG[slot]
+            slot = jnp.minimum(clock.index, last_slot)
             steps = strokes.clock_steps(clock, obs.step, model_cfg.stroke_time)
-            seconds = steps.astype(jnp.float32) / control_hz
         else:
-            guide_GxG = state.guides_SxGxG[0]
-            seconds = obs.step.astype(jnp.float32) / control_hz
+            slot, steps = 0, obs.step
+        seconds = steps.astype(jnp.float32) / control_hz
         obs_pose_n_7 = normalize.pose_in(norm, obs.pose_7)
         model_obs = model.Observation(
             image_HxWx3=normalize.image_in(obs.image_HxWx3),
             pose_7=obs_pose_n_7,
-            glyph_GxG=guide_GxG,
+            glyph_GxG=state.guides_SxGxG[slot],
             time=normalize.time_in(norm, seconds),
             pen_uv_2=normalize.glimpse_uv(norm, obs_pose_n_7),
             to_start_2=normalize.offset_to_uv(norm, obs_pose_n_7, state.starts_Sx2[slot]),

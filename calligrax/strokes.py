@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calligrax import glyphs
+from calligrax import glyphs, model
 from calligrax.errors import ConfigError
 
 MIN_DOWN_STEPS = 3
@@ -97,7 +97,7 @@ def advance(clock: StrokeClock, pen_down: jax.Array, step: jax.Array) -> StrokeC
     )
 
 
-TIME_MODES = ("turn", "phase")
+TIME_MODES = model.STROKE_TIME_MODES
 """What a stroke-guided policy's time input counts (`ModelConfig.stroke_time`): "turn", the
 steps since this stroke's turn began; "phase", the steps the pen has been in its current
 state, pressed or lifted (while pressed: since the press began, where the expert's motion
@@ -146,6 +146,11 @@ def guide_slots(chars, stroke_guide: bool) -> int:
     return 1 + max(glyphs.load_glyph(c).num_strokes for c in chars)
 
 
+def _check_whole_glyph(slots: int) -> None:
+    if slots != 1:
+        raise ConfigError(f"a whole-glyph conditioning has 1 slot, not {slots}")
+
+
 def _check_slots(glyph: glyphs.Glyph, slots: int) -> None:
     if slots < glyph.num_strokes + 1:
         raise ConfigError(
@@ -154,16 +159,22 @@ def _check_slots(glyph: glyphs.Glyph, slots: int) -> None:
         )
 
 
-def guide_starts(char: str, slots: int) -> np.ndarray:
+def guide_starts(char: str, stroke_guide: bool, slots: int) -> np.ndarray:
     """Where each guide slot's stroke starts over the glyph: (slots, 2) float32 (u, v) in
-    [0, 1] (the `normalize.glyph_uv` convention). The blank slots after the last stroke hold
-    the last stroke's end, where the expert lifts and stays.
+    [0, 1] (the `normalize.glyph_uv` convention), beside `guide_images`.
+
+    stroke_guide False: one slot of zeros (a whole-glyph conditioning has no stroke to start;
+    `slots` must be 1). True: slot i is stroke i's first point; the blank slots after the
+    last stroke hold the last stroke's end, where the expert lifts and stays.
 
     Raises:
       UnknownCharacterError: `char` has no KanjiVG file.
       ConfigError: fewer slots than the character's strokes + 1.
     """
     glyph = glyphs.load_glyph(char)
+    if not stroke_guide:
+        _check_whole_glyph(slots)
+        return np.zeros((1, 2), np.float32)
     _check_slots(glyph, slots)
     out = np.empty((slots, 2), np.float32)
     out[: glyph.num_strokes] = [s.points_Nx2[0] for s in glyph.strokes]
@@ -184,8 +195,7 @@ def guide_images(char: str, size: int, stroke_guide: bool, slots: int) -> np.nda
     """
     glyph = glyphs.load_glyph(char)
     if not stroke_guide:
-        if slots != 1:
-            raise ConfigError(f"a whole-glyph conditioning has 1 slot, not {slots}")
+        _check_whole_glyph(slots)
         image = glyphs.render_reference(glyph, size_px=size)
         return (1.0 - image.astype(np.float32) / 255.0)[None].astype(np.float32)
     _check_slots(glyph, slots)

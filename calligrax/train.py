@@ -609,11 +609,7 @@ def build_dataset(
         guides_CxSxGxG=jnp.asarray(
             np.stack([strokes.guide_images(c, cfg.model.glyph_size, guided, slots) for c in chars])
         ),
-        starts_CxSx2=jnp.asarray(
-            np.stack([strokes.guide_starts(c, slots) for c in chars])
-            if guided
-            else np.zeros((len(chars), 1, 2), np.float32)
-        ),
+        starts_CxSx2=jnp.asarray(np.stack([strokes.guide_starts(c, guided, slots) for c in chars])),
         norm=norm,
     )
     return Dataset(
