@@ -149,6 +149,14 @@ class ModelConfig:
         cue. Measured (one training seed, `eval --seeds 1`): no better than without (the
         perturbed 一 wrote nothing), so it is off in `TrainConfig`'s default; a switch to
         study. Needs `stroke_guide`; not the paper's.
+      time_skip: the pose and pen decoders also see the last frame's time input directly, not
+        only through the encoder's latent. Why: probed at the state where the make-train
+        policy stood still on あ's third stroke (`experiments/probe_decoder.py`), its
+        prediction did not change when the time input went from 0 to 60 steps into the turn,
+        nor with a fresh window or another camera frame: the decoder had learned a field over
+        the pen's position and the guide alone, and where a stroke comes back near itself
+        (あ's loop) the two directions of the field cancel. The time of the turn tells the
+        two passes apart. Not the paper's.
     """
 
     image_size: int = 64
@@ -178,6 +186,7 @@ class ModelConfig:
     stroke_guide: bool = False
     stroke_time: str = "turn"
     stroke_start: bool = False
+    time_skip: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -361,6 +370,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
         + (7 + cfg.glyph_dim if cfg.pose_skip else 0)
         + cfg.glimpse * cfg.glimpse_dim
         + 2 * cfg.stroke_start
+        + int(cfg.time_skip)
     )
     k_pose, k_pen = jax.random.split(k_pose)
     pose_decoder = nn.init_mlp(k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
@@ -464,9 +474,11 @@ def _condition(
     glyph_BxGxG: jax.Array,
     pen_uv_Bx2: jax.Array | None,
     to_start_Bx2: jax.Array | None = None,
+    time_B: jax.Array | None = None,
 ) -> jax.Array:
     """The decoders' conditioning: the glyph embedding, with `cfg.glimpse` the glimpse's
-    feature, with `cfg.stroke_start` the offset to the stroke's start."""
+    feature, with `cfg.stroke_start` the offset to the stroke's start, with `cfg.time_skip` the
+    last frame's time input."""
     parts = [glyph_BxE]
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
@@ -482,6 +494,8 @@ def _condition(
         if to_start_Bx2 is None:
             raise ConfigError("a ModelConfig.stroke_start model needs the offset to_start")
         parts.append(to_start_Bx2)
+    if cfg.time_skip:
+        parts.append(jnp.reshape(time_B, (-1, 1)).astype(glyph_BxE.dtype))
     return jnp.concatenate(parts, axis=-1) if len(parts) > 1 else glyph_BxE
 
 
@@ -662,7 +676,13 @@ def policy_apply(
     with jax.named_scope("decoders"):
         last_pose = batch.pose_BxTx7[:, -1]
         cond_BxE = _condition(
-            params, cfg, glyph_BxE, batch.glyph_BxGxG, batch.pen_uv_Bx2, batch.to_start_Bx2
+            params,
+            cfg,
+            glyph_BxE,
+            batch.glyph_BxGxG,
+            batch.pen_uv_Bx2,
+            batch.to_start_Bx2,
+            batch.time_BxT[:, -1],
         )
         next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
@@ -720,7 +740,8 @@ def policy_step(
     z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
     uv = None if obs.pen_uv_2 is None else obs.pen_uv_2[None]
     to_start = None if obs.to_start_2 is None else obs.to_start_2[None]
-    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start)
+    time_1 = jnp.reshape(obs.time, (1,))
+    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1)
     pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0])
     if cfg.pen_head:
         pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0]

@@ -151,6 +151,28 @@ def test_pose_skip_lets_the_decoder_see_the_last_pose(skip):
         np.testing.assert_allclose(moved[:, 3:], 0, atol=1e-6)
 
 
+@pytest.mark.parametrize("skip", [False, True])
+def test_time_skip_feeds_the_time_to_the_decoders(skip):
+    cfg = dataclasses.replace(TINY, time_skip=skip)
+    params = model.init_policy(jax.random.key(0), cfg)
+    plain = jax.eval_shape(lambda k: model.init_policy(k, TINY), jax.random.key(0))
+    for head in ("pose_decoder", "pen_decoder"):
+        rows = params[head]["dense_0"]["w"].shape[0]
+        assert rows == plain[head]["dense_0"]["w"].shape[0] + skip
+    # Cut the encoder's time input (its head's last input row): only the skip carries time.
+    w = params["encoder_head"]["dense_0"]["w"]
+    params["encoder_head"]["dense_0"]["w"] = w.at[-1].set(0.0)
+    for head in ("pose_decoder", "pen_decoder"):  # the init's last layers are tiny
+        last = f"dense_{len(params[head]) - 1}"
+        params[head][last]["w"] = params[head][last]["w"] * 300
+    batch = make_batch(0, cfg)
+    later = dataclasses.replace(batch, time_BxT=batch.time_BxT + 1.0)
+    now, then = (APPLY(params, cfg, b, None, False) for b in (batch, later))
+    for name in ("next_pose_Bx7", "pen_logit_B"):
+        moved = not np.allclose(now[name], then[name], atol=1e-6)
+        assert moved == skip, name
+
+
 def test_config_validation():
     with pytest.raises(ConfigError, match="encoder"):
         model.ModelConfig(encoder="vit")
@@ -192,8 +214,9 @@ def _window_batch(obs_seq, k, w):
     )
 
 
-def test_policy_step_equals_policy_apply_on_the_window():
-    cfg = TINY
+@pytest.mark.parametrize("time_skip", [False, True])
+def test_policy_step_equals_policy_apply_on_the_window(time_skip):
+    cfg = dataclasses.replace(TINY, time_skip=time_skip)
     params = model.init_policy(jax.random.key(0), cfg)
     steps, seeds = 5, 2
     seq = make_batch(3, dataclasses.replace(cfg, window=steps), b=seeds)
