@@ -57,6 +57,16 @@ class AugmentConfig:
         3.75 mm height drift taught the policy not to trust the height it is shown:
         measured, a five-character policy placed over 一's start within 0.4 mm hovered
         there at 8 mm and never pressed.
+      pose_drift_along: the in-plane drift along the expert's direction of motion (the next
+        pose's in-plane step from the window's last) as a fraction of `pose_drift_std`; across
+        it the drift keeps `pose_drift_std`. 1 = isotropic (the default). Why below 1: a
+        window shifted along its stroke looks, to the decoder, like a window further on or
+        further back, and near a corner or where a stroke comes back near itself the targets
+        of those two places point different ways; their average cuts the corner (measured:
+        the make-train policy left 永's third stroke at its corner, and stood still near
+        あ's loop; `experiments/probe_decoder.py`). The cross-track drift is the one the
+        closed loop needs to learn to steer back from. Where the expert barely moves the
+        direction is undefined and the drift stays isotropic.
       quat_noise_std: std of the noise on the window's quaternion components before
         renormalizing (a rotation of about 2 * this per axis, in radians).
       image_shift_px: maximum shift, pixels, each axis (uniform integer in [-n, n]).
@@ -77,6 +87,7 @@ class AugmentConfig:
     pose_noise_std: float = 0.02
     pose_drift_std: float = 0.15
     pose_drift_z_std: float = 0.02
+    pose_drift_along: float = 1.0
     quat_noise_std: float = 0.01
     image_shift_px: int = 4
     brightness: float = 0.2
@@ -91,6 +102,7 @@ class AugmentConfig:
             "pose_noise_std",
             "pose_drift_std",
             "pose_drift_z_std",
+            "pose_drift_along",
             "quat_noise_std",
             "image_shift_px",
             "brightness",
@@ -114,16 +126,40 @@ def noisy_poses(
     quat_std: float,
     drift_std=0.0,
     drift_z_std=0.0,
+    drift_along=1.0,
+    next_pose_Bx7=None,
 ):
     """Adds Gaussian noise to windows of poses; the quaternion is renormalized to unit length.
 
     Translations get per-frame noise of std `trans_std` plus one offset per window (shared
     over T) of std `drift_std` in x and y and `drift_z_std` in z;
-    quaternion components get per-frame noise of std `quat_std`.
+    quaternion components get per-frame noise of std `quat_std`. With `drift_along` != 1 the
+    in-plane offset is `drift_along * drift_std` along the step from the window's last pose to
+    `next_pose_Bx7` and `drift_std` across it (`AugmentConfig.pose_drift_along`).
     """
     k_t, k_q, k_d = jax.random.split(key, 3)
     b, t = pose_BxTx7.shape[:2]
     drift_Bx1x3 = jnp.asarray([drift_std, drift_std, drift_z_std]) * nn.normal(k_d, (b, 1, 3))
+    if drift_along != 1.0:
+        if next_pose_Bx7 is None:
+            raise ConfigError("AugmentConfig.pose_drift_along != 1 needs the batch's next pose")
+        step_Bx2 = next_pose_Bx7[:, :2] - pose_BxTx7[:, -1, :2]
+        sq_B = jnp.sum(step_Bx2 * step_Bx2, axis=-1)
+        # Any unit basis will do where the expert stands still (the drift is isotropic there).
+        along_Bx2 = jnp.where(
+            (sq_B > 1e-12)[:, None],
+            step_Bx2 * jax.lax.rsqrt(jnp.maximum(sq_B, 1e-12))[:, None],
+            jnp.asarray([1.0, 0.0], step_Bx2.dtype),
+        )
+        across_Bx2 = jnp.stack([-along_Bx2[:, 1], along_Bx2[:, 0]], axis=-1)
+        # Fades to isotropic below a step of ~0.01 normalized units (a quarter millimetre).
+        moving_B = sq_B / (sq_B + 0.01**2)
+        scale_B = 1.0 + moving_B * (drift_along - 1.0)
+        n_Bx3 = nn.normal(k_d, (b, 3))
+        xy_Bx2 = drift_std * (
+            across_Bx2 * n_Bx3[:, :1] + along_Bx2 * (scale_B[:, None] * n_Bx3[:, 1:2])
+        )
+        drift_Bx1x3 = jnp.concatenate([xy_Bx2, drift_z_std * n_Bx3[:, 2:]], axis=-1)[:, None]
     trans = pose_BxTx7[..., :3] + trans_std * nn.normal(k_t, (b, t, 3)) + drift_Bx1x3
     quat = pose_BxTx7[..., 3:] + quat_std * nn.normal(k_q, (b, t, 4))
     quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
@@ -191,6 +227,8 @@ def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch, time_scale: float 
             cfg.quat_noise_std,
             cfg.pose_drift_std,
             cfg.pose_drift_z_std,
+            cfg.pose_drift_along,
+            batch.next_pose_Bx7,
         )
     if cfg.image:
         b, t = batch.image_BxTxHxWx3.shape[:2]

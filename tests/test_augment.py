@@ -103,6 +103,38 @@ def test_pose_drift_is_one_offset_per_window():
     assert abs(np.corrcoef(offsets.T)[0, 1]) < 0.08
 
 
+def test_pose_drift_along_the_motion_is_scaled_and_across_is_not():
+    batch = make_batch(b=4000, t=3, s=2)
+    last_Bx3 = batch.pose_BxTx7[:, -1, :3]
+    # Half the samples move along +x (0.1 units a step), half stand still.
+    step_Bx3 = jnp.zeros_like(last_Bx3).at[:2000, 0].set(0.1)
+    next_pose = batch.next_pose_Bx7.at[:, :3].set(last_Bx3 + step_Bx3)
+    batch = dataclasses.replace(batch, next_pose_Bx7=next_pose)
+    cfg = dataclasses.replace(
+        OFF, pose=True, pose_noise_std=0.0, quat_noise_std=0.0, pose_drift_std=0.3,
+        pose_drift_z_std=0.05, pose_drift_along=0.1,
+    )  # fmt: skip
+    out = jit_augment(jax.random.key(6), cfg, batch)
+    noise_BxTx3 = np.asarray(out.pose_BxTx7[..., :3] - batch.pose_BxTx7[..., :3])
+    np.testing.assert_allclose(
+        noise_BxTx3, np.broadcast_to(noise_BxTx3[:, :1], noise_BxTx3.shape), atol=1e-6
+    )
+    moving, still = noise_BxTx3[:2000, 0], noise_BxTx3[2000:, 0]
+    # Along x: 0.1 of the drift (0.109 with the fade-in at a step of 0.1: 1 - 0.99 * 0.9).
+    along = 0.3 * (1 - 0.1**2 / (0.1**2 + 0.01**2) * 0.9)
+    np.testing.assert_allclose(moving.std(axis=0), [along, 0.3, 0.05], rtol=0.06)
+    np.testing.assert_allclose(still.std(axis=0), [0.3, 0.3, 0.05], rtol=0.08)  # isotropic
+    # The default (1) is the isotropic drift with the same draws as before the option existed
+    # (up to float rounding: jitted against eager).
+    iso = dataclasses.replace(cfg, pose_drift_along=1.0)
+    ref = augment.noisy_poses(
+        jax.random.split(jax.random.key(6), 5)[0], batch.pose_BxTx7, 0.0, 0.0, 0.3, 0.05
+    )
+    np.testing.assert_allclose(
+        jit_augment(jax.random.key(6), iso, batch).pose_BxTx7, ref, atol=1e-6
+    )
+
+
 def test_time_shift_is_one_offset_per_window_in_seconds():
     batch = make_batch(b=4000, t=3, s=2)
     batch = dataclasses.replace(batch, time_BxT=batch.time_BxT + 5.0)  # far from the clip at 0
