@@ -192,7 +192,10 @@ class TrainConfig:
     loss: loss.LossConfig = field(default_factory=loss.LossConfig)
     augment: augment.AugmentConfig = field(default_factory=augment.AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    steps: int = 2800
+    # 5600 steps (about 9 minutes on the 2-core CPU) rather than 2800: measured in closed loop
+    # (`eval --seeds 1`, three training runs against one), every 5600-step run completed three
+    # of the five characters nominally where the 2800-step run completed two (README).
+    steps: int = 5600
     batch_size: int = 16
     log_every: int = 25
     ckpt_every: int = 500
