@@ -50,6 +50,7 @@ observations (the tests check this).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
