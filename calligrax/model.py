@@ -157,14 +157,6 @@ class ModelConfig:
         the pen's position and the guide alone, and where a stroke comes back near itself
         (あ's loop) the two directions of the field cancel. The time of the turn tells the
         two passes apart. Not the paper's.
-      motion_skip: the pose and pen decoders also see the window's motion, the last pose's
-        translation minus the first's (W - 1 steps). Why: the strokes no policy completed
-        (あ's third, 永's third, 書's second) turn sharply or come back near themselves, and
-        at such a place the pen's position and the guide hold both ways on; where the pen came
-        from tells them apart. (The last step's motion alone was tried before the pen head and
-        the stroke guide existed: the policy copied its own velocity and stopped at the hover
-        point; with the pen head the press is decided apart from the motion.) Not the
-        paper's.
     """
 
     image_size: int = 64
@@ -195,7 +187,6 @@ class ModelConfig:
     stroke_time: str = "turn"
     stroke_start: bool = False
     time_skip: bool = False
-    motion_skip: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -333,12 +324,10 @@ class WindowState:
 
     Attributes:
       mu_WxZ: encoder means of the last W observations, oldest first.
-      pose_Wx7: their (normalized) poses, oldest first (`ModelConfig.motion_skip`).
       count: int32 scalar, observations seen so far (0 = empty: the next one fills every slot).
     """
 
     mu_WxZ: jax.Array
-    pose_Wx7: jax.Array
     count: jax.Array
 
 
@@ -382,7 +371,6 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
         + cfg.glimpse * cfg.glimpse_dim
         + 2 * cfg.stroke_start
         + int(cfg.time_skip)
-        + 3 * cfg.motion_skip
     )
     k_pose, k_pen = jax.random.split(k_pose)
     pose_decoder = nn.init_mlp(k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
@@ -487,11 +475,10 @@ def _condition(
     pen_uv_Bx2: jax.Array | None,
     to_start_Bx2: jax.Array | None = None,
     time_B: jax.Array | None = None,
-    motion_Bx3: jax.Array | None = None,
 ) -> jax.Array:
     """The decoders' conditioning: the glyph embedding, with `cfg.glimpse` the glimpse's
     feature, with `cfg.stroke_start` the offset to the stroke's start, with `cfg.time_skip` the
-    last frame's time input, with `cfg.motion_skip` the window's motion."""
+    last frame's time input."""
     parts = [glyph_BxE]
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
@@ -509,8 +496,6 @@ def _condition(
         parts.append(to_start_Bx2)
     if cfg.time_skip:
         parts.append(jnp.reshape(time_B, (-1, 1)).astype(glyph_BxE.dtype))
-    if cfg.motion_skip:
-        parts.append(motion_Bx3.astype(glyph_BxE.dtype))
     return jnp.concatenate(parts, axis=-1) if len(parts) > 1 else glyph_BxE
 
 
@@ -698,7 +683,6 @@ def policy_apply(
             batch.pen_uv_Bx2,
             batch.to_start_Bx2,
             batch.time_BxT[:, -1],
-            batch.pose_BxTx7[:, -1, :3] - batch.pose_BxTx7[:, 0, :3],
         )
         next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
@@ -721,7 +705,6 @@ def init_window_state(cfg: ModelConfig) -> WindowState:
     """An empty window for one rollout (the first `policy_step` fills it)."""
     return WindowState(
         mu_WxZ=jnp.zeros((cfg.window, cfg.latent_dim), jnp.float32),
-        pose_Wx7=jnp.zeros((cfg.window, 7), jnp.float32),
         count=jnp.zeros((), jnp.int32),
     )
 
@@ -750,25 +733,18 @@ def policy_step(
         jnp.reshape(obs.time, (1, 1)),
         glyph_1xE,
     )
-
-    def slide(old_WxD, new_D):
-        # The first observation fills every slot: the window's start is padded by repeating it.
-        slid = jnp.concatenate([old_WxD[1:], new_D[None].astype(old_WxD.dtype)], axis=0)
-        return jnp.where(state.count == 0, jnp.broadcast_to(new_D, slid.shape), slid)
-
-    mu_WxZ = slide(state.mu_WxZ, mu[0, 0])
-    pose_Wx7 = slide(state.pose_Wx7, obs.pose_7)
+    mu_Z = mu[0, 0]
+    slid = jnp.concatenate([state.mu_WxZ[1:], mu_Z[None]], axis=0)
+    # The first observation fills every slot: the window's start is padded by repeating it.
+    mu_WxZ = jnp.where(state.count == 0, jnp.broadcast_to(mu_Z, slid.shape), slid)
     z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
     uv = None if obs.pen_uv_2 is None else obs.pen_uv_2[None]
     to_start = None if obs.to_start_2 is None else obs.to_start_2[None]
     time_1 = jnp.reshape(obs.time, (1,))
-    motion_1x3 = (pose_Wx7[-1, :3] - pose_Wx7[0, :3])[None]
-    cond_1xE = _condition(
-        params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1, motion_1x3
-    )
+    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1)
     pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0])
     if cfg.pen_head:
         pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0]
     else:
         pen_logit = jnp.full((), jnp.nan, pose_7.dtype)
-    return pose_7, pen_logit, WindowState(mu_WxZ, pose_Wx7, state.count + 1)
+    return pose_7, pen_logit, dataclasses.replace(state, mu_WxZ=mu_WxZ, count=state.count + 1)

@@ -173,26 +173,6 @@ def test_time_skip_feeds_the_time_to_the_decoders(skip):
         assert moved == skip, name
 
 
-@pytest.mark.parametrize("skip", [False, True])
-def test_motion_skip_feeds_the_window_motion_to_the_decoders(skip):
-    cfg = dataclasses.replace(TINY, motion_skip=skip)
-    params = model.init_policy(jax.random.key(0), cfg)
-    plain = jax.eval_shape(lambda k: model.init_policy(k, TINY), jax.random.key(0))
-    rows = params["pose_decoder"]["dense_0"]["w"].shape[0]
-    assert rows == plain["pose_decoder"]["dense_0"]["w"].shape[0] + 3 * skip
-    last = f"dense_{len(params['pose_decoder']) - 1}"
-    params["pose_decoder"][last]["w"] = params["pose_decoder"][last]["w"] * 300
-    # The motion input alone: zero encoder weights on the pose, same last pose, so only the
-    # first frame's translation differs.
-    w = params["encoder_head"]["dense_0"]["w"]
-    f = cfg.image_feature_dim + cfg.glyph_dim
-    params["encoder_head"]["dense_0"]["w"] = w.at[f : f + 7].set(0.0)
-    batch = make_batch(0, cfg)
-    moved = dataclasses.replace(batch, pose_BxTx7=batch.pose_BxTx7.at[:, 0, :3].add(0.5))
-    a, b = (APPLY(params, cfg, x, None, False)["next_pose_Bx7"] for x in (batch, moved))
-    assert (not np.allclose(a, b, atol=1e-6)) == skip
-
-
 def test_config_validation():
     with pytest.raises(ConfigError, match="encoder"):
         model.ModelConfig(encoder="vit")
@@ -234,9 +214,9 @@ def _window_batch(obs_seq, k, w):
     )
 
 
-@pytest.mark.parametrize("skips", [{}, {"time_skip": True, "motion_skip": True}])
-def test_policy_step_equals_policy_apply_on_the_window(skips):
-    cfg = dataclasses.replace(TINY, **skips)
+@pytest.mark.parametrize("time_skip", [False, True])
+def test_policy_step_equals_policy_apply_on_the_window(time_skip):
+    cfg = dataclasses.replace(TINY, time_skip=time_skip)
     params = model.init_policy(jax.random.key(0), cfg)
     steps, seeds = 5, 2
     seq = make_batch(3, dataclasses.replace(cfg, window=steps), b=seeds)
