@@ -66,7 +66,9 @@ class AugmentConfig:
         the make-train policy left 永's third stroke at its corner, and stood still near
         あ's loop; `experiments/probe_decoder.py`). The cross-track drift is the one the
         closed loop needs to learn to steer back from. Where the expert barely moves the
-        direction is undefined and the drift stays isotropic.
+        direction is undefined and the drift stays isotropic. Measured (0.2, one training
+        run, `eval --seeds 1`): no better (永 covered 1 of 5 strokes nominally against 3),
+        so the default is isotropic; a switch to study.
       quat_noise_std: std of the noise on the window's quaternion components before
         renormalizing (a rotation of about 2 * this per axis, in radians).
       image_shift_px: maximum shift, pixels, each axis (uniform integer in [-n, n]).
@@ -75,13 +77,6 @@ class AugmentConfig:
       saturation: S, saturation factor in [1 - S, 1 + S].
       pose: apply the pose noise.
       image: apply the shift and the colour jitter.
-      time_shift_s: std of one offset per window added to the time input (`Batch.time_BxT`),
-        seconds; the shifted time is clipped at 0. 0 = off (the default). Why: a closed loop
-        that moves faster or slower than the expert reaches a place at another time than any
-        demonstration did (measured: the make-train policy reached あ's third stroke 8 steps
-        into the stroke's turn where the expert takes 20, pressed, and stood there for the
-        rest of the episode); the shift teaches the decoder to read where it is on the
-        stroke from the pose and the images, not from the clock. Not the paper's.
     """
 
     pose_noise_std: float = 0.02
@@ -95,7 +90,6 @@ class AugmentConfig:
     saturation: float = 0.2
     pose: bool = True
     image: bool = True
-    time_shift_s: float = 0.0
 
     def __post_init__(self):
         for name in (
@@ -108,7 +102,6 @@ class AugmentConfig:
             "brightness",
             "hue",
             "saturation",
-            "time_shift_s",
         ):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"AugmentConfig.{name}={getattr(self, name)}: must be >= 0")
@@ -195,30 +188,19 @@ def color_matrix(brightness: jax.Array, saturation: jax.Array, hue_turns: jax.Ar
     )
 
 
-def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch, time_scale: float = 10.0) -> Batch:
+def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch) -> Batch:
     """Augments a training batch (pure, jit- and vmap-friendly).
 
     Args:
       key: PRNG key (split here into one key per augmentation).
       cfg: ranges and switches.
       batch: the batch; next_image_BxHxWx3, when set, gets its sample's image transform.
-      time_scale: seconds per unit of the time input (`normalize.Normalization.time_scale`),
-        for `cfg.time_shift_s`.
 
     Returns:
-      The augmented batch (glyph and next pose unchanged; time shifted if time_shift_s > 0).
+      The augmented batch (glyph, time and next pose unchanged).
     """
     k_pose, k_shift, k_bright, k_sat, k_hue = jax.random.split(key, 5)
     changes = {}
-    if cfg.time_shift_s > 0:
-        # Its own stream, folded from the parent, so that runs without the shift keep the
-        # five keys (and so the numbers) they had before it existed.
-        k_time = jax.random.fold_in(key, 0x71E)
-        b = batch.time_BxT.shape[0]
-        shift_Bx1 = (cfg.time_shift_s / time_scale) * nn.normal(k_time, (b, 1))
-        changes["time_BxT"] = jnp.maximum(batch.time_BxT + shift_Bx1, 0.0).astype(
-            batch.time_BxT.dtype
-        )
     if cfg.pose:
         changes["pose_BxTx7"] = noisy_poses(
             k_pose,

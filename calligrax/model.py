@@ -155,8 +155,10 @@ class ModelConfig:
         prediction did not change when the time input went from 0 to 60 steps into the turn,
         nor with a fresh window or another camera frame: the decoder had learned a field over
         the pen's position and the guide alone, and where a stroke comes back near itself
-        (あ's loop) the two directions of the field cancel. The time of the turn tells the
-        two passes apart. Not the paper's.
+        (あ's loop) the two directions of the field cancel; the time of the turn could tell
+        the two passes apart. Measured (one training run, `eval --seeds 1`): no better, the
+        same strokes fail (あ's third, 永's third, 書's second), so it is off in the default;
+        a switch to study. Not the paper's.
     """
 
     image_size: int = 64

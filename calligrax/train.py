@@ -804,9 +804,7 @@ def _train_step(
     k_batch, k_augment, k_latent = jax.random.split(jax.random.fold_in(key, state.step), 3)
     t_B = train_idx_M[jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])]
     batch = gather_batch(data, t_B, model_cfg.window)
-    batch = with_pen_inputs(
-        data, augment.augment(k_augment, augment_cfg, batch, data.norm.time_scale), t_B
-    )
+    batch = with_pen_inputs(data, augment.augment(k_augment, augment_cfg, batch), t_B)
     grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)
     layout = ParamLayout.of(state.params)

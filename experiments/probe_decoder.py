@@ -12,8 +12,9 @@ the prediction is one the policy does not use there.
 
 Why it exists: the make-train policy stood still, pressed, at the start of あ's third stroke
 for 150 steps. Probed there, its motion did not change with the time, the window or the
-image; only the guide did. The decoder had learned a field over position and guide alone, and
-`ModelConfig.time_skip` came of it.
+image; only the guide did. The decoder had learned a field over position and guide alone.
+(`ModelConfig.time_skip`, the time fed to the decoders directly, came of it, and did not
+help.)
 """
 
 from __future__ import annotations

@@ -135,28 +135,6 @@ def test_pose_drift_along_the_motion_is_scaled_and_across_is_not():
     )
 
 
-def test_time_shift_is_one_offset_per_window_in_seconds():
-    batch = make_batch(b=4000, t=3, s=2)
-    batch = dataclasses.replace(batch, time_BxT=batch.time_BxT + 5.0)  # far from the clip at 0
-    cfg = dataclasses.replace(OFF, time_shift_s=2.0)
-    out = jit_augment(jax.random.key(4), cfg, batch, 10.0)
-    shift_BxT = np.asarray(out.time_BxT - batch.time_BxT)
-    np.testing.assert_allclose(
-        shift_BxT, np.broadcast_to(shift_BxT[:, :1], shift_BxT.shape), atol=1e-5
-    )
-    # 2 s with 10 s per time unit: std 0.2 units.
-    assert abs(shift_BxT[:, 0].std() - 0.2) < 0.01 and abs(shift_BxT[:, 0].mean()) < 0.01
-    # Nothing else moves, and the default (0) leaves time alone.
-    np.testing.assert_array_equal(out.pose_BxTx7, batch.pose_BxTx7)
-    np.testing.assert_array_equal(out.image_BxTxHxWx3, batch.image_BxTxHxWx3)
-    np.testing.assert_array_equal(
-        jit_augment(jax.random.key(4), OFF, batch).time_BxT, batch.time_BxT
-    )
-    # A shifted time is never negative (no demonstration frame is).
-    near_zero = dataclasses.replace(batch, time_BxT=jnp.zeros_like(batch.time_BxT))
-    assert float(jit_augment(jax.random.key(5), cfg, near_zero).time_BxT.min()) == 0.0
-
-
 def test_shift_images_moves_content():
     image = np.zeros((1, 8, 8, 1), np.float32)
     image[0, 3, 4] = 1.0
