@@ -196,6 +196,33 @@ def safety_bounds(
     return lo, hi
 
 
+def model_observation(
+    norm: normalize.Normalization,
+    obs: sim.Observation,
+    guide_GxG: jax.Array,
+    start_2: jax.Array,
+    seconds: jax.Array,
+) -> model.Observation:
+    """The policy's input from one engine observation, normalized as the training data were.
+
+    Args:
+      norm: the policy's normalization.
+      obs: the engine's observation (uint8 image, measured world pen pose).
+      guide_GxG: the conditioning image (the whole glyph, or the guide of the clock's stroke).
+      start_2: where that guide's stroke starts over the glyph (`strokes.guide_starts`).
+      seconds: the time the time input counts, s.
+    """
+    pose_n_7 = normalize.pose_in(norm, obs.pose_7)
+    return model.Observation(
+        image_HxWx3=normalize.image_in(obs.image_HxWx3),
+        pose_7=pose_n_7,
+        glyph_GxG=guide_GxG,
+        time=normalize.time_in(norm, seconds),
+        pen_uv_2=normalize.glimpse_uv(norm, pose_n_7),
+        to_start_2=normalize.offset_to_uv(norm, pose_n_7, start_2),
+    )
+
+
 def make_planner(
     params: nn.Params,
     model_cfg: model.ModelConfig,
@@ -240,14 +267,8 @@ def make_planner(
         else:
             slot, steps = 0, obs.step
         seconds = steps.astype(jnp.float32) / control_hz
-        obs_pose_n_7 = normalize.pose_in(norm, obs.pose_7)
-        model_obs = model.Observation(
-            image_HxWx3=normalize.image_in(obs.image_HxWx3),
-            pose_7=obs_pose_n_7,
-            glyph_GxG=state.guides_SxGxG[slot],
-            time=normalize.time_in(norm, seconds),
-            pen_uv_2=normalize.glimpse_uv(norm, obs_pose_n_7),
-            to_start_2=normalize.offset_to_uv(norm, obs_pose_n_7, state.starts_Sx2[slot]),
+        model_obs = model_observation(
+            norm, obs, state.guides_SxGxG[slot], state.starts_Sx2[slot], seconds
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)

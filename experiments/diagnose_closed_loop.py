@@ -21,8 +21,31 @@ import jax.numpy as jnp
 import numpy as np
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import cell, checkpoint, glyphs, scene, sim
+from calligrax import cell, checkpoint, glyphs, policy, scene, sim
 from calligrax import eval as ev
+
+
+def nominal_rollout(
+    ckpt: checkpoint.Checkpoint, engine: sim.Engine, char: str, steps: int
+) -> tuple[ev.Agent, sim.Observation, policy.PlannerState]:
+    """The checkpoint's policy writing `char` once under the nominal condition, recorded.
+
+    Returns:
+      (agent, obs_T, state0): the agent, what its planner observed at each of the `steps`
+      steps (unbatched), and the planner's initial state, so that a `lax.scan` of
+      `agent.planner` over obs_T from state0 replays the episode exactly (it is deterministic).
+    """
+    agent = ev.policy_agent(
+        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, [char]
+    )
+    pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)
+    result = engine.rollout(agent.planner, agent.initial_state(char, 1), pert, steps)
+    obs_T = sim.Observation(
+        image_HxWx3=jnp.asarray(result.image_BxTxHxWx3[0]),
+        pose_7=jnp.asarray(result.pose_BxTx7[0], jnp.float32),
+        step=jnp.arange(steps, dtype=jnp.int32),
+    )
+    return agent, obs_T, jax.tree.map(lambda x: x[0], agent.initial_state(char, 1))
 
 
 def main() -> None:
@@ -35,22 +58,12 @@ def main() -> None:
 
     ckpt = checkpoint.load_checkpoint(args.checkpoint)
     engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=True))
-    agent = ev.policy_agent(
-        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, [args.character]
-    )
     plan = ev.expert_reference(engine.model, glyphs.load_glyph(args.character), glyphs.WritingBox())
     steps = args.steps or plan.num_steps
-    pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)
-    result = engine.rollout(agent.planner, agent.initial_state(args.character, 1), pert, steps)
-    tip = np.asarray(result.pose_BxTx7[0, :, :3], np.float64)
-    # The planner again over what it observed: its clock and press decision per step.
-    obs_T = sim.Observation(
-        image_HxWx3=jnp.asarray(result.image_BxTxHxWx3[0]),
-        pose_7=jnp.asarray(result.pose_BxTx7[0], jnp.float32),
-        step=jnp.arange(steps, dtype=jnp.int32),
-    )
-    state0 = jax.tree.map(lambda x: x[0], agent.initial_state(args.character, 1))
+    agent, obs_T, state0 = nominal_rollout(ckpt, engine, args.character, steps)
+    tip = np.asarray(obs_T.pose_7[:, :3], np.float64)
 
+    # The planner again over what it observed: its clock and press decision per step.
     def replay(state, obs):
         _, state = agent.planner(state, obs)
         return state, (state.clock.index, state.pen_down)

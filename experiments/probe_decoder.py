@@ -25,10 +25,10 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from diagnose_closed_loop import nominal_rollout  # the sibling script (experiments/)
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import checkpoint, model, normalize, scene, sim, strokes
-from calligrax import eval as ev
+from calligrax import checkpoint, model, normalize, policy, scene, sim, strokes
 
 
 def main() -> None:
@@ -49,16 +49,7 @@ def main() -> None:
         parser.error(f"{args.checkpoint}: not a stroke-guided policy (ModelConfig.stroke_guide)")
     engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=True))
     hz = engine.cfg.control_hz
-    agent = ev.policy_agent(params, cfg, norm, hz, [args.character])
-    pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)
-    steps = args.step + 1
-    result = engine.rollout(agent.planner, agent.initial_state(args.character, 1), pert, steps)
-    obs_T = sim.Observation(
-        image_HxWx3=jnp.asarray(result.image_BxTxHxWx3[0]),
-        pose_7=jnp.asarray(result.pose_BxTx7[0], jnp.float32),
-        step=jnp.arange(steps, dtype=jnp.int32),
-    )
-    state0 = jax.tree.map(lambda x: x[0], agent.initial_state(args.character, 1))
+    agent, obs_T, state0 = nominal_rollout(ckpt, engine, args.character, args.step + 1)
     state = jax.lax.scan(
         lambda s, o: (agent.planner(s, o)[1], None),
         state0,
@@ -71,14 +62,13 @@ def main() -> None:
 
     @jax.jit
     def predict(window, slot, turn_steps, image):
-        pose_n = normalize.pose_in(norm, obs.pose_7)
-        mo = model.Observation(
-            image_HxWx3=normalize.image_in(image),
-            pose_7=pose_n,
-            glyph_GxG=state.guides_SxGxG[slot],
-            time=normalize.time_in(norm, turn_steps.astype(jnp.float32) / hz),
-            pen_uv_2=normalize.glimpse_uv(norm, pose_n),
-            to_start_2=normalize.offset_to_uv(norm, pose_n, state.starts_Sx2[slot]),
+        seconds = turn_steps.astype(jnp.float32) / hz
+        mo = policy.model_observation(
+            norm,
+            dataclasses.replace(obs, image_HxWx3=image),
+            state.guides_SxGxG[slot],
+            state.starts_Sx2[slot],
+            seconds,
         )
         pose_n_7, logit, _ = model.policy_step(params, cfg, window, mo)
         return normalize.pose_out(norm, pose_n_7)[:3] - obs.pose_7[:3], logit
