@@ -192,9 +192,10 @@ class TrainConfig:
     loss: loss.LossConfig = field(default_factory=loss.LossConfig)
     augment: augment.AugmentConfig = field(default_factory=augment.AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
-    # 5600 steps (about 9 minutes on the 2-core CPU) rather than 2800: measured in closed loop
-    # (`eval --seeds 1`, three training runs against one), every 5600-step run completed three
-    # of the five characters nominally where the 2800-step run completed two (README).
+    # 5600 steps (about 8 minutes on the 2-core CPU) rather than 2800: measured in closed loop
+    # (`eval --seeds 1`, one episode per condition), each of six 5600-step runs (seeds 0 to 3,
+    # two drift settings) completed three of the five characters nominally; the 2800-step
+    # default completed two (README, "What the decoder listens to").
     steps: int = 5600
     batch_size: int = 16
     log_every: int = 25
