@@ -221,11 +221,9 @@ def policy_agent(
     slots = strokes.guide_slots(characters, model_cfg.stroke_guide) if characters else None
 
     def initial_state(char: str, batch: int) -> policy.PlannerState:
-        guides, starts = policy.guide_stack(model_cfg, char, slots)
+        stacks = policy.guide_stack(model_cfg, char, slots)
         return policy.initial_state(
-            model_cfg,
-            np.broadcast_to(guides, (batch, *guides.shape)),
-            np.broadcast_to(starts, (batch, *starts.shape)),
+            model_cfg, *(np.broadcast_to(a, (batch, *a.shape)) for a in stacks)
         )
 
     return Agent("policy", planner, initial_state)

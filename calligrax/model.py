@@ -159,6 +159,14 @@ class ModelConfig:
         the two passes apart. Measured (one training run, `eval --seeds 1`): no better, the
         same strokes fail (あ's third, 永's third, 書's second), so it is off in the default;
         a switch to study. Not the paper's.
+      start_glimpse: while the pen flies to a stroke's start (its turn has begun, the pen has
+        not pressed on it yet: `strokes.approaching`), the glimpse shows only the stroke's
+        head (`Batch.glimpse_BxGxG`, `strokes.head_images`); the glyph embedding still sees
+        the whole stroke. Why: on the way to a stroke's start the pen passes over that
+        stroke's middle or end, and a glimpse of it there pulled the pen down onto it
+        (measured: the make-train policy began あ's third stroke in its loop, and missed
+        書's last two); see `calligrax.strokes`. Needs `glimpse` and `stroke_guide`; not the
+        paper's.
     """
 
     image_size: int = 64
@@ -189,6 +197,7 @@ class ModelConfig:
     stroke_time: str = "turn"
     stroke_start: bool = False
     time_skip: bool = False
+    start_glimpse: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -226,6 +235,8 @@ class ModelConfig:
             )
         if self.glimpse and not self.pose_skip:
             raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
+        if self.start_glimpse and not (self.glimpse and self.stroke_guide):
+            raise ConfigError("ModelConfig.start_glimpse needs glimpse and stroke_guide")
         for name in ("channels", "glyph_channels"):
             value = getattr(self, name)
             if not value or min(value) < 1:
@@ -280,6 +291,9 @@ class Batch:
         models.
       to_start_Bx2: the offset from the last pose's tip to the start of the guide's stroke over
         the glyph (`normalize.offset_to_uv`); needed by `ModelConfig.stroke_start` models.
+      glimpse_BxGxG: the image the glimpse samples where it is not glyph_BxGxG: the guide's
+        head while the pen approaches the stroke (`ModelConfig.start_glimpse` models, which
+        need it), else the guide itself.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
       next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
@@ -291,6 +305,7 @@ class Batch:
     time_BxT: jax.Array
     pen_uv_Bx2: jax.Array | None = None
     to_start_Bx2: jax.Array | None = None
+    glimpse_BxGxG: jax.Array | None = None
     next_pose_Bx7: jax.Array | None = None
     next_image_BxHxWx3: jax.Array | None = None
     next_pen_down_B: jax.Array | None = None
@@ -309,6 +324,7 @@ class Observation:
       pen_uv_2: where the glimpse looks (`normalize.glimpse_uv`); `glimpse` models.
       to_start_2: the offset to the stroke's start (`Batch.to_start_Bx2`); `stroke_start`
         models.
+      glimpse_GxG: what the glimpse samples (`Batch.glimpse_BxGxG`); `start_glimpse` models.
     """
 
     image_HxWx3: jax.Array
@@ -317,6 +333,7 @@ class Observation:
     time: jax.Array
     pen_uv_2: jax.Array | None = None
     to_start_2: jax.Array | None = None
+    glimpse_GxG: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -477,14 +494,19 @@ def _condition(
     pen_uv_Bx2: jax.Array | None,
     to_start_Bx2: jax.Array | None = None,
     time_B: jax.Array | None = None,
+    glimpse_BxGxG: jax.Array | None = None,
 ) -> jax.Array:
     """The decoders' conditioning: the glyph embedding, with `cfg.glimpse` the glimpse's
-    feature, with `cfg.stroke_start` the offset to the stroke's start, with `cfg.time_skip` the
+    feature (of glimpse_BxGxG with `cfg.start_glimpse`), with `cfg.stroke_start` the offset to the stroke's start, with `cfg.time_skip` the
     last frame's time input."""
     parts = [glyph_BxE]
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
             raise ConfigError("a ModelConfig.glimpse model needs the pen's glyph position (pen_uv)")
+        if cfg.start_glimpse:
+            if glimpse_BxGxG is None:
+                raise ConfigError("a ModelConfig.start_glimpse model needs the glimpse image")
+            glyph_BxGxG = glimpse_BxGxG
         patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)
         parts.append(
             nn.mlp(
@@ -685,6 +707,7 @@ def policy_apply(
             batch.pen_uv_Bx2,
             batch.to_start_Bx2,
             batch.time_BxT[:, -1],
+            batch.glimpse_BxGxG,
         )
         next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
@@ -743,7 +766,10 @@ def policy_step(
     uv = None if obs.pen_uv_2 is None else obs.pen_uv_2[None]
     to_start = None if obs.to_start_2 is None else obs.to_start_2[None]
     time_1 = jnp.reshape(obs.time, (1,))
-    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1)
+    glimpse = None if obs.glimpse_GxG is None else obs.glimpse_GxG[None]
+    cond_1xE = _condition(
+        params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1, glimpse
+    )
     pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0])
     if cfg.pen_head:
         pen_logit = decode_pen(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0]

@@ -88,6 +88,9 @@ class PlannerState:
         with `ModelConfig.stroke_guide`, one per stroke and blanks after the last.
       starts_Sx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
         read by `ModelConfig.stroke_start` models).
+      heads_SxGxG: what the glimpse samples while the pen approaches the clock's stroke: the
+        strokes' heads (`strokes.head_images`) for `ModelConfig.start_glimpse` models, else
+        the guides themselves.
       clock: which stroke's turn it is (`strokes.StrokeClock`; only stroke-guided models
         read it).
       pen_down: bool, the planner's press decision of the last step (the pen flag the clock
@@ -99,6 +102,7 @@ class PlannerState:
     window: model.WindowState
     guides_SxGxG: jax.Array
     starts_Sx2: jax.Array
+    heads_SxGxG: jax.Array
     clock: strokes.StrokeClock
     pen_down: jax.Array
     risen: jax.Array
@@ -120,15 +124,17 @@ Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft co
 
 def guide_stack(
     model_cfg: model.ModelConfig, char: str, slots: int | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2), float32.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2, heads_SxGxG),
+    float32.
 
     guides_SxGxG: 1 = ink; row 0 is the character's top, column 0 its left
     (`glyphs.render_reference`). S is 1 (the whole glyph) or, for a stroke-guided model, the
     character's strokes + 1 blank, padded with blanks to `slots` where that is more; pad every
     character of one rollout batch to the same S so the engine compiles once. starts_Sx2:
     where each slot's stroke starts over the glyph (`strokes.guide_starts`; zeros for a
-    whole-glyph model).
+    whole-glyph model). heads_SxGxG: the strokes' heads (`strokes.head_images`) for a
+    `ModelConfig.start_glimpse` model, else the guides.
 
     Raises:
       UnknownCharacterError: `char` has no KanjiVG file.
@@ -137,10 +143,16 @@ def guide_stack(
     need = strokes.guide_slots([char], guided)
     slots = max(need, slots or 0) if guided else need
     guides = strokes.guide_images(char, model_cfg.glyph_size, guided, slots)
-    return guides, strokes.guide_starts(char, guided, slots)
+    if model_cfg.start_glimpse:
+        heads = strokes.head_images(char, model_cfg.glyph_size, slots)
+    else:
+        heads = guides
+    return guides, strokes.guide_starts(char, guided, slots), heads
 
 
-def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=None) -> PlannerState:
+def initial_state(
+    model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=None, heads_BxSxGxG=None
+) -> PlannerState:
     """The batched planner state at the start of an episode: empty windows and the guides.
 
     Args:
@@ -149,6 +161,8 @@ def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=Non
         `guide_stack(model_cfg, char)[0]`).
       starts_BxSx2: where each guide's stroke starts (`guide_stack(...)[1]`); needed by
         `ModelConfig.stroke_start` models, zeros when None.
+      heads_BxSxGxG: the strokes' heads (`guide_stack(...)[2]`); needed by
+        `ModelConfig.start_glimpse` models, the guides when None.
 
     Returns:
       A `PlannerState` whose leaves have a leading axis B.
@@ -171,6 +185,14 @@ def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=Non
         raise ConfigError(
             f"stroke starts have shape {starts.shape}: expected {guides.shape[:2]} + (2,)"
         )
+    if heads_BxSxGxG is None:
+        if model_cfg.start_glimpse:
+            raise ConfigError("a ModelConfig.start_glimpse policy needs the strokes' heads")
+        heads = guides
+    else:
+        heads = jnp.asarray(heads_BxSxGxG, jnp.float32)
+    if heads.shape != guides.shape:
+        raise ConfigError(f"stroke heads have shape {heads.shape}: expected {guides.shape}")
 
     def batched(tree):
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape)), tree)
@@ -179,6 +201,7 @@ def initial_state(model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=Non
         window=batched(model.init_window_state(model_cfg)),
         guides_SxGxG=guides,
         starts_Sx2=starts,
+        heads_SxGxG=heads,
         clock=batched(strokes.init_clock()),
         pen_down=jnp.zeros(b, bool),
         risen=jnp.ones(b, bool),
@@ -202,6 +225,7 @@ def model_observation(
     guide_GxG: jax.Array,
     start_2: jax.Array,
     seconds: jax.Array,
+    glimpse_GxG: jax.Array | None = None,
 ) -> model.Observation:
     """The policy's input from one engine observation, normalized as the training data were.
 
@@ -211,6 +235,7 @@ def model_observation(
       guide_GxG: the conditioning image (the whole glyph, or the guide of the clock's stroke).
       start_2: where that guide's stroke starts over the glyph (`strokes.guide_starts`).
       seconds: the time the time input counts, s.
+      glimpse_GxG: what the glimpse samples (`ModelConfig.start_glimpse` models).
     """
     pose_n_7 = normalize.pose_in(norm, obs.pose_7)
     return model.Observation(
@@ -220,6 +245,7 @@ def model_observation(
         time=normalize.time_in(norm, seconds),
         pen_uv_2=normalize.glimpse_uv(norm, pose_n_7),
         to_start_2=normalize.offset_to_uv(norm, pose_n_7, start_2),
+        glimpse_GxG=glimpse_GxG,
     )
 
 
@@ -267,8 +293,10 @@ def make_planner(
         else:
             slot, steps = 0, obs.step
         seconds = steps.astype(jnp.float32) / control_hz
+        guide = state.guides_SxGxG[slot]
+        glimpse = jnp.where(strokes.approaching(clock), state.heads_SxGxG[slot], guide)
         model_obs = model_observation(
-            norm, obs, state.guides_SxGxG[slot], state.starts_Sx2[slot], seconds
+            norm, obs, guide, state.starts_Sx2[slot], seconds, glimpse
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)

@@ -28,6 +28,16 @@ differ only in the W - 1 steps after a turn begins, with the pen in the air.
 
 The guide stack of a character holds its S strokes and then blanks: index S (after the last
 stroke: nothing left to write) and beyond are all zeros, so the policy learns to stay up.
+
+The head stack (`head_images`, read by `ModelConfig.start_glimpse` models) holds each stroke's
+first `HEAD_UNITS` only. While a stroke's turn has begun and the pen has not yet pressed on it
+(`approaching`), the glimpse shows that head instead of the whole stroke: where to land, and
+nothing else. Why: flying to a stroke's start, the pen passes over the middle or the end of
+that stroke (あ's third stroke loops through the end of its second; 書's ninth ends beside the
+end of its eighth), and a glimpse of the whole stroke there pulled the pen down onto it
+(measured, `experiments/figures/make_train_xy.png`: the make-train policy began あ's third
+stroke at its loop, 25 mm from its start, and missed 書's last two). The glyph embedding still
+sees the whole stroke: it says which stroke, and so where its start is.
 """
 
 from __future__ import annotations
@@ -47,6 +57,9 @@ UP_STEPS = 3
 """Consecutive lifted steps after writing before the next stroke's turn begins."""
 GUIDE_FADE = 0.5
 """A guide's ink goes from 1 at the stroke's start to 1 - GUIDE_FADE at its end."""
+HEAD_UNITS = 8.0
+"""A stroke's head (`head_images`): its first 8 KanjiVG units, 7.3 mm in the 0.1 m box; about
+a third of the glimpse's 25 mm, so that the pen sees the head's direction before it lands."""
 
 
 @jax.tree_util.register_dataclass
@@ -103,6 +116,12 @@ steps since this stroke's turn began; "phase", the steps the pen has been in its
 state, pressed or lifted (while pressed: since the press began, where the expert's motion
 along the stroke is a function of that time; while lifted: since the lift, or since the
 episode's start before the first stroke)."""
+
+
+def approaching(clock: StrokeClock):
+    """True while the clock's stroke has its turn and the pen has not pressed on it yet (the
+    flight to its start; also after the last stroke). Entry-wise on batched clocks."""
+    return (clock.wrote == 0) & (clock.down_steps == 0)
 
 
 def clock_steps(clock: StrokeClock, step, mode: str):
@@ -201,4 +220,22 @@ def guide_images(char: str, size: int, stroke_guide: bool, slots: int) -> np.nda
     _check_slots(glyph, slots)
     out = np.zeros((slots, size, size), np.float32)
     out[: glyph.num_strokes] = glyphs.render_stroke_guides(glyph, size, fade=GUIDE_FADE)
+    return out
+
+
+def head_images(char: str, size: int, slots: int) -> np.ndarray:
+    """The heads of `char`'s strokes beside `guide_images(char, size, True, slots)`: (slots,
+    size, size) float32 in [0, 1], 1 = ink; slot i is stroke i's guide cut to its first
+    `HEAD_UNITS` (`glyphs.render_stroke_guides`), the slots after the last stroke are blank.
+
+    Raises:
+      UnknownCharacterError: `char` has no KanjiVG file.
+      ConfigError: fewer slots than the character's strokes + 1.
+    """
+    glyph = glyphs.load_glyph(char)
+    _check_slots(glyph, slots)
+    out = np.zeros((slots, size, size), np.float32)
+    out[: glyph.num_strokes] = glyphs.render_stroke_guides(
+        glyph, size, fade=GUIDE_FADE, head_units=HEAD_UNITS
+    )
     return out

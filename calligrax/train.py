@@ -422,6 +422,11 @@ class DeviceData:
         models; the stroke clock's index, `calligrax.strokes`, for stroke-guided ones).
       guides_CxSxGxG: conditioning images per character (`strokes.guide_images`), float32 in
         [0, 1], 1 = ink.
+      heads_CxSxGxG: what the glimpse samples while the pen approaches a stroke: the strokes'
+        heads (`strokes.head_images`) for `ModelConfig.start_glimpse` models, else the
+        guides themselves.
+      approach_N: bool, the stroke clock of frame n is approaching its stroke
+        (`strokes.approaching`; all False for models without `start_glimpse`).
       starts_CxSx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
         zeros for whole-glyph models).
       norm: the normalization (for `normalize.glyph_uv`, the tip over the glyph).
@@ -436,6 +441,8 @@ class DeviceData:
     char_N: jax.Array
     guide_N: jax.Array
     guides_CxSxGxG: jax.Array
+    heads_CxSxGxG: jax.Array
+    approach_N: jax.Array
     starts_CxSx2: jax.Array
     norm: normalize.Normalization
 
@@ -525,7 +532,9 @@ def build_dataset(
     size = cfg.model.image_size
     chars = list(cfg.data.characters)
     guided = cfg.model.stroke_guide
-    refs, frames, poses, targets, pens, times, starts, char_ids, guide_ids = ([] for _ in range(9))
+    refs, frames, poses, targets, pens, times, starts, char_ids, guide_ids, approach = (
+        [] for _ in range(10)
+    )
     control_hz = None
     box = None
     start = 0
@@ -572,9 +581,15 @@ def build_dataset(
             # The stroke clock as the planner will hold it at each step (calligrax.strokes).
             clock_T = strokes.count_strokes(pens[-1])
             guide_ids.append(clock_T.index)
+            approach.append(
+                strokes.approaching(clock_T)
+                if cfg.model.start_glimpse
+                else np.zeros(demo.steps, bool)
+            )
             times.append(strokes.clock_steps(clock_T, steps, cfg.model.stroke_time) / control_hz)
         else:
             guide_ids.append(np.zeros(demo.steps, np.int32))
+            approach.append(np.zeros(demo.steps, bool))
             times.append(steps / control_hz)
         starts.append(np.full(demo.steps, start, np.int32))
         char_ids.append(np.full(demo.steps, chars.index(c), np.int32))
@@ -601,6 +616,15 @@ def build_dataset(
         found = [np.arange(r.start, r.start + r.steps - 1) for r in refs if r.split == split]
         return np.concatenate(found).astype(np.int32) if found else np.zeros(0, np.int32)
 
+    guides_CxSxGxG = np.stack(
+        [strokes.guide_images(c, cfg.model.glyph_size, guided, slots) for c in chars]
+    )
+    if cfg.model.start_glimpse:
+        heads_CxSxGxG = np.stack(
+            [strokes.head_images(c, cfg.model.glyph_size, slots) for c in chars]
+        )
+    else:
+        heads_CxSxGxG = guides_CxSxGxG
     device = DeviceData(
         frames_NxHxWx3=jnp.asarray(np.concatenate(frames)),
         pose_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(poses))),
@@ -610,9 +634,9 @@ def build_dataset(
         start_N=jnp.asarray(np.concatenate(starts)),
         char_N=jnp.asarray(np.concatenate(char_ids)),
         guide_N=jnp.asarray(np.minimum(np.concatenate(guide_ids), slots - 1), jnp.int32),
-        guides_CxSxGxG=jnp.asarray(
-            np.stack([strokes.guide_images(c, cfg.model.glyph_size, guided, slots) for c in chars])
-        ),
+        guides_CxSxGxG=jnp.asarray(guides_CxSxGxG),
+        heads_CxSxGxG=jnp.asarray(heads_CxSxGxG),
+        approach_N=jnp.asarray(np.concatenate(approach)),
         starts_CxSx2=jnp.asarray(np.stack([strokes.guide_starts(c, guided, slots) for c in chars])),
         norm=norm,
     )
@@ -643,10 +667,15 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
     """
     offsets_W = jnp.arange(window, dtype=jnp.int32) - (window - 1)
     idx_BxW = jnp.maximum(t_B[:, None] + offsets_W, data.start_N[t_B][:, None])
+    char_B, slot_B = data.char_N[t_B], data.guide_N[t_B]
+    guide_BxGxG = data.guides_CxSxGxG[char_B, slot_B]
     batch = model.Batch(
         image_BxTxHxWx3=normalize.image_in(data.frames_NxHxWx3[idx_BxW]),
         pose_BxTx7=data.pose_Nx7[idx_BxW],
-        glyph_BxGxG=data.guides_CxSxGxG[data.char_N[t_B], data.guide_N[t_B]],
+        glyph_BxGxG=guide_BxGxG,
+        glimpse_BxGxG=jnp.where(
+            data.approach_N[t_B][:, None, None], data.heads_CxSxGxG[char_B, slot_B], guide_BxGxG
+        ),
         time_BxT=data.time_N[idx_BxW],
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),

@@ -63,12 +63,16 @@ def main() -> None:
     @jax.jit
     def predict(window, slot, turn_steps, image):
         seconds = turn_steps.astype(jnp.float32) / hz
+        guide = state.guides_SxGxG[slot]
+        # The glimpse as the planner picks it (the head while approaching the stroke).
+        glimpse = jnp.where(strokes.approaching(clock), state.heads_SxGxG[slot], guide)
         mo = policy.model_observation(
             norm,
             dataclasses.replace(obs, image_HxWx3=image),
-            state.guides_SxGxG[slot],
+            guide,
             state.starts_Sx2[slot],
             seconds,
+            glimpse,
         )
         pose_n_7, logit, _ = model.policy_step(params, cfg, window, mo)
         return normalize.pose_out(norm, pose_n_7)[:3] - obs.pose_7[:3], logit

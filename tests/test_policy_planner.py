@@ -245,7 +245,7 @@ def test_wrong_sizes_and_rates_raise(params):
 
 
 def test_glyph_image_is_ink_one_on_zero():
-    (g,), _ = policy.guide_stack(dataclasses.replace(CFG, glyph_size=32), "一")
+    (g,), _, _ = policy.guide_stack(dataclasses.replace(CFG, glyph_size=32), "一")
     assert g.shape == (32, 32) and g.dtype == np.float32
     assert g.min() >= 0.0 and g.max() <= 1.0 and g.max() > 0.9
     # Inverse of the raw rendering (dark ink 0 on white 255).
@@ -277,7 +277,15 @@ def test_random_policy_plugs_into_the_engine(params):
 
 
 def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
-    cfg = dataclasses.replace(CFG, stroke_guide=True, stroke_start=True)
+    cfg = dataclasses.replace(
+        CFG,
+        stroke_guide=True,
+        stroke_start=True,
+        glimpse=True,
+        glimpse_size=4,
+        glimpse_dim=8,
+        start_glimpse=True,
+    )
     params = _random_params(cfg)
     # The pose head keeps its random weights (its xy depends on the guide) but sinks in z, so
     # no "rise" overrides the forced pen head.
@@ -289,12 +297,16 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
     forced = [0, 1, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 0, 0, 0]  # a 1-step blip at 9
     slots = 6
     stacks = [policy.guide_stack(cfg, c, slots) for c in "一人永"]
-    guides, starts = (np.stack(a) for a in zip(*stacks, strict=True))
+    guides, starts, _ = (np.stack(a) for a in zip(*stacks, strict=True))
+    # Heads unlike the guides everywhere, so that a glimpse of the wrong one shows.
+    heads = 1.0 - guides
     planner = jax.jit(lambda p, s, o: jax.vmap(policy.make_planner(p, cfg, NORM_PRESS, HZ))(s, o))
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(sinking, cfg, s, o)[::2]))
     with pytest.raises(ConfigError, match="needs the strokes' starts"):
         policy.initial_state(cfg, guides)
-    state = policy.initial_state(cfg, guides, starts)
+    with pytest.raises(ConfigError, match="needs the strokes' heads"):
+        policy.initial_state(cfg, guides, starts)
+    state = policy.initial_state(cfg, guides, starts, heads)
     ref_window = state.window
     flags = [False]  # the clock sees the press that produced the frame: the last decision
     for step, d in enumerate(forced):
@@ -304,19 +316,25 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         assert np.all(np.asarray(state.pen_down) == bool(d))
         clock = strokes.count_strokes(flags[: step + 1])
         index, start = clock.index[step], clock.start_step[step]
+        # Approaching: the stroke's turn has begun and no press on it yet.
+        approach = clock.wrote[step] == 0 and clock.down_steps[step] == 0
+        slot = min(index, slots - 1)
         np.testing.assert_array_equal(state.clock.index, index)
         np.testing.assert_array_equal(state.clock.start_step, start)
         pose = np.asarray(obs.pose_7)
+        pose_n = jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1))
         hand = model.Observation(
             image_HxWx3=jnp.asarray(np.asarray(obs.image_HxWx3, np.float32) / 255.0),
-            pose_7=jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1)),
-            glyph_GxG=jnp.asarray(guides[:, min(index, slots - 1)]),
+            pose_7=pose_n,
+            glyph_GxG=jnp.asarray(guides[:, slot]),
+            pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
+            glimpse_GxG=jnp.asarray((heads if approach else guides)[:, slot]),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
             # From the tip over the 0.1 m box at (0.42, 0) to the stroke's start, in tenths.
             to_start_2=jnp.asarray(
                 10.0
                 * (
-                    starts[:, min(index, slots - 1)]
+                    starts[:, slot]
                     - np.stack([0.5 - pose[:, 1] / 0.1, 0.5 - (pose[:, 0] - 0.42) / 0.1], 1)
                 ),
                 jnp.float32,

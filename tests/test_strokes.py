@@ -77,6 +77,46 @@ def test_guides_are_the_strokes_shaded_from_their_start():
     np.testing.assert_allclose(whole, 1 - glyphs.render_reference(glyph, size) / 255, atol=1e-6)
 
 
+def test_heads_are_the_first_units_of_each_stroke_and_nothing_else():
+    glyph = glyphs.load_glyph("あ")
+    size = 64
+    guides = strokes.guide_images("あ", size, stroke_guide=True, slots=5)
+    heads = strokes.head_images("あ", size, slots=5)
+    assert heads.shape == guides.shape and heads.dtype == np.float32
+    assert heads[3:].max() == 0.0  # blank after the last stroke, as the guides
+    px = glyphs.KANJIVG_SIZE / size  # KanjiVG units a pixel
+    centers = (np.arange(size) + 0.5) * px
+    u_P, v_P = (a.ravel() for a in np.meshgrid(centers, centers))
+    for s, stroke in enumerate(glyph.strokes):
+        # Pixels nearer the first HEAD_UNITS of the centreline than the rest keep the guide's
+        # shade; pixels nearer the rest are blank.
+        pts = stroke.points_Nx2
+        along = np.arange(len(pts)) / (len(pts) - 1) * stroke.length
+        d2 = (u_P[:, None] - pts[None, :, 0]) ** 2 + (v_P[:, None] - pts[None, :, 1]) ** 2
+        head_P = along[np.argmin(d2, axis=1)] <= strokes.HEAD_UNITS
+        g, h = guides[s].ravel(), heads[s].ravel()
+        np.testing.assert_array_equal(h[head_P], g[head_P])
+        assert h[~head_P].max() == 0.0
+        assert g[head_P].max() > 0.9  # the head is inked, at full shade near the start
+        assert 0 < (h > 0.5).sum() < (g > 0.5).sum()
+    # あ's third stroke loops back across itself: its head is only near its start.
+    ys, xs = np.nonzero(heads[2] > 0)
+    u0, v0 = glyph.strokes[2].points_Nx2[0] / px
+    assert np.hypot(xs + 0.5 - u0, ys + 0.5 - v0).max() * px <= strokes.HEAD_UNITS + 3 * px
+    with pytest.raises(ConfigError, match="head_units=0"):
+        glyphs.render_stroke_guides(glyph, size, head_units=0)
+
+
+def test_approaching_is_from_the_turn_to_the_first_press():
+    flags = np.array([0] * 3 + [1] * 4 + [0] * 5 + [1] * 3 + [0] * 2, bool)
+    clock = strokes.count_strokes(flags)
+    # Frame t's clock has seen flag t: approaching until the first press, writing from it
+    # until the turn passes UP_STEPS lifted frames later, approaching again until the next.
+    want = [1] * 3 + [0] * 4 + [0] * (strokes.UP_STEPS - 1) + [1] * (6 - strokes.UP_STEPS)
+    want += [0] * 5
+    np.testing.assert_array_equal(strokes.approaching(clock), np.array(want, bool))
+
+
 def test_guide_slot_counts_and_refusals():
     assert strokes.guide_slots("一人書", stroke_guide=True) == 11
     assert strokes.guide_slots("一人書", stroke_guide=False) == 1
