@@ -295,9 +295,7 @@ def make_planner(
         seconds = steps.astype(jnp.float32) / control_hz
         guide = state.guides_SxGxG[slot]
         glimpse = jnp.where(strokes.approaching(clock), state.heads_SxGxG[slot], guide)
-        model_obs = model_observation(
-            norm, obs, guide, state.starts_Sx2[slot], seconds, glimpse
-        )
+        model_obs = model_observation(norm, obs, guide, state.starts_Sx2[slot], seconds, glimpse)
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)
         down = pen_logit > 0
