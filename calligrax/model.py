@@ -61,6 +61,14 @@ from calligrax import nn
 from calligrax.errors import ConfigError
 
 ENCODERS = ("fpn", "resnet")
+TRACE_STEPS = 128
+"""L: how many past steps the trace of a `ModelConfig.trace_glimpse` model holds (the longest
+default stroke, あ's third, is pressed for about 90 steps)."""
+TRACE_CLEAR_UV = 0.015
+"""Within this distance of a traced tip the glimpse reads no ink (u, v units: 1.5 mm in the
+0.1 m box; the guide's stroke is 3.7 mm wide)."""
+TRACE_FADE_UV = 0.015
+"""...and the ink comes back linearly over this much further (to 3 mm)."""
 STROKE_TIME_MODES = ("turn", "phase")
 """`ModelConfig.stroke_time`'s values (what they count: `calligrax.strokes.TIME_MODES`)."""
 
@@ -159,6 +167,15 @@ class ModelConfig:
         the two passes apart. Measured (one training run, `eval --seeds 1`): no better, the
         same strokes fail (あ's third, 永's third, 書's second), so it is off in the default;
         a switch to study. Not the paper's.
+      trace_glimpse: the glimpse reads the guide with the ink the pen has already laid on this
+        stroke taken away: no ink within `TRACE_CLEAR_UV` of the tip at any earlier pressed
+        step of the stroke's turn (`Batch.trace_uv_BxLx2`, the last `TRACE_STEPS` steps),
+        coming back over `TRACE_FADE_UV`. So it shows what is left to write. Why: the decoder
+        predicts from the pen's position and the glimpse (`experiments/probe_decoder.py`:
+        time, history and camera changed nothing), and where a stroke comes back near itself
+        (あ's loop passes under its own start; a sharp turn) the same position and glimpse
+        had two expert moves, whose average stood still (measured on あ's third stroke). With
+        the written part gone the two places look different. Not the paper's.
       start_glimpse: while the pen flies to a stroke's start (its turn has begun, the pen has
         not pressed on it yet: `strokes.approaching`), the glimpse shows only the stroke's
         head (`Batch.glimpse_BxGxG`, `strokes.head_images`); the glyph embedding still sees
@@ -198,6 +215,7 @@ class ModelConfig:
     stroke_start: bool = False
     time_skip: bool = False
     start_glimpse: bool = False
+    trace_glimpse: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -235,8 +253,9 @@ class ModelConfig:
             )
         if self.glimpse and not self.pose_skip:
             raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
-        if self.start_glimpse and not (self.glimpse and self.stroke_guide):
-            raise ConfigError("ModelConfig.start_glimpse needs glimpse and stroke_guide")
+        for name in ("start_glimpse", "trace_glimpse"):
+            if getattr(self, name) and not (self.glimpse and self.stroke_guide):
+                raise ConfigError(f"ModelConfig.{name} needs glimpse and stroke_guide")
         for name in ("channels", "glyph_channels"):
             value = getattr(self, name)
             if not value or min(value) < 1:
@@ -294,6 +313,10 @@ class Batch:
       glimpse_BxGxG: the image the glimpse samples where it is not glyph_BxGxG: the guide's
         head while the pen approaches the stroke (`ModelConfig.start_glimpse` models, which
         need it), else the guide itself.
+      trace_uv_BxLx2: where the tip was over the glyph (`normalize.glyph_uv`) at the L =
+        `TRACE_STEPS` steps before the last frame, oldest first (`ModelConfig.trace_glimpse`).
+      trace_on_BxL: 1.0 where that step counts: pressed, on the same stroke's turn, in the
+        same episode; else 0.0.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
       next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
@@ -306,6 +329,8 @@ class Batch:
     pen_uv_Bx2: jax.Array | None = None
     to_start_Bx2: jax.Array | None = None
     glimpse_BxGxG: jax.Array | None = None
+    trace_uv_BxLx2: jax.Array | None = None
+    trace_on_BxL: jax.Array | None = None
     next_pose_Bx7: jax.Array | None = None
     next_image_BxHxWx3: jax.Array | None = None
     next_pen_down_B: jax.Array | None = None
@@ -325,6 +350,8 @@ class Observation:
       to_start_2: the offset to the stroke's start (`Batch.to_start_Bx2`); `stroke_start`
         models.
       glimpse_GxG: what the glimpse samples (`Batch.glimpse_BxGxG`); `start_glimpse` models.
+      trace_uv_Lx2, trace_on_L: the stroke's trace (`Batch.trace_uv_BxLx2`, `.trace_on_BxL`);
+        `trace_glimpse` models.
     """
 
     image_HxWx3: jax.Array
@@ -334,6 +361,8 @@ class Observation:
     pen_uv_2: jax.Array | None = None
     to_start_2: jax.Array | None = None
     glimpse_GxG: jax.Array | None = None
+    trace_uv_Lx2: jax.Array | None = None
+    trace_on_L: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -463,12 +492,20 @@ def embed_glyph(params: nn.Params, cfg: ModelConfig, glyph_BxGxG: jax.Array) -> 
     return nn.dense(p["out"], nn.global_avg_pool(x))
 
 
-def glimpse_samples(cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array) -> jax.Array:
+def glimpse_samples(
+    cfg: ModelConfig,
+    glyph_BxGxG: jax.Array,
+    uv_Bx2: jax.Array,
+    trace_uv_BxLx2: jax.Array | None = None,
+    trace_on_BxL: jax.Array | None = None,
+) -> jax.Array:
     """The glyph around the pen: glimpse_BxKxK bilinear samples (K = cfg.glimpse_size).
 
     Sample (i, j) is at glyph pixel (row, column) = (v G - 1/2, u G - 1/2) + ((i, j) -
     (K - 1) / 2) * glimpse_stride; 0 (no ink) off the glyph. Row i grows towards the
-    character's bottom, column j towards its right, as in the glyph image.
+    character's bottom, column j towards its right, as in the glyph image. With a trace, each
+    sample is scaled by clip((d - TRACE_CLEAR_UV) / TRACE_FADE_UV, 0, 1), d its distance (u, v
+    units) to the nearest traced tip that is on (`ModelConfig.trace_glimpse`).
     """
     g = glyph_BxGxG.shape[-1]
     offsets_K = (jnp.arange(cfg.glimpse_size, dtype=jnp.float32) - (cfg.glimpse_size - 1) / 2) * (
@@ -483,7 +520,20 @@ def glimpse_samples(cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array)
             glyph_GxG, [rows_KxK, cols_KxK], order=1, mode="constant", cval=0.0
         )
 
-    return jax.vmap(one)(glyph_BxGxG, uv_Bx2)
+    patch_BxKxK = jax.vmap(one)(glyph_BxGxG, uv_Bx2)
+    if trace_uv_BxLx2 is None:
+        return patch_BxKxK
+    # Sample centres in (u, v): pixel p's centre is at (p + 1/2) / G.
+    du_K = offsets_K / g
+    u_BxK = uv_Bx2[:, :1] + du_K
+    v_BxK = uv_Bx2[:, 1:] + du_K
+    d2_BxKxKxL = (v_BxK[:, :, None, None] - trace_uv_BxLx2[:, None, None, :, 1]) ** 2 + (
+        u_BxK[:, None, :, None] - trace_uv_BxLx2[:, None, None, :, 0]
+    ) ** 2
+    d2_BxKxKxL = jnp.where(trace_on_BxL[:, None, None, :] > 0.5, d2_BxKxKxL, jnp.inf)
+    d_BxKxK = jnp.sqrt(jnp.min(d2_BxKxKxL, axis=-1))
+    keep = jnp.clip((d_BxKxK - TRACE_CLEAR_UV) / TRACE_FADE_UV, 0.0, 1.0)
+    return patch_BxKxK * keep
 
 
 def _condition(
@@ -495,10 +545,12 @@ def _condition(
     to_start_Bx2: jax.Array | None = None,
     time_B: jax.Array | None = None,
     glimpse_BxGxG: jax.Array | None = None,
+    trace: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array:
     """The decoders' conditioning: the glyph embedding, with `cfg.glimpse` the glimpse's
-    feature (of glimpse_BxGxG with `cfg.start_glimpse`), with `cfg.stroke_start` the offset to the stroke's start, with `cfg.time_skip` the
-    last frame's time input."""
+    feature (of glimpse_BxGxG with `cfg.start_glimpse`, the trace's ink taken away with
+    `cfg.trace_glimpse`), with `cfg.stroke_start` the offset to the stroke's start, with
+    `cfg.time_skip` the last frame's time input."""
     parts = [glyph_BxE]
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
@@ -507,7 +559,12 @@ def _condition(
             if glimpse_BxGxG is None:
                 raise ConfigError("a ModelConfig.start_glimpse model needs the glimpse image")
             glyph_BxGxG = glimpse_BxGxG
-        patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)
+        trace_uv_BxLx2 = trace_on_BxL = None
+        if cfg.trace_glimpse:
+            if trace is None or trace[0] is None or trace[1] is None:
+                raise ConfigError("a ModelConfig.trace_glimpse model needs the stroke's trace")
+            trace_uv_BxLx2, trace_on_BxL = trace
+        patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2, trace_uv_BxLx2, trace_on_BxL)
         parts.append(
             nn.mlp(
                 params["glimpse_encoder"],
@@ -708,6 +765,7 @@ def policy_apply(
             batch.to_start_Bx2,
             batch.time_BxT[:, -1],
             batch.glimpse_BxGxG,
+            (batch.trace_uv_BxLx2, batch.trace_on_BxL),
         )
         next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
@@ -767,8 +825,9 @@ def policy_step(
     to_start = None if obs.to_start_2 is None else obs.to_start_2[None]
     time_1 = jnp.reshape(obs.time, (1,))
     glimpse = None if obs.glimpse_GxG is None else obs.glimpse_GxG[None]
+    trace = tuple(None if a is None else a[None] for a in (obs.trace_uv_Lx2, obs.trace_on_L))
     cond_1xE = _condition(
-        params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1, glimpse
+        params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1, glimpse, trace
     )
     pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0])
     if cfg.pen_head:

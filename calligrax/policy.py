@@ -33,7 +33,8 @@ Parameters are closed over, not carried in the planner state: the engine vmaps t
 over the state's leading (seed) axis, so parameters in the state would have to be tiled B
 times and carried (and donated) through every chunk of the rollout. The state holds only what
 differs per seed: the window (`model.WindowState`), the character's guide images and stroke
-starts, the stroke clock (`calligrax.strokes`) and the last press decision.
+starts, the stroke clock (`calligrax.strokes`), the trace of the tip's last steps and the last
+press decision.
 
 The engine caches its compiled functions per planner object (`Engine._compiled[planner]`), so
 build ONE planner per (params, config) and reuse it for every rollout; a fresh
@@ -93,6 +94,11 @@ class PlannerState:
         the guides themselves.
       clock: which stroke's turn it is (`strokes.StrokeClock`; only stroke-guided models
         read it).
+      trace_uv_Lx2: where the tip was over the glyph (`normalize.glyph_uv`) at each of the
+        last L = `model.TRACE_STEPS` steps, oldest first (read by
+        `ModelConfig.trace_glimpse` models).
+      trace_index_L: int32, the stroke clock's index at each of those steps where the pen
+        was pressed (the flag the clock counted), -1 where it was not or before the start.
       pen_down: bool, the planner's press decision of the last step (the pen flag the clock
         counts: the command that produced this step's frame).
       risen: bool, the pen has been `RISE_BEFORE_PRESS` above the press height since its last
@@ -104,6 +110,8 @@ class PlannerState:
     starts_Sx2: jax.Array
     heads_SxGxG: jax.Array
     clock: strokes.StrokeClock
+    trace_uv_Lx2: jax.Array
+    trace_index_L: jax.Array
     pen_down: jax.Array
     risen: jax.Array
 
@@ -203,6 +211,8 @@ def initial_state(
         starts_Sx2=starts,
         heads_SxGxG=heads,
         clock=batched(strokes.init_clock()),
+        trace_uv_Lx2=jnp.zeros((b, model.TRACE_STEPS, 2), jnp.float32),
+        trace_index_L=jnp.full((b, model.TRACE_STEPS), -1, jnp.int32),
         pen_down=jnp.zeros(b, bool),
         risen=jnp.ones(b, bool),
     )
@@ -226,6 +236,7 @@ def model_observation(
     start_2: jax.Array,
     seconds: jax.Array,
     glimpse_GxG: jax.Array | None = None,
+    trace: tuple[jax.Array, jax.Array] | None = None,
 ) -> model.Observation:
     """The policy's input from one engine observation, normalized as the training data were.
 
@@ -236,6 +247,7 @@ def model_observation(
       start_2: where that guide's stroke starts over the glyph (`strokes.guide_starts`).
       seconds: the time the time input counts, s.
       glimpse_GxG: what the glimpse samples (`ModelConfig.start_glimpse` models).
+      trace: (trace_uv_Lx2, trace_on_L), the stroke's trace (`ModelConfig.trace_glimpse`).
     """
     pose_n_7 = normalize.pose_in(norm, obs.pose_7)
     return model.Observation(
@@ -246,6 +258,8 @@ def model_observation(
         pen_uv_2=normalize.glimpse_uv(norm, pose_n_7),
         to_start_2=normalize.offset_to_uv(norm, pose_n_7, start_2),
         glimpse_GxG=glimpse_GxG,
+        trace_uv_Lx2=None if trace is None else trace[0],
+        trace_on_L=None if trace is None else trace[1],
     )
 
 
@@ -295,7 +309,24 @@ def make_planner(
         seconds = steps.astype(jnp.float32) / control_hz
         guide = state.guides_SxGxG[slot]
         glimpse = jnp.where(strokes.approaching(clock), state.heads_SxGxG[slot], guide)
-        model_obs = model_observation(norm, obs, guide, state.starts_Sx2[slot], seconds, glimpse)
+        # The trace: this stroke's earlier pressed steps (`ModelConfig.trace_glimpse`).
+        trace_on_L = (state.trace_index_L == clock.index).astype(jnp.float32)
+        model_obs = model_observation(
+            norm,
+            obs,
+            guide,
+            state.starts_Sx2[slot],
+            seconds,
+            glimpse,
+            (state.trace_uv_Lx2, trace_on_L),
+        )
+        # This frame joins the trace if the press that produced it was down.
+        trace_uv_Lx2 = jnp.concatenate(
+            [state.trace_uv_Lx2[1:], normalize.glyph_uv(norm, model_obs.pose_7)[None]]
+        )
+        trace_index_L = jnp.concatenate(
+            [state.trace_index_L[1:], jnp.where(state.pen_down, clock.index, -1)[None]]
+        )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)
         down = pen_logit > 0
@@ -319,7 +350,13 @@ def make_planner(
         target_7 = jnp.concatenate([trans_3, pose_7[3:]])
         target_7 = jnp.where(jnp.all(jnp.isfinite(target_7)), target_7, obs.pose_7)
         return target_7, dataclasses.replace(
-            state, window=window, clock=clock, pen_down=down, risen=risen
+            state,
+            window=window,
+            clock=clock,
+            pen_down=down,
+            risen=risen,
+            trace_uv_Lx2=trace_uv_Lx2,
+            trace_index_L=trace_index_L,
         )
 
     return planner

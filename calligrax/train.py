@@ -685,15 +685,30 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
 
 
 def with_pen_inputs(data: DeviceData, batch: model.Batch, t_B: jax.Array) -> model.Batch:
-    """`batch` with the inputs that follow from its last pose: where the glimpse looks and
-    the offset to the stroke's start (recomputed after augmentation: a drifted pose sees the
-    glyph shifted, as a closed loop that has drifted does)."""
+    """`batch` with the inputs that follow from its last pose: where the glimpse looks, the
+    offset to the stroke's start and the stroke's trace (recomputed after augmentation: a
+    drifted pose sees the glyph shifted, as a closed loop that has drifted does)."""
     last_pose_Bx7 = batch.pose_BxTx7[:, -1]
     start_Bx2 = data.starts_CxSx2[data.char_N[t_B], data.guide_N[t_B]]
+    # The stroke's trace (`ModelConfig.trace_glimpse`): the tips of the L steps before t that
+    # were pressed on the same stroke's turn of the same demonstration, moved by the last
+    # frame's augmentation offset (a closed loop that is off has written off, too).
+    steps = model.TRACE_STEPS
+    idx_BxL = t_B[:, None] - steps + jnp.arange(steps, dtype=jnp.int32)
+    safe_BxL = jnp.maximum(idx_BxL, 0)
+    on_BxL = (
+        (idx_BxL >= data.start_N[t_B][:, None])
+        & (data.guide_N[safe_BxL] == data.guide_N[t_B][:, None])
+        & (data.pen_down_N[safe_BxL] > 0.5)
+    )
+    shift_Bx3 = last_pose_Bx7[:, :3] - data.pose_Nx7[t_B, :3]
+    traced_BxLx7 = data.pose_Nx7[safe_BxL].at[..., :3].add(shift_Bx3[:, None])
     return dataclasses.replace(
         batch,
         pen_uv_Bx2=normalize.glimpse_uv(data.norm, last_pose_Bx7),
         to_start_Bx2=normalize.offset_to_uv(data.norm, last_pose_Bx7, start_Bx2),
+        trace_uv_BxLx2=normalize.glyph_uv(data.norm, traced_BxLx7),
+        trace_on_BxL=on_BxL.astype(jnp.float32),
     )
 
 

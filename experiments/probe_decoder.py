@@ -73,6 +73,7 @@ def main() -> None:
             state.starts_Sx2[slot],
             seconds,
             glimpse,
+            (state.trace_uv_Lx2, (state.trace_index_L == clock.index).astype(jnp.float32)),
         )
         pose_n_7, logit, _ = model.policy_step(params, cfg, window, mo)
         return normalize.pose_out(norm, pose_n_7)[:3] - obs.pose_7[:3], logit

@@ -283,22 +283,27 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         stroke_start=True,
         glimpse=True,
         glimpse_size=4,
+        glimpse_stride=0.25,  # samples 0.8 to 2.3 mm from the pen: the trace's reach
         glimpse_dim=8,
         start_glimpse=True,
+        trace_glimpse=True,
     )
     params = _random_params(cfg)
     # The pose head keeps its random weights (its xy depends on the guide) but sinks in z, so
     # no "rise" overrides the forced pen head.
     dec = dict(params["pose_decoder"])
     last = f"dense_{len(dec) - 1}"
-    dec[last] = {**dec[last], "b": dec[last]["b"].at[2].set(-10.0)}
+    # Its last layer at full scale (not init's 0.01), so that the glimpse moves the target.
+    dec[last] = {"w": 100.0 * dec[last]["w"], "b": dec[last]["b"].at[2].set(-10.0)}
     sinking = {**params, "pose_decoder": dec}
     down, up = (_with_head_bias(sinking, "pen_decoder", [v]) for v in (10.0, -10.0))
     forced = [0, 1, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 0, 0, 0]  # a 1-step blip at 9
     slots = 6
     stacks = [policy.guide_stack(cfg, c, slots) for c in "一人永"]
     guides, starts, _ = (np.stack(a) for a in zip(*stacks, strict=True))
-    # Heads unlike the guides everywhere, so that a glimpse of the wrong one shows.
+    # Ink everywhere (so that the trace takes some away), and heads unlike the guides
+    # everywhere, so that a glimpse of the wrong one, or the wrong trace, shows.
+    guides = 0.5 + 0.5 * guides
     heads = 1.0 - guides
     planner = jax.jit(lambda p, s, o: jax.vmap(policy.make_planner(p, cfg, NORM_PRESS, HZ))(s, o))
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(sinking, cfg, s, o)[::2]))
@@ -309,8 +314,13 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
     state = policy.initial_state(cfg, guides, starts, heads)
     ref_window = state.window
     flags = [False]  # the clock sees the press that produced the frame: the last decision
+    uv_by_step = []  # the tip over the glyph at each step, by hand
+    L = model.TRACE_STEPS
+    quat = np.array([1.0, 0.05, -0.03, 0.02]) / np.linalg.norm([1.0, 0.05, -0.03, 0.02])
     for step, d in enumerate(forced):
-        obs = _observations(step)
+        # Low over the box (the glimpse looks), 1.2 mm a step: the last tips are beside the pen.
+        tip = np.array([[0.40 + 0.0012 * step, 0.01 * b, 0.012] for b in range(B)])
+        obs = _observations(step, np.concatenate([tip, np.tile(quat, (B, 1))], 1))
         target, state = planner(down if d else up, state, obs)
         flags.append(bool(np.asarray(state.pen_down)[0]))
         assert np.all(np.asarray(state.pen_down) == bool(d))
@@ -323,20 +333,25 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         np.testing.assert_array_equal(state.clock.start_step, start)
         pose = np.asarray(obs.pose_7)
         pose_n = jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1))
+        # The trace: earlier steps whose frame was produced by a press, on this stroke's turn.
+        uv_by_step.append(np.stack([0.5 - pose[:, 1] / 0.1, 0.5 - (pose[:, 0] - 0.42) / 0.1], 1))
+        trace_uv = np.zeros((B, L, 2), np.float32)
+        trace_on = np.zeros((B, L), np.float32)
+        for j in range(step):
+            trace_uv[:, L - step + j] = uv_by_step[j]
+            trace_on[:, L - step + j] = float(flags[j] and clock.index[j] == index)
         hand = model.Observation(
             image_HxWx3=jnp.asarray(np.asarray(obs.image_HxWx3, np.float32) / 255.0),
             pose_7=pose_n,
             glyph_GxG=jnp.asarray(guides[:, slot]),
             pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
             glimpse_GxG=jnp.asarray((heads if approach else guides)[:, slot]),
+            trace_uv_Lx2=jnp.asarray(trace_uv),
+            trace_on_L=jnp.asarray(trace_on),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
             # From the tip over the 0.1 m box at (0.42, 0) to the stroke's start, in tenths.
             to_start_2=jnp.asarray(
-                10.0
-                * (
-                    starts[:, slot]
-                    - np.stack([0.5 - pose[:, 1] / 0.1, 0.5 - (pose[:, 0] - 0.42) / 0.1], 1)
-                ),
+                10.0 * (starts[:, slot] - uv_by_step[-1]),
                 jnp.float32,
             ),
         )

@@ -192,6 +192,24 @@ def test_windows_repeat_the_first_frame_before_the_start():
     np.testing.assert_allclose(
         batch.pen_uv_Bx2, normalize.glimpse_uv(data.norm, batch.pose_BxTx7[:, -1]), atol=1e-6
     )
+    # The trace: the L frames before t, on where pressed on the same stroke of the same demo
+    # (frame 1 for t = 2; none for t = 0, nor for t = 5: frame 4 is up and 1 is another demo).
+    L = model.TRACE_STEPS
+    assert batch.trace_uv_BxLx2.shape == (3, L, 2)
+    on = np.zeros((3, L))
+    on[1, -1] = 1.0
+    np.testing.assert_array_equal(batch.trace_on_BxL, on)
+    np.testing.assert_allclose(
+        batch.trace_uv_BxLx2[1, -1], normalize.glyph_uv(data.norm, data.pose_Nx7[1]), atol=1e-6
+    )
+    # An augmentation offset of the window moves its trace with it.
+    shifted = dataclasses.replace(batch, pose_BxTx7=batch.pose_BxTx7.at[:, :, :2].add(0.5))
+    moved = train.with_pen_inputs(data, shifted, jnp.array([0, 2, 5], jnp.int32))
+    np.testing.assert_allclose(
+        moved.trace_uv_BxLx2[1, -1],
+        normalize.glyph_uv(data.norm, data.pose_Nx7[1].at[:2].add(0.5)),
+        atol=1e-6,
+    )
     # The glimpse samples the head where the window's last frame approaches its stroke.
     np.testing.assert_array_equal(batch.glyph_BxGxG[:, 0, 0], [0, 0, 1])
     np.testing.assert_array_equal(batch.glimpse_BxGxG[:, 0, 0], [0.5, 0, 0.5])
