@@ -69,6 +69,9 @@ TRACE_CLEAR_UV = 0.015
 0.1 m box; the guide's stroke is 3.7 mm wide)."""
 TRACE_FADE_UV = 0.015
 """...and the ink comes back linearly over this much further (to 3 mm)."""
+START_LEAVE_UV = 0.09
+"""A `ModelConfig.start_glimpse` model's glimpse shows the stroke's head until a traced tip
+of the stroke is this far from the pen (9 mm in the 0.1 m box; `starting`)."""
 STROKE_TIME_MODES = ("turn", "phase")
 """`ModelConfig.stroke_time`'s values (what they count: `calligrax.strokes.TIME_MODES`)."""
 
@@ -176,14 +179,14 @@ class ModelConfig:
         (あ's loop passes under its own start; a sharp turn) the same position and glimpse
         had two expert moves, whose average stood still (measured on あ's third stroke). With
         the written part gone the two places look different. Not the paper's.
-      start_glimpse: while the pen flies to a stroke's start (its turn has begun, the pen has
-        not pressed on it yet: `strokes.approaching`), the glimpse shows only the stroke's
-        head (`Batch.glimpse_BxGxG`, `strokes.head_images`); the glyph embedding still sees
-        the whole stroke. Why: on the way to a stroke's start the pen passes over that
-        stroke's middle or end, and a glimpse of it there pulled the pen down onto it
-        (measured: the make-train policy began あ's third stroke in its loop, and missed
-        書's last two); see `calligrax.strokes`. Needs `glimpse` and `stroke_guide`; not the
-        paper's.
+      start_glimpse: while the pen flies to a stroke's start and writes its first 9 mm
+        (`starting`: no tip of the stroke's trace is `START_LEAVE_UV` from the pen), the
+        glimpse shows only the stroke's head (`Batch.glimpse_BxGxG`, `strokes.head_images`);
+        the glyph embedding still sees the whole stroke. Why: on the way to a stroke's start
+        the pen passes over that stroke's middle or end, and a glimpse of it there pulled
+        the pen down onto it (measured: the make-train policy began あ's third stroke in its
+        loop, and missed 書's last two); and that stroke crosses itself 6 mm after its start.
+        See `calligrax.strokes`. Needs `glimpse` and `stroke_guide`; not the paper's.
     """
 
     image_size: int = 64
@@ -490,6 +493,15 @@ def embed_glyph(params: nn.Params, cfg: ModelConfig, glyph_BxGxG: jax.Array) -> 
     for i in range(len(p) // 2):
         x = jax.nn.relu(nn.group_norm(p[f"norm_{i}"], nn.conv2d(p[f"conv_{i}"], x, 2)))
     return nn.dense(p["out"], nn.global_avg_pool(x))
+
+
+def starting(pen_uv_Bx2: jax.Array, trace_uv_BxLx2: jax.Array, trace_on_BxL: jax.Array):
+    """bool_B: the pen has not yet left the start of its stroke: no traced tip that is on is
+    `START_LEAVE_UV` or more from the pen (u, v of the glyph). True with an empty trace (the
+    flight to the start). What a `ModelConfig.start_glimpse` model's glimpse switches on."""
+    d2_BxL = jnp.sum((trace_uv_BxLx2 - pen_uv_Bx2[:, None]) ** 2, axis=-1)
+    far_BxL = (d2_BxL >= START_LEAVE_UV**2) & (trace_on_BxL > 0.5)
+    return ~jnp.any(far_BxL, axis=-1)
 
 
 def glimpse_samples(

@@ -89,8 +89,8 @@ class PlannerState:
         with `ModelConfig.stroke_guide`, one per stroke and blanks after the last.
       starts_Sx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
         read by `ModelConfig.stroke_start` models).
-      heads_SxGxG: what the glimpse samples while the pen approaches the clock's stroke: the
-        strokes' heads (`strokes.head_images`) for `ModelConfig.start_glimpse` models, else
+      heads_SxGxG: what the glimpse samples while the pen is at the clock's stroke's start
+        (`model.starting`): the strokes' heads (`strokes.head_images`) for `ModelConfig.start_glimpse` models, else
         the guides themselves.
       clock: which stroke's turn it is (`strokes.StrokeClock`; only stroke-guided models
         read it).
@@ -308,9 +308,12 @@ def make_planner(
             slot, steps = 0, obs.step
         seconds = steps.astype(jnp.float32) / control_hz
         guide = state.guides_SxGxG[slot]
-        glimpse = jnp.where(strokes.approaching(clock), state.heads_SxGxG[slot], guide)
         # The trace: this stroke's earlier pressed steps (`ModelConfig.trace_glimpse`).
         trace_on_L = (state.trace_index_L == clock.index).astype(jnp.float32)
+        uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
+        # At the stroke's start the glimpse samples its head (`ModelConfig.start_glimpse`).
+        at_start = model.starting(uv_2[None], state.trace_uv_Lx2[None], trace_on_L[None])[0]
+        glimpse = jnp.where(at_start, state.heads_SxGxG[slot], guide)
         model_obs = model_observation(
             norm,
             obs,
@@ -321,9 +324,7 @@ def make_planner(
             (state.trace_uv_Lx2, trace_on_L),
         )
         # This frame joins the trace if the press that produced it was down.
-        trace_uv_Lx2 = jnp.concatenate(
-            [state.trace_uv_Lx2[1:], normalize.glyph_uv(norm, model_obs.pose_7)[None]]
-        )
+        trace_uv_Lx2 = jnp.concatenate([state.trace_uv_Lx2[1:], uv_2[None]])
         trace_index_L = jnp.concatenate(
             [state.trace_index_L[1:], jnp.where(state.pen_down, clock.index, -1)[None]]
         )

@@ -30,14 +30,17 @@ The guide stack of a character holds its S strokes and then blanks: index S (aft
 stroke: nothing left to write) and beyond are all zeros, so the policy learns to stay up.
 
 The head stack (`head_images`, read by `ModelConfig.start_glimpse` models) holds each stroke's
-first `HEAD_UNITS` only. While a stroke's turn has begun and the pen has not yet pressed on it
-(`approaching`), the glimpse shows that head instead of the whole stroke: where to land, and
+first `HEAD_UNITS` only. Until the pen has written the first `model.START_LEAVE_UV` of the
+stroke (on the flight to its start, and for its first millimetres: `model.starting`), the
+glimpse shows that head instead of the whole stroke: where to land and which way to go, and
 nothing else. Why: flying to a stroke's start, the pen passes over the middle or the end of
 that stroke (あ's third stroke loops through the end of its second; 書's ninth ends beside the
 end of its eighth), and a glimpse of the whole stroke there pulled the pen down onto it
 (measured, `experiments/figures/make_train_xy.png`: the make-train policy began あ's third
-stroke at its loop, 25 mm from its start, and missed 書's last two). The glyph embedding still
-sees the whole stroke: it says which stroke, and so where its start is.
+stroke at its loop, 25 mm from its start, and missed 書's last two); and あ's third stroke
+crosses itself 6 mm after its start, where a policy that had landed right took the later
+branch (measured, with `ModelConfig.trace_glimpse`). The glyph embedding still sees the whole
+stroke: it says which stroke, and so where its start is.
 """
 
 from __future__ import annotations
@@ -57,9 +60,10 @@ UP_STEPS = 3
 """Consecutive lifted steps after writing before the next stroke's turn begins."""
 GUIDE_FADE = 0.5
 """A guide's ink goes from 1 at the stroke's start to 1 - GUIDE_FADE at its end."""
-HEAD_UNITS = 8.0
-"""A stroke's head (`head_images`): its first 8 KanjiVG units, 7.3 mm in the 0.1 m box; about
-a third of the glimpse's 25 mm, so that the pen sees the head's direction before it lands."""
+HEAD_UNITS = 12.0
+"""A stroke's head (`head_images`): its first 12 KanjiVG units, 11 mm in the 0.1 m box; past
+`model.START_LEAVE_UV` (9 mm), so the head is still ahead of the pen when the whole stroke
+appears."""
 
 
 @jax.tree_util.register_dataclass
@@ -116,12 +120,6 @@ steps since this stroke's turn began; "phase", the steps the pen has been in its
 state, pressed or lifted (while pressed: since the press began, where the expert's motion
 along the stroke is a function of that time; while lifted: since the lift, or since the
 episode's start before the first stroke)."""
-
-
-def approaching(clock: StrokeClock):
-    """True while the clock's stroke has its turn and the pen has not pressed on it yet (the
-    flight to its start; also after the last stroke). Entry-wise on batched clocks."""
-    return (clock.wrote == 0) & (clock.down_steps == 0)
 
 
 def clock_steps(clock: StrokeClock, step, mode: str):

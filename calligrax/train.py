@@ -422,11 +422,9 @@ class DeviceData:
         models; the stroke clock's index, `calligrax.strokes`, for stroke-guided ones).
       guides_CxSxGxG: conditioning images per character (`strokes.guide_images`), float32 in
         [0, 1], 1 = ink.
-      heads_CxSxGxG: what the glimpse samples while the pen approaches a stroke: the strokes'
-        heads (`strokes.head_images`) for `ModelConfig.start_glimpse` models, else the
-        guides themselves.
-      approach_N: bool, the stroke clock of frame n is approaching its stroke
-        (`strokes.approaching`; all False for models without `start_glimpse`).
+      heads_CxSxGxG: what the glimpse samples while the pen is at a stroke's start
+        (`model.starting`): the strokes' heads (`strokes.head_images`) for
+        `ModelConfig.start_glimpse` models, else the guides themselves.
       starts_CxSx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
         zeros for whole-glyph models).
       norm: the normalization (for `normalize.glyph_uv`, the tip over the glyph).
@@ -442,7 +440,6 @@ class DeviceData:
     guide_N: jax.Array
     guides_CxSxGxG: jax.Array
     heads_CxSxGxG: jax.Array
-    approach_N: jax.Array
     starts_CxSx2: jax.Array
     norm: normalize.Normalization
 
@@ -532,9 +529,7 @@ def build_dataset(
     size = cfg.model.image_size
     chars = list(cfg.data.characters)
     guided = cfg.model.stroke_guide
-    refs, frames, poses, targets, pens, times, starts, char_ids, guide_ids, approach = (
-        [] for _ in range(10)
-    )
+    refs, frames, poses, targets, pens, times, starts, char_ids, guide_ids = ([] for _ in range(9))
     control_hz = None
     box = None
     start = 0
@@ -581,15 +576,9 @@ def build_dataset(
             # The stroke clock as the planner will hold it at each step (calligrax.strokes).
             clock_T = strokes.count_strokes(pens[-1])
             guide_ids.append(clock_T.index)
-            approach.append(
-                strokes.approaching(clock_T)
-                if cfg.model.start_glimpse
-                else np.zeros(demo.steps, bool)
-            )
             times.append(strokes.clock_steps(clock_T, steps, cfg.model.stroke_time) / control_hz)
         else:
             guide_ids.append(np.zeros(demo.steps, np.int32))
-            approach.append(np.zeros(demo.steps, bool))
             times.append(steps / control_hz)
         starts.append(np.full(demo.steps, start, np.int32))
         char_ids.append(np.full(demo.steps, chars.index(c), np.int32))
@@ -636,7 +625,6 @@ def build_dataset(
         guide_N=jnp.asarray(np.minimum(np.concatenate(guide_ids), slots - 1), jnp.int32),
         guides_CxSxGxG=jnp.asarray(guides_CxSxGxG),
         heads_CxSxGxG=jnp.asarray(heads_CxSxGxG),
-        approach_N=jnp.asarray(np.concatenate(approach)),
         starts_CxSx2=jnp.asarray(np.stack([strokes.guide_starts(c, guided, slots) for c in chars])),
         norm=norm,
     )
@@ -667,15 +655,10 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
     """
     offsets_W = jnp.arange(window, dtype=jnp.int32) - (window - 1)
     idx_BxW = jnp.maximum(t_B[:, None] + offsets_W, data.start_N[t_B][:, None])
-    char_B, slot_B = data.char_N[t_B], data.guide_N[t_B]
-    guide_BxGxG = data.guides_CxSxGxG[char_B, slot_B]
     batch = model.Batch(
         image_BxTxHxWx3=normalize.image_in(data.frames_NxHxWx3[idx_BxW]),
         pose_BxTx7=data.pose_Nx7[idx_BxW],
-        glyph_BxGxG=guide_BxGxG,
-        glimpse_BxGxG=jnp.where(
-            data.approach_N[t_B][:, None, None], data.heads_CxSxGxG[char_B, slot_B], guide_BxGxG
-        ),
+        glyph_BxGxG=data.guides_CxSxGxG[data.char_N[t_B], data.guide_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
@@ -686,8 +669,9 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
 
 def with_pen_inputs(data: DeviceData, batch: model.Batch, t_B: jax.Array) -> model.Batch:
     """`batch` with the inputs that follow from its last pose: where the glimpse looks, the
-    offset to the stroke's start and the stroke's trace (recomputed after augmentation: a
-    drifted pose sees the glyph shifted, as a closed loop that has drifted does)."""
+    offset to the stroke's start, the stroke's trace and what the glimpse samples (recomputed
+    after augmentation: a drifted pose sees the glyph shifted, as a closed loop that has
+    drifted does)."""
     last_pose_Bx7 = batch.pose_BxTx7[:, -1]
     start_Bx2 = data.starts_CxSx2[data.char_N[t_B], data.guide_N[t_B]]
     # The stroke's trace (`ModelConfig.trace_glimpse`): the tips of the L steps before t that
@@ -703,12 +687,25 @@ def with_pen_inputs(data: DeviceData, batch: model.Batch, t_B: jax.Array) -> mod
     )
     shift_Bx3 = last_pose_Bx7[:, :3] - data.pose_Nx7[t_B, :3]
     traced_BxLx7 = data.pose_Nx7[safe_BxL].at[..., :3].add(shift_Bx3[:, None])
+    trace_uv_BxLx2 = normalize.glyph_uv(data.norm, traced_BxLx7)
+    trace_on_BxL = on_BxL.astype(jnp.float32)
+    # At the stroke's start the glimpse samples its head (`ModelConfig.start_glimpse`).
+    char_B, slot_B = data.char_N[t_B], data.guide_N[t_B]
+    at_start_B = model.starting(
+        normalize.glyph_uv(data.norm, last_pose_Bx7), trace_uv_BxLx2, trace_on_BxL
+    )
+    glimpse_BxGxG = jnp.where(
+        at_start_B[:, None, None],
+        data.heads_CxSxGxG[char_B, slot_B],
+        data.guides_CxSxGxG[char_B, slot_B],
+    )
     return dataclasses.replace(
         batch,
         pen_uv_Bx2=normalize.glimpse_uv(data.norm, last_pose_Bx7),
         to_start_Bx2=normalize.offset_to_uv(data.norm, last_pose_Bx7, start_Bx2),
-        trace_uv_BxLx2=normalize.glyph_uv(data.norm, traced_BxLx7),
-        trace_on_BxL=on_BxL.astype(jnp.float32),
+        glimpse_BxGxG=glimpse_BxGxG,
+        trace_uv_BxLx2=trace_uv_BxLx2,
+        trace_on_BxL=trace_on_BxL,
     )
 
 

@@ -64,8 +64,11 @@ def main() -> None:
     def predict(window, slot, turn_steps, image):
         seconds = turn_steps.astype(jnp.float32) / hz
         guide = state.guides_SxGxG[slot]
-        # The glimpse as the planner picks it (the head while approaching the stroke).
-        glimpse = jnp.where(strokes.approaching(clock), state.heads_SxGxG[slot], guide)
+        # The glimpse as the planner picks it (the head at the stroke's start).
+        trace_on_L = (state.trace_index_L == clock.index).astype(jnp.float32)
+        uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
+        at_start = model.starting(uv_2[None], state.trace_uv_Lx2[None], trace_on_L[None])[0]
+        glimpse = jnp.where(at_start, state.heads_SxGxG[slot], guide)
         mo = policy.model_observation(
             norm,
             dataclasses.replace(obs, image_HxWx3=image),
@@ -73,7 +76,7 @@ def main() -> None:
             state.starts_Sx2[slot],
             seconds,
             glimpse,
-            (state.trace_uv_Lx2, (state.trace_index_L == clock.index).astype(jnp.float32)),
+            (state.trace_uv_Lx2, trace_on_L),
         )
         pose_n_7, logit, _ = model.policy_step(params, cfg, window, mo)
         return normalize.pose_out(norm, pose_n_7)[:3] - obs.pose_7[:3], logit

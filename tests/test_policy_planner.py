@@ -326,8 +326,6 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         assert np.all(np.asarray(state.pen_down) == bool(d))
         clock = strokes.count_strokes(flags[: step + 1])
         index, start = clock.index[step], clock.start_step[step]
-        # Approaching: the stroke's turn has begun and no press on it yet.
-        approach = clock.wrote[step] == 0 and clock.down_steps[step] == 0
         slot = min(index, slots - 1)
         np.testing.assert_array_equal(state.clock.index, index)
         np.testing.assert_array_equal(state.clock.start_step, start)
@@ -340,12 +338,17 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         for j in range(step):
             trace_uv[:, L - step + j] = uv_by_step[j]
             trace_on[:, L - step + j] = float(flags[j] and clock.index[j] == index)
+        # At the stroke's start (no traced tip 9 mm away) the glimpse samples the head.
+        far = np.linalg.norm(trace_uv - uv_by_step[-1][:, None], axis=-1) >= 0.09
+        start_B = ~np.any(far & (trace_on > 0.5), axis=1)
         hand = model.Observation(
             image_HxWx3=jnp.asarray(np.asarray(obs.image_HxWx3, np.float32) / 255.0),
             pose_7=pose_n,
             glyph_GxG=jnp.asarray(guides[:, slot]),
             pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
-            glimpse_GxG=jnp.asarray((heads if approach else guides)[:, slot]),
+            glimpse_GxG=jnp.asarray(
+                np.where(start_B[:, None, None], heads[:, slot], guides[:, slot])
+            ),
             trace_uv_Lx2=jnp.asarray(trace_uv),
             trace_on_L=jnp.asarray(trace_on),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),

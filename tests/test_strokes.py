@@ -6,10 +6,11 @@ flag sequences counted by hand, and the reference rendering of the whole glyph.
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calligrax import expert, glyphs, strokes
+from calligrax import expert, glyphs, model, strokes
 from calligrax.errors import ConfigError
 
 
@@ -107,14 +108,19 @@ def test_heads_are_the_first_units_of_each_stroke_and_nothing_else():
         glyphs.render_stroke_guides(glyph, size, head_units=0)
 
 
-def test_approaching_is_from_the_turn_to_the_first_press():
-    flags = np.array([0] * 3 + [1] * 4 + [0] * 5 + [1] * 3 + [0] * 2, bool)
-    clock = strokes.count_strokes(flags)
-    # Frame t's clock has seen flag t: approaching until the first press, writing from it
-    # until the turn passes UP_STEPS lifted frames later, approaching again until the next.
-    want = [1] * 3 + [0] * 4 + [0] * (strokes.UP_STEPS - 1) + [1] * (6 - strokes.UP_STEPS)
-    want += [0] * 5
-    np.testing.assert_array_equal(strokes.approaching(clock), np.array(want, bool))
+def test_the_pen_is_starting_until_its_trace_reaches_the_leave_distance():
+    leave = model.START_LEAVE_UV
+    pen = jnp.asarray([[0.5, 0.5]] * 4)
+    trace = jnp.asarray(
+        [
+            [[0.5, 0.5 - 0.9 * leave], [0.0, 0.0]],  # near, and far but not on
+            [[0.5 + 1.01 * leave, 0.5], [0.5, 0.5]],  # one on past the leave distance
+            [[0.0, 0.0], [0.0, 0.0]],  # empty: the flight to the start
+            [[0.5 - 0.7 * leave, 0.5 - 0.7 * leave], [0.5, 0.5]],  # 0.99 leave away
+        ]
+    )
+    on = jnp.asarray([[1.0, 0.0], [1.0, 1.0], [0.0, 0.0], [1.0, 1.0]])
+    np.testing.assert_array_equal(model.starting(pen, trace, on), [True, False, True, True])
 
 
 def test_guide_slot_counts_and_refusals():

@@ -183,7 +183,6 @@ def test_windows_repeat_the_first_frame_before_the_start():
         guide_N=jnp.zeros(n, jnp.int32),
         guides_CxSxGxG=jnp.stack([jnp.zeros((1, 2, 2)), jnp.ones((1, 2, 2))]),
         heads_CxSxGxG=jnp.full((2, 1, 2, 2), 0.5),
-        approach_N=jnp.array([1, 0, 0, 0, 0, 1, 0, 0], bool),
         starts_CxSx2=jnp.zeros((2, 1, 2)),
         norm=normalize.Normalization(pose_mean_3=jnp.zeros(3), pose_std_3=jnp.full(3, 0.01)),
     )
@@ -210,8 +209,8 @@ def test_windows_repeat_the_first_frame_before_the_start():
         normalize.glyph_uv(data.norm, data.pose_Nx7[1].at[:2].add(0.5)),
         atol=1e-6,
     )
-    # The glimpse samples the head where the window's last frame approaches its stroke.
-    np.testing.assert_array_equal(batch.glyph_BxGxG[:, 0, 0], [0, 0, 1])
+    # The glimpse samples the head at the stroke's start: everywhere here but t = 2, whose
+    # traced frame 1 is 14 mm (over the 9 mm leave distance) from the pen.
     np.testing.assert_array_equal(batch.glimpse_BxGxG[:, 0, 0], [0.5, 0, 0.5])
     np.testing.assert_array_equal(batch.time_BxT, [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_array_equal(batch.pose_BxTx7[:, :, 0], [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
