@@ -545,16 +545,27 @@ def render_stroke_guides(
     if head_units is not None and not head_units > 0:
         raise ConfigError(f"head_units={head_units}: must be > 0 (or None: the whole stroke)")
     coverage_SxHxW = _coverages(glyph, size_px, width_units)
+    along_SxHxW = stroke_along(glyph, size_px)
+    out = np.empty_like(coverage_SxHxW)
+    for s, stroke in enumerate(glyph.strokes):
+        shade = 1.0 - fade * along_SxHxW[s] / stroke.length
+        if head_units is not None:
+            shade = np.where(along_SxHxW[s] <= head_units, shade, 0.0)
+        out[s] = coverage_SxHxW[s] * shade.astype(np.float32)
+    return out
+
+
+def stroke_along(glyph: Glyph, size_px: int) -> np.ndarray:
+    """Where along its stroke each pixel is: (S, size_px, size_px) float32, the arc length
+    (KanjiVG units, from the stroke's start) of the centreline point nearest the pixel's
+    centre, one image per stroke (the pixel convention of `render_reference`)."""
+    _check_render_args(size_px, 1.0)
     centers = (np.arange(size_px, dtype=np.float64) + 0.5) * (KANJIVG_SIZE / size_px)
     u_P, v_P = (a.ravel() for a in np.meshgrid(centers, centers))  # pixel (row v, column u)
-    out = np.empty_like(coverage_SxHxW)
+    out = np.empty((len(glyph.strokes), size_px, size_px), np.float32)
     for s, stroke in enumerate(glyph.strokes):
         pts = stroke.points_Nx2  # evenly spaced by arc length: point i sits at i / (N - 1)
         d2_PxN = (u_P[:, None] - pts[None, :, 0]) ** 2 + (v_P[:, None] - pts[None, :, 1]) ** 2
-        along_P = np.argmin(d2_PxN, axis=1) / (len(pts) - 1)
-        shade = 1.0 - fade * along_P
-        if head_units is not None:
-            shade = np.where(along_P * stroke.length <= head_units, shade, 0.0)
-        shade = shade.reshape(size_px, size_px)
-        out[s] = coverage_SxHxW[s] * shade.astype(np.float32)
+        along_P = np.argmin(d2_PxN, axis=1) / (len(pts) - 1) * stroke.length
+        out[s] = along_P.reshape(size_px, size_px)
     return out

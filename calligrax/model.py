@@ -187,6 +187,18 @@ class ModelConfig:
         the pen down onto it (measured: the make-train policy began あ's third stroke in its
         loop, and missed 書's last two); and that stroke crosses itself 6 mm after its start.
         See `calligrax.strokes`. Needs `glimpse` and `stroke_guide`; not the paper's.
+      glimpse_ahead: > 0: the glimpse shows only the next glimpse_ahead KanjiVG units of the
+        stroke from where the pen has got to along it (`strokes.advance_progress`, the
+        pen's own pressed tips projected onto the stroke, never going back, at most
+        `strokes.PROGRESS_STEP` a step), `strokes.ahead_window`; at the stroke's start that
+        is its head. 0: off. Why: the decoder predicts from the pen's position and the
+        glimpse (`experiments/probe_decoder.py`), and where a stroke comes back near itself
+        (あ's third crosses itself 6 mm after its start), at a sharp turn, or on the way to
+        a start over the stroke's own middle, one position and glimpse had two expert moves
+        (measured: the pen stood still, took the later branch, or pressed mid-stroke). The
+        window shows one branch, the next one. Unlike `trace_glimpse` it does not depend on
+        the pen's sideways path (that made the closed loop zig-zag, measured). Needs
+        `glimpse` and `stroke_guide`; not the paper's.
     """
 
     image_size: int = 64
@@ -219,6 +231,7 @@ class ModelConfig:
     time_skip: bool = False
     start_glimpse: bool = False
     trace_glimpse: bool = False
+    glimpse_ahead: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -256,9 +269,11 @@ class ModelConfig:
             )
         if self.glimpse and not self.pose_skip:
             raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
-        for name in ("start_glimpse", "trace_glimpse"):
+        for name in ("start_glimpse", "trace_glimpse", "glimpse_ahead"):
             if getattr(self, name) and not (self.glimpse and self.stroke_guide):
                 raise ConfigError(f"ModelConfig.{name} needs glimpse and stroke_guide")
+        if not self.glimpse_ahead >= 0:
+            raise ConfigError(f"ModelConfig.glimpse_ahead={self.glimpse_ahead}: must be >= 0")
         for name in ("channels", "glyph_channels"):
             value = getattr(self, name)
             if not value or min(value) < 1:
@@ -313,9 +328,9 @@ class Batch:
         models.
       to_start_Bx2: the offset from the last pose's tip to the start of the guide's stroke over
         the glyph (`normalize.offset_to_uv`); needed by `ModelConfig.stroke_start` models.
-      glimpse_BxGxG: the image the glimpse samples where it is not glyph_BxGxG: the guide's
-        head while the pen approaches the stroke (`ModelConfig.start_glimpse` models, which
-        need it), else the guide itself.
+      glimpse_BxGxG: the image the glimpse samples where it is not glyph_BxGxG: the guide
+        cut to the stroke's next part (`ModelConfig.glimpse_ahead`), or its head at the
+        stroke's start (`ModelConfig.start_glimpse`); those models need it.
       trace_uv_BxLx2: where the tip was over the glyph (`normalize.glyph_uv`) at the L =
         `TRACE_STEPS` steps before the last frame, oldest first (`ModelConfig.trace_glimpse`).
       trace_on_BxL: 1.0 where that step counts: pressed, on the same stroke's turn, in the
@@ -567,9 +582,9 @@ def _condition(
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
             raise ConfigError("a ModelConfig.glimpse model needs the pen's glyph position (pen_uv)")
-        if cfg.start_glimpse:
+        if cfg.start_glimpse or cfg.glimpse_ahead > 0:
             if glimpse_BxGxG is None:
-                raise ConfigError("a ModelConfig.start_glimpse model needs the glimpse image")
+                raise ConfigError("this ModelConfig's glimpse needs its own image (glimpse_BxGxG)")
             glyph_BxGxG = glimpse_BxGxG
         trace_uv_BxLx2 = trace_on_BxL = None
         if cfg.trace_glimpse:

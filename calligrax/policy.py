@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -99,6 +100,11 @@ class PlannerState:
         `ModelConfig.trace_glimpse` models).
       trace_index_L: int32, the stroke clock's index at each of those steps where the pen
         was pressed (the flag the clock counted), -1 where it was not or before the start.
+      along_SxGxG, paths_SxMx2, lengths_S: where along its stroke each guide pixel is, the
+        strokes' paths and lengths (`strokes.along_images`, `strokes.stroke_paths`; read by
+        `ModelConfig.glimpse_ahead` models, zeros for others).
+      progress: how far the pen has got along the clock's stroke, KanjiVG units
+        (`strokes.advance_progress`).
       pen_down: bool, the planner's press decision of the last step (the pen flag the clock
         counts: the command that produced this step's frame).
       risen: bool, the pen has been `RISE_BEFORE_PRESS` above the press height since its last
@@ -112,6 +118,10 @@ class PlannerState:
     clock: strokes.StrokeClock
     trace_uv_Lx2: jax.Array
     trace_index_L: jax.Array
+    along_SxGxG: jax.Array
+    paths_SxMx2: jax.Array
+    lengths_S: jax.Array
+    progress: jax.Array
     pen_down: jax.Array
     risen: jax.Array
 
@@ -130,11 +140,9 @@ LIFT_RISE = 0.0003
 Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft contact)."""
 
 
-def guide_stack(
-    model_cfg: model.ModelConfig, char: str, slots: int | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2, heads_SxGxG),
-    float32.
+def guide_stack(model_cfg: model.ModelConfig, char: str, slots: int | None = None) -> tuple:
+    """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2, heads_SxGxG,
+    along_SxGxG, paths_SxMx2, lengths_S), float32, in `initial_state`'s order.
 
     guides_SxGxG: 1 = ink; row 0 is the character's top, column 0 its left
     (`glyphs.render_reference`). S is 1 (the whole glyph) or, for a stroke-guided model, the
@@ -142,7 +150,9 @@ def guide_stack(
     character of one rollout batch to the same S so the engine compiles once. starts_Sx2:
     where each slot's stroke starts over the glyph (`strokes.guide_starts`; zeros for a
     whole-glyph model). heads_SxGxG: the strokes' heads (`strokes.head_images`) for a
-    `ModelConfig.start_glimpse` model, else the guides.
+    `ModelConfig.start_glimpse` model, else the guides. along_SxGxG, paths_SxMx2,
+    lengths_S: the strokes for the progress of a `ModelConfig.glimpse_ahead` model
+    (`strokes.along_images`, `strokes.stroke_paths`), else zeros.
 
     Raises:
       UnknownCharacterError: `char` has no KanjiVG file.
@@ -155,11 +165,24 @@ def guide_stack(
         heads = strokes.head_images(char, model_cfg.glyph_size, slots)
     else:
         heads = guides
-    return guides, strokes.guide_starts(char, guided, slots), heads
+    if model_cfg.glimpse_ahead > 0:
+        along = strokes.along_images(char, model_cfg.glyph_size, slots)
+        paths, lengths = strokes.stroke_paths(char, slots)
+    else:
+        along = np.zeros_like(guides)
+        paths = np.zeros((slots, strokes.PATH_POINTS, 2), np.float32)
+        lengths = np.zeros(slots, np.float32)
+    return guides, strokes.guide_starts(char, guided, slots), heads, along, paths, lengths
 
 
 def initial_state(
-    model_cfg: model.ModelConfig, guides_BxSxGxG, starts_BxSx2=None, heads_BxSxGxG=None
+    model_cfg: model.ModelConfig,
+    guides_BxSxGxG,
+    starts_BxSx2=None,
+    heads_BxSxGxG=None,
+    along_BxSxGxG=None,
+    paths_BxSxMx2=None,
+    lengths_BxS=None,
 ) -> PlannerState:
     """The batched planner state at the start of an episode: empty windows and the guides.
 
@@ -171,6 +194,9 @@ def initial_state(
         `ModelConfig.stroke_start` models, zeros when None.
       heads_BxSxGxG: the strokes' heads (`guide_stack(...)[2]`); needed by
         `ModelConfig.start_glimpse` models, the guides when None.
+      along_BxSxGxG, paths_BxSxMx2, lengths_BxS: the strokes for the progress
+        (`guide_stack(...)[3:]`); needed by `ModelConfig.glimpse_ahead` models, zeros when
+        None.
 
     Returns:
       A `PlannerState` whose leaves have a leading axis B.
@@ -201,6 +227,20 @@ def initial_state(
         heads = jnp.asarray(heads_BxSxGxG, jnp.float32)
     if heads.shape != guides.shape:
         raise ConfigError(f"stroke heads have shape {heads.shape}: expected {guides.shape}")
+    if along_BxSxGxG is None or paths_BxSxMx2 is None or lengths_BxS is None:
+        if model_cfg.glimpse_ahead > 0:
+            raise ConfigError("a ModelConfig.glimpse_ahead policy needs the strokes' paths")
+        along_BxSxGxG = np.zeros(guides.shape, np.float32)
+        paths_BxSxMx2 = np.zeros((*guides.shape[:2], strokes.PATH_POINTS, 2), np.float32)
+        lengths_BxS = np.zeros(guides.shape[:2], np.float32)
+    along = jnp.asarray(along_BxSxGxG, jnp.float32)
+    paths = jnp.asarray(paths_BxSxMx2, jnp.float32)
+    lengths = jnp.asarray(lengths_BxS, jnp.float32)
+    if along.shape != guides.shape or paths.shape[:2] != guides.shape[:2]:
+        raise ConfigError(
+            f"stroke paths {paths.shape} and along images {along.shape} do not match the "
+            f"guides {guides.shape}"
+        )
 
     def batched(tree):
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (b, *x.shape)), tree)
@@ -213,6 +253,10 @@ def initial_state(
         clock=batched(strokes.init_clock()),
         trace_uv_Lx2=jnp.zeros((b, model.TRACE_STEPS, 2), jnp.float32),
         trace_index_L=jnp.full((b, model.TRACE_STEPS), -1, jnp.int32),
+        along_SxGxG=along,
+        paths_SxMx2=paths,
+        lengths_S=lengths,
+        progress=jnp.zeros(b, jnp.float32),
         pen_down=jnp.zeros(b, bool),
         risen=jnp.ones(b, bool),
     )
@@ -263,6 +307,61 @@ def model_observation(
     )
 
 
+class StrokeView(NamedTuple):
+    """What the policy is shown of its stroke at one step (`stroke_view`)."""
+
+    guide_GxG: jax.Array
+    glimpse_GxG: jax.Array
+    trace_on_L: jax.Array
+    tip_uv_2: jax.Array
+    progress: jax.Array
+
+
+def stroke_view(
+    model_cfg: model.ModelConfig,
+    norm: normalize.Normalization,
+    state: PlannerState,
+    clock: strokes.StrokeClock,
+    slot,
+    obs: sim.Observation,
+) -> StrokeView:
+    """The guide of the clock's stroke and what the glimpse samples of it at this step.
+
+    Args:
+      model_cfg, norm: the policy's.
+      state: the planner state before this step.
+      clock: the clock after this step's flag (`strokes.advance(state.clock, state.pen_down,
+        obs.step)`).
+      slot: the guide slot of the clock's stroke.
+      obs: this step's observation.
+
+    Returns:
+      the guide; the glimpse's image (the guide, its head at the stroke's start with
+      `ModelConfig.start_glimpse`, or its next part with `ModelConfig.glimpse_ahead`); which
+      trace entries are this stroke's (`ModelConfig.trace_glimpse`); the tip over the glyph;
+      the progress along the stroke after this step (`strokes.advance_progress`).
+    """
+    guide = state.guides_SxGxG[slot]
+    trace_on_L = (state.trace_index_L == clock.index).astype(jnp.float32)
+    uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
+    at_start = model.starting(uv_2[None], state.trace_uv_Lx2[None], trace_on_L[None])[0]
+    glimpse = jnp.where(at_start, state.heads_SxGxG[slot], guide)
+    progress = strokes.advance_progress(
+        state.progress,
+        clock,
+        obs.step,
+        uv_2,
+        state.pen_down,
+        state.paths_SxMx2[slot],
+        state.lengths_S[slot],
+    )
+    if model_cfg.glimpse_ahead > 0:
+        glimpse = strokes.ahead_window(
+            guide, state.along_SxGxG[slot], progress, model_cfg.glimpse_ahead
+        )
+    return StrokeView(guide, glimpse, trace_on_L, uv_2, progress)
+
+
 def make_planner(
     params: nn.Params,
     model_cfg: model.ModelConfig,
@@ -307,24 +406,18 @@ def make_planner(
         else:
             slot, steps = 0, obs.step
         seconds = steps.astype(jnp.float32) / control_hz
-        guide = state.guides_SxGxG[slot]
-        # The trace: this stroke's earlier pressed steps (`ModelConfig.trace_glimpse`).
-        trace_on_L = (state.trace_index_L == clock.index).astype(jnp.float32)
-        uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
-        # At the stroke's start the glimpse samples its head (`ModelConfig.start_glimpse`).
-        at_start = model.starting(uv_2[None], state.trace_uv_Lx2[None], trace_on_L[None])[0]
-        glimpse = jnp.where(at_start, state.heads_SxGxG[slot], guide)
+        view = stroke_view(model_cfg, norm, state, clock, slot, obs)
         model_obs = model_observation(
             norm,
             obs,
-            guide,
+            view.guide_GxG,
             state.starts_Sx2[slot],
             seconds,
-            glimpse,
-            (state.trace_uv_Lx2, trace_on_L),
+            view.glimpse_GxG,
+            (state.trace_uv_Lx2, view.trace_on_L),
         )
         # This frame joins the trace if the press that produced it was down.
-        trace_uv_Lx2 = jnp.concatenate([state.trace_uv_Lx2[1:], uv_2[None]])
+        trace_uv_Lx2 = jnp.concatenate([state.trace_uv_Lx2[1:], view.tip_uv_2[None]])
         trace_index_L = jnp.concatenate(
             [state.trace_index_L[1:], jnp.where(state.pen_down, clock.index, -1)[None]]
         )
@@ -358,6 +451,7 @@ def make_planner(
             risen=risen,
             trace_uv_Lx2=trace_uv_Lx2,
             trace_index_L=trace_index_L,
+            progress=view.progress,
         )
 
     return planner

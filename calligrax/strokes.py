@@ -237,3 +237,124 @@ def head_images(char: str, size: int, slots: int) -> np.ndarray:
         glyph, size, fade=GUIDE_FADE, head_units=HEAD_UNITS
     )
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Progress along the stroke (`ModelConfig.glimpse_ahead`).
+
+PATH_POINTS = 256
+"""M: points of a stroke's path in `stroke_paths` (0.8 KanjiVG units apart on あ's longest)."""
+PROGRESS_REACH = 6.0
+"""A pressed tip moves the progress only from path points within this distance, KanjiVG
+units (5.5 mm in the 0.1 m box)."""
+PROGRESS_STEP = 6.0
+"""...and at most this far ahead of the progress so far, KanjiVG units a step: the expert
+writes about 2.3 a step, and the bound keeps the progress on its branch where a stroke comes
+back near itself (あ's third stroke crosses itself 6.5 units after its start and again
+after 129)."""
+AHEAD_BEHIND = 1.0
+"""The glimpse window (`ahead_window`) keeps this much of the stroke behind the progress,
+KanjiVG units, so the ink under the pen does not flicker with the pixel grid."""
+
+
+def stroke_paths(char: str, slots: int) -> tuple[np.ndarray, np.ndarray]:
+    """The strokes' centrelines for the progress: (paths_SxMx2, lengths_S), float32.
+
+    paths_SxMx2: M = `PATH_POINTS` points of each stroke, evenly spaced by arc length from its
+    start, in (u, v) fractions of the glyph (the `normalize.glyph_uv` convention); lengths_S:
+    the strokes' arc lengths, KanjiVG units. The slots after the last stroke are zeros.
+
+    Raises:
+      UnknownCharacterError: `char` has no KanjiVG file.
+      ConfigError: fewer slots than the character's strokes + 1.
+    """
+    glyph = glyphs.load_glyph(char)
+    _check_slots(glyph, slots)
+    paths = np.zeros((slots, PATH_POINTS, 2), np.float32)
+    lengths = np.zeros(slots, np.float32)
+    for i, stroke in enumerate(glyph.strokes):
+        pts = stroke.points_Nx2  # evenly spaced by arc length
+        at = np.linspace(0.0, len(pts) - 1.0, PATH_POINTS)
+        paths[i] = np.stack([np.interp(at, np.arange(len(pts)), pts[:, k]) for k in (0, 1)], 1)
+        lengths[i] = stroke.length
+    paths /= np.float32(glyphs.KANJIVG_SIZE)
+    return paths, lengths
+
+
+def along_images(char: str, size: int, slots: int) -> np.ndarray:
+    """Where along its stroke each guide pixel is (`glyphs.stroke_along`): (slots, size, size)
+    float32 KanjiVG units beside `guide_images(char, size, True, slots)`; blank slots 0."""
+    glyph = glyphs.load_glyph(char)
+    _check_slots(glyph, slots)
+    out = np.zeros((slots, size, size), np.float32)
+    out[: glyph.num_strokes] = glyphs.stroke_along(glyph, size)
+    return out
+
+
+def advance_progress(progress, clock: StrokeClock, step, tip_uv_2, pressed, path_Mx2, length):
+    """The progress along the clock's stroke after one step, KanjiVG units (scalar).
+
+    0 when the stroke's turn begins at `step`; then each pressed step moves it to the arc
+    length of the path point nearest the tip among those within `PROGRESS_REACH` of the tip
+    and between the progress and `PROGRESS_STEP` ahead of it, if there is one; it never goes
+    back. The same function runs over a demonstration in training (`track_progress`) and in
+    the planner, so the two agree step for step.
+
+    Args:
+      progress: the progress after step - 1.
+      clock: the stroke clock after this step's flag (`advance`).
+      step: this step's index.
+      tip_uv_2: where the measured tip is over the glyph (`normalize.glyph_uv`).
+      pressed: bool, this step's flag (the press that produced the frame).
+      path_Mx2, length: the clock's stroke (`stroke_paths`).
+    """
+    progress = jnp.where(clock.start_step == step, 0.0, progress)
+    arc_M = jnp.linspace(0.0, 1.0, path_Mx2.shape[0]) * length
+    d2_M = jnp.sum(((path_Mx2 - tip_uv_2) * glyphs.KANJIVG_SIZE) ** 2, axis=-1)
+    near_M = (d2_M <= PROGRESS_REACH**2) & (arc_M >= progress) & (arc_M <= progress + PROGRESS_STEP)
+    best = jnp.argmin(jnp.where(near_M, d2_M, jnp.inf))
+    moved = jnp.asarray(pressed, bool) & jnp.any(near_M)
+    return jnp.where(moved, jnp.maximum(progress, arc_M[best]), progress).astype(jnp.float32)
+
+
+@jax.jit
+def _track(tip_uv_Tx2, pressed_T, clock_T, paths_SxMx2, lengths_S):
+    def body(progress, xs):
+        tip, pressed, clock, step = xs
+        slot = jnp.minimum(clock.index, paths_SxMx2.shape[0] - 1)
+        progress = advance_progress(
+            progress, clock, step, tip, pressed, paths_SxMx2[slot], lengths_S[slot]
+        )
+        return progress, progress
+
+    steps_T = jnp.arange(tip_uv_Tx2.shape[0], dtype=jnp.int32)
+    xs = (tip_uv_Tx2, pressed_T, clock_T, steps_T)
+    return jax.lax.scan(body, jnp.zeros((), jnp.float32), xs)[1]
+
+
+def track_progress(tip_uv_Tx2, pressed_T, clock_T: StrokeClock, paths_SxMx2, lengths_S):
+    """The progress over a recorded episode (`advance_progress` at every frame): (T,) float32.
+
+    Args:
+      tip_uv_Tx2: the measured tips over the glyph.
+      pressed_T: the frames' flags (those `count_strokes` counted into clock_T).
+      clock_T: `count_strokes(pressed_T)`.
+      paths_SxMx2, lengths_S: the character's strokes (`stroke_paths`).
+    """
+    clock = jax.tree.map(jnp.asarray, clock_T)
+    return np.asarray(
+        _track(
+            jnp.asarray(tip_uv_Tx2, jnp.float32),
+            jnp.asarray(pressed_T, bool),
+            clock,
+            jnp.asarray(paths_SxMx2),
+            jnp.asarray(lengths_S),
+        )
+    )
+
+
+def ahead_window(guide_GxG, along_GxG, progress, ahead: float):
+    """The guide cut to the stroke's next `ahead` KanjiVG units from the progress (and
+    `AHEAD_BEHIND` behind it): what a `ModelConfig.glimpse_ahead` model's glimpse samples."""
+    keep = (along_GxG >= progress - AHEAD_BEHIND) & (along_GxG <= progress + ahead)
+    return guide_GxG * keep.astype(guide_GxG.dtype)

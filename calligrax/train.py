@@ -422,6 +422,10 @@ class DeviceData:
         models; the stroke clock's index, `calligrax.strokes`, for stroke-guided ones).
       guides_CxSxGxG: conditioning images per character (`strokes.guide_images`), float32 in
         [0, 1], 1 = ink.
+      along_CxSxGxG: where along its stroke each guide pixel is, KanjiVG units
+        (`strokes.along_images`; zeros for models without `ModelConfig.glimpse_ahead`).
+      progress_N: the progress along the frame's stroke, KanjiVG units
+        (`strokes.track_progress` over the demonstration's measured tips; zeros likewise).
       heads_CxSxGxG: what the glimpse samples while the pen is at a stroke's start
         (`model.starting`): the strokes' heads (`strokes.head_images`) for
         `ModelConfig.start_glimpse` models, else the guides themselves.
@@ -440,6 +444,8 @@ class DeviceData:
     guide_N: jax.Array
     guides_CxSxGxG: jax.Array
     heads_CxSxGxG: jax.Array
+    along_CxSxGxG: jax.Array
+    progress_N: jax.Array
     starts_CxSx2: jax.Array
     norm: normalize.Normalization
 
@@ -530,6 +536,7 @@ def build_dataset(
     chars = list(cfg.data.characters)
     guided = cfg.model.stroke_guide
     refs, frames, poses, targets, pens, times, starts, char_ids, guide_ids = ([] for _ in range(9))
+    clocks = []
     control_hz = None
     box = None
     start = 0
@@ -575,6 +582,7 @@ def build_dataset(
         if guided:
             # The stroke clock as the planner will hold it at each step (calligrax.strokes).
             clock_T = strokes.count_strokes(pens[-1])
+            clocks.append(clock_T)
             guide_ids.append(clock_T.index)
             times.append(strokes.clock_steps(clock_T, steps, cfg.model.stroke_time) / control_hz)
         else:
@@ -614,6 +622,16 @@ def build_dataset(
         )
     else:
         heads_CxSxGxG = guides_CxSxGxG
+    size = cfg.model.glyph_size
+    along_CxSxGxG = np.zeros_like(guides_CxSxGxG)
+    progress = [np.zeros(r.steps, np.float32) for r in refs]
+    if cfg.model.glimpse_ahead > 0:
+        along_CxSxGxG = np.stack([strokes.along_images(c, size, slots) for c in chars])
+        paths = {c: strokes.stroke_paths(c, slots) for c in chars}
+        for k, r in enumerate(refs):
+            # The progress as the planner will track it, from the same measured tips.
+            tip_uv_Tx2 = normalize.glyph_uv(norm, normalize.pose_in(norm, jnp.asarray(poses[k])))
+            progress[k] = strokes.track_progress(tip_uv_Tx2, pens[k], clocks[k], *paths[r.char])
     device = DeviceData(
         frames_NxHxWx3=jnp.asarray(np.concatenate(frames)),
         pose_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(poses))),
@@ -625,6 +643,8 @@ def build_dataset(
         guide_N=jnp.asarray(np.minimum(np.concatenate(guide_ids), slots - 1), jnp.int32),
         guides_CxSxGxG=jnp.asarray(guides_CxSxGxG),
         heads_CxSxGxG=jnp.asarray(heads_CxSxGxG),
+        along_CxSxGxG=jnp.asarray(along_CxSxGxG),
+        progress_N=jnp.asarray(np.concatenate(progress)),
         starts_CxSx2=jnp.asarray(np.stack([strokes.guide_starts(c, guided, slots) for c in chars])),
         norm=norm,
     )
@@ -647,7 +667,7 @@ def load_dataset(cfg: TrainConfig, norm: normalize.Normalization | None = None, 
     return build_dataset(demos, cfg, norm)
 
 
-def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
+def gather_batch(data: DeviceData, t_B: jax.Array, window: int, ahead: float = 0.0) -> model.Batch:
     """The training windows ending at frames t_B (with targets t_B + 1), gathered on the device.
 
     Window slot j (oldest first) holds frame max(start, t - (W - 1) + j): before the
@@ -664,10 +684,12 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int) -> model.Batch:
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
         next_pen_down_B=data.pen_down_N[t_B + 1],
     )
-    return with_pen_inputs(data, batch, t_B)
+    return with_pen_inputs(data, batch, t_B, ahead)
 
 
-def with_pen_inputs(data: DeviceData, batch: model.Batch, t_B: jax.Array) -> model.Batch:
+def with_pen_inputs(
+    data: DeviceData, batch: model.Batch, t_B: jax.Array, ahead: float = 0.0
+) -> model.Batch:
     """`batch` with the inputs that follow from its last pose: where the glimpse looks, the
     offset to the stroke's start, the stroke's trace and what the glimpse samples (recomputed
     after augmentation: a drifted pose sees the glyph shifted, as a closed loop that has
@@ -694,11 +716,14 @@ def with_pen_inputs(data: DeviceData, batch: model.Batch, t_B: jax.Array) -> mod
     at_start_B = model.starting(
         normalize.glyph_uv(data.norm, last_pose_Bx7), trace_uv_BxLx2, trace_on_BxL
     )
+    guide_BxGxG = data.guides_CxSxGxG[char_B, slot_B]
     glimpse_BxGxG = jnp.where(
-        at_start_B[:, None, None],
-        data.heads_CxSxGxG[char_B, slot_B],
-        data.guides_CxSxGxG[char_B, slot_B],
+        at_start_B[:, None, None], data.heads_CxSxGxG[char_B, slot_B], guide_BxGxG
     )
+    if ahead > 0:  # `ModelConfig.glimpse_ahead`: the stroke's next part from the progress
+        glimpse_BxGxG = jax.vmap(strokes.ahead_window, in_axes=(0, 0, 0, None))(
+            guide_BxGxG, data.along_CxSxGxG[char_B, slot_B], data.progress_N[t_B], ahead
+        )
     return dataclasses.replace(
         batch,
         pen_uv_Bx2=normalize.glimpse_uv(data.norm, last_pose_Bx7),
@@ -845,8 +870,10 @@ def _train_step(
     model_cfg, loss_cfg, augment_cfg, optim_cfg, steps, batch_size = step_cfg
     k_batch, k_augment, k_latent = jax.random.split(jax.random.fold_in(key, state.step), 3)
     t_B = train_idx_M[jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])]
-    batch = gather_batch(data, t_B, model_cfg.window)
-    batch = with_pen_inputs(data, augment.augment(k_augment, augment_cfg, batch), t_B)
+    batch = gather_batch(data, t_B, model_cfg.window, model_cfg.glimpse_ahead)
+    batch = with_pen_inputs(
+        data, augment.augment(k_augment, augment_cfg, batch), t_B, model_cfg.glimpse_ahead
+    )
     grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)
     layout = ParamLayout.of(state.params)
@@ -924,7 +951,7 @@ def _window_errors(
     *,
     model_cfg: model.ModelConfig,
 ) -> dict[str, jax.Array]:
-    batch = gather_batch(data, t_C, model_cfg.window)
+    batch = gather_batch(data, t_C, model_cfg.window, model_cfg.glimpse_ahead)
     out = model.policy_apply(params, model_cfg, batch, None, train=False)
     pred, target = out["next_pose_Bx7"], batch.next_pose_Bx7
     err_t = pred[:, :3] - target[:, :3]

@@ -63,20 +63,15 @@ def main() -> None:
     @jax.jit
     def predict(window, slot, turn_steps, image):
         seconds = turn_steps.astype(jnp.float32) / hz
-        guide = state.guides_SxGxG[slot]
-        # The glimpse as the planner picks it (the head at the stroke's start).
-        trace_on_L = (state.trace_index_L == clock.index).astype(jnp.float32)
-        uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
-        at_start = model.starting(uv_2[None], state.trace_uv_Lx2[None], trace_on_L[None])[0]
-        glimpse = jnp.where(at_start, state.heads_SxGxG[slot], guide)
+        view = policy.stroke_view(cfg, norm, state, clock, slot, obs)  # as the planner's
         mo = policy.model_observation(
             norm,
             dataclasses.replace(obs, image_HxWx3=image),
-            guide,
+            view.guide_GxG,
             state.starts_Sx2[slot],
             seconds,
-            glimpse,
-            (state.trace_uv_Lx2, trace_on_L),
+            view.glimpse_GxG,
+            (state.trace_uv_Lx2, view.trace_on_L),
         )
         pose_n_7, logit, _ = model.policy_step(params, cfg, window, mo)
         return normalize.pose_out(norm, pose_n_7)[:3] - obs.pose_7[:3], logit

@@ -245,7 +245,7 @@ def test_wrong_sizes_and_rates_raise(params):
 
 
 def test_glyph_image_is_ink_one_on_zero():
-    (g,), _, _ = policy.guide_stack(dataclasses.replace(CFG, glyph_size=32), "一")
+    (g,), *_ = policy.guide_stack(dataclasses.replace(CFG, glyph_size=32), "一")
     assert g.shape == (32, 32) and g.dtype == np.float32
     assert g.min() >= 0.0 and g.max() <= 1.0 and g.max() > 0.9
     # Inverse of the raw rendering (dark ink 0 on white 255).
@@ -300,7 +300,7 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
     forced = [0, 1, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 0, 0, 0]  # a 1-step blip at 9
     slots = 6
     stacks = [policy.guide_stack(cfg, c, slots) for c in "一人永"]
-    guides, starts, _ = (np.stack(a) for a in zip(*stacks, strict=True))
+    guides, starts, *_ = (np.stack(a) for a in zip(*stacks, strict=True))
     # Ink everywhere (so that the trace takes some away), and heads unlike the guides
     # everywhere, so that a glimpse of the wrong one, or the wrong trace, shows.
     guides = 0.5 + 0.5 * guides
