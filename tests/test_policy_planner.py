@@ -276,7 +276,8 @@ def test_random_policy_plugs_into_the_engine(params):
     assert np.all(target <= np.maximum(HI_3, tip) + 1e-6)
 
 
-def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
+@pytest.mark.parametrize("ahead", [0.0, 12.0])
+def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahead):
     cfg = dataclasses.replace(
         CFG,
         stroke_guide=True,
@@ -287,6 +288,7 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         glimpse_dim=8,
         start_glimpse=True,
         trace_glimpse=True,
+        glimpse_ahead=ahead,
     )
     params = _random_params(cfg)
     # The pose head keeps its random weights (its xy depends on the guide) but sinks in z, so
@@ -311,7 +313,23 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         policy.initial_state(cfg, guides)
     with pytest.raises(ConfigError, match="needs the strokes' heads"):
         policy.initial_state(cfg, guides, starts)
-    state = policy.initial_state(cfg, guides, starts, heads)
+    # Every stroke's path is the pen's own line below (u = 0.5 - 0.1 b, v from 0.72 down),
+    # and "along" grows the same way over the whole image, so the progress selects rows.
+    g = cfg.glyph_size
+    m = strokes.PATH_POINTS
+    v_M = np.linspace(0.72, 0.40, m)
+    paths = np.zeros((B, slots, m, 2), np.float32)
+    for b in range(B):
+        paths[b, :, :, 0], paths[b, :, :, 1] = 0.5 - 0.1 * b, v_M
+    lengths = np.full((B, slots), 0.32 * glyphs.KANJIVG_SIZE, np.float32)
+    v_px = (np.arange(g) + 0.5) / g
+    along = np.broadcast_to(((0.72 - v_px) * glyphs.KANJIVG_SIZE)[:, None], (B, slots, g, g))
+    if ahead:
+        with pytest.raises(ConfigError, match="needs the strokes' paths"):
+            policy.initial_state(cfg, guides, starts, heads)
+    state = policy.initial_state(cfg, guides, starts, heads, along, paths, lengths)
+    progress_B = np.zeros(B)
+    moved = 0.0
     ref_window = state.window
     flags = [False]  # the clock sees the press that produced the frame: the last decision
     uv_by_step = []  # the tip over the glyph at each step, by hand
@@ -341,14 +359,28 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         # At the stroke's start (no traced tip 9 mm away) the glimpse samples the head.
         far = np.linalg.norm(trace_uv - uv_by_step[-1][:, None], axis=-1) >= 0.09
         start_B = ~np.any(far & (trace_on > 0.5), axis=1)
+        glimpse_B = np.where(start_B[:, None, None], heads[:, slot], guides[:, slot])
+        # The progress by hand: 0 at the turn's start; a pressed tip moves it to the nearest
+        # path point within 6 units, between it and 6 units ahead.
+        if clock.start_step[step] == step:
+            progress_B[:] = 0.0
+        arc_M = np.linspace(0, 1, m) * lengths[0, 0]
+        for b in range(B):
+            d = np.linalg.norm((paths[b, slot] - uv_by_step[-1][b]) * glyphs.KANJIVG_SIZE, axis=1)
+            ok = (d <= 6) & (arc_M >= progress_B[b]) & (arc_M <= progress_B[b] + 6)
+            if flags[step] and ok.any():
+                progress_B[b] = max(progress_B[b], arc_M[np.argmin(np.where(ok, d, np.inf))])
+        if ahead:
+            keep = (along[:, slot] >= progress_B[:, None, None] - 1) & (
+                along[:, slot] <= progress_B[:, None, None] + ahead
+            )
+            glimpse_B = guides[:, slot] * keep
         hand = model.Observation(
             image_HxWx3=jnp.asarray(np.asarray(obs.image_HxWx3, np.float32) / 255.0),
             pose_7=pose_n,
             glyph_GxG=jnp.asarray(guides[:, slot]),
             pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
-            glimpse_GxG=jnp.asarray(
-                np.where(start_B[:, None, None], heads[:, slot], guides[:, slot])
-            ),
+            glimpse_GxG=jnp.asarray(glimpse_B, jnp.float32),
             trace_uv_Lx2=jnp.asarray(trace_uv),
             trace_on_L=jnp.asarray(trace_on),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
@@ -361,8 +393,11 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke():
         want, ref_window = reference(ref_window, hand)
         got_xy = np.asarray(target)[:, :2]
         np.testing.assert_allclose(got_xy, normalize.pose_out(NORM, want)[:, :2], atol=2e-5)
+        np.testing.assert_allclose(state.progress, progress_B, atol=1e-4)
+        moved = max(moved, progress_B.max())
     # Two strokes counted (the first from frame 8, the blip ignored, the second ends at 19).
     assert int(np.asarray(state.clock.index)[0]) == 2
+    assert moved > 5  # the progress did move (it is back to 0 at the last turn)
 
 
 def test_after_a_lift_the_pen_rises_before_it_presses_again(params):

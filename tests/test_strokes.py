@@ -132,3 +132,71 @@ def test_guide_slot_counts_and_refusals():
         strokes.guide_images("書", 32, stroke_guide=False, slots=3)
     with pytest.raises(ConfigError, match=r"fade=1.0: must be in \[0, 1\)"):
         glyphs.render_stroke_guides(glyphs.load_glyph("一"), 32, fade=1.0)
+
+
+def _clock_at(index: int, start_step: int) -> strokes.StrokeClock:
+    z = jnp.zeros((), jnp.int32)
+    return strokes.StrokeClock(jnp.int32(index), jnp.int32(start_step), z, z, z)
+
+
+def test_progress_follows_pressed_tips_along_the_path_and_not_across_a_loop():
+    # A path that comes back under its start: right 40 units, down 10, left 40, up 10 ... the
+    # last leg passes 1 unit from the start.
+    k = glyphs.KANJIVG_SIZE
+    corners = np.array([[20, 20], [60, 20], [60, 30], [20, 30], [20, 21]], np.float64)
+    seg = np.linalg.norm(np.diff(corners, axis=0), axis=1)
+    arc = np.concatenate([[0], np.cumsum(seg)])
+    s_M = np.linspace(0, arc[-1], strokes.PATH_POINTS)
+    path = np.stack([np.interp(s_M, arc, corners[:, i]) for i in (0, 1)], 1) / k
+    length = float(arc[-1])  # 99 units
+    clock = _clock_at(0, 0)
+
+    def step(p, uv_units, pressed=True, at=5):
+        return float(
+            strokes.advance_progress(
+                jnp.float32(p), clock, at, jnp.asarray(uv_units) / k, pressed, path, length
+            )
+        )
+
+    assert step(7.0, [20, 20], at=0) == 0.0  # the turn began at this step: back to 0
+    assert step(0.0, [23, 21]) == pytest.approx(3.0, abs=0.3)  # nearest point, 1 unit off
+    assert step(3.0, [23, 21], pressed=False) == 3.0  # lifted: no change
+    assert step(3.0, [40, 40]) == 3.0  # 10 units from the path: no change
+    assert step(3.0, [2, 20]) == 3.0  # behind: never back
+    # Near the start, where the path's last leg passes: the progress stays on its branch.
+    assert step(0.5, [20.5, 21]) == pytest.approx(0.5, abs=0.5)
+    # More than PROGRESS_STEP ahead on the same leg: only as far as the window reaches.
+    assert step(3.0, [15 + 20, 20]) <= 3.0 + strokes.PROGRESS_STEP + 1e-4
+    # Over the whole path at 2 units a step, with the last leg passing the start.
+    tips_units = np.stack([np.interp(np.arange(0, 99, 2.0), arc, corners[:, i]) for i in (0, 1)], 1)
+    t = len(tips_units)
+    slots = 2
+    paths = np.zeros((slots, strokes.PATH_POINTS, 2), np.float32)
+    paths[0] = path
+    lengths = np.array([length, 0.0], np.float32)
+    flags = np.ones(t, bool)
+    clock_T = strokes.count_strokes(flags)
+    got = strokes.track_progress(tips_units / k, flags, clock_T, paths, lengths)
+    np.testing.assert_allclose(got, np.arange(0, 99, 2.0), atol=0.5)
+    assert np.all(np.diff(got) >= 0)
+
+
+def test_the_ahead_window_keeps_the_next_part_of_the_stroke():
+    glyph = glyphs.load_glyph("あ")
+    size = 64
+    guides = strokes.guide_images("あ", size, True, 4)
+    along = strokes.along_images("あ", size, 4)
+    assert along.shape == guides.shape and along[3].max() == 0.0
+    assert along[2].max() == pytest.approx(glyph.strokes[2].length, abs=1.0)
+    window = np.asarray(
+        strokes.ahead_window(jnp.asarray(guides[2]), jnp.asarray(along[2]), 100.0, 12.0)
+    )
+    keep = (along[2] >= 100.0 - strokes.AHEAD_BEHIND) & (along[2] <= 112.0)
+    np.testing.assert_array_equal(window, np.where(keep, guides[2], 0.0))
+    assert 0 < (window > 0.5).sum() < (guides[2] > 0.5).sum() / 5
+    # At the start: the head (the same cut as `head_images`, up to the window's edges).
+    start = np.asarray(
+        strokes.ahead_window(jnp.asarray(guides[2]), jnp.asarray(along[2]), 0.0, 12.0)
+    )
+    heads = strokes.head_images("あ", size, 4)
+    np.testing.assert_array_equal(start > 0, heads[2] > 0)

@@ -183,6 +183,8 @@ def test_windows_repeat_the_first_frame_before_the_start():
         guide_N=jnp.zeros(n, jnp.int32),
         guides_CxSxGxG=jnp.stack([jnp.zeros((1, 2, 2)), jnp.ones((1, 2, 2))]),
         heads_CxSxGxG=jnp.full((2, 1, 2, 2), 0.5),
+        along_CxSxGxG=jnp.broadcast_to(jnp.asarray([[0.0, 10.0], [20.0, 30.0]]), (2, 1, 2, 2)),
+        progress_N=jnp.asarray([0, 0, 9, 0, 0, 25, 0, 0], jnp.float32),
         starts_CxSx2=jnp.zeros((2, 1, 2)),
         norm=normalize.Normalization(pose_mean_3=jnp.zeros(3), pose_std_3=jnp.full(3, 0.01)),
     )
@@ -212,6 +214,10 @@ def test_windows_repeat_the_first_frame_before_the_start():
     # The glimpse samples the head at the stroke's start: everywhere here but t = 2, whose
     # traced frame 1 is 14 mm (over the 9 mm leave distance) from the pen.
     np.testing.assert_array_equal(batch.glimpse_BxGxG[:, 0, 0], [0.5, 0, 0.5])
+    # With glimpse_ahead, the guide cut to [progress - 1, progress + ahead] of "along".
+    ahead = jax.jit(train.gather_batch, static_argnums=(2, 3))(data, jnp.array([2, 5]), 3, 12.0)
+    np.testing.assert_array_equal(ahead.glimpse_BxGxG[0], [[0, 0], [0, 0]])  # char 0: no ink
+    np.testing.assert_array_equal(ahead.glimpse_BxGxG[1], [[0, 0], [0, 1]])  # 30 in [24, 37]
     np.testing.assert_array_equal(batch.time_BxT, [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_array_equal(batch.pose_BxTx7[:, :, 0], [[0, 0, 0], [0, 1, 2], [4, 4, 5]])
     np.testing.assert_allclose(batch.image_BxTxHxWx3[2, :, 0, 0, 0], np.array([4, 4, 5]) / 255)
