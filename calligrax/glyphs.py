@@ -514,11 +514,7 @@ def stroke_masks(glyph: Glyph, size_px: int = 200, width_units: float = 4.0) -> 
 
 
 def render_stroke_guides(
-    glyph: Glyph,
-    size_px: int,
-    width_units: float = 4.0,
-    fade: float = 0.5,
-    head_units: float | None = None,
+    glyph: Glyph, size_px: int, width_units: float = 4.0, fade: float = 0.5
 ) -> np.ndarray:
     """One image per stroke that also shows which way the stroke goes.
 
@@ -533,24 +529,17 @@ def render_stroke_guides(
         size_px: image side, pixels (the pixel convention of `render_reference`).
         width_units: full stroke width, KanjiVG units.
         fade: how much darker the start is than the end, in [0, 1).
-        head_units: keep only each stroke's head: the pixels whose nearest centreline point
-            is within this arc length of the start, KanjiVG units (None: the whole stroke).
-            The head is shaded as in the whole stroke's guide.
 
     Returns:
         (S, size_px, size_px) float32 in [0, 1], 1 = ink at a stroke's start, 0 = paper.
     """
     if not 0.0 <= fade < 1.0:
         raise ConfigError(f"fade={fade}: must be in [0, 1)")
-    if head_units is not None and not head_units > 0:
-        raise ConfigError(f"head_units={head_units}: must be > 0 (or None: the whole stroke)")
     coverage_SxHxW = _coverages(glyph, size_px, width_units)
     along_SxHxW = stroke_along(glyph, size_px)
     out = np.empty_like(coverage_SxHxW)
     for s, stroke in enumerate(glyph.strokes):
         shade = 1.0 - fade * along_SxHxW[s] / stroke.length
-        if head_units is not None:
-            shade = np.where(along_SxHxW[s] <= head_units, shade, 0.0)
         out[s] = coverage_SxHxW[s] * shade.astype(np.float32)
     return out
 

@@ -61,17 +61,6 @@ from calligrax import nn
 from calligrax.errors import ConfigError
 
 ENCODERS = ("fpn", "resnet")
-TRACE_STEPS = 128
-"""L: how many past steps the trace of a `ModelConfig.trace_glimpse` model holds (the longest
-default stroke, あ's third, is pressed for about 90 steps)."""
-TRACE_CLEAR_UV = 0.015
-"""Within this distance of a traced tip the glimpse reads no ink (u, v units: 1.5 mm in the
-0.1 m box; the guide's stroke is 3.7 mm wide)."""
-TRACE_FADE_UV = 0.015
-"""...and the ink comes back linearly over this much further (to 3 mm)."""
-START_LEAVE_UV = 0.09
-"""A `ModelConfig.start_glimpse` model's glimpse shows the stroke's head until a traced tip
-of the stroke is this far from the pen (9 mm in the 0.1 m box; `starting`)."""
 STROKE_TIME_MODES = ("turn", "phase")
 """`ModelConfig.stroke_time`'s values (what they count: `calligrax.strokes.TIME_MODES`)."""
 
@@ -170,23 +159,6 @@ class ModelConfig:
         the two passes apart. Measured (one training run, `eval --seeds 1`): no better, the
         same strokes fail (あ's third, 永's third, 書's second), so it is off in the default;
         a switch to study. Not the paper's.
-      trace_glimpse: the glimpse reads the guide with the ink the pen has already laid on this
-        stroke taken away: no ink within `TRACE_CLEAR_UV` of the tip at any earlier pressed
-        step of the stroke's turn (`Batch.trace_uv_BxLx2`, the last `TRACE_STEPS` steps),
-        coming back over `TRACE_FADE_UV`. So it shows what is left to write. Why: the decoder
-        predicts from the pen's position and the glimpse (`experiments/probe_decoder.py`:
-        time, history and camera changed nothing), and where a stroke comes back near itself
-        (あ's loop passes under its own start; a sharp turn) the same position and glimpse
-        had two expert moves, whose average stood still (measured on あ's third stroke). With
-        the written part gone the two places look different. Not the paper's.
-      start_glimpse: while the pen flies to a stroke's start and writes its first 9 mm
-        (`starting`: no tip of the stroke's trace is `START_LEAVE_UV` from the pen), the
-        glimpse shows only the stroke's head (`Batch.glimpse_BxGxG`, `strokes.head_images`);
-        the glyph embedding still sees the whole stroke. Why: on the way to a stroke's start
-        the pen passes over that stroke's middle or end, and a glimpse of it there pulled
-        the pen down onto it (measured: the make-train policy began あ's third stroke in its
-        loop, and missed 書's last two); and that stroke crosses itself 6 mm after its start.
-        See `calligrax.strokes`. Needs `glimpse` and `stroke_guide`; not the paper's.
       glimpse_ahead: > 0: the glimpse shows only the next glimpse_ahead KanjiVG units of the
         stroke from where the pen has got to along it (`strokes.advance_progress`, the
         pen's own pressed tips projected onto the stroke, never going back, at most
@@ -196,9 +168,10 @@ class ModelConfig:
         (あ's third crosses itself 6 mm after its start), at a sharp turn, or on the way to
         a start over the stroke's own middle, one position and glimpse had two expert moves
         (measured: the pen stood still, took the later branch, or pressed mid-stroke). The
-        window shows one branch, the next one. Unlike `trace_glimpse` it does not depend on
-        the pen's sideways path (that made the closed loop zig-zag, measured). Needs
-        `glimpse` and `stroke_guide`; not the paper's.
+        window shows one branch, the next one. (Two earlier forms were measured and removed:
+        the stroke's head alone until the pen had left its start, and the guide with the ink
+        of the pen's own earlier tips taken away; the second made the closed loop zig-zag.)
+        Needs `glimpse` and `stroke_guide`; not the paper's.
     """
 
     image_size: int = 64
@@ -229,8 +202,6 @@ class ModelConfig:
     stroke_time: str = "turn"
     stroke_start: bool = False
     time_skip: bool = False
-    start_glimpse: bool = False
-    trace_glimpse: bool = False
     glimpse_ahead: float = 0.0
 
     def __post_init__(self):
@@ -269,9 +240,8 @@ class ModelConfig:
             )
         if self.glimpse and not self.pose_skip:
             raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
-        for name in ("start_glimpse", "trace_glimpse", "glimpse_ahead"):
-            if getattr(self, name) and not (self.glimpse and self.stroke_guide):
-                raise ConfigError(f"ModelConfig.{name} needs glimpse and stroke_guide")
+        if self.glimpse_ahead and not (self.glimpse and self.stroke_guide):
+            raise ConfigError("ModelConfig.glimpse_ahead needs glimpse and stroke_guide")
         if not self.glimpse_ahead >= 0:
             raise ConfigError(f"ModelConfig.glimpse_ahead={self.glimpse_ahead}: must be >= 0")
         for name in ("channels", "glyph_channels"):
@@ -329,12 +299,7 @@ class Batch:
       to_start_Bx2: the offset from the last pose's tip to the start of the guide's stroke over
         the glyph (`normalize.offset_to_uv`); needed by `ModelConfig.stroke_start` models.
       glimpse_BxGxG: the image the glimpse samples where it is not glyph_BxGxG: the guide
-        cut to the stroke's next part (`ModelConfig.glimpse_ahead`), or its head at the
-        stroke's start (`ModelConfig.start_glimpse`); those models need it.
-      trace_uv_BxLx2: where the tip was over the glyph (`normalize.glyph_uv`) at the L =
-        `TRACE_STEPS` steps before the last frame, oldest first (`ModelConfig.trace_glimpse`).
-      trace_on_BxL: 1.0 where that step counts: pressed, on the same stroke's turn, in the
-        same episode; else 0.0.
+        cut to the stroke's next part (`ModelConfig.glimpse_ahead`); those models need it.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
       next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
@@ -347,8 +312,6 @@ class Batch:
     pen_uv_Bx2: jax.Array | None = None
     to_start_Bx2: jax.Array | None = None
     glimpse_BxGxG: jax.Array | None = None
-    trace_uv_BxLx2: jax.Array | None = None
-    trace_on_BxL: jax.Array | None = None
     next_pose_Bx7: jax.Array | None = None
     next_image_BxHxWx3: jax.Array | None = None
     next_pen_down_B: jax.Array | None = None
@@ -367,9 +330,7 @@ class Observation:
       pen_uv_2: where the glimpse looks (`normalize.glimpse_uv`); `glimpse` models.
       to_start_2: the offset to the stroke's start (`Batch.to_start_Bx2`); `stroke_start`
         models.
-      glimpse_GxG: what the glimpse samples (`Batch.glimpse_BxGxG`); `start_glimpse` models.
-      trace_uv_Lx2, trace_on_L: the stroke's trace (`Batch.trace_uv_BxLx2`, `.trace_on_BxL`);
-        `trace_glimpse` models.
+      glimpse_GxG: what the glimpse samples (`Batch.glimpse_BxGxG`); `glimpse_ahead` models.
     """
 
     image_HxWx3: jax.Array
@@ -379,8 +340,6 @@ class Observation:
     pen_uv_2: jax.Array | None = None
     to_start_2: jax.Array | None = None
     glimpse_GxG: jax.Array | None = None
-    trace_uv_Lx2: jax.Array | None = None
-    trace_on_L: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -510,29 +469,12 @@ def embed_glyph(params: nn.Params, cfg: ModelConfig, glyph_BxGxG: jax.Array) -> 
     return nn.dense(p["out"], nn.global_avg_pool(x))
 
 
-def starting(pen_uv_Bx2: jax.Array, trace_uv_BxLx2: jax.Array, trace_on_BxL: jax.Array):
-    """bool_B: the pen has not yet left the start of its stroke: no traced tip that is on is
-    `START_LEAVE_UV` or more from the pen (u, v of the glyph). True with an empty trace (the
-    flight to the start). What a `ModelConfig.start_glimpse` model's glimpse switches on."""
-    d2_BxL = jnp.sum((trace_uv_BxLx2 - pen_uv_Bx2[:, None]) ** 2, axis=-1)
-    far_BxL = (d2_BxL >= START_LEAVE_UV**2) & (trace_on_BxL > 0.5)
-    return ~jnp.any(far_BxL, axis=-1)
-
-
-def glimpse_samples(
-    cfg: ModelConfig,
-    glyph_BxGxG: jax.Array,
-    uv_Bx2: jax.Array,
-    trace_uv_BxLx2: jax.Array | None = None,
-    trace_on_BxL: jax.Array | None = None,
-) -> jax.Array:
+def glimpse_samples(cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array) -> jax.Array:
     """The glyph around the pen: glimpse_BxKxK bilinear samples (K = cfg.glimpse_size).
 
     Sample (i, j) is at glyph pixel (row, column) = (v G - 1/2, u G - 1/2) + ((i, j) -
     (K - 1) / 2) * glimpse_stride; 0 (no ink) off the glyph. Row i grows towards the
-    character's bottom, column j towards its right, as in the glyph image. With a trace, each
-    sample is scaled by clip((d - TRACE_CLEAR_UV) / TRACE_FADE_UV, 0, 1), d its distance (u, v
-    units) to the nearest traced tip that is on (`ModelConfig.trace_glimpse`).
+    character's bottom, column j towards its right, as in the glyph image.
     """
     g = glyph_BxGxG.shape[-1]
     offsets_K = (jnp.arange(cfg.glimpse_size, dtype=jnp.float32) - (cfg.glimpse_size - 1) / 2) * (
@@ -547,20 +489,7 @@ def glimpse_samples(
             glyph_GxG, [rows_KxK, cols_KxK], order=1, mode="constant", cval=0.0
         )
 
-    patch_BxKxK = jax.vmap(one)(glyph_BxGxG, uv_Bx2)
-    if trace_uv_BxLx2 is None:
-        return patch_BxKxK
-    # Sample centres in (u, v): pixel p's centre is at (p + 1/2) / G.
-    du_K = offsets_K / g
-    u_BxK = uv_Bx2[:, :1] + du_K
-    v_BxK = uv_Bx2[:, 1:] + du_K
-    d2_BxKxKxL = (v_BxK[:, :, None, None] - trace_uv_BxLx2[:, None, None, :, 1]) ** 2 + (
-        u_BxK[:, None, :, None] - trace_uv_BxLx2[:, None, None, :, 0]
-    ) ** 2
-    d2_BxKxKxL = jnp.where(trace_on_BxL[:, None, None, :] > 0.5, d2_BxKxKxL, jnp.inf)
-    d_BxKxK = jnp.sqrt(jnp.min(d2_BxKxKxL, axis=-1))
-    keep = jnp.clip((d_BxKxK - TRACE_CLEAR_UV) / TRACE_FADE_UV, 0.0, 1.0)
-    return patch_BxKxK * keep
+    return jax.vmap(one)(glyph_BxGxG, uv_Bx2)
 
 
 def _condition(
@@ -572,26 +501,19 @@ def _condition(
     to_start_Bx2: jax.Array | None = None,
     time_B: jax.Array | None = None,
     glimpse_BxGxG: jax.Array | None = None,
-    trace: tuple[jax.Array, jax.Array] | None = None,
 ) -> jax.Array:
     """The decoders' conditioning: the glyph embedding, with `cfg.glimpse` the glimpse's
-    feature (of glimpse_BxGxG with `cfg.start_glimpse`, the trace's ink taken away with
-    `cfg.trace_glimpse`), with `cfg.stroke_start` the offset to the stroke's start, with
-    `cfg.time_skip` the last frame's time input."""
+    feature (of glimpse_BxGxG with `cfg.glimpse_ahead`), with `cfg.stroke_start` the offset to
+    the stroke's start, with `cfg.time_skip` the last frame's time input."""
     parts = [glyph_BxE]
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
             raise ConfigError("a ModelConfig.glimpse model needs the pen's glyph position (pen_uv)")
-        if cfg.start_glimpse or cfg.glimpse_ahead > 0:
+        if cfg.glimpse_ahead > 0:
             if glimpse_BxGxG is None:
                 raise ConfigError("this ModelConfig's glimpse needs its own image (glimpse_BxGxG)")
             glyph_BxGxG = glimpse_BxGxG
-        trace_uv_BxLx2 = trace_on_BxL = None
-        if cfg.trace_glimpse:
-            if trace is None or trace[0] is None or trace[1] is None:
-                raise ConfigError("a ModelConfig.trace_glimpse model needs the stroke's trace")
-            trace_uv_BxLx2, trace_on_BxL = trace
-        patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2, trace_uv_BxLx2, trace_on_BxL)
+        patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)
         parts.append(
             nn.mlp(
                 params["glimpse_encoder"],
@@ -792,7 +714,6 @@ def policy_apply(
             batch.to_start_Bx2,
             batch.time_BxT[:, -1],
             batch.glimpse_BxGxG,
-            (batch.trace_uv_BxLx2, batch.trace_on_BxL),
         )
         next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
@@ -852,9 +773,8 @@ def policy_step(
     to_start = None if obs.to_start_2 is None else obs.to_start_2[None]
     time_1 = jnp.reshape(obs.time, (1,))
     glimpse = None if obs.glimpse_GxG is None else obs.glimpse_GxG[None]
-    trace = tuple(None if a is None else a[None] for a in (obs.trace_uv_Lx2, obs.trace_on_L))
     cond_1xE = _condition(
-        params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1, glimpse, trace
+        params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, to_start, time_1, glimpse
     )
     pose_7 = canonicalize_pose(decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0])
     if cfg.pen_head:

@@ -33,7 +33,7 @@ Parameters are closed over, not carried in the planner state: the engine vmaps t
 over the state's leading (seed) axis, so parameters in the state would have to be tiled B
 times and carried (and donated) through every chunk of the rollout. The state holds only what
 differs per seed: the window (`model.WindowState`), the character's guide images and stroke
-starts, the stroke clock (`calligrax.strokes`), the trace of the tip's last steps and the last
+starts, the stroke clock (`calligrax.strokes`), the progress along the stroke and the last
 press decision.
 
 The engine caches its compiled functions per planner object (`Engine._compiled[planner]`), so
@@ -90,16 +90,8 @@ class PlannerState:
         with `ModelConfig.stroke_guide`, one per stroke and blanks after the last.
       starts_Sx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
         read by `ModelConfig.stroke_start` models).
-      heads_SxGxG: what the glimpse samples while the pen is at the clock's stroke's start
-        (`model.starting`): the strokes' heads (`strokes.head_images`) for `ModelConfig.start_glimpse` models, else
-        the guides themselves.
       clock: which stroke's turn it is (`strokes.StrokeClock`; only stroke-guided models
         read it).
-      trace_uv_Lx2: where the tip was over the glyph (`normalize.glyph_uv`) at each of the
-        last L = `model.TRACE_STEPS` steps, oldest first (read by
-        `ModelConfig.trace_glimpse` models).
-      trace_index_L: int32, the stroke clock's index at each of those steps where the pen
-        was pressed (the flag the clock counted), -1 where it was not or before the start.
       along_SxGxG, paths_SxMx2, lengths_S: where along its stroke each guide pixel is, the
         strokes' paths and lengths (`strokes.along_images`, `strokes.stroke_paths`; read by
         `ModelConfig.glimpse_ahead` models, zeros for others).
@@ -114,10 +106,7 @@ class PlannerState:
     window: model.WindowState
     guides_SxGxG: jax.Array
     starts_Sx2: jax.Array
-    heads_SxGxG: jax.Array
     clock: strokes.StrokeClock
-    trace_uv_Lx2: jax.Array
-    trace_index_L: jax.Array
     along_SxGxG: jax.Array
     paths_SxMx2: jax.Array
     lengths_S: jax.Array
@@ -141,18 +130,17 @@ Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft co
 
 
 def guide_stack(model_cfg: model.ModelConfig, char: str, slots: int | None = None) -> tuple:
-    """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2, heads_SxGxG,
-    along_SxGxG, paths_SxMx2, lengths_S), float32, in `initial_state`'s order.
+    """The conditioning of `char` for this policy: (guides_SxGxG, starts_Sx2, along_SxGxG,
+    paths_SxMx2, lengths_S), float32, in `initial_state`'s order.
 
     guides_SxGxG: 1 = ink; row 0 is the character's top, column 0 its left
     (`glyphs.render_reference`). S is 1 (the whole glyph) or, for a stroke-guided model, the
     character's strokes + 1 blank, padded with blanks to `slots` where that is more; pad every
     character of one rollout batch to the same S so the engine compiles once. starts_Sx2:
     where each slot's stroke starts over the glyph (`strokes.guide_starts`; zeros for a
-    whole-glyph model). heads_SxGxG: the strokes' heads (`strokes.head_images`) for a
-    `ModelConfig.start_glimpse` model, else the guides. along_SxGxG, paths_SxMx2,
-    lengths_S: the strokes for the progress of a `ModelConfig.glimpse_ahead` model
-    (`strokes.along_images`, `strokes.stroke_paths`), else zeros.
+    whole-glyph model). along_SxGxG, paths_SxMx2, lengths_S: the strokes for the progress of
+    a `ModelConfig.glimpse_ahead` model (`strokes.along_images`, `strokes.stroke_paths`), else
+    zeros.
 
     Raises:
       UnknownCharacterError: `char` has no KanjiVG file.
@@ -161,10 +149,6 @@ def guide_stack(model_cfg: model.ModelConfig, char: str, slots: int | None = Non
     need = strokes.guide_slots([char], guided)
     slots = max(need, slots or 0) if guided else need
     guides = strokes.guide_images(char, model_cfg.glyph_size, guided, slots)
-    if model_cfg.start_glimpse:
-        heads = strokes.head_images(char, model_cfg.glyph_size, slots)
-    else:
-        heads = guides
     if model_cfg.glimpse_ahead > 0:
         along = strokes.along_images(char, model_cfg.glyph_size, slots)
         paths, lengths = strokes.stroke_paths(char, slots)
@@ -172,14 +156,13 @@ def guide_stack(model_cfg: model.ModelConfig, char: str, slots: int | None = Non
         along = np.zeros_like(guides)
         paths = np.zeros((slots, strokes.PATH_POINTS, 2), np.float32)
         lengths = np.zeros(slots, np.float32)
-    return guides, strokes.guide_starts(char, guided, slots), heads, along, paths, lengths
+    return guides, strokes.guide_starts(char, guided, slots), along, paths, lengths
 
 
 def initial_state(
     model_cfg: model.ModelConfig,
     guides_BxSxGxG,
     starts_BxSx2=None,
-    heads_BxSxGxG=None,
     along_BxSxGxG=None,
     paths_BxSxMx2=None,
     lengths_BxS=None,
@@ -192,10 +175,8 @@ def initial_state(
         `guide_stack(model_cfg, char)[0]`).
       starts_BxSx2: where each guide's stroke starts (`guide_stack(...)[1]`); needed by
         `ModelConfig.stroke_start` models, zeros when None.
-      heads_BxSxGxG: the strokes' heads (`guide_stack(...)[2]`); needed by
-        `ModelConfig.start_glimpse` models, the guides when None.
       along_BxSxGxG, paths_BxSxMx2, lengths_BxS: the strokes for the progress
-        (`guide_stack(...)[3:]`); needed by `ModelConfig.glimpse_ahead` models, zeros when
+        (`guide_stack(...)[2:]`); needed by `ModelConfig.glimpse_ahead` models, zeros when
         None.
 
     Returns:
@@ -219,14 +200,6 @@ def initial_state(
         raise ConfigError(
             f"stroke starts have shape {starts.shape}: expected {guides.shape[:2]} + (2,)"
         )
-    if heads_BxSxGxG is None:
-        if model_cfg.start_glimpse:
-            raise ConfigError("a ModelConfig.start_glimpse policy needs the strokes' heads")
-        heads = guides
-    else:
-        heads = jnp.asarray(heads_BxSxGxG, jnp.float32)
-    if heads.shape != guides.shape:
-        raise ConfigError(f"stroke heads have shape {heads.shape}: expected {guides.shape}")
     if along_BxSxGxG is None or paths_BxSxMx2 is None or lengths_BxS is None:
         if model_cfg.glimpse_ahead > 0:
             raise ConfigError("a ModelConfig.glimpse_ahead policy needs the strokes' paths")
@@ -249,10 +222,7 @@ def initial_state(
         window=batched(model.init_window_state(model_cfg)),
         guides_SxGxG=guides,
         starts_Sx2=starts,
-        heads_SxGxG=heads,
         clock=batched(strokes.init_clock()),
-        trace_uv_Lx2=jnp.zeros((b, model.TRACE_STEPS, 2), jnp.float32),
-        trace_index_L=jnp.full((b, model.TRACE_STEPS), -1, jnp.int32),
         along_SxGxG=along,
         paths_SxMx2=paths,
         lengths_S=lengths,
@@ -280,7 +250,6 @@ def model_observation(
     start_2: jax.Array,
     seconds: jax.Array,
     glimpse_GxG: jax.Array | None = None,
-    trace: tuple[jax.Array, jax.Array] | None = None,
 ) -> model.Observation:
     """The policy's input from one engine observation, normalized as the training data were.
 
@@ -290,8 +259,7 @@ def model_observation(
       guide_GxG: the conditioning image (the whole glyph, or the guide of the clock's stroke).
       start_2: where that guide's stroke starts over the glyph (`strokes.guide_starts`).
       seconds: the time the time input counts, s.
-      glimpse_GxG: what the glimpse samples (`ModelConfig.start_glimpse` models).
-      trace: (trace_uv_Lx2, trace_on_L), the stroke's trace (`ModelConfig.trace_glimpse`).
+      glimpse_GxG: what the glimpse samples (`ModelConfig.glimpse_ahead` models).
     """
     pose_n_7 = normalize.pose_in(norm, obs.pose_7)
     return model.Observation(
@@ -302,8 +270,6 @@ def model_observation(
         pen_uv_2=normalize.glimpse_uv(norm, pose_n_7),
         to_start_2=normalize.offset_to_uv(norm, pose_n_7, start_2),
         glimpse_GxG=glimpse_GxG,
-        trace_uv_Lx2=None if trace is None else trace[0],
-        trace_on_L=None if trace is None else trace[1],
     )
 
 
@@ -312,7 +278,6 @@ class StrokeView(NamedTuple):
 
     guide_GxG: jax.Array
     glimpse_GxG: jax.Array
-    trace_on_L: jax.Array
     tip_uv_2: jax.Array
     progress: jax.Array
 
@@ -336,16 +301,13 @@ def stroke_view(
       obs: this step's observation.
 
     Returns:
-      the guide; the glimpse's image (the guide, its head at the stroke's start with
-      `ModelConfig.start_glimpse`, or its next part with `ModelConfig.glimpse_ahead`); which
-      trace entries are this stroke's (`ModelConfig.trace_glimpse`); the tip over the glyph;
-      the progress along the stroke after this step (`strokes.advance_progress`).
+      the guide; the glimpse's image (the guide, or its next part with
+      `ModelConfig.glimpse_ahead`); the tip over the glyph; the progress along the stroke after
+      this step (`strokes.advance_progress`).
     """
     guide = state.guides_SxGxG[slot]
-    trace_on_L = (state.trace_index_L == clock.index).astype(jnp.float32)
     uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
-    at_start = model.starting(uv_2[None], state.trace_uv_Lx2[None], trace_on_L[None])[0]
-    glimpse = jnp.where(at_start, state.heads_SxGxG[slot], guide)
+    glimpse = guide
     progress = strokes.advance_progress(
         state.progress,
         clock,
@@ -359,7 +321,7 @@ def stroke_view(
         glimpse = strokes.ahead_window(
             guide, state.along_SxGxG[slot], progress, model_cfg.glimpse_ahead
         )
-    return StrokeView(guide, glimpse, trace_on_L, uv_2, progress)
+    return StrokeView(guide, glimpse, uv_2, progress)
 
 
 def make_planner(
@@ -414,12 +376,6 @@ def make_planner(
             state.starts_Sx2[slot],
             seconds,
             view.glimpse_GxG,
-            (state.trace_uv_Lx2, view.trace_on_L),
-        )
-        # This frame joins the trace if the press that produced it was down.
-        trace_uv_Lx2 = jnp.concatenate([state.trace_uv_Lx2[1:], view.tip_uv_2[None]])
-        trace_index_L = jnp.concatenate(
-            [state.trace_index_L[1:], jnp.where(state.pen_down, clock.index, -1)[None]]
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pose_7 = normalize.pose_out(norm, pose_n_7)
@@ -449,8 +405,6 @@ def make_planner(
             clock=clock,
             pen_down=down,
             risen=risen,
-            trace_uv_Lx2=trace_uv_Lx2,
-            trace_index_L=trace_index_L,
             progress=view.progress,
         )
 

@@ -29,18 +29,9 @@ differ only in the W - 1 steps after a turn begins, with the pen in the air.
 The guide stack of a character holds its S strokes and then blanks: index S (after the last
 stroke: nothing left to write) and beyond are all zeros, so the policy learns to stay up.
 
-The head stack (`head_images`, read by `ModelConfig.start_glimpse` models) holds each stroke's
-first `HEAD_UNITS` only. Until the pen has written the first `model.START_LEAVE_UV` of the
-stroke (on the flight to its start, and for its first millimetres: `model.starting`), the
-glimpse shows that head instead of the whole stroke: where to land and which way to go, and
-nothing else. Why: flying to a stroke's start, the pen passes over the middle or the end of
-that stroke (あ's third stroke loops through the end of its second; 書's ninth ends beside the
-end of its eighth), and a glimpse of the whole stroke there pulled the pen down onto it
-(measured, `experiments/figures/make_train_xy.png`: the make-train policy began あ's third
-stroke at its loop, 25 mm from its start, and missed 書's last two); and あ's third stroke
-crosses itself 6 mm after its start, where a policy that had landed right took the later
-branch (measured, with `ModelConfig.trace_glimpse`). The glyph embedding still sees the whole
-stroke: it says which stroke, and so where its start is.
+The ahead window (`ahead_window`) of a `ModelConfig.glimpse_ahead` model shows the next part
+of the stroke from the pen's progress along it (`advance_progress`); at the stroke's start that
+is its head.
 """
 
 from __future__ import annotations
@@ -60,10 +51,6 @@ UP_STEPS = 3
 """Consecutive lifted steps after writing before the next stroke's turn begins."""
 GUIDE_FADE = 0.5
 """A guide's ink goes from 1 at the stroke's start to 1 - GUIDE_FADE at its end."""
-HEAD_UNITS = 12.0
-"""A stroke's head (`head_images`): its first 12 KanjiVG units, 11 mm in the 0.1 m box; past
-`model.START_LEAVE_UV` (9 mm), so the head is still ahead of the pen when the whole stroke
-appears."""
 
 
 @jax.tree_util.register_dataclass
@@ -218,24 +205,6 @@ def guide_images(char: str, size: int, stroke_guide: bool, slots: int) -> np.nda
     _check_slots(glyph, slots)
     out = np.zeros((slots, size, size), np.float32)
     out[: glyph.num_strokes] = glyphs.render_stroke_guides(glyph, size, fade=GUIDE_FADE)
-    return out
-
-
-def head_images(char: str, size: int, slots: int) -> np.ndarray:
-    """The heads of `char`'s strokes beside `guide_images(char, size, True, slots)`: (slots,
-    size, size) float32 in [0, 1], 1 = ink; slot i is stroke i's guide cut to its first
-    `HEAD_UNITS` (`glyphs.render_stroke_guides`), the slots after the last stroke are blank.
-
-    Raises:
-      UnknownCharacterError: `char` has no KanjiVG file.
-      ConfigError: fewer slots than the character's strokes + 1.
-    """
-    glyph = glyphs.load_glyph(char)
-    _check_slots(glyph, slots)
-    out = np.zeros((slots, size, size), np.float32)
-    out[: glyph.num_strokes] = glyphs.render_stroke_guides(
-        glyph, size, fade=GUIDE_FADE, head_units=HEAD_UNITS
-    )
     return out
 
 

@@ -184,10 +184,15 @@ class TrainConfig:
 
     data: DataConfig = field(default_factory=DataConfig)
     # The CPU default: a window of 4 (not the model's 8) halves the encoder's work per sample;
-    # the glyph glimpse and the stroke guide (extensions of the paper's model, see
-    # ModelConfig.glimpse and .stroke_guide) are on.
+    # the glyph glimpse, the stroke guide and the glimpse's window on the next 12 units of the
+    # stroke (extensions of the paper's model, see ModelConfig.glimpse, .stroke_guide and
+    # .glimpse_ahead) are on. The window: measured in closed loop (`eval --seeds 1`, one
+    # training run of each), it completed all five characters nominally where every run
+    # without it completed three or fewer (README, "What the glimpse shows").
     model: model.ModelConfig = field(
-        default_factory=lambda: model.ModelConfig(window=4, glimpse=True, stroke_guide=True)
+        default_factory=lambda: model.ModelConfig(
+            window=4, glimpse=True, stroke_guide=True, glimpse_ahead=12.0
+        )
     )
     loss: loss.LossConfig = field(default_factory=loss.LossConfig)
     augment: augment.AugmentConfig = field(default_factory=augment.AugmentConfig)
@@ -426,9 +431,6 @@ class DeviceData:
         (`strokes.along_images`; zeros for models without `ModelConfig.glimpse_ahead`).
       progress_N: the progress along the frame's stroke, KanjiVG units
         (`strokes.track_progress` over the demonstration's measured tips; zeros likewise).
-      heads_CxSxGxG: what the glimpse samples while the pen is at a stroke's start
-        (`model.starting`): the strokes' heads (`strokes.head_images`) for
-        `ModelConfig.start_glimpse` models, else the guides themselves.
       starts_CxSx2: where each guide's stroke starts over the glyph (`strokes.guide_starts`;
         zeros for whole-glyph models).
       norm: the normalization (for `normalize.glyph_uv`, the tip over the glyph).
@@ -443,7 +445,6 @@ class DeviceData:
     char_N: jax.Array
     guide_N: jax.Array
     guides_CxSxGxG: jax.Array
-    heads_CxSxGxG: jax.Array
     along_CxSxGxG: jax.Array
     progress_N: jax.Array
     starts_CxSx2: jax.Array
@@ -616,12 +617,6 @@ def build_dataset(
     guides_CxSxGxG = np.stack(
         [strokes.guide_images(c, cfg.model.glyph_size, guided, slots) for c in chars]
     )
-    if cfg.model.start_glimpse:
-        heads_CxSxGxG = np.stack(
-            [strokes.head_images(c, cfg.model.glyph_size, slots) for c in chars]
-        )
-    else:
-        heads_CxSxGxG = guides_CxSxGxG
     size = cfg.model.glyph_size
     along_CxSxGxG = np.zeros_like(guides_CxSxGxG)
     progress = [np.zeros(r.steps, np.float32) for r in refs]
@@ -642,7 +637,6 @@ def build_dataset(
         char_N=jnp.asarray(np.concatenate(char_ids)),
         guide_N=jnp.asarray(np.minimum(np.concatenate(guide_ids), slots - 1), jnp.int32),
         guides_CxSxGxG=jnp.asarray(guides_CxSxGxG),
-        heads_CxSxGxG=jnp.asarray(heads_CxSxGxG),
         along_CxSxGxG=jnp.asarray(along_CxSxGxG),
         progress_N=jnp.asarray(np.concatenate(progress)),
         starts_CxSx2=jnp.asarray(np.stack([strokes.guide_starts(c, guided, slots) for c in chars])),
@@ -690,36 +684,16 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int, ahead: float = 0
 def with_pen_inputs(
     data: DeviceData, batch: model.Batch, t_B: jax.Array, ahead: float = 0.0
 ) -> model.Batch:
-    """`batch` with the inputs that follow from its last pose: where the glimpse looks, the
-    offset to the stroke's start, the stroke's trace and what the glimpse samples (recomputed
-    after augmentation: a drifted pose sees the glyph shifted, as a closed loop that has
-    drifted does)."""
+    """`batch` with the inputs that follow from its last pose: where the glimpse looks and the
+    offset to the stroke's start (recomputed after augmentation: a drifted pose sees the glyph
+    shifted, as a closed loop that has drifted does), and what the glimpse samples: the
+    stroke's next part from the demonstration's progress along it with `ahead` > 0
+    (`ModelConfig.glimpse_ahead`, `strokes.ahead_window`), else the guide itself."""
     last_pose_Bx7 = batch.pose_BxTx7[:, -1]
-    start_Bx2 = data.starts_CxSx2[data.char_N[t_B], data.guide_N[t_B]]
-    # The stroke's trace (`ModelConfig.trace_glimpse`): the tips of the L steps before t that
-    # were pressed on the same stroke's turn of the same demonstration, moved by the last
-    # frame's augmentation offset (a closed loop that is off has written off, too).
-    steps = model.TRACE_STEPS
-    idx_BxL = t_B[:, None] - steps + jnp.arange(steps, dtype=jnp.int32)
-    safe_BxL = jnp.maximum(idx_BxL, 0)
-    on_BxL = (
-        (idx_BxL >= data.start_N[t_B][:, None])
-        & (data.guide_N[safe_BxL] == data.guide_N[t_B][:, None])
-        & (data.pen_down_N[safe_BxL] > 0.5)
-    )
-    shift_Bx3 = last_pose_Bx7[:, :3] - data.pose_Nx7[t_B, :3]
-    traced_BxLx7 = data.pose_Nx7[safe_BxL].at[..., :3].add(shift_Bx3[:, None])
-    trace_uv_BxLx2 = normalize.glyph_uv(data.norm, traced_BxLx7)
-    trace_on_BxL = on_BxL.astype(jnp.float32)
-    # At the stroke's start the glimpse samples its head (`ModelConfig.start_glimpse`).
     char_B, slot_B = data.char_N[t_B], data.guide_N[t_B]
-    at_start_B = model.starting(
-        normalize.glyph_uv(data.norm, last_pose_Bx7), trace_uv_BxLx2, trace_on_BxL
-    )
+    start_Bx2 = data.starts_CxSx2[char_B, slot_B]
     guide_BxGxG = data.guides_CxSxGxG[char_B, slot_B]
-    glimpse_BxGxG = jnp.where(
-        at_start_B[:, None, None], data.heads_CxSxGxG[char_B, slot_B], guide_BxGxG
-    )
+    glimpse_BxGxG = guide_BxGxG
     if ahead > 0:  # `ModelConfig.glimpse_ahead`: the stroke's next part from the progress
         glimpse_BxGxG = jax.vmap(strokes.ahead_window, in_axes=(0, 0, 0, None))(
             guide_BxGxG, data.along_CxSxGxG[char_B, slot_B], data.progress_N[t_B], ahead
@@ -729,8 +703,6 @@ def with_pen_inputs(
         pen_uv_Bx2=normalize.glimpse_uv(data.norm, last_pose_Bx7),
         to_start_Bx2=normalize.offset_to_uv(data.norm, last_pose_Bx7, start_Bx2),
         glimpse_BxGxG=glimpse_BxGxG,
-        trace_uv_BxLx2=trace_uv_BxLx2,
-        trace_on_BxL=trace_on_BxL,
     )
 
 

@@ -71,7 +71,6 @@ def main() -> None:
             state.starts_Sx2[slot],
             seconds,
             view.glimpse_GxG,
-            (state.trace_uv_Lx2, view.trace_on_L),
         )
         pose_n_7, logit, _ = model.policy_step(params, cfg, window, mo)
         return normalize.pose_out(norm, pose_n_7)[:3] - obs.pose_7[:3], logit

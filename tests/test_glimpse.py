@@ -52,27 +52,6 @@ def test_glimpse_sees_the_stroke_under_the_pen_and_moves_with_it():
     np.testing.assert_allclose(down[:-2], on[2:], atol=1e-5)
 
 
-def test_the_trace_takes_the_written_ink_out_of_the_glimpse():
-    g, k = 16, 7
-    cfg = dataclasses.replace(GLIMPSE, glyph_size=g, glimpse_size=k)
-    ink = jnp.ones((1, g, g), jnp.float32)
-    pen_uv = jnp.asarray([[0.5, 0.5]])
-    # Sample (i, j) sits at (u, v) = pen + ((j, i) - (K - 1) / 2) / G (stride 1).
-    offsets = (np.arange(k) - (k - 1) / 2) / g
-    # Two traced tips: one at the pen, one 2 samples to the right (u + 2/G); one more not on.
-    trace = jnp.asarray([[[0.5, 0.5], [0.5 + 2 / g, 0.5], [0.5, 0.5 - 2 / g]]], jnp.float32)
-    on = jnp.asarray([[1.0, 1.0, 0.0]])
-    got = np.asarray(model.glimpse_samples(cfg, ink, pen_uv, trace, on)[0])
-    v_K, u_K = np.meshgrid(0.5 + offsets, 0.5 + offsets, indexing="ij")
-    d = np.minimum(np.hypot(u_K - 0.5, v_K - 0.5), np.hypot(u_K - 0.5 - 2 / g, v_K - 0.5))
-    want = np.clip((d - model.TRACE_CLEAR_UV) / model.TRACE_FADE_UV, 0, 1)
-    np.testing.assert_allclose(got, want, atol=1e-5)
-    assert got[3, 3] == 0.0 and got[3, 5] == 0.0 and got[1, 3] == 1.0  # the off tip erases none
-    # With nothing on, the glimpse is the plain one.
-    plain = model.glimpse_samples(cfg, ink, pen_uv)
-    np.testing.assert_array_equal(model.glimpse_samples(cfg, ink, pen_uv, trace, 0 * on), plain)
-
-
 def test_policy_step_equals_policy_apply_with_the_glimpse():
     cfg = GLIMPSE
     params = model.init_policy(jax.random.key(0), cfg)

@@ -284,10 +284,8 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
         stroke_start=True,
         glimpse=True,
         glimpse_size=4,
-        glimpse_stride=0.25,  # samples 0.8 to 2.3 mm from the pen: the trace's reach
+        glimpse_stride=0.25,  # samples 0.8 to 2.3 mm from the pen
         glimpse_dim=8,
-        start_glimpse=True,
-        trace_glimpse=True,
         glimpse_ahead=ahead,
     )
     params = _random_params(cfg)
@@ -303,16 +301,12 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
     slots = 6
     stacks = [policy.guide_stack(cfg, c, slots) for c in "一人永"]
     guides, starts, *_ = (np.stack(a) for a in zip(*stacks, strict=True))
-    # Ink everywhere (so that the trace takes some away), and heads unlike the guides
-    # everywhere, so that a glimpse of the wrong one, or the wrong trace, shows.
+    # Ink everywhere, so that a glimpse of the wrong part of the guide shows.
     guides = 0.5 + 0.5 * guides
-    heads = 1.0 - guides
     planner = jax.jit(lambda p, s, o: jax.vmap(policy.make_planner(p, cfg, NORM_PRESS, HZ))(s, o))
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(sinking, cfg, s, o)[::2]))
     with pytest.raises(ConfigError, match="needs the strokes' starts"):
         policy.initial_state(cfg, guides)
-    with pytest.raises(ConfigError, match="needs the strokes' heads"):
-        policy.initial_state(cfg, guides, starts)
     # Every stroke's path is the pen's own line below (u = 0.5 - 0.1 b, v from 0.72 down),
     # and "along" grows the same way over the whole image, so the progress selects rows.
     g = cfg.glyph_size
@@ -326,14 +320,13 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
     along = np.broadcast_to(((0.72 - v_px) * glyphs.KANJIVG_SIZE)[:, None], (B, slots, g, g))
     if ahead:
         with pytest.raises(ConfigError, match="needs the strokes' paths"):
-            policy.initial_state(cfg, guides, starts, heads)
-    state = policy.initial_state(cfg, guides, starts, heads, along, paths, lengths)
+            policy.initial_state(cfg, guides, starts)
+    state = policy.initial_state(cfg, guides, starts, along, paths, lengths)
     progress_B = np.zeros(B)
     moved = 0.0
     ref_window = state.window
     flags = [False]  # the clock sees the press that produced the frame: the last decision
     uv_by_step = []  # the tip over the glyph at each step, by hand
-    L = model.TRACE_STEPS
     quat = np.array([1.0, 0.05, -0.03, 0.02]) / np.linalg.norm([1.0, 0.05, -0.03, 0.02])
     for step, d in enumerate(forced):
         # Low over the box (the glimpse looks), 1.2 mm a step: the last tips are beside the pen.
@@ -349,17 +342,9 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
         np.testing.assert_array_equal(state.clock.start_step, start)
         pose = np.asarray(obs.pose_7)
         pose_n = jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1))
-        # The trace: earlier steps whose frame was produced by a press, on this stroke's turn.
         uv_by_step.append(np.stack([0.5 - pose[:, 1] / 0.1, 0.5 - (pose[:, 0] - 0.42) / 0.1], 1))
-        trace_uv = np.zeros((B, L, 2), np.float32)
-        trace_on = np.zeros((B, L), np.float32)
-        for j in range(step):
-            trace_uv[:, L - step + j] = uv_by_step[j]
-            trace_on[:, L - step + j] = float(flags[j] and clock.index[j] == index)
-        # At the stroke's start (no traced tip 9 mm away) the glimpse samples the head.
-        far = np.linalg.norm(trace_uv - uv_by_step[-1][:, None], axis=-1) >= 0.09
-        start_B = ~np.any(far & (trace_on > 0.5), axis=1)
-        glimpse_B = np.where(start_B[:, None, None], heads[:, slot], guides[:, slot])
+        # Without glimpse_ahead the glimpse samples the guide itself.
+        glimpse_B = guides[:, slot]
         # The progress by hand: 0 at the turn's start; a pressed tip moves it to the nearest
         # path point within 6 units, between it and 6 units ahead.
         if clock.start_step[step] == step:
@@ -381,8 +366,6 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
             glyph_GxG=jnp.asarray(guides[:, slot]),
             pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
             glimpse_GxG=jnp.asarray(glimpse_B, jnp.float32),
-            trace_uv_Lx2=jnp.asarray(trace_uv),
-            trace_on_L=jnp.asarray(trace_on),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
             # From the tip over the 0.1 m box at (0.42, 0) to the stroke's start, in tenths.
             to_start_2=jnp.asarray(

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from calligrax import expert, glyphs, model, strokes
+from calligrax import expert, glyphs, strokes
 from calligrax.errors import ConfigError
 
 
@@ -76,51 +76,6 @@ def test_guides_are_the_strokes_shaded_from_their_start():
     # The whole-glyph conditioning is the reference rendering, 1 = ink.
     (whole,) = strokes.guide_images("人", size, stroke_guide=False, slots=1)
     np.testing.assert_allclose(whole, 1 - glyphs.render_reference(glyph, size) / 255, atol=1e-6)
-
-
-def test_heads_are_the_first_units_of_each_stroke_and_nothing_else():
-    glyph = glyphs.load_glyph("あ")
-    size = 64
-    guides = strokes.guide_images("あ", size, stroke_guide=True, slots=5)
-    heads = strokes.head_images("あ", size, slots=5)
-    assert heads.shape == guides.shape and heads.dtype == np.float32
-    assert heads[3:].max() == 0.0  # blank after the last stroke, as the guides
-    px = glyphs.KANJIVG_SIZE / size  # KanjiVG units a pixel
-    centers = (np.arange(size) + 0.5) * px
-    u_P, v_P = (a.ravel() for a in np.meshgrid(centers, centers))
-    for s, stroke in enumerate(glyph.strokes):
-        # Pixels nearer the first HEAD_UNITS of the centreline than the rest keep the guide's
-        # shade; pixels nearer the rest are blank.
-        pts = stroke.points_Nx2
-        along = np.arange(len(pts)) / (len(pts) - 1) * stroke.length
-        d2 = (u_P[:, None] - pts[None, :, 0]) ** 2 + (v_P[:, None] - pts[None, :, 1]) ** 2
-        head_P = along[np.argmin(d2, axis=1)] <= strokes.HEAD_UNITS
-        g, h = guides[s].ravel(), heads[s].ravel()
-        np.testing.assert_array_equal(h[head_P], g[head_P])
-        assert h[~head_P].max() == 0.0
-        assert g[head_P].max() > 0.9  # the head is inked, at full shade near the start
-        assert 0 < (h > 0.5).sum() < (g > 0.5).sum()
-    # あ's third stroke loops back across itself: its head is only near its start.
-    ys, xs = np.nonzero(heads[2] > 0)
-    u0, v0 = glyph.strokes[2].points_Nx2[0] / px
-    assert np.hypot(xs + 0.5 - u0, ys + 0.5 - v0).max() * px <= strokes.HEAD_UNITS + 3 * px
-    with pytest.raises(ConfigError, match="head_units=0"):
-        glyphs.render_stroke_guides(glyph, size, head_units=0)
-
-
-def test_the_pen_is_starting_until_its_trace_reaches_the_leave_distance():
-    leave = model.START_LEAVE_UV
-    pen = jnp.asarray([[0.5, 0.5]] * 4)
-    trace = jnp.asarray(
-        [
-            [[0.5, 0.5 - 0.9 * leave], [0.0, 0.0]],  # near, and far but not on
-            [[0.5 + 1.01 * leave, 0.5], [0.5, 0.5]],  # one on past the leave distance
-            [[0.0, 0.0], [0.0, 0.0]],  # empty: the flight to the start
-            [[0.5 - 0.7 * leave, 0.5 - 0.7 * leave], [0.5, 0.5]],  # 0.99 leave away
-        ]
-    )
-    on = jnp.asarray([[1.0, 0.0], [1.0, 1.0], [0.0, 0.0], [1.0, 1.0]])
-    np.testing.assert_array_equal(model.starting(pen, trace, on), [True, False, True, True])
 
 
 def test_guide_slot_counts_and_refusals():
@@ -194,9 +149,15 @@ def test_the_ahead_window_keeps_the_next_part_of_the_stroke():
     keep = (along[2] >= 100.0 - strokes.AHEAD_BEHIND) & (along[2] <= 112.0)
     np.testing.assert_array_equal(window, np.where(keep, guides[2], 0.0))
     assert 0 < (window > 0.5).sum() < (guides[2] > 0.5).sum() / 5
-    # At the start: the head (the same cut as `head_images`, up to the window's edges).
+    # At the start: the head, the guide where it is within 12 units of the start.
     start = np.asarray(
         strokes.ahead_window(jnp.asarray(guides[2]), jnp.asarray(along[2]), 0.0, 12.0)
     )
-    heads = strokes.head_images("あ", size, 4)
-    np.testing.assert_array_equal(start > 0, heads[2] > 0)
+    head = (along[2] >= -strokes.AHEAD_BEHIND) & (along[2] <= 12.0)
+    np.testing.assert_array_equal(start, np.where(head, guides[2], 0.0))
+    assert 0 < (start > 0.5).sum() < (guides[2] > 0.5).sum()
+    # あ's third stroke loops back across itself: its head is only near its start.
+    px = glyphs.KANJIVG_SIZE / size  # KanjiVG units a pixel
+    ys, xs = np.nonzero(start > 0)
+    u0, v0 = glyph.strokes[2].points_Nx2[0] / px
+    assert np.hypot(xs + 0.5 - u0, ys + 0.5 - v0).max() * px <= 12.0 + 3 * px

@@ -138,10 +138,10 @@ def test_named_configs_are_the_paper_ablations():
     assert dataclasses.replace(default, name="x") == dataclasses.replace(
         train.TrainConfig(), name="x"
     )
-    # The full preset with the default's glimpse and stroke guide (TrainConfig's model turns
-    # them on).
+    # The full preset with the default's glimpse, stroke guide and ahead window
+    # (TrainConfig's model turns them on).
     assert train.resolve_config(["full"]).model == model.ModelConfig.full(
-        glimpse=True, stroke_guide=True
+        glimpse=True, stroke_guide=True, glimpse_ahead=12.0
     )
     expect = {
         "ablation_uni_lstm": ("model", "bidirectional", False),
@@ -182,7 +182,6 @@ def test_windows_repeat_the_first_frame_before_the_start():
         char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
         guide_N=jnp.zeros(n, jnp.int32),
         guides_CxSxGxG=jnp.stack([jnp.zeros((1, 2, 2)), jnp.ones((1, 2, 2))]),
-        heads_CxSxGxG=jnp.full((2, 1, 2, 2), 0.5),
         along_CxSxGxG=jnp.broadcast_to(jnp.asarray([[0.0, 10.0], [20.0, 30.0]]), (2, 1, 2, 2)),
         progress_N=jnp.asarray([0, 0, 9, 0, 0, 25, 0, 0], jnp.float32),
         starts_CxSx2=jnp.zeros((2, 1, 2)),
@@ -193,27 +192,8 @@ def test_windows_repeat_the_first_frame_before_the_start():
     np.testing.assert_allclose(
         batch.pen_uv_Bx2, normalize.glimpse_uv(data.norm, batch.pose_BxTx7[:, -1]), atol=1e-6
     )
-    # The trace: the L frames before t, on where pressed on the same stroke of the same demo
-    # (frame 1 for t = 2; none for t = 0, nor for t = 5: frame 4 is up and 1 is another demo).
-    L = model.TRACE_STEPS
-    assert batch.trace_uv_BxLx2.shape == (3, L, 2)
-    on = np.zeros((3, L))
-    on[1, -1] = 1.0
-    np.testing.assert_array_equal(batch.trace_on_BxL, on)
-    np.testing.assert_allclose(
-        batch.trace_uv_BxLx2[1, -1], normalize.glyph_uv(data.norm, data.pose_Nx7[1]), atol=1e-6
-    )
-    # An augmentation offset of the window moves its trace with it.
-    shifted = dataclasses.replace(batch, pose_BxTx7=batch.pose_BxTx7.at[:, :, :2].add(0.5))
-    moved = train.with_pen_inputs(data, shifted, jnp.array([0, 2, 5], jnp.int32))
-    np.testing.assert_allclose(
-        moved.trace_uv_BxLx2[1, -1],
-        normalize.glyph_uv(data.norm, data.pose_Nx7[1].at[:2].add(0.5)),
-        atol=1e-6,
-    )
-    # The glimpse samples the head at the stroke's start: everywhere here but t = 2, whose
-    # traced frame 1 is 14 mm (over the 9 mm leave distance) from the pen.
-    np.testing.assert_array_equal(batch.glimpse_BxGxG[:, 0, 0], [0.5, 0, 0.5])
+    # Without glimpse_ahead the glimpse samples the guide itself.
+    np.testing.assert_array_equal(batch.glimpse_BxGxG, batch.glyph_BxGxG)
     # With glimpse_ahead, the guide cut to [progress - 1, progress + ahead] of "along".
     ahead = jax.jit(train.gather_batch, static_argnums=(2, 3))(data, jnp.array([2, 5]), 3, 12.0)
     np.testing.assert_array_equal(ahead.glimpse_BxGxG[0], [[0, 0], [0, 0]])  # char 0: no ink
