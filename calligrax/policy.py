@@ -278,7 +278,6 @@ class StrokeView(NamedTuple):
 
     guide_GxG: jax.Array
     glimpse_GxG: jax.Array
-    tip_uv_2: jax.Array
     progress: jax.Array
 
 
@@ -302,8 +301,7 @@ def stroke_view(
 
     Returns:
       the guide; the glimpse's image (the guide, or its next part with
-      `ModelConfig.glimpse_ahead`); the tip over the glyph; the progress along the stroke after
-      this step (`strokes.advance_progress`).
+      `ModelConfig.glimpse_ahead`); the progress along the stroke after this step (`strokes.advance_progress`).
     """
     guide = state.guides_SxGxG[slot]
     uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
@@ -321,7 +319,7 @@ def stroke_view(
         glimpse = strokes.ahead_window(
             guide, state.along_SxGxG[slot], progress, model_cfg.glimpse_ahead
         )
-    return StrokeView(guide, glimpse, uv_2, progress)
+    return StrokeView(guide, glimpse, progress)
 
 
 def make_planner(
