@@ -124,6 +124,12 @@ a blob twice the stroke's width (measured: it alone put the stray ink of a 一 o
 RISE_BEFORE_PRESS = 0.006
 """After a lift, the measured tip must have been this far above `press_z` (m; 4.5 mm over the
 nominal paper) before the pen may press again (see the module docstring)."""
+MAX_TURN = float(np.radians(3.3))
+"""The most the target orientation may differ from the measured one, rad (3.3 deg: the fastest
+the nominal expert turns the pen in one control step; it smooths its lean over 0.12 s). Why: a
+target that swung the pen's lean 6.8 deg in one step at あ's sharpest turn (make-train model)
+whipped the wrist, and the arm's dynamics hopped the tip 4.8 mm off the paper mid-stroke,
+although the IK solution held the tip exactly at the target height."""
 LIFT_RISE = 0.0003
 """A predicted height this far above the measured one (m) is a lift, whatever the head says.
 Pressed, the expert's command sits ~0.4 mm *below* the measured tip (the soft contact)."""
@@ -322,6 +328,22 @@ def stroke_view(
     return StrokeView(guide, glimpse, progress)
 
 
+def limit_turn(from_4: jax.Array, to_4: jax.Array, max_angle: float) -> jax.Array:
+    """The unit quaternion (w >= 0) from `from_4` towards `to_4`, turned at most `max_angle` rad.
+
+    Normalized linear interpolation on the short arc: for the few degrees involved the angle it
+    reaches is within 1e-4 of a slerp's (the angle is not linear in the blend weight only to
+    third order). Both inputs are unit quaternions (w, x, y, z).
+    """
+    dot = jnp.sum(from_4 * to_4)
+    to_4 = jnp.where(dot < 0, -to_4, to_4)  # q and -q are one rotation: take the short arc
+    angle = 2.0 * jnp.arccos(jnp.clip(jnp.abs(dot), 0.0, 1.0))
+    t = jnp.minimum(1.0, max_angle / jnp.maximum(angle, 1e-9))
+    q = (1.0 - t) * from_4 + t * to_4
+    q = q / jnp.linalg.norm(q)
+    return jnp.where(q[0] < 0, -q, q)
+
+
 def make_planner(
     params: nn.Params,
     model_cfg: model.ModelConfig,
@@ -393,6 +415,8 @@ def make_planner(
             # PRESS_STEP per step, as the expert's does.
             z_down = jnp.maximum(norm.press_z, obs.pose_7[2] - PRESS_STEP)
             pose_7 = pose_7.at[2].set(jnp.where(down, z_down, z_up))
+        quat_4 = limit_turn(obs.pose_7[3:], pose_7[3:], MAX_TURN)
+        pose_7 = jnp.concatenate([pose_7[:3], quat_4])
         tip_3 = obs.pose_7[:3]
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
         target_7 = jnp.concatenate([trans_3, pose_7[3:]])

@@ -117,6 +117,33 @@ def _run_press(params, state, obs):
     return jax.vmap(policy.make_planner(params, CFG, NORM_PRESS, HZ))(state, obs)
 
 
+def _slerp_limited(from_4, to_4, max_angle):
+    """NumPy reference of `policy.limit_turn`: an exact slerp, w >= 0."""
+    a, b = np.asarray(from_4, np.float64), np.asarray(to_4, np.float64)
+    b = -b if a @ b < 0 else b
+    half = np.arccos(min(1.0, a @ b))
+    t = min(1.0, max_angle / max(2 * half, 1e-12))
+    q = b if t == 1.0 else (np.sin((1 - t) * half) * a + np.sin(t * half) * b) / np.sin(half)
+    return q if q[0] >= 0 else -q
+
+
+def _about_z(deg):
+    return np.array([np.cos(np.radians(deg) / 2), 0.0, 0.0, np.sin(np.radians(deg) / 2)])
+
+
+def test_limit_turn_by_hand():
+    limit = np.radians(3.3)
+    # 10 deg about z from the identity: 3.3 deg of it, about z.
+    got = np.asarray(policy.limit_turn(jnp.asarray(_about_z(0)), jnp.asarray(_about_z(10)), limit))
+    np.testing.assert_allclose(got, _about_z(3.3), atol=2e-5)
+    # From 20 deg to 10 deg (the other way), given as -q: 16.7 deg, w >= 0.
+    got = policy.limit_turn(jnp.asarray(_about_z(20)), jnp.asarray(-_about_z(10)), limit)
+    np.testing.assert_allclose(np.asarray(got), _about_z(16.7), atol=2e-5)
+    # Within the limit: the target itself.
+    got = policy.limit_turn(jnp.asarray(_about_z(0)), jnp.asarray(_about_z(2)), limit)
+    np.testing.assert_allclose(np.asarray(got), _about_z(2), atol=1e-6)
+
+
 def test_planner_equals_policy_step_on_hand_normalized_observation(params):
     planner = jax.jit(jax.vmap(policy.make_planner(params, CFG, NORM, HZ)))
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(params, CFG, s, o)[::2]))
@@ -136,7 +163,10 @@ def test_planner_equals_policy_step_on_hand_normalized_observation(params):
         )
         ref_n_Bx7, ref_window = reference(ref_window, hand)
         ref_n_Bx7 = np.asarray(ref_n_Bx7)
-        ref_Bx7 = np.concatenate([ref_n_Bx7[:, :3] * STD_3 + MEAN_3, ref_n_Bx7[:, 3:]], 1)
+        quat_Bx4 = [
+            _slerp_limited(p, q, policy.MAX_TURN) for p, q in zip(pose[:, 3:], ref_n_Bx7[:, 3:])
+        ]
+        ref_Bx7 = np.concatenate([ref_n_Bx7[:, :3] * STD_3 + MEAN_3, np.stack(quat_Bx4)], 1)
         target_Bx7 = np.asarray(target_Bx7)
         # Inside the box (the random head barely moves the pen), so unclamped.
         assert np.all((ref_Bx7[:, :3] > LO_3) & (ref_Bx7[:, :3] < HI_3))
@@ -170,11 +200,15 @@ def test_safety_box_by_hand():
 def test_diverging_translation_is_clamped_to_the_box(params):
     # Residual head: next normalized translation = last + bias. +-1000 std is far outside.
     far = _with_pose_bias(params, [1000.0, -1000.0, -1000.0, -2.0, 0.0, 0.0, 0.0])
-    target_Bx7, _ = _run(far, policy.initial_state(CFG, _guides_BxSxGxG()), _observations(0))
+    obs = _observations(0)
+    target_Bx7, _ = _run(far, policy.initial_state(CFG, _guides_BxSxGxG()), obs)
     target_Bx7 = np.asarray(target_Bx7)
     np.testing.assert_allclose(target_Bx7[:, :3], np.tile([HI_3[0], LO_3[1], LO_3[2]], (B, 1)))
-    # Quaternion (-2, 0, 0, 0) normalizes to -identity; canonicalized to +identity.
-    np.testing.assert_allclose(target_Bx7[:, 3:], np.tile([1.0, 0, 0, 0], (B, 1)), atol=1e-6)
+    # Quaternion (-2, 0, 0, 0) normalizes to -identity, the identity rotation: the target turns
+    # from the measured orientation towards it on the short arc, by at most MAX_TURN, w >= 0.
+    ident = np.array([1.0, 0, 0, 0])
+    want = [_slerp_limited(q, -ident, policy.MAX_TURN) for q in np.asarray(obs.pose_7)[:, 3:]]
+    np.testing.assert_allclose(target_Bx7[:, 3:], np.stack(want), atol=2e-5)
 
 
 def test_box_grows_to_the_measured_tip_so_the_start_descends_instead_of_jumping(params):

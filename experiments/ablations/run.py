@@ -106,6 +106,22 @@ def _row(label: str, s_nom: dict, s_per: dict) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def _devices(args) -> str:
+    """The devices the evaluations ran on (each eval's timing.json), this one if unrecorded.
+
+    Why not just this process's device: a study may be trained and evaluated elsewhere (a GPU
+    machine) and only tabulated here, when every variant is already done."""
+    kinds = []
+    for name, _, _ in VARIANTS:
+        timing = Path(args.runs) / name / "eval" / "timing.json"
+        try:
+            kind = json.loads(timing.read_text())["device"]
+        except (OSError, ValueError, KeyError):
+            kind = str(jax.devices()[0].device_kind)
+        kinds += [kind] if kind not in kinds else []
+    return ", ".join(kinds)
+
+
 def results_markdown(reports: dict, args, wall_s: float) -> str:
     chars = args.characters
     hardest = max(chars, key=lambda c: len(glyphs.load_glyph(c).strokes))
@@ -123,8 +139,8 @@ def results_markdown(reports: dict, args, wall_s: float) -> str:
         f"demonstrations with the same seed, then evaluated in closed loop on perturbation "
         f"seeds 0..{args.seeds - 1} of characters {chars}, nominal and perturbed (lighting "
         f"scale {any_report['conditions']['perturbed']['lighting_scale']}, pose scale "
-        f"{any_report['conditions']['perturbed']['pose_scale']}). Device: "
-        f"{jax.devices()[0].device_kind}; the whole study took "
+        f"{any_report['conditions']['perturbed']['pose_scale']}). Evaluated on: "
+        f"{_devices(args)}; the whole study took "
         f"{wall_s / 60:.0f} min in this invocation (variants already done are not redone).",
         "",
         "Completion: every stroke covered over >= 80 % of its length within 2 mm, and <= 10 % "
