@@ -9,7 +9,10 @@ paper, the policy's speed as a fraction of the expert's and, for a stroke-guided
 stroke its clock is on and whether it pressed (replayed from the recorded observations: the
 planner is deterministic). The questions it answers: does the policy move at the expert's
 pace, does it come down to the paper and press, where does it drift, and which stroke does
-it think it is writing.
+it think it is writing. At the end: the hops (steps where the planner presses but the tip is
+more than 0.5 mm above the paper after touching it in the same press: the arm's dynamics, not
+a lift) and the largest turn the planner's target orientation asks of the measured one
+(`policy.MAX_TURN` caps it).
 """
 
 from __future__ import annotations
@@ -65,10 +68,10 @@ def main() -> None:
 
     # The planner again over what it observed: its clock and press decision per step.
     def replay(state, obs):
-        _, state = agent.planner(state, obs)
-        return state, (state.clock.index, state.pen_down)
+        target_7, state = agent.planner(state, obs)
+        return state, (state.clock.index, state.pen_down, target_7)
 
-    stroke_T, press_T = (np.asarray(a) for a in jax.lax.scan(replay, state0, obs_T)[1])
+    stroke_T, press_T, target_Tx7 = (np.asarray(a) for a in jax.lax.scan(replay, state0, obs_T)[1])
     ref = plan.pose_Tx7[np.minimum(np.arange(steps), plan.num_steps - 1), :3].astype(np.float64)
     paper_z = cell.paper_z(engine.model)
     v_pol = np.linalg.norm(np.diff(tip, axis=0), axis=1)
@@ -88,6 +91,18 @@ def main() -> None:
     down = tip[:, 2] < paper_z
     print(f"pen down (tip below the paper) at {int(down.sum())} of {steps} steps; expert plans "
           f"{int(plan.pen_down_T.sum())}")  # fmt: skip
+    # A hop: within one unbroken press, the tip back above the paper after it had touched it
+    # (the steps of the descent, pressing but not yet down, are not hops).
+    touched = np.zeros(steps, bool)
+    for t in range(steps):
+        touched[t] = press_T[t] and (down[t] or (t > 0 and touched[t - 1]))
+    hops = np.nonzero(touched & (tip[:, 2] > paper_z + 0.0005))[0]
+    print(f"hops (pressing, tip > 0.5 mm above the paper): {len(hops)} steps {hops.tolist()[:20]}")
+    quat = np.asarray(obs_T.pose_7[:, 3:], np.float64)
+    dot = np.abs(np.sum(quat * target_Tx7[:, 3:], axis=1))
+    turn = np.degrees(2 * np.arccos(np.minimum(dot, 1.0)))
+    print(f"largest target turn from the measured orientation: {turn.max():.2f} deg at step "
+          f"{int(turn.argmax())} (cap {np.degrees(policy.MAX_TURN):.1f})")  # fmt: skip
 
 
 if __name__ == "__main__":
