@@ -416,10 +416,9 @@ def make_planner(
             z_down = jnp.maximum(norm.press_z, obs.pose_7[2] - PRESS_STEP)
             pose_7 = pose_7.at[2].set(jnp.where(down, z_down, z_up))
         quat_4 = limit_turn(obs.pose_7[3:], pose_7[3:], MAX_TURN)
-        pose_7 = jnp.concatenate([pose_7[:3], quat_4])
         tip_3 = obs.pose_7[:3]
         trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_3), jnp.maximum(hi_3, tip_3))
-        target_7 = jnp.concatenate([trans_3, pose_7[3:]])
+        target_7 = jnp.concatenate([trans_3, quat_4])
         target_7 = jnp.where(jnp.all(jnp.isfinite(target_7)), target_7, obs.pose_7)
         return target_7, dataclasses.replace(
             state,
