@@ -19,10 +19,6 @@ class GlyphParseError(CalligraxError):
     """Malformed KanjiVG SVG or path data."""
 
 
-class UnreachableError(CalligraxError):
-    """A writing box or pen pose the arm cannot reach."""
-
-
 class RecordingError(CalligraxError):
     """A missing, truncated or malformed MCAP recording."""
 

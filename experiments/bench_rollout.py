@@ -29,7 +29,9 @@ import numpy as np
 from mujoco import mjx
 
 import calligrax  # noqa: F401  (CPU XLA flag before jax starts)
-from calligrax import cell, expert, glyphs, ink, render, scene, servo, sim
+from calligrax.task import expert, glyphs
+from calligrax.world import cell, ink, render, scene, servo
+from calligrax.world import engine as world_engine
 
 
 def _median_ms(fn, *args, repeats: int = 5) -> float:
@@ -59,14 +61,14 @@ def main() -> None:
         paper_z=cell.paper_z(model),
     )
     T = min(plan.num_steps, args.steps or plan.num_steps)
-    engine = sim.Engine(model, sim.RolloutConfig(record_images=False))
+    engine = world_engine.Engine(model, world_engine.RolloutConfig(record_images=False))
     cfg = engine.cfg
     pert = engine.perturbations(np.zeros(B, np.int32), 0.0, 0.0)
     state = {"plan_Tx7": jnp.asarray(np.repeat(plan.pose_Tx7[None].astype(np.float32), B, 0))}
     t0 = time.perf_counter()
-    engine.rollout(sim.expert_planner, state, pert, min(T, cfg.chunk + 1))
+    engine.rollout(world_engine.expert_planner, state, pert, min(T, cfg.chunk + 1))
     compile_s = time.perf_counter() - t0
-    out = engine.rollout(sim.expert_planner, state, pert, T)
+    out = engine.rollout(world_engine.expert_planner, state, pert, T)
     steps = T - 1
     step_ms = 1e3 * out.seconds / steps
 

@@ -44,10 +44,13 @@ import numpy as np
 import optax
 
 import calligrax  # noqa: F401  (sets the CPU XLA flag before jax creates its backend)
-from calligrax import augment, cli, loss, model, nn, normalize
+from calligrax import cli
 from calligrax.errors import ConfigError
+from calligrax.policy import augment, loss, model, nn, normalize
+from calligrax.policy.config import ModelConfig
+from calligrax.policy.inputs import Batch
 
-CONFIGS = {"default": model.ModelConfig, "full": model.ModelConfig.full}
+CONFIGS = {"default": ModelConfig, "full": ModelConfig.full}
 # Dense TF32 tensor-core peaks, TFLOP/s (NVIDIA datasheets; the "with sparsity" figures
 # are twice these).
 TF32_DENSE_TFLOPS = {"H100 PCIe": 378.0, "H100": 494.7, "H200": 494.7}
@@ -61,7 +64,7 @@ def default_peak_tflops(device_kind: str) -> tuple[float | None, str]:
     return None, f"no default peak for {device_kind!r}; pass --peak-tflops"
 
 
-def synthetic_batch(key: jax.Array, cfg: model.ModelConfig, batch_size: int) -> model.Batch:
+def synthetic_batch(key: jax.Array, cfg: ModelConfig, batch_size: int) -> Batch:
     """A random training batch as the loader would ship it: uint8 images, float poses."""
     k_img, k_next, k_trans, k_quat, k_glyph, k_tn, k_qn = jax.random.split(key, 7)
     b, t, s = batch_size, cfg.window, cfg.image_size
@@ -71,7 +74,7 @@ def synthetic_batch(key: jax.Array, cfg: model.ModelConfig, batch_size: int) -> 
         quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
         return jnp.concatenate([jax.random.normal(k_t, (*shape, 3)), quat], axis=-1)
 
-    return model.Batch(
+    return Batch(
         image_BxTxHxWx3=jax.random.randint(k_img, (b, t, s, s, 3), 0, 256).astype(jnp.uint8),
         pose_BxTx7=poses(k_trans, k_quat, (b, t)),
         glyph_BxGxG=jax.random.uniform(k_glyph, (b, cfg.glyph_size, cfg.glyph_size)),
@@ -83,14 +86,14 @@ def synthetic_batch(key: jax.Array, cfg: model.ModelConfig, batch_size: int) -> 
 
 
 def make_train_step(
-    cfg: model.ModelConfig,
+    cfg: ModelConfig,
     loss_cfg: loss.LossConfig,
     aug_cfg: augment.AugmentConfig,
     optimizer: optax.GradientTransformation,
 ):
     """train_step((params, opt_state), batch_uint8, key, step) -> ((params, opt_state), loss)."""
 
-    def train_step(state, batch_u8: model.Batch, key: jax.Array, step: jax.Array):
+    def train_step(state, batch_u8: Batch, key: jax.Array, step: jax.Array):
         params, opt_state = state
         k_aug, k_loss = jax.random.split(jax.random.fold_in(key, step))
         batch = dataclasses.replace(
@@ -107,7 +110,7 @@ def make_train_step(
     return jax.jit(train_step, donate_argnums=0)
 
 
-def lstm_flops_missed(cfg: model.ModelConfig, batch_size: int) -> float | None:
+def lstm_flops_missed(cfg: ModelConfig, batch_size: int) -> float | None:
     """The flops XLA's cost analysis misses in the LSTM scans of one train step (see top)."""
     shapes = jax.eval_shape(lambda k: model.init_policy(k, cfg), jax.random.key(0))
     sub = {"lstm": shapes["lstm"], "latent_head": shapes["latent_head"]}

@@ -12,7 +12,7 @@ pace, does it come down to the paper and press, where does it drift, and which s
 it think it is writing. At the end: the hops (steps where the planner presses but the tip is
 more than 0.5 mm above the paper after touching it in the same press: the arm's dynamics, not
 a lift) and the largest turn the planner's target orientation asks of the measured one
-(`policy.MAX_TURN` caps it).
+(`planner.MAX_TURN` caps it).
 """
 
 from __future__ import annotations
@@ -24,13 +24,18 @@ import jax.numpy as jnp
 import numpy as np
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import cell, checkpoint, glyphs, policy, scene, sim
-from calligrax import eval as ev
+from calligrax.eval import agents
+from calligrax.policy import planner
+from calligrax.policy.rules import PlannerRules
+from calligrax.task import glyphs
+from calligrax.train import checkpoint
+from calligrax.world import cell, scene
+from calligrax.world import engine as world_engine
 
 
 def nominal_rollout(
-    ckpt: checkpoint.Checkpoint, engine: sim.Engine, char: str, steps: int
-) -> tuple[ev.Agent, sim.Observation, policy.PlannerState]:
+    ckpt: checkpoint.Checkpoint, engine: world_engine.Engine, char: str, steps: int
+) -> tuple[agents.Agent, world_engine.Observation, planner.PlannerState]:
     """The checkpoint's policy writing `char` once under the nominal condition, recorded.
 
     Returns:
@@ -38,12 +43,12 @@ def nominal_rollout(
       steps (unbatched), and the planner's initial state, so that a `lax.scan` of
       `agent.planner` over obs_T from state0 replays the episode exactly (it is deterministic).
     """
-    agent = ev.policy_agent(
+    agent = agents.policy_agent(
         ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, [char]
     )
     pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)
     result = engine.rollout(agent.planner, agent.initial_state(char, 1), pert, steps)
-    obs_T = sim.Observation(
+    obs_T = world_engine.Observation(
         image_HxWx3=jnp.asarray(result.image_BxTxHxWx3[0]),
         pose_7=jnp.asarray(result.pose_BxTx7[0], jnp.float32),
         step=jnp.arange(steps, dtype=jnp.int32),
@@ -60,8 +65,10 @@ def main() -> None:
     args = parser.parse_args()
 
     ckpt = checkpoint.load_checkpoint(args.checkpoint)
-    engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=True))
-    plan = ev.expert_reference(engine.model, glyphs.load_glyph(args.character), glyphs.WritingBox())
+    engine = world_engine.Engine(scene.load_model(), world_engine.RolloutConfig(record_images=True))
+    plan = agents.expert_reference(
+        engine.model, glyphs.load_glyph(args.character), glyphs.WritingBox()
+    )
     steps = args.steps or plan.num_steps
     agent, obs_T, state0 = nominal_rollout(ckpt, engine, args.character, steps)
     tip = np.asarray(obs_T.pose_7[:, :3], np.float64)
@@ -102,7 +109,7 @@ def main() -> None:
     dot = np.abs(np.sum(quat * target_Tx7[:, 3:], axis=1))
     turn = np.degrees(2 * np.arccos(np.minimum(dot, 1.0)))
     print(f"largest target turn from the measured orientation: {turn.max():.2f} deg at step "
-          f"{int(turn.argmax())} (cap {np.degrees(policy.MAX_TURN):.1f})")  # fmt: skip
+          f"{int(turn.argmax())} (cap {PlannerRules().max_turn_deg:.1f})")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -28,7 +28,10 @@ import numpy as np
 from diagnose_closed_loop import nominal_rollout  # the sibling script (experiments/)
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import checkpoint, model, normalize, policy, scene, sim, strokes
+from calligrax.policy import model, normalize, planner, strokes
+from calligrax.train import checkpoint
+from calligrax.world import engine as world_engine
+from calligrax.world import scene
 
 
 def main() -> None:
@@ -47,7 +50,7 @@ def main() -> None:
     cfg, norm, params = ckpt.config.model, ckpt.norm, ckpt.params
     if not cfg.stroke_guide:
         parser.error(f"{args.checkpoint}: not a stroke-guided policy (ModelConfig.stroke_guide)")
-    engine = sim.Engine(scene.load_model(), sim.RolloutConfig(record_images=True))
+    engine = world_engine.Engine(scene.load_model(), world_engine.RolloutConfig(record_images=True))
     hz = engine.cfg.control_hz
     agent, obs_T, state0 = nominal_rollout(ckpt, engine, args.character, args.step + 1)
     state = jax.lax.scan(
@@ -63,8 +66,8 @@ def main() -> None:
     @jax.jit
     def predict(window, slot, turn_steps, image):
         seconds = turn_steps.astype(jnp.float32) / hz
-        view = policy.stroke_view(cfg, norm, state, clock, slot, obs)  # as the planner's
-        mo = policy.model_observation(
+        view = planner.stroke_view(cfg, norm, state, clock, slot, obs)  # as the planner's
+        mo = planner.model_observation(
             norm,
             dataclasses.replace(obs, image_HxWx3=image),
             view.guide_GxG,

@@ -20,8 +20,11 @@ import time
 from pathlib import Path
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import eval as ev
-from calligrax import train
+from calligrax.eval import run as eval_run
+from calligrax.eval.config import EvalConfig
+from calligrax.train import dataset
+from calligrax.train import run as train_run
+from calligrax.train.config import resolve_config
 
 
 def parse_variant(text: str) -> tuple[str, list[str]]:
@@ -43,20 +46,20 @@ def main() -> None:
     rows = []
     datasets: dict = {}
     for name, overrides in map(parse_variant, args.variants):
-        cfg = train.resolve_config(args.config or ["default"], [*overrides, f"name={name}"])
+        cfg = resolve_config(args.config or ["default"], [*overrides, f"name={name}"])
         t0 = time.perf_counter()
         # Variants that share the data config share the loaded dataset.
         data_key = (cfg.data, cfg.model.image_size, cfg.model.glyph_size)
         if data_key not in datasets:
-            datasets[data_key] = train.load_dataset(cfg)
-        result = train.run(
+            datasets[data_key] = dataset.load_dataset(cfg)
+        result = train_run.run(
             cfg, out / name, overwrite=True, progress=False, dataset=datasets[data_key]
         )
         train_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        ev_result = ev.evaluate_checkpoint(
+        ev_result = eval_run.evaluate_checkpoint(
             out / name,
-            ev.EvalConfig(seeds=args.seeds, video=False),
+            EvalConfig(seeds=args.seeds, video=False),
             characters=args.characters,
             out=out / name / "eval",
             progress=False,

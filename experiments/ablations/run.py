@@ -32,9 +32,13 @@ from pathlib import Path
 import jax
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
-from calligrax import checkpoint, glyphs, train
-from calligrax import eval as ev
 from calligrax.errors import CalligraxError
+from calligrax.eval import run as eval_run
+from calligrax.eval.config import EvalConfig
+from calligrax.task import glyphs
+from calligrax.train import checkpoint
+from calligrax.train import run as train_run
+from calligrax.train.config import resolve_config
 
 HERE = Path(__file__).resolve().parent
 VARIANTS = (
@@ -61,14 +65,14 @@ def run_variant(name, ablation, args) -> dict:
     names = [args.base] + ([ablation] if ablation else [])
     sets = [f"name={name}", f"data.characters={args.characters}"]
     sets += [f"steps={args.steps}"] if args.steps else []
-    cfg = train.resolve_config(names, sets)
+    cfg = resolve_config(names, sets)
     if not _complete_run(run_dir, cfg.steps):
         resume = run_dir if (run_dir / "latest").exists() or any(run_dir.glob("ckpt_*")) else None
         print(f"[{name}] training {cfg.steps} steps into {run_dir}", file=sys.stderr, flush=True)
         if resume is not None:
-            train.run(cfg, resume=resume)
+            train_run.run(cfg, resume=resume)
         else:
-            train.run(cfg, run_dir, overwrite=run_dir.exists())
+            train_run.run(cfg, run_dir, overwrite=run_dir.exists())
     eval_dir = run_dir / "eval"
     report_path = eval_dir / "report.json"
     if report_path.is_file():
@@ -78,8 +82,8 @@ def run_variant(name, ablation, args) -> dict:
     if eval_dir.exists():
         shutil.rmtree(eval_dir)  # an incomplete or different evaluation
     print(f"[{name}] evaluating {args.seeds} seeds into {eval_dir}", file=sys.stderr, flush=True)
-    cfg_eval = ev.EvalConfig(seeds=args.seeds, video=False)
-    return ev.evaluate_checkpoint(run_dir, cfg_eval, args.characters, eval_dir).report
+    cfg_eval = EvalConfig(seeds=args.seeds, video=False)
+    return eval_run.evaluate_checkpoint(run_dir, cfg_eval, args.characters, eval_dir).report
 
 
 def _strokes(char: str) -> str:

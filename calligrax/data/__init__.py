@@ -1,0 +1,1 @@
+"""Demonstrations: MCAP recordings with Foxglove schemas, their generation and checks."""

@@ -1,0 +1,152 @@
+"""Command line for demonstration folders: check them, and draw a contact sheet.
+
+  python -m calligrax.data check DIR
+  python -m calligrax.data sheet DIR --out sheet.png [--per-character 4] [--cell 128]
+
+`check` reads and checks every `DIR/*.mcap` (see `calligrax.recordings.read_demo`), prints one
+line per file and a summary, and exits 1 with `error: <file>: <what>` on the first bad file.
+
+`sheet` draws one row per character: for its first few demonstrations (by file name), the last
+camera frame (upscaled, nearest neighbour) beside the written canvas, under a label with the
+file's codepoint and index (e.g. `06c38_000`). cv2's Hershey fonts have no CJK glyphs, so
+labels are codepoints, not the characters themselves.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calligrax.cli import ArgumentParser
+from calligrax.data.demo import Demo
+from calligrax.data.folders import check_dir, file_codepoint, list_demos
+from calligrax.data.recordings import read_demo
+from calligrax.errors import ConfigError, RecordingError
+from calligrax.viz import figures
+
+SHEET_PAD = 4  # [px] between tiles and around the sheet
+SHEET_LABEL_H = 16  # [px] label strip above each tile
+_BACKGROUND = 160  # mid grey, so white paper and dark frames both stand out
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def sheet_size(n_characters: int, per_character: int, cell: int) -> tuple[int, int]:
+    """(height, width) [px] of a contact sheet.
+
+    A tile is a label strip of SHEET_LABEL_H over [camera | canvas], each cell x cell; tiles are
+    SHEET_PAD apart with SHEET_PAD around the sheet.
+    """
+    height = SHEET_PAD + n_characters * (SHEET_LABEL_H + cell + SHEET_PAD)
+    width = SHEET_PAD + per_character * (2 * cell + SHEET_PAD)
+    return height, width
+
+
+def _fit(image: np.ndarray, cell: int) -> np.ndarray:
+    """`image` (HxW or HxWx3 uint8) resized to cell x cell RGB: nearest when enlarging (crisp
+    pixels), area averaging when shrinking (thin strokes do not vanish)."""
+    grow = cell >= max(image.shape[:2])
+    out = cv2.resize(
+        image, (cell, cell), interpolation=cv2.INTER_NEAREST if grow else cv2.INTER_AREA
+    )
+    return np.repeat(out[..., None], 3, axis=2) if out.ndim == 2 else out
+
+
+def render_sheet(
+    rows: Sequence[Sequence[tuple[str, Demo]]], per_character: int, cell: int
+) -> np.ndarray:
+    """Draws a contact sheet.
+
+    Args:
+      rows: per character, up to `per_character` (label, demo) pairs.
+      per_character: tiles per row.
+      cell: side [px] of the camera frame and of the canvas in a tile.
+
+    Returns:
+      sheet_HxWx3: uint8 RGB, of size `sheet_size(len(rows), per_character, cell)`.
+    """
+    height, width = sheet_size(len(rows), per_character, cell)
+    sheet = np.full((height, width, 3), _BACKGROUND, np.uint8)
+    for i, row in enumerate(rows):
+        top = SHEET_PAD + i * (SHEET_LABEL_H + cell + SHEET_PAD)
+        for j, (label, demo) in enumerate(row[:per_character]):
+            left = SHEET_PAD + j * (2 * cell + SHEET_PAD)
+            y = top + SHEET_LABEL_H
+            sheet[y : y + cell, left : left + cell] = _fit(demo.image_TxHxWx3[-1], cell)
+            sheet[y : y + cell, left + cell : left + 2 * cell] = _fit(demo.canvas_HxW, cell)
+            cv2.putText(
+                sheet,
+                label,
+                (left + 2, top + SHEET_LABEL_H - 4),
+                _FONT,
+                0.4,
+                (0, 0, 0),
+                1,
+                cv2.LINE_AA,
+            )
+    return sheet
+
+
+def make_sheet(
+    directory: str | os.PathLike, out: str | os.PathLike, per_character: int = 4, cell: int = 128
+) -> tuple[int, int]:
+    """Writes the contact sheet of `directory` to `out` (PNG).
+
+    Only the first `per_character` files of each character are read. Files named by
+    `demo_path` are grouped by the codepoint in their name; others are read to find theirs.
+
+    Returns:
+      (number of characters, number of demonstrations drawn).
+    """
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {out}: expected a .png file name")
+    if per_character < 1:
+        raise ConfigError(f"--per-character {per_character}: expected >= 1")
+    if cell < 8:
+        raise ConfigError(f"--cell {cell}: expected >= 8 px")
+    groups: dict[str, list[tuple[str, Demo]]] = {}
+    for path in list_demos(directory):
+        codepoint = file_codepoint(path)
+        key = chr(codepoint) if codepoint is not None else None
+        if key is not None and len(groups.get(key, [])) >= per_character:
+            continue
+        demo = read_demo(path)
+        if key is not None and key != demo.char:
+            raise RecordingError(f"{path}: holds {demo.char!r} but its name says {codepoint:05x}")
+        group = groups.setdefault(demo.char, [])
+        if len(group) < per_character:
+            group.append((path.stem, demo))
+    rows = [groups[c] for c in sorted(groups)]
+    figures.save_png(out, render_sheet(rows, per_character, cell))
+    return len(rows), sum(len(r) for r in rows)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of `python -m calligrax.data`; returns the exit code."""
+    parser = ArgumentParser(prog="python -m calligrax.data", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    check = commands.add_parser("check", help="check every DIR/*.mcap demonstration")
+    check.add_argument("dir", help="folder of demonstration .mcap files")
+    sheet = commands.add_parser(
+        "sheet",
+        help="contact sheet: per character, last camera frames and written canvases"
+        " (labels are codepoints: cv2 cannot draw CJK glyphs)",
+    )
+    sheet.add_argument("dir", help="folder of demonstration .mcap files")
+    sheet.add_argument("--out", required=True, help="PNG file to write")
+    sheet.add_argument("--per-character", type=int, default=4, help="demonstrations per row")
+    sheet.add_argument("--cell", type=int, default=128, help="image side in a tile [px]")
+    args = parser.parse_args(argv)
+
+    if args.command == "check":
+        for line in check_dir(args.dir, progress=sys.stderr.isatty()):
+            print(line)
+    else:
+        n_chars, n_demos = make_sheet(args.dir, args.out, args.per_character, args.cell)
+        print(f"wrote {args.out}: {n_chars} characters, {n_demos} demonstrations")
+    return 0

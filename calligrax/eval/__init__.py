@@ -1,0 +1,1 @@
+"""Closed-loop evaluation over perturbation seeds: agents, episodes, report, video, the run."""

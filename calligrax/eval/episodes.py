@@ -1,0 +1,108 @@
+"""The perturbations of an evaluation, its rollout groups, and one episode's scores."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calligrax.eval.config import EvalConfig
+from calligrax.task import expert, glyphs, metrics
+from calligrax.world import engine as world_engine
+from calligrax.world import perturb
+
+# Per-episode fields of report.json that are not scores (left out of the aggregates).
+EPISODE_INFO = ("seed", "canvas", "paper_offset_mm")
+
+
+# --------------------------------------------------------------------------------------------
+# Scoring.
+
+
+def nan_to_none(obj: Any) -> Any:
+    """JSON-ready: NaN -> None, tuples -> lists, NumPy scalars -> Python."""
+    if isinstance(obj, dict):
+        return {k: nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [nan_to_none(v) for v in obj]
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, float | np.floating):
+        return None if math.isnan(obj) else float(obj)
+    return obj
+
+
+def score_episode(
+    tip_Tx3: np.ndarray,
+    box_image_NxN: np.ndarray,
+    glyph: glyphs.Glyph,
+    reference: expert.Plan,
+    paper_z: float,
+    cfg: EvalConfig,
+) -> dict:
+    """The canvas and trajectory scores of one episode (definitions in the module docstring).
+
+    Args:
+      tip_Tx3: measured tip position per control step, world m (row 0: the initial state).
+      box_image_NxN: the final writing box, uint8, 255 paper, 0 ink (`ink.box_image`).
+      glyph: the character.
+      reference: the expert's nominal plan (its tip and pen-down flags per control step).
+      paper_z: world height of this episode's paper surface, m.
+      cfg: the evaluation config (box size, thresholds).
+
+    Returns:
+      `metrics.score_canvas`'s fields, `dtw_mm`, `first_departure_step`, `departed`,
+      `finite` (the whole tip path is finite) and `pen_down_steps`.
+    """
+    scores = metrics.score_canvas(box_image_NxN, glyph, cfg.box.size, cfg.score)
+    tip = np.asarray(tip_Tx3, np.float64)
+    bad = np.nonzero(~np.isfinite(tip).all(axis=1))[0]
+    n_ok = int(bad[0]) if len(bad) else len(tip)
+    tip_xy, down = tip[:n_ok, :2], tip[:n_ok, 2] < paper_z
+    expert_xy = reference.pose_Tx7[:, :2]
+    expert_down = reference.pen_down_T
+    if n_ok and down.any() and expert_down.any():
+        dtw = metrics.dtw_mm(tip_xy[down], expert_xy[expert_down])
+    else:
+        dtw = math.nan
+    # Departure counts from the expert's first pen-down step (the approach is left out).
+    t0 = int(np.argmax(expert_down)) if expert_down.any() else 0
+    departure = -1
+    if n_ok > t0:
+        step = metrics.first_departure_step(
+            tip_xy[t0:], expert_xy[t0:], cfg.score.leave_tol_mm / 1e3
+        )
+        departure = step + t0 if step >= 0 else -1
+    if n_ok < len(tip) and departure < 0:
+        departure = max(n_ok, t0)  # diverged: departed where the path stopped being finite
+    scores.update(
+        dtw_mm=dtw,
+        first_departure_step=departure,
+        departed=departure >= 0,
+        finite=n_ok == len(tip),
+        pen_down_steps=int(down.sum()),
+    )
+    return scores
+
+
+def episode_perturbations(engine: world_engine.Engine, cfg: EvalConfig) -> perturb.Perturbation:
+    """The 2N perturbations of one character: N nominal, then N perturbed."""
+    seeds = np.arange(cfg.first_seed, cfg.first_seed + cfg.seeds)
+    nominal = engine.perturbations(seeds, 0.0, 0.0)
+    perturbed = engine.perturbations(seeds, cfg.lighting_scale, cfg.pose_scale)
+    return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), nominal, perturbed)
+
+
+def rollout_groups(n: int, batch: int | None) -> list[np.ndarray]:
+    """Episode indices per rollout: chunks of `batch`, the last padded with its last index."""
+    size = n if batch is None else min(batch, n)
+    groups = []
+    for start in range(0, n, size):
+        idx = np.arange(start, min(start + size, n))
+        groups.append(np.concatenate([idx, np.full(size - len(idx), idx[-1])]))
+    return groups

@@ -1,0 +1,535 @@
+"""Closed-loop evaluation of a trained policy across many perturbation seeds at once.
+
+    python -m calligrax.eval [--checkpoint RUN_OR_CKPT] [--characters 一人] [--seeds 64]
+                             [--first-seed 0] [--lighting-scale 1.0] [--pose-scale 1.0]
+                             [--batch N] [--out DIR] [--no-video] [--expert]
+                             [--rules none] [--rules FIELD=VALUE ...]
+
+The learned policy is the planner of the batched engine (`calligrax.sim.Engine`): each
+control step it sees the rendered 64x64 image and the measured pen pose, predicts the next
+pose, and mink IK executes it. Every character x N seeds x two conditions:
+
+- `nominal`: perturbation scales 0 for every seed, i.e. exactly the demonstrations' world.
+  The engine is deterministic and at scale 0 a seed changes nothing, so the N nominal
+  episodes of a character are N copies of one episode: their completion is 0/N or N/N and
+  its "interval" describes no randomness. The report says whether the copies came out
+  bit-identical (`nominal_identical`).
+- `perturbed`: seeds first_seed .. first_seed + N - 1 at `lighting_scale` and `pose_scale`
+  (`calligrax.perturb`: light direction, intensity, colour and ambient; initial joints,
+  paper placement, camera pose and joint tracking noise).
+
+All 2N episodes of one character run as one batched rollout (`--batch` caps the rollout
+size; the last rollout is padded with repeats of its last episode so that every rollout has
+the same shape and the engine compiles once). One planner is built per checkpoint and reused,
+since the engine caches its compiled functions per planner object. Episode length: the
+expert's nominal plan length x 1.25 (`EvalConfig.episode_factor`), as the policy may be
+slower than the expert.
+
+Scores per episode (`calligrax.metrics`, thresholds `ScoreConfig`):
+
+- canvas: the final ink under the writing box (`ink.box_image`) against KanjiVG:
+  `completion`, per-stroke coverage, `chamfer_mm`, `iou`, `stray_fraction`. The writing box
+  is where `glyphs.WritingBox` puts it, in the world frame, like the expert's plan; on a
+  perturbed seed whose sheet was moved, the box is cut from the moved sheet at the same world
+  place. So a character written where the expert would have written it scores as well as the
+  expert, and `paper_offset_mm` (per episode) says how far the sheet was moved.
+- trajectory: the measured tip path against the reference, which is the expert's *nominal*
+  plan (`expert.plan` with the nominal style, from the home pose onto the nominal sheet;
+  pen down where it commands the tip below the paper surface). `dtw_mm`: the DTW error
+  between the pen-down points (closed loop: measured tip below the seed's own paper
+  surface, which is where the ink is, the nominal height plus the seed's height offset).
+  `first_departure_step`: the first control step from the expert's first pen-down step on
+  at which the tip is farther than `ScoreConfig.leave_tol_mm` (5 mm) in x-y from the
+  expert's tip at the same step (-1: never). The approach from the home pose is left out:
+  on a perturbed seed the arm starts from other joints, several cm away, and would "depart"
+  at step 0. A tip that stops being finite (a diverged simulation) counts as departed there,
+  and only its finite part is scored (`finite` is False).
+
+The distribution-shift gap: the run's report.json (written by `calligrax.train`) holds the
+offline, teacher-forced next-pose errors per character; the report puts them next to the
+closed-loop DTW errors. They are different quantities (a one-step prediction error on the
+expert's own states vs the accumulated error of the policy's own path); the gap is the point.
+
+The report, in `--out` (default `<run_dir>/eval-<timestamp>/`; an existing non-empty folder
+is refused):
+
+- `report.json`: every per-episode number and the aggregates (`metrics.aggregate`: means,
+  medians, rates with 95% Wilson intervals). Deterministic: the same checkpoint, options and
+  seeds give the same bytes; no timestamps or wall times inside (those go to `timing.json`).
+  NaN (e.g. the DTW of an episode that never put the pen down) is written as null.
+- `REPORT.md`: completion rates with 95% Wilson intervals per character and condition, the
+  other scores, and the distribution-shift table.
+- `canvases/<5-hex-digit codepoint>/<nominal|perturbed>/<seed>.png`: every final writing
+  box, 200x200 grey, ink dark on white, row 0 the character's top, column 0 its left.
+- `figures/xy_<cp>.png`, `figures/xy.png`: pen-down x-y paths of closed-loop runs (red, a
+  few seeds overlaid) against the expert's (blue), as the character reads, as in the
+  paper's figures; `figures/canvases_<cp>.png`, `figures/canvases.png`: grids of the written
+  characters across seeds (green frame: complete, red: not).
+- `rollouts.mp4`: per character, the nominal episode and the first perturbed seeds, side by
+  side with their writing boxes. Frames are re-rendered at 256x256 after the rollout
+  (`render.render` with the policy camera's settings at video size) from the
+  recorded joint positions, with the ink canvas rebuilt by the same brush (`ink.deposit_path`)
+  from the recorded tip positions at the 20 Hz control rate (the rollout inks five samples
+  per control step, so curves in the video are a little more polygonal); the last second
+  holds the engine's own final canvas. Why not the 64x64 frames the policy saw: recording
+  every frame of 2N seeds (`RolloutConfig.record_images`) costs B x T x 12 KiB of memory
+  (about 1 GB for 128 seeds of 書) and a second compilation, and 64 px is too small to watch.
+- `timing.json`: wall times of the rollouts (the first includes compilation), scoring,
+  figures and video.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+import calligrax
+from calligrax import cli, io
+from calligrax.errors import CheckpointError, ConfigError
+from calligrax.eval.agents import Agent, expert_agent, expert_reference, policy_agent
+from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS, EvalConfig
+from calligrax.eval.episodes import (
+    EPISODE_INFO,
+    episode_perturbations,
+    nan_to_none,
+    rollout_groups,
+    score_episode,
+)
+from calligrax.eval.report import (
+    character_figures,
+    config_dict,
+    read_offline,
+    report_markdown,
+    shift_table,
+)
+from calligrax.eval.video import write_video
+from calligrax.policy.config import ModelConfig
+from calligrax.policy.rules import PlannerRules
+from calligrax.task import glyphs, metrics
+from calligrax.train import checkpoint
+from calligrax.viz import figures
+from calligrax.world import cell, ink, render, scene
+from calligrax.world import engine as world_engine
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalResult:
+    """What `evaluate` returns: the report (as in report.json), the timings and the folder."""
+
+    report: dict
+    timing: dict
+    out_dir: Path
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints and folders.
+
+
+def latest_run(runs_dir: str | Path = io.RUNS_DIR) -> Path:
+    """The run folder under `runs_dir` whose newest complete checkpoint was written last.
+
+    Raises:
+      CheckpointError: no run folder there holds a complete checkpoint.
+    """
+    runs_dir = Path(runs_dir)
+    found = []
+    if runs_dir.is_dir():
+        for run in runs_dir.iterdir():
+            ckpts = checkpoint.list_checkpoints(run) if run.is_dir() else []
+            if ckpts:
+                found.append(((ckpts[-1] / checkpoint.META_FILE).stat().st_mtime, run.name, run))
+    if not found:
+        raise CheckpointError(
+            f"no checkpoint under {runs_dir}/: run `make train` first, or pass --checkpoint"
+        )
+    return max(found)[2]
+
+
+def check_compatible(
+    config: Any, render_cfg: render.RenderConfig, characters: str | None, where: Any
+) -> str:
+    """Checks a checkpoint's training config against the evaluation; returns the characters.
+
+    Args:
+      config: the checkpoint's `train.TrainConfig`.
+      render_cfg: the engine's camera settings (`RolloutConfig.render`).
+      characters: the characters to evaluate (None: all the checkpoint was trained on).
+      where: the checkpoint path, for messages.
+
+    Raises:
+      CheckpointError: the policy sees images of another size than the engine renders, or a
+        requested character is not one it was trained on.
+    """
+    model_cfg = getattr(config, "model", None)
+    trained = getattr(getattr(config, "data", None), "characters", None)
+    if not isinstance(model_cfg, ModelConfig) or not isinstance(trained, str):
+        raise CheckpointError(
+            f"checkpoint {where}: its config has no model and data.characters sections; "
+            "pass a checkpoint of `python -m calligrax.train`"
+        )
+    size = model_cfg.image_size
+    if (render_cfg.height, render_cfg.width) != (size, size):
+        raise CheckpointError(
+            f"checkpoint {where} sees {size}x{size} camera images (model.image_size={size}) but "
+            f"the evaluation camera renders {render_cfg.height}x{render_cfg.width} (the "
+            "demonstrations' size): evaluate a policy trained on those images"
+        )
+    if characters is None:
+        return trained
+    if not characters:
+        raise ConfigError("--characters is empty: give one or more characters, e.g. 一人")
+    unknown = [c for c in dict.fromkeys(characters) if c not in trained]
+    if unknown:
+        raise CheckpointError(
+            f"checkpoint {where} was trained on {trained!r}, not on {''.join(unknown)!r}: "
+            f"choose --characters among {trained!r}"
+        )
+    return "".join(dict.fromkeys(characters))
+
+
+def prepare_out_dir(out: str | Path) -> Path:
+    """Creates the report folder; refuses a file or a non-empty folder (`ConfigError`)."""
+    return io.prepare_dir(out, "--out", "choose a new folder (reports are never overwritten)")
+
+
+# --------------------------------------------------------------------------------------------
+# The evaluation.
+
+
+def _codepoint(char: str) -> str:
+    return f"{ord(char):05x}"
+
+
+def evaluate(
+    engine: world_engine.Engine,
+    agent: Agent,
+    characters: str,
+    cfg: EvalConfig,
+    out_dir: str | Path,
+    source: dict | None = None,
+    offline: dict | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Runs and scores every character x seed x condition and writes the report folder.
+
+    Args:
+      engine: the batched engine (its render size must fit the agent's planner).
+      agent: the planner to evaluate and its initial state (`policy_agent`, `expert_agent`).
+      characters: the characters, one string.
+      cfg: seeds, conditions, episode length, outputs.
+      out_dir: the report folder (created; refused when non-empty).
+      source: what is evaluated (checkpoint path, step, ...), copied into report.json.
+      offline: the run's offline errors (`read_offline`), for the distribution-shift table.
+      progress: show progress bars.
+
+    Returns:
+      The `EvalResult` (report.json's content, timing.json's content, the folder).
+
+    Raises:
+      ConfigError: bad config or out folder; UnknownCharacterError: a character KanjiVG lacks.
+    """
+    t_start = time.perf_counter()
+    chars = list(dict.fromkeys(characters))
+    if not chars:
+        raise ConfigError("no characters to evaluate: give one or more, e.g. 一人")
+    glyph_of = {c: glyphs.load_glyph(c) for c in chars}  # fails early on an unknown character
+    out = prepare_out_dir(out_dir)
+    mj_model = engine.model
+    ids = engine.ids
+    nominal_paper_xyz = np.asarray(mj_model.body_pos[ids.paper_body], np.float64)
+    paper_z0 = cell.paper_z(mj_model)
+    n = cfg.seeds
+    seeds = list(range(cfg.first_seed, cfg.first_seed + n))
+    pert_all = episode_perturbations(engine, cfg)
+    paper_offset_Bx3 = np.asarray(pert_all.paper_offset_3, np.float64)
+    paper_xy_Bx2 = nominal_paper_xyz[:2] + paper_offset_Bx3[:, :2]
+    paper_z_B = paper_z0 + paper_offset_Bx3[:, 2]
+    groups = rollout_groups(2 * n, cfg.batch)
+    video_idx = [0, *range(n, n + min(cfg.video_seeds, n))]
+    video_labels = ["nominal", *(f"perturbed seed {s}" for s in seeds[: len(video_idx) - 1])]
+
+    timing: dict[str, Any] = {"rollouts": [], "device": str(jax.devices()[0].device_kind)}
+    per_char: dict[str, dict] = {}
+    plots: dict[str, list[np.ndarray]] = {c: [] for c in CONDITIONS}
+    grid_rows: list[np.ndarray] = []
+    video_parts = []
+    t_score = t_fig = 0.0
+
+    for char in chars:
+        glyph = glyph_of[char]
+        cp = _codepoint(char)
+        reference = expert_reference(mj_model, glyph, cfg.box)
+        n_steps = math.ceil(cfg.episode_factor * reference.num_steps)
+        if cfg.max_steps is not None:
+            n_steps = min(n_steps, cfg.max_steps)
+        if progress:
+            print(
+                f"{char} (U+{ord(char):04X}): {2 * n} episodes of {n_steps} control steps in "
+                f"{len(groups)} rollout(s) of {len(groups[0])}",
+                file=sys.stderr,
+            )
+        tip_BxTx3 = np.empty((2 * n, n_steps, 3), np.float32)
+        canvas_BxHxW = np.empty((2 * n, engine.cfg.ink.size, engine.cfg.ink.size), np.float32)
+        qpos_video = {}
+        for idx in groups:
+            pert = jax.tree.map(lambda x, idx=idx: x[idx], pert_all)
+            state = agent.initial_state(char, len(idx))
+            result = engine.rollout(agent.planner, state, pert, n_steps, progress=progress)
+            tip_BxTx3[idx] = result.pose_BxTx7[:, :, :3]
+            canvas_BxHxW[idx] = result.canvas_BxHxW
+            for j, b in enumerate(idx):
+                if b in video_idx:
+                    qpos_video[int(b)] = result.qpos_BxTx7[j]
+            timing["rollouts"].append(
+                {
+                    "character": char,
+                    "episodes": len(idx),
+                    "steps": n_steps,
+                    "seconds": result.seconds,
+                    "ik_seconds": result.ik_seconds,
+                    "env_steps_per_s": len(idx) * (n_steps - 1) / result.seconds,
+                }
+            )
+
+        t0 = time.perf_counter()
+        entry: dict[str, Any] = {"codepoint": cp, "strokes": glyph.num_strokes,
+                                 "episode_steps": n_steps, "expert_steps": reference.num_steps}  # fmt: skip
+        boxes = {}
+        for ci, cond in enumerate(CONDITIONS):
+            episodes = []
+            for k, seed in enumerate(seeds):
+                b = ci * n + k
+                canvas = np.nan_to_num(canvas_BxHxW[b], nan=0.0, posinf=1.0, neginf=0.0)
+                box_img = ink.box_image(
+                    canvas, cfg.box.center_xy, cfg.box.size, tuple(paper_xy_Bx2[b]),
+                    engine.cfg.ink,
+                )  # fmt: skip
+                boxes[b] = box_img
+                rel = f"canvases/{cp}/{cond}/{seed}.png"
+                figures.save_png(out / rel, box_img)
+                scores = score_episode(
+                    tip_BxTx3[b], box_img, glyph, reference, float(paper_z_B[b]), cfg
+                )
+                episodes.append(
+                    {
+                        "seed": seed,
+                        "canvas": rel,
+                        "paper_offset_mm": [round(1e3 * v, 6) for v in paper_offset_Bx3[b]],
+                        **scores,
+                    }
+                )
+            score_dicts = [{k: v for k, v in e.items() if k not in EPISODE_INFO} for e in episodes]
+            entry[cond] = {"summary": metrics.aggregate(score_dicts), "episodes": episodes}
+        entry["nominal_identical"] = bool(
+            all(np.array_equal(canvas_BxHxW[k], canvas_BxHxW[0]) for k in range(n))
+            and all(np.array_equal(tip_BxTx3[k], tip_BxTx3[0]) for k in range(n))
+        )
+        per_char[char] = entry
+        t_score += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        plot_row, grid_row = character_figures(
+            out, char, glyph, reference, entry, tip_BxTx3, paper_z_B, boxes, cfg, n
+        )
+        for ci, cond in enumerate(CONDITIONS):
+            plots[cond].append(plot_row[ci])
+        grid_rows.append(grid_row)
+        t_fig += time.perf_counter() - t0
+        if cfg.video:
+            video_parts.append(
+                (
+                    char,
+                    jax.tree.map(lambda x: x[np.asarray(video_idx)], pert_all),
+                    np.stack([qpos_video[b] for b in video_idx]),
+                    tip_BxTx3[video_idx],
+                    canvas_BxHxW[video_idx],
+                    paper_xy_Bx2[video_idx],
+                )
+            )
+
+    t0 = time.perf_counter()
+    figures.save_png(
+        out / "figures" / "xy.png",
+        figures.vstack([figures.hstack(plots[c], pad=6) for c in CONDITIONS], pad=6),
+    )
+    figures.save_png(out / "figures" / "canvases.png", figures.vstack(grid_rows, pad=6))
+    t_fig += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if cfg.video:
+        write_video(out / "rollouts.mp4", engine, cfg, video_parts, video_labels)
+        timing["video_s"] = time.perf_counter() - t0
+
+    report = nan_to_none(
+        {
+            "calligrax_version": calligrax.__version__,
+            "agent": agent.name,
+            "source": source or {},
+            "characters": "".join(chars),
+            "seeds": seeds,
+            "conditions": {
+                "nominal": {"lighting_scale": 0.0, "pose_scale": 0.0},
+                "perturbed": {
+                    "lighting_scale": float(cfg.lighting_scale),
+                    "pose_scale": float(cfg.pose_scale),
+                },
+            },
+            "config": config_dict(cfg),
+            "rules": agent.rules,
+            "rollout": {
+                "control_hz": engine.cfg.control_hz,
+                "image_size": [engine.cfg.render.height, engine.cfg.render.width],
+                "batch": len(groups[0]),
+            },
+            "summary": {
+                cond: metrics.aggregate(
+                    [
+                        {k: v for k, v in e.items() if k not in EPISODE_INFO}
+                        for c in chars
+                        for e in per_char[c][cond]["episodes"]
+                    ]
+                )
+                for cond in CONDITIONS
+            },
+            "distribution_shift": shift_table(chars, per_char, offline),
+            "per_character": per_char,
+        }
+    )
+    io.write_json(out / "report.json", report)
+    io.write_text_atomic(out / "REPORT.md", report_markdown(report, offline))
+    timing.update(scoring_s=t_score, figures_s=t_fig, total_s=time.perf_counter() - t_start)
+    io.write_json(out / "timing.json", timing)
+    return EvalResult(report=report, timing=timing, out_dir=out)
+
+
+def evaluate_checkpoint(
+    path: str | Path,
+    cfg: EvalConfig = EvalConfig(),
+    characters: str | None = None,
+    out: str | Path | None = None,
+    engine: world_engine.Engine | None = None,
+    progress: bool = True,
+    rules: PlannerRules = PlannerRules(),
+) -> EvalResult:
+    """Loads a checkpoint, checks it against the engine, and `evaluate`s its policy.
+
+    Args:
+      path: a run folder (its newest checkpoint), `<run>/latest` or a ckpt_* folder.
+      cfg: the evaluation config.
+      characters: a subset of the checkpoint's characters (None: all of them).
+      out: the report folder (default `<run_dir>/eval-<timestamp>`).
+      engine: a prebuilt engine (default: the scene with `RolloutConfig(record_images=False)`,
+        i.e. the demonstrations' 64x64 camera).
+      progress: show progress bars.
+      rules: the planner's hand rules.
+
+    Raises:
+      CheckpointError: a missing, corrupt or mismatched checkpoint.
+    """
+    ckpt = checkpoint.load_checkpoint(path)
+    rollout_cfg = (
+        engine.cfg if engine is not None else world_engine.RolloutConfig(record_images=False)
+    )
+    chars = check_compatible(ckpt.config, rollout_cfg.render, characters, ckpt.path)
+    run_dir = ckpt.path.parent
+    out = Path(out) if out is not None else run_dir / f"eval-{io.timestamp()}"
+    prepare_out_dir(out)  # refuse before the engine is built
+    engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
+    agent = policy_agent(
+        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars, rules
+    )
+    source = {
+        "path": str(ckpt.path),
+        "step": ckpt.step,
+        "run_dir": str(run_dir),
+        "config_name": ckpt.config.name,
+        "trained_characters": ckpt.config.data.characters,
+    }
+    offline = read_offline(run_dir)
+    return evaluate(engine, agent, chars, cfg, out, source, offline, progress)
+
+
+# --------------------------------------------------------------------------------------------
+# CLI.
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Closed-loop evaluation of a trained policy across perturbation seeds."""
+    parser = cli.ArgumentParser(prog="python -m calligrax.eval", description=main.__doc__)
+    parser.add_argument(
+        "--checkpoint", help="run folder, <run>/latest or ckpt_* (default: latest run in runs/)"
+    )
+    parser.add_argument(
+        "--expert", action="store_true", help="evaluate the scripted expert's open-loop replay"
+    )
+    parser.add_argument("--characters", help="a subset of the checkpoint's characters")
+    parser.add_argument("--seeds", type=int, default=EvalConfig.seeds, help="seeds per character")
+    parser.add_argument("--first-seed", type=int, default=EvalConfig.first_seed)
+    parser.add_argument("--lighting-scale", type=float, default=EvalConfig.lighting_scale)
+    parser.add_argument("--pose-scale", type=float, default=EvalConfig.pose_scale)
+    parser.add_argument("--batch", type=int, help="most episodes per rollout (default: 2 x seeds)")
+    parser.add_argument(
+        "--max-steps", type=int, help="cap on the episode length in control steps (smoke runs)"
+    )
+    parser.add_argument("--out", help="report folder (default <run_dir>/eval-<timestamp>)")
+    parser.add_argument(
+        "--rules",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a planner rule (PlannerRules), e.g. --rules max_turn_deg=5 or "
+        "press_step=none; `--rules none` switches every rule off (the learned policy alone)",
+    )
+    parser.add_argument("--no-video", action="store_true", help="skip rollouts.mp4")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = parser.parse_args(argv)
+
+    cfg = EvalConfig(
+        seeds=args.seeds,
+        first_seed=args.first_seed,
+        lighting_scale=args.lighting_scale,
+        pose_scale=args.pose_scale,
+        batch=args.batch,
+        max_steps=args.max_steps,
+        video=not args.no_video,
+    )
+    progress = not args.no_progress
+    rules = PlannerRules().with_overrides(args.rules)
+    if args.expert:
+        if args.checkpoint:
+            raise ConfigError("--expert evaluates the scripted expert: drop --checkpoint")
+        if args.rules:
+            raise ConfigError(
+                "--rules are the learned policy's planner rules: drop them with --expert"
+            )
+        out = prepare_out_dir(args.out or io.RUNS_DIR / f"eval-expert-{io.timestamp()}")
+        engine = world_engine.Engine(
+            scene.load_model(), world_engine.RolloutConfig(record_images=False)
+        )
+        chars = args.characters or DEFAULT_CHARACTERS
+        result = evaluate(
+            engine, expert_agent(engine.model, cfg.box), chars, cfg, out, {}, None, progress
+        )
+    else:
+        path = args.checkpoint or latest_run(io.RUNS_DIR)
+        result = evaluate_checkpoint(
+            path, cfg, args.characters, args.out, progress=progress, rules=rules
+        )
+    for cond in CONDITIONS:
+        s = result.report["summary"][cond]
+        lo, hi = s["completion_ci95"]
+        dtw = s.get("dtw_mm_mean")
+        print(
+            f"{cond}: completion {s['completion_rate']:.2f} [{lo:.2f}, {hi:.2f}] over {s['n']} "
+            f"episodes, DTW {'n/a' if dtw is None else f'{dtw:.2f} mm'}"
+        )
+    print(f"report: {result.out_dir / 'REPORT.md'} ({result.timing['total_s']:.0f} s)")
+    return 0

@@ -1,0 +1,232 @@
+"""The planner's hand rules as data: what is decided by hand rather than learned.
+
+`PlannerRules` are the output rules, applied by `apply_rules` after the network's prediction
+(one pure function); `PlannerRules.none()` switches every one off, for the learned policy
+alone. `InputRules` shape what the network is shown (the glimpse's height cut-off, the stroke
+clock, the progress along the stroke); training builds its windows with the same ones, so
+they are fixed by the checkpoint, not overridden at evaluation. Why each rule exists and what
+it was measured to do: `docs/decisions.md`, the anchor named in each field's comment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calligrax import geometry
+from calligrax.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerRules:
+    """The output rules of the planner (m, deg; None switches a rule off).
+
+    Attributes:
+      press: where the pen head says "down" the target height is the demonstrations' press
+        height, `norm.press_z`, never deeper; off: the pose decoder's own height (#press-height).
+      press_step: a press descends at most this far in one control step, m (#press-step).
+      lift_rise: a predicted height this far above the measured one is a lift, whatever the
+        pen head says, m (#lift-rise).
+      lift_above_press: where the pen head says "up" the target is at least this far above
+        the press height, m (#lift-above-press).
+      rise_before_press: after a lift the measured tip must have been this far above the press
+        height before the pen may press again, m; until then the up target is held
+        `rise_margin` higher (#rise-before-press).
+      rise_margin: see rise_before_press, m.
+      max_turn_deg: the target orientation differs from the measured one by at most this much
+        per control step, deg (#turn-limit).
+      safety_box: clip the target tip to a box around the paper grown to contain the measured
+        tip (#safety-box).
+      xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
+        under to z_above over the paper's top, m.
+    """
+
+    press: bool = True
+    press_step: float | None = 0.0015
+    lift_rise: float | None = 0.0003
+    lift_above_press: float | None = 0.003
+    rise_before_press: float | None = 0.006
+    rise_margin: float = 0.001
+    max_turn_deg: float | None = 3.3
+    safety_box: bool = True
+    xy_margin: float = 0.02
+    z_below: float = 0.004
+    z_above: float = 0.06
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or value is None:
+                continue
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ConfigError(
+                    f"PlannerRules.{f.name}={value!r}: must be a finite number >= 0"
+                    + (" or none (off)" if f.type.endswith("None") else "")
+                )
+
+    @classmethod
+    def none(cls) -> PlannerRules:
+        """Every output rule off: the network's prediction is the target as it is."""
+        return cls(
+            press=False,
+            press_step=None,
+            lift_rise=None,
+            lift_above_press=None,
+            rise_before_press=None,
+            max_turn_deg=None,
+            safety_box=False,
+        )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def with_overrides(self, overrides: Sequence[str]) -> PlannerRules:
+        """These rules with `FIELD=VALUE` overrides ("none" or "default" alone: that preset;
+        a value of `none` or `off` switches a rule off)."""
+        rules = self
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        for text in overrides:
+            if text in ("none", "default"):
+                rules = PlannerRules.none() if text == "none" else PlannerRules()
+                continue
+            name, sep, value = text.partition("=")
+            if not sep or name not in fields:
+                raise ConfigError(
+                    f"--rules {text!r}: expected none, default or FIELD=VALUE with FIELD one of "
+                    + ", ".join(fields)
+                )
+            rules = dataclasses.replace(rules, **{name: _parse(name, fields[name].type, value)})
+        return rules
+
+
+def _parse(name: str, hint: str, value: str):
+    text = value.strip().lower()
+    if hint == "bool":
+        if text in ("true", "on", "1", "yes"):
+            return True
+        if text in ("false", "off", "0", "no"):
+            return False
+        raise ConfigError(f"--rules {name}={value!r}: expected true or false")
+    if text in ("none", "off") and hint.endswith("None"):
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        off = " or none (off)" if hint.endswith("None") else ""
+        raise ConfigError(f"--rules {name}={value!r}: expected a number{off}") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class InputRules:
+    """The hand rules that shape the network's inputs, in training and in the planner alike.
+
+    Attributes:
+      glimpse_max_height: above `press_z` + this the glimpse sees nothing, m
+        (#glimpse-max-height).
+      min_down_steps: consecutive pressed steps before a press counts as writing the stroke
+        (#stroke-guide).
+      up_steps: consecutive lifted steps after writing before the next stroke's turn begins.
+      progress_reach: a pressed tip moves the progress only from path points this near,
+        KanjiVG units (#glimpse-ahead).
+      progress_step: ...and at most this far ahead of the progress so far, KanjiVG units a step.
+      ahead_behind: the ahead window keeps this much of the stroke behind the progress,
+        KanjiVG units.
+    """
+
+    glimpse_max_height: float = 0.02
+    min_down_steps: int = 3
+    up_steps: int = 3
+    progress_reach: float = 6.0
+    progress_step: float = 6.0
+    ahead_behind: float = 1.0
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+INPUT_RULES = InputRules()
+"""The input rules every policy is trained and run with."""
+
+
+def safety_bounds(rules: PlannerRules, paper_center_3, paper_half: float):
+    """(lo_3, hi_3): the box the target tip translation is clipped to, world frame, m."""
+    c = np.asarray(paper_center_3, np.float64)
+    half = paper_half + rules.xy_margin
+    lo = np.array([c[0] - half, c[1] - half, c[2] - rules.z_below], np.float32)
+    hi = np.array([c[0] + half, c[1] + half, c[2] + rules.z_above], np.float32)
+    return lo, hi
+
+
+class RuledTarget(NamedTuple):
+    """What `apply_rules` returns."""
+
+    target_7: jax.Array
+    pen_down: jax.Array
+    risen: jax.Array
+
+
+def apply_rules(
+    rules: PlannerRules,
+    pred_7: jax.Array,
+    pen_logit: jax.Array,
+    tip_7: jax.Array,
+    was_down: jax.Array,
+    risen: jax.Array,
+    press_z: float | None,
+    box: tuple[jax.Array, jax.Array] | None,
+) -> RuledTarget:
+    """The target pen pose from the network's prediction and the measured pose (one seed).
+
+    Args:
+      rules: the output rules.
+      pred_7: the predicted next world pen pose (m, unit quaternion wxyz, w >= 0).
+      pen_logit: the pen head's logit (p > 1/2: "down").
+      tip_7: the measured world pen pose.
+      was_down: bool, the last step's press decision.
+      risen: bool, the tip has been `rise_before_press` above the press height since its
+        last lift (True at the start).
+      press_z: the demonstrations' press height, world m (None: no pen head; no press rules).
+      box: the safety box (`safety_bounds`), or None.
+
+    Returns:
+      The target (a non-finite one replaced by the measured pose: the arm holds still), the
+      press decision and `risen` after this step.
+    """
+    down = pen_logit > 0
+    z = pred_7[2]
+    if press_z is not None:
+        if rules.rise_before_press is not None:
+            risen = risen | (tip_7[2] > press_z + rules.rise_before_press)
+        if rules.lift_rise is not None:
+            down = down & ~(z > tip_7[2] + rules.lift_rise)
+        if rules.rise_before_press is not None:
+            down = down & (risen | was_down)  # a press continues, or begins from above
+            risen = risen & (down | ~was_down)  # a lift: rise again before pressing
+        if rules.press:
+            floor = None
+            if rules.lift_above_press is not None:
+                floor = jnp.asarray(rules.lift_above_press)
+            if rules.rise_before_press is not None:
+                held = rules.rise_before_press + rules.rise_margin
+                floor = jnp.where(risen, floor if floor is not None else -jnp.inf, held)
+            z_up = z if floor is None else jnp.maximum(z, press_z + floor)
+            z_down = jnp.asarray(press_z, z.dtype)
+            if rules.press_step is not None:
+                z_down = jnp.maximum(press_z, tip_7[2] - rules.press_step)
+            z = jnp.where(down, z_down, z_up)
+    quat_4 = pred_7[3:]
+    if rules.max_turn_deg is not None:
+        quat_4 = geometry.limit_turn(tip_7[3:], quat_4, float(np.radians(rules.max_turn_deg)))
+    trans_3 = pred_7[:3].at[2].set(z)
+    if box is not None:
+        lo_3, hi_3 = box
+        trans_3 = jnp.clip(trans_3, jnp.minimum(lo_3, tip_7[:3]), jnp.maximum(hi_3, tip_7[:3]))
+    target_7 = jnp.concatenate([trans_3, quat_4])
+    target_7 = jnp.where(jnp.all(jnp.isfinite(target_7)), target_7, tip_7)
+    return RuledTarget(target_7, down, risen)

@@ -1,0 +1,1 @@
+"""Training: config, dataset, optimizer, the jitted step, offline report, checkpoints, the run."""

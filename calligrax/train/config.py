@@ -1,0 +1,355 @@
+"""The training config: typed frozen sections, named configs and `field=value` overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from calligrax.errors import ConfigError
+from calligrax.policy import augment as policy_augment
+from calligrax.policy import loss as policy_loss
+from calligrax.policy.config import ModelConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
+"""Where the named configs live (the repository's experiments/configs)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Config.
+
+
+TARGETS = ("command", "measured")
+"""The choices of `DataConfig.target`."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Which demonstrations, and how they are split.
+
+    Attributes:
+      demos: folder of the MCAP demonstrations (generated there when missing).
+      characters: the characters, one string.
+      per_character: demonstrations per character (indices 0 .. per_character - 1).
+      val_per_character: per character, the first this many are validation.
+      val_windows: windows of the fixed validation subset scored during training.
+      target: what the policy learns to predict for step t + 1: "command", the pose the
+        expert commanded (`demo.expert_command`; the policy's output is executed as a
+        command, so this is the action to imitate), or "measured", the pose the pen reached
+        (the lagging servo makes a policy trained on it crawl at ~80 % of the expert's speed).
+    """
+
+    demos: str = "data/demos"
+    characters: str = "一人あ永書"
+    per_character: int = 20
+    val_per_character: int = 2
+    val_windows: int = 256
+    target: str = "command"
+
+    def __post_init__(self):
+        if self.target not in TARGETS:
+            raise ConfigError(f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}")
+        if not self.characters or len(set(self.characters)) != len(self.characters):
+            raise ConfigError(
+                f"data.characters={self.characters!r}: must be non-empty, each character once"
+            )
+        if self.per_character < 1:
+            raise ConfigError(f"data.per_character={self.per_character}: must be >= 1")
+        if not 0 <= self.val_per_character < self.per_character:
+            raise ConfigError(
+                f"data.val_per_character={self.val_per_character}: must be in "
+                f"[0, data.per_character - 1 = {self.per_character - 1}]"
+            )
+        if self.val_windows < 1:
+            raise ConfigError(f"data.val_windows={self.val_windows}: must be >= 1")
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with global-norm clipping, linear warmup and cosine decay.
+
+    Attributes:
+      lr: peak learning rate.
+      warmup_steps: linear warmup from 0 to `lr`.
+      final_lr_fraction: the cosine decays to `lr` times this at the last step.
+      grad_clip: maximum global gradient norm.
+      weight_decay: decoupled weight decay of the weight matrices and kernels (not of biases
+        and norm parameters).
+      b1, b2: Adam's moment decay rates.
+    """
+
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    final_lr_fraction: float = 0.1
+    grad_clip: float = 1.0
+    weight_decay: float = 1e-4
+    b1: float = 0.9
+    b2: float = 0.999
+
+    def __post_init__(self):
+        if not self.lr > 0:
+            raise ConfigError(f"optim.lr={self.lr}: must be > 0")
+        if self.warmup_steps < 0:
+            raise ConfigError(f"optim.warmup_steps={self.warmup_steps}: must be >= 0")
+        if not 0 <= self.final_lr_fraction <= 1:
+            raise ConfigError(
+                f"optim.final_lr_fraction={self.final_lr_fraction}: must be in [0, 1]"
+            )
+        if not self.grad_clip > 0:
+            raise ConfigError(f"optim.grad_clip={self.grad_clip}: must be > 0")
+        if not self.weight_decay >= 0:
+            raise ConfigError(f"optim.weight_decay={self.weight_decay}: must be >= 0")
+        for name in ("b1", "b2"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ConfigError(f"optim.{name}={getattr(self, name)}: must be in [0, 1)")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on (written into its folder and every checkpoint).
+
+    Attributes:
+      data, model, loss, augment, optim: the sections.
+      steps: optimizer updates in all (the cosine schedule spans them).
+      batch_size: windows per update.
+      log_every: steps per line of metrics.jsonl (means over those steps).
+      ckpt_every: steps between checkpoints (one is also written at the end).
+      eval_every: steps between scores of the fixed validation subset.
+      keep_checkpoints: keep the newest this many checkpoints (0 = all).
+      seed: the root of every PRNG key of the run.
+      name: prefix of the run folder.
+    """
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: policy_loss.LossConfig = field(default_factory=policy_loss.LossConfig)
+    augment: policy_augment.AugmentConfig = field(default_factory=policy_augment.AugmentConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    steps: int = 5600  # docs/decisions.md#steps-5600
+    batch_size: int = 16
+    log_every: int = 25
+    ckpt_every: int = 500
+    eval_every: int = 250
+    keep_checkpoints: int = 3
+    seed: int = 0
+    name: str = "default"
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}={getattr(self, name)}: must be >= 1")
+        if self.keep_checkpoints < 0:
+            raise ConfigError(f"keep_checkpoints={self.keep_checkpoints}: must be >= 0 (0 = all)")
+        if not self.name or any(c in self.name for c in "/\\\0") or self.name.startswith("."):
+            raise ConfigError(f"name={self.name!r}: must be a plain folder name")
+
+
+def config_to_dict(cfg: Any) -> dict:
+    """A config dataclass -> nested JSON-able dict (tuples as lists)."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            value = config_to_dict(value)
+        elif isinstance(value, tuple):
+            value = list(value)
+        out[f.name] = value
+    return out
+
+
+def _fields(cls: type) -> dict[str, Any]:
+    """Field name -> resolved type of a config dataclass."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
+
+
+def _unknown(where: str, name: str, cls: type) -> ConfigError:
+    prefix = f"{where}." if where else ""
+    return ConfigError(
+        f"unknown config field {prefix + name!r}; valid fields{' of ' + where if where else ''}: "
+        + ", ".join(_fields(cls))
+    )
+
+
+def _type_name(hint: Any) -> str:
+    if typing.get_origin(hint) is tuple:
+        return "a list of ints, e.g. 8,16,32"
+    return {bool: "true or false", int: "an int", float: "a number", str: "a string"}.get(
+        hint, str(hint)
+    )
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:  # noqa: PLR0911  (one return per type)
+    """A JSON value or a CLI string -> the field's type (ConfigError naming the field)."""
+    bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
+    if dataclasses.is_dataclass(hint):
+        return config_from_dict(value, hint, where)
+    if typing.get_origin(hint) is tuple:
+        if isinstance(value, str):
+            text = value.strip().strip("[]()")
+            value = [v for v in text.replace(" ", "").split(",") if v]
+        if not isinstance(value, list | tuple):
+            raise bad
+        return tuple(
+            _coerce(v, typing.get_args(hint)[0], f"{where}[{i}]") for i, v in enumerate(value)
+        )
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise bad
+    if hint is int:
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                raise bad from None
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+        return value
+    if hint is float:
+        if isinstance(value, str):
+            try:
+                value = float(value)
+            except ValueError:
+                raise bad from None
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+        ):
+            raise bad
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise bad
+        return value
+    raise ConfigError(f"{where}: unsupported config type {hint}")
+
+
+REMOVED_FIELDS = {
+    "model.stroke_start": (False, "removed-stroke-start"),
+    "model.stroke_time": ("turn", "removed-stroke-time-phase"),
+    "model.time_skip": (False, "removed-time-skip"),
+    "augment.pose_drift_along": (1.0, "removed-pose-drift-along"),
+}
+"""Fields measured no better and removed: (off value, decision anchor). A saved config (an
+older checkpoint's) that holds one at its off value loads without it."""
+
+
+def _check_removed(name: str, value: Any) -> None:
+    off, anchor = REMOVED_FIELDS[name]
+    if value != off:
+        raise ConfigError(
+            f"config field {name}={value!r} was removed (measured no better, "
+            f"docs/decisions.md#{anchor}); only its off value {off!r} still loads"
+        )
+
+
+def config_from_dict(d: Any, cls: type | None = None, where: str = "") -> Any:
+    """Nested dict -> config dataclass (`TrainConfig` by default); missing fields keep defaults.
+
+    Raises:
+      ConfigError: an unknown field (listing the valid ones) or a value of the wrong type.
+    """
+    cls = cls or TrainConfig
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where or 'config'}: expected a JSON object of fields, got {d!r}")
+    types = _fields(cls)
+    kwargs = {}
+    for name, value in d.items():
+        full = f"{where}.{name}" if where else name
+        if full in REMOVED_FIELDS:
+            _check_removed(full, value)
+            continue
+        if name not in types:
+            raise _unknown(where, name, cls)
+        kwargs[name] = _coerce(value, types[name], f"{where}.{name}" if where else name)
+    return cls(**kwargs)
+
+
+def _merge(base: dict, overrides: dict, cls: type, where: str = "") -> dict:
+    """Deep-merges override dicts into a config dict, checking every name against `cls`."""
+    out = dict(base)
+    types = _fields(cls)
+    for name, value in overrides.items():
+        if name not in types:
+            raise _unknown(where, name, cls)
+        full = f"{where}.{name}" if where else name
+        if dataclasses.is_dataclass(types[name]):
+            if not isinstance(value, dict):
+                raise ConfigError(
+                    f"{full} is a section; set its fields, e.g. {full}."
+                    f"{next(iter(_fields(types[name])))}=...; fields: "
+                    + ", ".join(_fields(types[name]))
+                )
+            out[name] = _merge(base.get(name, {}), value, types[name], full)
+        else:
+            out[name] = value
+    return out
+
+
+def parse_override(text: str) -> dict:
+    """`"model.latent_dim=32"` -> `{"model": {"latent_dim": "32"}}` (value still a string)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected field=value, e.g. model.latent_dim=32")
+    path, value = text.split("=", 1)
+    names = path.strip().split(".")
+    if not all(names):
+        raise ConfigError(f"override {text!r}: bad field name {path!r}")
+    nested: dict = {names[-1]: value}
+    for name in reversed(names[:-1]):
+        nested = {name: nested}
+    return nested
+
+
+def apply_overrides(cfg: TrainConfig, *overrides: dict | str) -> TrainConfig:
+    """`cfg` with nested-dict or `field=value` overrides applied in order."""
+    d = config_to_dict(cfg)
+    for o in overrides:
+        d = _merge(d, parse_override(o) if isinstance(o, str) else o, TrainConfig)
+    return config_from_dict(d)
+
+
+def available_configs() -> list[str]:
+    """Names of the named configs in `CONFIG_DIR`."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+
+
+def named_config(name: str) -> dict:
+    """The overrides of a named config (or of a .json file path); "description" is dropped."""
+    path = Path(name) if name.endswith(".json") else CONFIG_DIR / f"{name}.json"
+    if not path.is_file():
+        raise ConfigError(
+            f"unknown config {name!r}; configs in {CONFIG_DIR}: {', '.join(available_configs())}"
+            " (or pass a path to a .json file)"
+        )
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ConfigError(f"config {path} is not valid JSON: {err}") from None
+    if not isinstance(d, dict):
+        raise ConfigError(f"config {path}: expected a JSON object of overrides")
+    d.pop("description", None)
+    return d
+
+
+def resolve_config(names: Sequence[str] = (), sets: Sequence[str] = ()) -> TrainConfig:
+    """The default, then each named config in order, then the `field=value` overrides.
+
+    The run name is the config names joined by "+" ("default" for none) unless a config or an
+    override sets `name`.
+    """
+    cfg = TrainConfig()
+    named = [named_config(n) for n in names]
+    cfg = apply_overrides(cfg, *named, *sets)
+    sets_name = any(parse_override(s).get("name") is not None for s in sets)
+    if names and not sets_name and not any("name" in d for d in named):
+        cfg = dataclasses.replace(cfg, name="+".join(Path(n).stem for n in names))
+    return cfg

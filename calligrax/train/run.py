@@ -1,0 +1,327 @@
+"""Training the policy on the expert demonstrations: one jitted step, checkpoints, exact resume.
+
+    python -m calligrax.train [--config NAME ...] [--steps N] [--out DIR] [--resume DIR]
+                              [--overwrite] [--set model.latent_dim=32 ...] [field=value ...]
+
+Config is typed frozen dataclasses (`TrainConfig` and its sections) with the CPU default in
+code. A named config `experiments/configs/NAME.json` holds overrides on top of it (`default`:
+none, the CPU run of `make train`; `full`: the GPU size; `ablation_*`: the paper's ablations);
+several `--config` apply in order (`--config full --config ablation_no_vae` is the ablation at
+GPU size). On a GPU without `--config`, `full` is used. `--set field=value` (or a bare
+`field=value`) sets any field, the value parsed with the field's type.
+
+Data: every frame of the demonstrations stays on the device as uint8, with its normalized pose
+and time. A training sample is (demonstration, step t) for t in [0, T-2]: the window of frames
+max(start, t-W+1) .. t (the start padded by repeating frame 0, as `calligrax.model` says), and
+the targets of frame t+1. Demonstrations are split by index: per character, the first
+`val_per_character` are validation, the rest training.
+
+One `jax.jit` (state donated) covers sampling the batch, gathering it on the device,
+augmentation, the loss and its gradient, and the optax update: `train_step(state, key)`. The
+per-step key is `fold_in(key, step)`, so a run resumed from a checkpoint (params, optimizer
+state, step, key) continues bit for bit. Metrics are fetched one step late so the host never
+waits for the device; a non-finite loss term or gradient raises `TrainingDivergedError` before
+anything of that state is saved.
+
+A run folder `runs/<name>-<YYYYmmdd-HHMMSS>/` (or `--out`) gets config.json at the start,
+metrics.jsonl, loss_curves.png, ckpt_<step>/ (see `calligrax.checkpoint`), and at the end
+report.json + REPORT.md: the offline (teacher-forced) errors per character on the validation
+demonstrations and, for comparison, on as many training demonstrations.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+import calligrax
+from calligrax import cli, io
+from calligrax.errors import ConfigError
+from calligrax.train import checkpoint
+from calligrax.train.config import (
+    TrainConfig,
+    apply_overrides,
+    available_configs,
+    config_from_dict,
+    config_to_dict,
+    resolve_config,
+)
+from calligrax.train.dataset import Dataset, load_dataset
+from calligrax.train.offline import Evaluator, offline_report, report_markdown
+from calligrax.train.step import LOSS_TERMS, TrainState, TrainStep, check_finite, init_state
+from calligrax.viz import plots
+
+# --------------------------------------------------------------------------------------------
+# The run.
+
+
+def _default_run_dir(cfg: TrainConfig) -> Path:
+    return io.RUNS_DIR / f"{cfg.name}-{io.timestamp()}"
+
+
+def prepare_run_dir(run_dir: Path, overwrite: bool) -> Path:
+    """Creates the run folder, refusing a non-empty one unless `overwrite` (which empties it)."""
+    hint = f"pass --overwrite to replace it, or --resume {run_dir} to continue it"
+    return io.prepare_dir(run_dir, "run folder", hint, overwrite)
+
+
+def _read_metrics(path: Path, max_step: int | None = None) -> list[dict]:
+    if not path.is_file():
+        return []
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in records if max_step is None or r["step"] <= max_step]
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """What `run` returns.
+
+    Attributes:
+      run_dir: the run folder.
+      state: the final train state (host arrays are not fetched).
+      step: updates done.
+      report: the offline report (None when stopped early by `stop_at`).
+      steps_per_s: measured over the steps after the first (compile) one.
+      trace_count: traces of the train step during this run (1 when it compiled once, 0 when
+        this process had already compiled it for the same config).
+    """
+
+    run_dir: Path
+    state: TrainState
+    step: int
+    report: dict | None
+    steps_per_s: float
+    trace_count: int
+
+
+def run(
+    cfg: TrainConfig,
+    run_dir: str | Path | None = None,
+    resume: str | Path | None = None,
+    overwrite: bool = False,
+    stop_at: int | None = None,
+    progress: bool = True,
+    dataset: Dataset | None = None,
+) -> RunResult:
+    """Trains (or continues training) a policy and writes its run folder.
+
+    Args:
+      cfg: the config (for a resume, the checkpoint's config with any overrides).
+      run_dir: the folder; default `runs/<name>-<timestamp>` (a resume: the resumed folder).
+      resume: a run folder or checkpoint to continue from (its model must equal cfg.model).
+      overwrite: empty an existing non-empty `run_dir` instead of refusing it.
+      stop_at: stop (with a checkpoint, without the report) after this many updates, as an
+        interrupted run would; `cfg.steps` still sets the schedule.
+      progress: show progress bars.
+      dataset: prebuilt device data (tests); loaded from `cfg.data` when None.
+
+    Raises:
+      ConfigError, CheckpointError, RecordingError, TrainingDivergedError.
+    """
+    t_start = time.perf_counter()
+    k_init, k_train, k_val = jax.random.split(jax.random.key(cfg.seed), 3)
+    del k_val  # reserved: evaluation is deterministic (z = mu, fixed windows)
+    ckpt = None
+    if resume is not None:
+        ckpt = checkpoint.load_checkpoint(resume, expect_config=cfg)
+        if ckpt.step >= cfg.steps:
+            raise ConfigError(
+                f"{ckpt.path} is at step {ckpt.step} >= steps={cfg.steps}: pass --steps N with "
+                f"N > {ckpt.step} to train further"
+            )
+        run_dir = Path(run_dir) if run_dir is not None else ckpt.path.parent
+        if run_dir.resolve() != ckpt.path.parent.resolve():
+            run_dir = prepare_run_dir(run_dir, overwrite)
+    else:
+        run_dir = prepare_run_dir(Path(run_dir) if run_dir else _default_run_dir(cfg), overwrite)
+
+    if dataset is None:
+        dataset = load_dataset(cfg, ckpt.norm if ckpt else None, progress)
+    if ckpt is not None:
+        state = TrainState(ckpt.params, ckpt.opt_state, jnp.asarray(ckpt.step, jnp.int32))
+        key = ckpt.key
+        start = ckpt.step
+    else:
+        state = init_state(k_init, cfg)
+        key = k_train
+        start = 0
+    end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    io.write_json(run_dir / "config.json", config_to_dict(cfg), allow_nan=True)
+    metrics_path = run_dir / "metrics.jsonl"
+    records = _read_metrics(metrics_path, max_step=start)  # drop what came after the checkpoint
+    io.write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
+
+    train_step = TrainStep(cfg, dataset)
+    traces_before = train_step.trace_count
+    evaluator = Evaluator(cfg, dataset)
+    val_t = dataset.val_idx_V
+    if len(val_t) > cfg.data.val_windows:
+        val_t = val_t[np.linspace(0, len(val_t) - 1, cfg.data.val_windows).round().astype(int)]
+
+    sums: dict[str, float] = {}
+    count = 0
+    t_first = None
+    bar = tqdm(total=end, initial=start, desc=cfg.name, unit="step", disable=not progress)
+
+    def handle(step: int, metrics: dict) -> None:
+        nonlocal sums, count
+        fetched = jax.device_get(metrics)
+        values = {k: float(fetched[k]) for k in ("loss", *LOSS_TERMS, "grad_norm", "lr")}
+        check_finite(step, values, cfg.optim.lr)
+        for k, v in values.items():
+            sums[k] = sums.get(k, 0.0) + v
+        count += 1
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == end:
+            mean = {k: v / count for k, v in sums.items()}
+            rate = (step - start - 1) / (time.perf_counter() - t_first) if t_first else 0.0
+            record = {"step": step, "split": "train", **mean, "steps_per_s": rate}
+            records.append(record)
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            bar.set_postfix({k: f"{mean[k]:.3g}" for k in ("loss", *LOSS_TERMS)}, refresh=False)
+            sums, count = {}, 0
+
+    def validate(step: int, params: Any) -> None:
+        if not len(val_t):
+            return
+        record = {"step": step, "split": "val", **evaluator.summary(params, val_t)}
+        records.append(record)
+        with metrics_path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+        plots.loss_curves(records, run_dir / "loss_curves.png", title=run_dir.name)
+
+    pending = None
+    for i in range(start, end):
+        state, metrics = train_step(state, key)
+        if t_first is None:
+            jax.block_until_ready(metrics)
+            t_first = time.perf_counter()
+        # Fetch the previous step's metrics only now, with this step already dispatched.
+        if pending is not None:
+            handle(*pending)
+        pending = (i + 1, metrics)
+        step = i + 1
+        due_ckpt = step % cfg.ckpt_every == 0 or step == end
+        due_eval = step % cfg.eval_every == 0 or step == end
+        if due_ckpt or due_eval:
+            handle(*pending)  # the NaN guard sees this step before anything is saved
+            pending = None
+            if due_eval:
+                validate(step, state.params)
+            if due_ckpt:
+                checkpoint.save_checkpoint(
+                    run_dir, step, state.params, state.opt_state, key, cfg, dataset.norm
+                )
+                checkpoint.prune_checkpoints(run_dir, cfg.keep_checkpoints)
+    if pending is not None:
+        handle(*pending)
+    bar.close()
+    steps_done = end - start
+    elapsed = time.perf_counter() - t_first if t_first else 0.0
+    steps_per_s = (steps_done - 1) / elapsed if steps_done > 1 and elapsed > 0 else 0.0
+    plots.loss_curves(records, run_dir / "loss_curves.png", title=run_dir.name)
+
+    report = None
+    if end == cfg.steps:
+        report = {
+            "run_dir": str(run_dir),
+            "config": cfg.name,
+            "step": end,
+            "steps_per_s": steps_per_s,
+            "samples_per_s": steps_per_s * cfg.batch_size,
+            "wall_s": time.perf_counter() - t_start,
+            # CPU seconds of the process (all threads): on a shared machine, wall time alone
+            # says little about what the same run takes on an idle one.
+            "process_cpu_s": time.process_time(),
+            "train_step_traces": train_step.trace_count - traces_before,
+            "device": str(jax.devices()[0].device_kind),
+            "calligrax_version": calligrax.__version__,
+            "offline": offline_report(evaluator, state.params, dataset),
+        }
+        io.write_json(run_dir / "report.json", report, allow_nan=True)
+        io.write_text_atomic(run_dir / "REPORT.md", report_markdown(report, cfg))
+    traces = train_step.trace_count - traces_before
+    return RunResult(run_dir, state, end, report, steps_per_s, traces)
+
+
+# --------------------------------------------------------------------------------------------
+# CLI.
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Trains the policy on the expert demonstrations (generating them first when missing)."""
+    parser = cli.ArgumentParser(prog="python -m calligrax.train", description=main.__doc__)
+    parser.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help=f"named config from experiments/configs ({', '.join(available_configs())}) or a "
+        ".json path; repeat to stack; default: 'default' on a CPU, 'full' on a GPU",
+    )
+    parser.add_argument("--steps", type=int, help="total optimizer steps (overrides the config)")
+    parser.add_argument("--out", help="run folder (default runs/<name>-<timestamp>)")
+    parser.add_argument(
+        "--resume", metavar="DIR", help="continue a run folder from its newest checkpoint"
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
+    parser.add_argument(
+        "--stop-at", type=int, metavar="N", help="stop after N steps (with a checkpoint)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a config field, e.g. --set model.latent_dim=32 (repeatable)",
+    )
+    parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
+    args = parser.parse_args(argv)
+
+    sets = [*args.set, *args.overrides]
+    if args.steps is not None:
+        sets.append(f"steps={args.steps}")
+    if args.resume:
+        if args.config:
+            raise ConfigError(
+                "--resume continues with the run's saved config: drop --config, use --set"
+            )
+        meta = checkpoint.read_meta(args.resume)
+        cfg = apply_overrides(config_from_dict(meta["config"]), *sets)
+    else:
+        names = args.config
+        if not names and jax.default_backend() == "gpu":
+            print("GPU found and no --config given: training the 'full' config")
+            names = ["full"]
+        cfg = resolve_config(names, sets)
+    result = run(
+        cfg,
+        run_dir=args.out,
+        resume=args.resume,
+        overwrite=args.overwrite,
+        stop_at=args.stop_at,
+        progress=not args.no_progress,
+    )
+    print(f"run folder: {result.run_dir} (step {result.step}, {result.steps_per_s:.2f} steps/s)")
+    if result.report is not None:
+        for split in ("val", "train"):
+            r = result.report["offline"].get(split, {}).get("all")
+            if r:
+                print(
+                    f"{split}: translation RMSE {r['trans_rmse_mm']:.2f} mm (hold "
+                    f"{r['hold_rmse_mm']:.2f}), rotation {r['rot_err_deg']:.2f} deg, image MSE "
+                    f"{r['image_mse']:.5f} over {r['windows']} windows"
+                )
+        print(f"per character: {result.run_dir / 'REPORT.md'}")
+    return 0

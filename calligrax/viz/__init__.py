@@ -1,0 +1,1 @@
+"""Figures and plots as PNG (OpenCV), and MP4 video."""

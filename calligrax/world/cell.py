@@ -1,0 +1,239 @@
+"""The writing cell in C MuJoCo: the expert's plan executed on the simulated arm, with ink.
+
+This is the reference execution: one arm, plain `mujoco.mj_step`, mink IK each control
+step, the shared joint servo of `calligrax.servo`, and the pure-JAX brush of
+`calligrax.ink` fed with the tip positions every `ink_every` physics substeps. The batched
+MJX engine (`calligrax.sim`) runs the same control law and is checked against this.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+
+import cv2
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from calligrax import cli
+from calligrax.errors import ConfigError
+from calligrax.task import expert, glyphs
+from calligrax.viz import figures
+from calligrax.world import ik as world_ik
+from calligrax.world import ink as world_ink
+from calligrax.world import scene, servo
+
+
+@dataclasses.dataclass(frozen=True)
+class CellConfig:
+    """How the plan is executed.
+
+    Attributes:
+      substeps: physics steps per control step (timestep 2 ms -> 25 at 20 Hz).
+      ink_every: substeps between ink samples (5 -> the brush sees 5 segments per step).
+      ink: canvas and brush.
+      ik: mink settings.
+    """
+
+    substeps: int = 25
+    ink_every: int = 5
+    ink: world_ink.InkConfig = world_ink.InkConfig()
+    ik: world_ik.IKConfig = world_ik.IKConfig()
+
+    def __post_init__(self):
+        if self.substeps % self.ink_every:
+            raise ValueError(f"ink_every={self.ink_every} must divide substeps={self.substeps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Execution:
+    """What happened when a plan ran (index 0 is the initial state; T = plan steps).
+
+    Attributes:
+      plan: the plan that ran.
+      pose_Tx7: measured pen pose at each control step (tip xyz m + quat wxyz).
+      qpos_Tx7: measured joint positions, rad.
+      qcmd_Tx7: IK joint targets, rad.
+      depth_T: measured press depth of the tip below the paper surface, m (negative above).
+      canvas_HxW: the ink canvas at the end, float32 in [0, 1].
+      ik_seconds: total time spent in IK, s.
+      seconds: total wall time, s.
+    """
+
+    plan: expert.Plan
+    pose_Tx7: np.ndarray
+    qpos_Tx7: np.ndarray
+    qcmd_Tx7: np.ndarray
+    depth_T: np.ndarray
+    canvas_HxW: np.ndarray
+    ik_seconds: float
+    seconds: float
+
+    def tracking_error_m(self) -> np.ndarray:
+        """Distance between commanded and measured tip per control step, m (T,)."""
+        return np.linalg.norm(self.pose_Tx7[:, :3] - self.plan.pose_Tx7[:, :3], axis=1)
+
+    def writing_error_m(self) -> np.ndarray:
+        """In-plane (x, y) tip error while the pen is commanded down, m."""
+        d = self.pose_Tx7[:, :2] - self.plan.pose_Tx7[:, :2]
+        return np.linalg.norm(d[self.plan.pen_down_T], axis=1)
+
+
+def home_tip(model: mujoco.MjModel) -> np.ndarray:
+    """World position of the pen tip at the `home` keyframe, m (3,)."""
+    data = mujoco.MjData(model)
+    scene.reset_home(model, data)
+    return scene.pen_pose(model, data)[:3].copy()
+
+
+def paper_z(model: mujoco.MjModel) -> float:
+    """World height of the paper's top surface (the `paper` body origin), m."""
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    return float(data.xpos[scene.scene_ids(model).paper_body][2])
+
+
+def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConfig()) -> Execution:
+    """Runs `plan` on the arm from the home keyframe.
+
+    Args:
+      model: the scene.
+      plan: the expert's (or anyone's) pose series; its control rate must match
+        `cfg.substeps * model.opt.timestep`.
+      cfg: execution settings.
+
+    Returns:
+      The measured `Execution`.
+    """
+    t_start = time.perf_counter()
+    dt_control = 1.0 / plan.control_hz
+    if abs(cfg.substeps * model.opt.timestep - dt_control) > 1e-9:
+        raise ValueError(
+            f"{cfg.substeps} substeps of {model.opt.timestep} s do not make a {dt_control} s control step"
+        )
+    ids = scene.scene_ids(model)
+    data = mujoco.MjData(model)
+    scene.reset_home(model, data)
+    solver = world_ik.IKSolver(model, cfg.ik)
+    lag = servo.lag_seconds(model)
+    paper_pos = data.xpos[ids.paper_body].copy()
+    paper_mat = data.xmat[ids.paper_body].reshape(3, 3).copy()
+    deposit = jax.jit(world_ink.deposit_path, static_argnames="cfg")
+    canvas = world_ink.blank_canvas(cfg.ink)
+
+    T = plan.num_steps
+    pose = np.zeros((T, 7))
+    qpos = np.zeros((T, 7))
+    qcmd = np.zeros((T, 7))
+    pose[0] = scene.pen_pose(model, data)
+    qpos[0] = data.qpos[list(ids.qpos_adr)]
+    qcmd[0] = data.ctrl.copy()
+    n_ink = cfg.substeps // cfg.ink_every
+    ik_seconds = 0.0
+    for k in range(T - 1):
+        t0 = time.perf_counter()
+        qcmd[k + 1] = solver.solve(qcmd[k], plan.pose_Tx7[k + 1])
+        ik_seconds += time.perf_counter() - t0
+        ctrl_Sx7 = servo.substep_ctrl(qcmd[k], qcmd[k + 1], lag, cfg.substeps, dt_control)
+        tips = np.zeros((n_ink + 1, 3))
+        tips[0] = data.site_xpos[ids.tip_site]
+        for s in range(cfg.substeps):
+            data.ctrl[:] = ctrl_Sx7[s]
+            mujoco.mj_step(model, data)
+            if (s + 1) % cfg.ink_every == 0:
+                tips[(s + 1) // cfg.ink_every] = data.site_xpos[ids.tip_site]
+        tips_paper = world_ink.world_to_paper(tips, paper_pos, paper_mat)
+        if (tips_paper[:, 2] < 0).any():  # skip the device call while the pen is in the air
+            canvas = deposit(canvas, jnp.asarray(tips_paper, jnp.float32), cfg=cfg.ink)
+        pose[k + 1] = scene.pen_pose(model, data)
+        qpos[k + 1] = data.qpos[list(ids.qpos_adr)]
+    depth = paper_pos[2] - pose[:, 2]
+    return Execution(
+        plan=plan,
+        pose_Tx7=pose,
+        qpos_Tx7=qpos,
+        qcmd_Tx7=qcmd,
+        depth_T=depth,
+        canvas_HxW=np.asarray(canvas),
+        ik_seconds=ik_seconds,
+        seconds=time.perf_counter() - t_start,
+    )
+
+
+def plot_xy(execution: Execution, box: glyphs.WritingBox, size_px: int = 400) -> np.ndarray:
+    """An x-y plot (as the character reads) of commanded (blue) and measured (red) tip paths."""
+    img = np.full((size_px, size_px, 3), 255, np.uint8)
+
+    def to_px(xy):
+        uv = box.from_world(xy) / 109.0 * size_px
+        return np.round(uv).astype(np.int32)
+
+    plan = execution.plan
+    for pts, down, colour in (
+        (plan.pose_Tx7[:, :2], plan.pen_down_T, (255, 120, 0)),
+        (execution.pose_Tx7[:, :2], execution.depth_T > 0, (0, 0, 220)),
+    ):
+        for stroke in np.split(np.arange(len(pts)), np.nonzero(np.diff(down.astype(int)))[0] + 1):
+            if down[stroke[0]] and len(stroke) > 1:
+                cv2.polylines(img, [to_px(pts[stroke])], False, colour, 1, cv2.LINE_AA)
+    return img
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m calligrax.expert CHAR --out written.png`: the expert writes one character in C MuJoCo."""
+    parser = cli.ArgumentParser(prog="python -m calligrax.expert", description=main.__doc__)
+    parser.add_argument("char", help="one character KanjiVG covers, e.g. 永")
+    parser.add_argument("--out", default="written.png", help="PNG of the written writing box")
+    parser.add_argument(
+        "--style-seed", type=int, default=None, help="style seed (default: nominal style)"
+    )
+    parser.add_argument("--box-size", type=float, default=0.1, help="writing box side, m")
+    parser.add_argument(
+        "--plot", default=None, help="optional x-y plot PNG of commanded vs actual tip"
+    )
+    args = parser.parse_args(argv)
+    if args.box_size <= 0 or args.box_size > 0.15:
+        raise ConfigError(
+            f"--box-size {args.box_size} m: must be in (0, 0.15] (the sheet is 0.15 m)"
+        )
+    glyph = glyphs.load_glyph(args.char)
+    model = scene.load_model()
+    cfg = CellConfig()
+    box = glyphs.WritingBox(size=args.box_size)
+    style = None if args.style_seed is None else expert.sample_style(args.style_seed)
+    plan = expert.plan(glyph, box, style, start_tip_3=home_tip(model), paper_z=paper_z(model))
+    print(
+        f"{args.char} (U+{ord(args.char):04X}): {glyph.num_strokes} strokes, {plan.num_steps} control steps "
+        f"({plan.duration_s:.1f} s of writing)"
+    )
+    result = execute(model, plan, cfg)
+    ids = scene.scene_ids(model)
+    paper_xy = tuple(model.body_pos[ids.paper_body][:2])
+    image = world_ink.box_image(result.canvas_HxW, box.center_xy, box.size, paper_xy, cfg.ink)
+    figures.save_png(args.out, image)
+    track = result.tracking_error_m() * 1e3
+    writing = result.writing_error_m() * 1e3
+    depth = result.depth_T[plan.pen_down_T] * 1e3
+    print(
+        f"tracking error (3-D, all steps): median {np.median(track):.2f} mm, max {track.max():.2f} mm"
+    )
+    print(
+        f"writing error (x-y, pen down):   median {np.median(writing):.2f} mm, max {writing.max():.2f} mm"
+    )
+    print(
+        f"press depth (pen down): median {np.median(depth):.2f} mm (commanded {plan.style.press_depth * 1e3:.2f})"
+    )
+    print(
+        f"IK: {result.ik_seconds / max(1, plan.num_steps - 1) * 1e3:.2f} ms per solve; "
+        f"total {result.seconds:.1f} s wall"
+    )
+    print(
+        f"wrote {args.out} ({image.shape[1]}x{image.shape[0]} px, the {box.size * 1e3:.0f} mm writing box)"
+    )
+    if args.plot:
+        figures.save_png(args.plot, plot_xy(result, box))
+        print(f"wrote {args.plot}")
+    return 0

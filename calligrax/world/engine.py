@@ -1,0 +1,339 @@
+"""The batched rollout engine: MJX physics, mink IK, ink and camera images across seeds.
+
+One call of `Engine.rollout` runs B seeds for T control steps inside one jit-compiled
+`lax.scan`. Each control step, for every seed at once:
+
+1. the planner (a pure function, vmapped over seeds) sees the last camera image and the
+   measured pen pose and returns the next target pen pose;
+2. mink IK turns every target into joint targets in one host call (`jax.pure_callback`),
+   warm-started from the previous targets; the seed's tracking noise is added;
+3. the arm tracks them over `substeps` MJX physics steps with the joint servo of
+   `calligrax.servo` (the same control law as the C MuJoCo cell);
+4. the brush of `calligrax.ink` inks the canvas from the tip positions every `ink_every`
+   substeps;
+5. the camera image is ray-cast from the new state with the seed's lighting
+   (`calligrax.render`), and the measured pen pose is read off the `pen_tip` site.
+
+Seeds differ by their `calligrax.perturb.Perturbation`: lighting (render only), and pose
+(initial joints, paper position, camera pose, joint tracking noise).
+
+The planner interface::
+
+    planner(state, obs: Observation) -> (target_pose_7, state)
+
+is written for one seed; the engine vmaps it. `expert_planner` replays precomputed plans.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from calligrax import geometry
+from calligrax.world import ik as world_ik
+from calligrax.world import ink as world_ink
+from calligrax.world import perturb, scene, servo
+from calligrax.world import render as world_render
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Static settings of a batched rollout.
+
+    Attributes:
+      control_hz: control rate, Hz.
+      substeps: physics steps per control step.
+      ink_every: substeps between ink samples.
+      chunk: control steps per jitted `lax.scan` call (one compilation serves any length).
+      record_images: keep every camera frame in the output (B x T x H x W x 3 uint8);
+        off for large batches where only the final canvases matter.
+      ink: canvas and brush.
+      ik: mink settings.
+      render: camera image settings.
+    """
+
+    control_hz: float = 20.0
+    substeps: int = 25
+    ink_every: int = 5
+    chunk: int = 50
+    record_images: bool = True
+    ink: world_ink.InkConfig = world_ink.InkConfig()
+    ik: world_ik.IKConfig = world_ik.IKConfig()
+    # No shadows: the arm's shadow would hide the ink the policy must see, at 2x the cost.
+    render: world_render.RenderConfig = world_render.RenderConfig(shadows=False)
+
+    def __post_init__(self):
+        if self.substeps % self.ink_every:
+            raise ValueError(f"ink_every={self.ink_every} must divide substeps={self.substeps}")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """What a planner sees at control step `step` (one seed; the engine adds a batch axis).
+
+    Attributes:
+      image_HxWx3: the camera image, uint8 RGB.
+      pose_7: measured pen pose: tip xyz (m, world) + quaternion wxyz (w >= 0).
+      step: control step index, int32.
+    """
+
+    image_HxWx3: jax.Array
+    pose_7: jax.Array
+    step: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Rollout:
+    """The outputs of a batched rollout, as NumPy arrays (index 0 is the initial state).
+
+    Attributes:
+      pose_BxTx7: measured pen pose per control step.
+      qpos_BxTx7: joint positions, rad.
+      target_BxTx7: planner targets (row 0: the initial pose).
+      image_BxTxHxWx3: camera images, uint8 (None unless `record_images`).
+      canvas_BxHxW: the final ink canvases, float32 in [0, 1].
+      seconds: wall time of the call, s (including compilation on a first call).
+      ik_seconds: host time spent in IK, s.
+    """
+
+    pose_BxTx7: np.ndarray
+    qpos_BxTx7: np.ndarray
+    target_BxTx7: np.ndarray
+    image_BxTxHxWx3: np.ndarray | None
+    canvas_BxHxW: np.ndarray
+    seconds: float
+    ik_seconds: float
+
+
+def pen_pose(data: mjx.Data, tip_site: int) -> jax.Array:
+    """The pen pose (7,) of one MJX data: tip position + site quaternion with w >= 0."""
+    quat = geometry.mat_to_quat(data.site_xmat[tip_site])
+    quat = jnp.where(quat[0] < 0, -quat, quat)
+    return jnp.concatenate([data.site_xpos[tip_site], quat])
+
+
+Planner = Callable[[Any, Observation], tuple[jax.Array, Any]]
+
+
+def expert_planner(state: dict, obs: Observation) -> tuple[jax.Array, dict]:
+    """Replays a plan: `state["plan_Tx7"]`, returns the pose for step + 1 (held at the end)."""
+    plan = state["plan_Tx7"]
+    k = jnp.minimum(obs.step + 1, plan.shape[0] - 1)
+    return plan[k], state
+
+
+def pad_plans(plans_Tx7: list[np.ndarray]) -> np.ndarray:
+    """Stacks plans of different lengths into (B, T_max, 7), holding each last pose."""
+    t_max = max(len(p) for p in plans_Tx7)
+    out = np.empty((len(plans_Tx7), t_max, 7), np.float32)
+    for b, p in enumerate(plans_Tx7):
+        out[b, : len(p)] = p
+        out[b, len(p) :] = p[-1]
+    return out
+
+
+class Engine:
+    """Batched rollouts of one scene; compiled functions are cached per planner and length.
+
+    Args:
+      model: the scene MjModel (`calligrax.scene.load_model()`).
+      cfg: rollout settings.
+    """
+
+    def __init__(self, model: mujoco.MjModel, cfg: RolloutConfig = RolloutConfig()):
+        dt_control = 1.0 / cfg.control_hz
+        if abs(cfg.substeps * model.opt.timestep - dt_control) > 1e-9:
+            raise ValueError(
+                f"{cfg.substeps} substeps of {model.opt.timestep} s do not make a {dt_control} s step"
+            )
+        self.cfg = cfg
+        self.model = model
+        self.ids = scene.scene_ids(model)
+        self.mjx_model = mjx.put_model(model)
+        self.ik_solver = world_ik.IKSolver(model, cfg.ik)
+        self.lag_7 = jnp.asarray(servo.lag_seconds(model), jnp.float32)
+        self.nominal_lighting = world_render.nominal_lighting(model)
+        self.home_qpos = np.asarray(scene.HOME_QPOS, np.float32)
+        self._ik_seconds = 0.0
+        self._compiled: dict = {}
+
+    def perturbations(
+        self, seeds, lighting_scale: float, pose_scale: float
+    ) -> perturb.Perturbation:
+        """Batched perturbations for integer `seeds` at the given scales."""
+        return perturb.sample_batch(
+            np.asarray(seeds), lighting_scale, pose_scale, self.nominal_lighting
+        )
+
+    def _ik_host(self, q_Bx7, pose_Bx7):
+        t0 = time.perf_counter()
+        out = self.ik_solver.solve_batch(np.asarray(q_Bx7), np.asarray(pose_Bx7)).astype(np.float32)
+        self._ik_seconds += time.perf_counter() - t0
+        return out
+
+    def _build(self, planner: Planner):
+        """Jitted (init, chunk) functions for one planner; the chunk length is `cfg.chunk`."""
+        cfg = self.cfg
+        ids = self.ids
+        m0 = self.mjx_model
+        dt_control = 1.0 / cfg.control_hz
+        cam = ids.camera
+        lag_7 = self.lag_7
+        home_7 = jnp.asarray(self.home_qpos)
+
+        def physics(m, d, q_prev_7, q_next_7):
+            ctrl_Sx7 = servo.substep_ctrl(
+                q_prev_7, q_next_7, lag_7, cfg.substeps, dt_control, xp=jnp
+            )
+
+            def sub(d, ctrl_7):
+                d = mjx.step(m, d.replace(ctrl=ctrl_7))
+                return d, d.site_xpos[ids.tip_site]
+
+            d, tips_Sx3 = jax.lax.scan(sub, d, ctrl_Sx7)
+            return d, tips_Sx3[cfg.ink_every - 1 :: cfg.ink_every]
+
+        def observe(m, d, canvas, lighting, step):
+            image = world_render.render(m, d, canvas, lighting, cam, ids, cfg.render)
+            return Observation(image_HxWx3=image, pose_7=pen_pose(d, ids.tip_site), step=step)
+
+        # Only the perturbed fields (paper, table, camera) carry a seed axis; the rest is shared.
+        m_axes = perturb.model_axes(m0)
+
+        def models(pert):
+            return perturb.apply_to_batch(m0, pert, ids)
+
+        def init(pert: perturb.Perturbation, planner_state):
+            m_B = models(pert)
+            q0_Bx7 = jax.vmap(lambda p: perturb.initial_qpos(home_7, p))(pert)
+
+            def init_data(m, q0):
+                d = mjx.make_data(m).replace(qpos=q0, ctrl=q0)
+                return mjx.forward(m, d)
+
+            d_B = jax.vmap(init_data, in_axes=(m_axes, 0))(m_B, q0_Bx7)
+            canvas_B = jnp.zeros((q0_Bx7.shape[0], cfg.ink.size, cfg.ink.size), jnp.float32)
+            step0 = jnp.zeros(q0_Bx7.shape[0], jnp.int32)
+            obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0))(
+                m_B, d_B, canvas_B, pert.lighting, step0
+            )
+            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B)
+            first = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=obs_B.pose_7)
+            if cfg.record_images:
+                first["image"] = obs_B.image_HxWx3
+            return carry, first
+
+        def chunk(carry, pert: perturb.Perturbation, k0):
+            m_B = models(pert)
+
+            def control_step(carry, k):
+                d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B = carry
+                with jax.named_scope("planner"):
+                    target_Bx7, pstate_B = jax.vmap(planner)(pstate_B, obs_B)
+                with jax.named_scope("ik"):
+                    qnext_Bx7 = jax.pure_callback(
+                        self._ik_host,
+                        jax.ShapeDtypeStruct(qcmd_Bx7.shape, jnp.float32),
+                        qcmd_Bx7,
+                        target_Bx7.astype(jnp.float32),
+                        vmap_method="broadcast_all",
+                    )
+                # The seed's joint tracking noise, a fresh draw per control step.
+                noise_Bx7 = jax.vmap(
+                    lambda p: (
+                        p.tracking_noise_std
+                        * jax.random.normal(jax.random.fold_in(p.noise_key, k), (7,))
+                    )
+                )(pert)
+                qsent_Bx7 = qnext_Bx7 + noise_Bx7
+                with jax.named_scope("physics"):
+                    d_B, tips_BxNx3 = jax.vmap(physics, in_axes=(m_axes, 0, 0, 0))(
+                        m_B, d_B, qsent_prev_Bx7, qsent_Bx7
+                    )
+
+                def inks(canvas, prev_tip_3, tips_Nx3, d):
+                    pts = jnp.concatenate([prev_tip_3[None], tips_Nx3], axis=0)
+                    paper = world_ink.world_to_paper(
+                        pts, d.xpos[ids.paper_body], d.xmat[ids.paper_body]
+                    )
+                    return world_ink.deposit_path(canvas, paper, cfg.ink)
+
+                with jax.named_scope("ink"):
+                    canvas_B = jax.vmap(inks)(canvas_B, obs_B.pose_7[:, :3], tips_BxNx3, d_B)
+                with jax.named_scope("render"):
+                    obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0))(
+                        m_B, d_B, canvas_B, pert.lighting, obs_B.step + 1
+                    )
+                out = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=target_Bx7)
+                if cfg.record_images:
+                    out["image"] = obs_B.image_HxWx3
+                return (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B), out
+
+            return jax.lax.scan(control_step, carry, k0 + jnp.arange(cfg.chunk))
+
+        return jax.jit(init), jax.jit(chunk, donate_argnums=0)
+
+    def rollout(
+        self,
+        planner: Planner,
+        planner_state: Any,
+        pert: perturb.Perturbation,
+        num_steps: int,
+        progress: bool = False,
+    ) -> Rollout:
+        """Runs `num_steps` control steps (including the initial state) for every seed.
+
+        The control steps run in jitted chunks of `cfg.chunk` steps (each a `lax.scan`),
+        so one compilation serves every rollout length and a progress bar can follow.
+
+        Args:
+          planner: the per-seed planner (see the module docstring).
+          planner_state: its batched initial state (leading axis B).
+          pert: batched perturbations (leading axis B), e.g. from `perturbations`.
+          num_steps: T, the number of control steps recorded (T - 1 are executed).
+          progress: show a tqdm progress bar over control steps.
+
+        Returns:
+          A `Rollout` of NumPy arrays.
+        """
+        from tqdm.auto import tqdm  # noqa: PLC0415
+
+        if planner not in self._compiled:
+            self._compiled[planner] = self._build(planner)
+        init, chunk = self._compiled[planner]
+        self._ik_seconds = 0.0
+        t0 = time.perf_counter()
+        carry, first = init(pert, planner_state)
+        parts = [jax.tree.map(lambda x: np.asarray(x)[None], first)]
+        n_chunks = -(-(num_steps - 1) // self.cfg.chunk)
+        bar = tqdm(total=num_steps - 1, desc="rollout", unit="step", disable=not progress)
+        for c in range(n_chunks):
+            carry, outs = chunk(carry, pert, jnp.int32(c * self.cfg.chunk))
+            parts.append(jax.tree.map(np.asarray, outs))
+            bar.update(min(self.cfg.chunk, num_steps - 1 - c * self.cfg.chunk))
+        bar.close()
+        canvas = np.asarray(carry[3])
+        seconds = time.perf_counter() - t0
+        # (T, B, ...) -> (B, T, ...), cut to num_steps.
+        traj = {
+            k: np.swapaxes(np.concatenate([p[k] for p in parts], axis=0)[:num_steps], 0, 1)
+            for k in parts[0]
+        }
+        return Rollout(
+            pose_BxTx7=traj["pose"],
+            qpos_BxTx7=traj["qpos"],
+            target_BxTx7=traj["target"],
+            image_BxTxHxWx3=traj.get("image"),
+            canvas_BxHxW=canvas,
+            seconds=seconds,
+            ik_seconds=self._ik_seconds,
+        )

@@ -1,0 +1,53 @@
+"""Shared test helpers: the tiny model configs and random parameters built without a compile."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from calligrax.policy import model
+from calligrax.policy.config import ModelConfig
+
+WHOLE_GLYPH = dict(glimpse=False, stroke_guide=False, glimpse_ahead=0.0)
+"""The paper's whole-glyph conditioning: the tiny models leave the default's extensions off
+unless a test turns them on."""
+
+# The tiny policy of the model and loss tests: one config, so their jit compiles are shared.
+TINY_MODEL = ModelConfig(
+    image_size=16,
+    channels=(4, 8),
+    fpn_channels=4,
+    glyph_size=8,
+    glyph_channels=(4,),
+    glyph_dim=4,
+    encoder_hidden=16,
+    latent_dim=4,
+    lstm_hidden=8,
+    decoder_hidden=16,
+    window=3,
+    **WHOLE_GLYPH,
+)
+
+
+def random_params(cfg: ModelConfig, seed: int = 0):
+    """Random params with `init_policy`'s structure and shapes, filled by NumPy.
+
+    Weights ~ N(0, 1/fan_in), biases ~ N(0, 0.1^2), norm scales 1 + N(0, 0.1^2); the pose
+    head as in `init_policy`: tiny last layer, identity-quaternion bias. Only the shapes are
+    traced (`jax.eval_shape`), nothing compiles.
+    """
+    shapes = jax.eval_shape(lambda k: model.init_policy(k, cfg), jax.random.key(0))
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        n = rng.standard_normal(leaf.shape)
+        if leaf.ndim >= 2:
+            return n / np.sqrt(np.prod(leaf.shape[:-1]))
+        return 1.0 + 0.1 * n if path[-1].key == "scale" else 0.1 * n
+
+    params = jax.tree_util.tree_map_with_path(fill, shapes)
+    last = params["pose_decoder"][f"dense_{len(params['pose_decoder']) - 1}"]
+    last["w"] = 0.01 * last["w"]
+    last["b"] = np.array([0, 0, 0, 1, 0, 0, 0], np.float64)
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)

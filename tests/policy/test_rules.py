@@ -1,0 +1,72 @@
+"""The planner's hand rules as data: one pure function, a preset that switches them off, and
+overrides from the command line."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from calligrax.errors import ConfigError
+from calligrax.policy import rules
+from calligrax.policy.rules import PlannerRules
+
+PRESS_Z = 0.002
+TIP = jnp.asarray([0.42, 0.0, 0.010, 1.0, 0.0, 0.0, 0.0], jnp.float32)
+APPLY = jax.jit(rules.apply_rules, static_argnames=("rules", "press_z"))
+
+
+def _turned(deg: float) -> np.ndarray:
+    half = np.radians(deg) / 2
+    return np.array([np.cos(half), np.sin(half), 0.0, 0.0], np.float32)
+
+
+def test_without_rules_the_prediction_is_the_target():
+    pred = jnp.asarray([0.9, -0.5, -0.2, *_turned(40.0)], jnp.float32)  # far, deep, turned
+    for logit in (5.0, -5.0):
+        out = APPLY(PlannerRules.none(), pred, jnp.float32(logit), TIP, jnp.bool_(False),
+                    jnp.bool_(False), PRESS_Z, None)  # fmt: skip
+        np.testing.assert_array_equal(out.target_7, pred)
+        assert bool(out.pen_down) == (logit > 0)
+    # Only a non-finite prediction is still replaced by the measured pose.
+    bad = pred.at[0].set(jnp.nan)
+    out = APPLY(PlannerRules.none(), bad, jnp.float32(1.0), TIP, jnp.bool_(False),
+                jnp.bool_(True), PRESS_Z, None)  # fmt: skip
+    np.testing.assert_array_equal(out.target_7, TIP)
+
+
+def test_default_rules_by_hand():
+    r = PlannerRules()
+    box = tuple(jnp.asarray(v) for v in rules.safety_bounds(r, (0.42, 0.0, 0.0005), 0.075))
+    pred = jnp.asarray([0.9, 0.0, 0.0095, *_turned(40.0)], jnp.float32)
+    down = APPLY(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True), PRESS_Z, box)
+    # Pressed: 1.5 mm down from the tip, not to the predicted height; x clipped to the box;
+    # turned 3.3 deg towards the 40 deg prediction.
+    np.testing.assert_allclose(down.target_7[:3], [0.515, 0.0, 0.010 - 0.0015], atol=1e-6)
+    np.testing.assert_allclose(down.target_7[3:], _turned(3.3), atol=1e-5)
+    assert bool(down.pen_down) and bool(down.risen)
+    # A predicted rise of more than 0.3 mm is a lift: after a press, held up at 6 + 1 mm.
+    rise = pred.at[2].set(0.0104)
+    up = APPLY(r, rise, jnp.float32(5.0), TIP, jnp.bool_(True), jnp.bool_(True), PRESS_Z, box)
+    assert not bool(up.pen_down) and not bool(up.risen)
+    np.testing.assert_allclose(up.target_7[2], max(0.0104, PRESS_Z + 0.007), atol=1e-6)
+
+
+def test_overrides_and_presets():
+    r = PlannerRules().with_overrides(["max_turn_deg=5", "press=false", "press_step=none"])
+    assert r == dataclasses.replace(PlannerRules(), max_turn_deg=5.0, press=False, press_step=None)
+    assert PlannerRules().with_overrides(["none"]) == PlannerRules.none()
+    assert PlannerRules.none().with_overrides(["default"]) == PlannerRules()
+    assert PlannerRules().with_overrides(["none", "safety_box=on"]).safety_box
+    with pytest.raises(ConfigError, match="FIELD one of press, press_step"):
+        PlannerRules().with_overrides(["turn=3"])
+    with pytest.raises(ConfigError, match=r"press=.*true or false"):
+        PlannerRules().with_overrides(["press=maybe"])
+    with pytest.raises(ConfigError, match=r"rise_margin=.*a number$"):
+        PlannerRules().with_overrides(["rise_margin=none"])
+    with pytest.raises(ConfigError, match=r"max_turn_deg=-1.0: must be a finite number >= 0"):
+        PlannerRules(max_turn_deg=-1.0)
+    assert PlannerRules.none().to_dict()["max_turn_deg"] is None

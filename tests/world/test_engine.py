@@ -1,0 +1,77 @@
+"""The batched MJX engine against the C MuJoCo cell, and what perturbation seeds change."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from calligrax.task import expert, glyphs
+from calligrax.world import cell, render, scene
+from calligrax.world import engine as world_engine
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = scene.load_model()
+    plan = expert.plan(
+        glyphs.load_glyph("一"), start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model)
+    )
+    reference = cell.execute(model, plan)
+    engine = world_engine.Engine(
+        model, world_engine.RolloutConfig(render=render.RenderConfig(24, 24, shadows=False))
+    )
+    parts = [
+        engine.perturbations([0], 0.0, 0.0),  # 0: nominal
+        engine.perturbations([3], 1.0, 0.0),  # 1: seed 3, lighting only
+        engine.perturbations([3], 0.0, 1.0),  # 2: seed 3, pose only
+        engine.perturbations([0], 0.0, 0.0),  # 3: nominal again
+    ]
+    pert = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
+    state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([plan.pose_Tx7] * 4))}
+    first = engine.rollout(world_engine.expert_planner, state, pert, plan.num_steps)
+    again = engine.rollout(world_engine.expert_planner, state, pert, plan.num_steps)
+    return plan, reference, first, again
+
+
+def test_mjx_rollout_agrees_with_c_mujoco(setup):
+    plan, reference, out, _ = setup
+    tip_err = np.linalg.norm(out.pose_BxTx7[0, :, :3] - reference.pose_Tx7[:, :3], axis=1)
+    assert tip_err.max() < 1e-3
+    a, b = out.canvas_BxHxW[0] > 0.5, reference.canvas_HxW > 0.5
+    assert b.sum() > 1000
+    assert (a & b).sum() / (a | b).sum() >= 0.95
+
+
+def test_shapes_and_targets(setup):
+    plan, _, out, _ = setup
+    B, T = 4, plan.num_steps
+    assert out.pose_BxTx7.shape == (B, T, 7) and out.qpos_BxTx7.shape == (B, T, 7)
+    assert out.image_BxTxHxWx3.shape == (B, T, 24, 24, 3)
+    assert out.image_BxTxHxWx3.dtype == np.uint8
+    np.testing.assert_allclose(out.target_BxTx7[0, 1:], plan.pose_Tx7[1:], atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(out.pose_BxTx7[..., 3:], axis=-1), 1.0, atol=1e-4)
+
+
+def test_lighting_changes_pixels_not_physics(setup):
+    _, _, out, _ = setup
+    np.testing.assert_array_equal(out.pose_BxTx7[1], out.pose_BxTx7[0])
+    np.testing.assert_array_equal(out.canvas_BxHxW[1], out.canvas_BxHxW[0])
+    diff = np.abs(out.image_BxTxHxWx3[1].astype(int) - out.image_BxTxHxWx3[0].astype(int))
+    assert diff.mean() > 1.0
+
+
+def test_pose_perturbation_changes_physics(setup):
+    _, _, out, _ = setup
+    assert np.abs(out.pose_BxTx7[2, :, :3] - out.pose_BxTx7[0, :, :3]).max() > 5e-4
+    assert np.abs(out.qpos_BxTx7[2, 0] - out.qpos_BxTx7[0, 0]).max() > 1e-3  # initial joints
+
+
+def test_a_seed_reproduces_itself_exactly(setup):
+    _, _, out, again = setup
+    for a, b in ((out, out), (out, again)):
+        np.testing.assert_array_equal(a.pose_BxTx7[3], b.pose_BxTx7[0])
+        np.testing.assert_array_equal(a.image_BxTxHxWx3[3], b.image_BxTxHxWx3[0])
+        np.testing.assert_array_equal(a.canvas_BxHxW[3], b.canvas_BxHxW[0])
+    np.testing.assert_array_equal(out.pose_BxTx7, again.pose_BxTx7)
