@@ -2,7 +2,7 @@
 
     python experiments/bench_rollout.py --seeds 64 --char 書 [--steps N] [--json out.json]
 
-Runs the scripted expert through `calligrax.sim.Engine` for B seeds (nominal condition),
+Runs the scripted expert through `calligrax.world.engine.Engine` for B seeds (nominal condition),
 once to compile and once timed, then times each part of a control step on its own at the
 same batch size, as jitted vmapped functions (median of 5 after two warm-ups):
 

@@ -3,7 +3,7 @@
   python -m calligrax.data check DIR
   python -m calligrax.data sheet DIR --out sheet.png [--per-character 4] [--cell 128]
 
-`check` reads and checks every `DIR/*.mcap` (see `calligrax.recordings.read_demo`), prints one
+`check` reads and checks every `DIR/*.mcap` (see `calligrax.data.recordings.read_demo`), prints one
 line per file and a summary, and exits 1 with `error: <file>: <what>` on the first bad file.
 
 `sheet` draws one row per character: for its first few demonstrations (by file name), the last

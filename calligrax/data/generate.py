@@ -4,7 +4,7 @@
 
 Each demonstration is the scripted expert writing one character in its own style (style
 seed `codepoint * 1000 + index`) under the nominal condition (perturbation seed 0, both
-scales 0), executed by `calligrax.sim.Engine` — the same world, IK, servo, ink and camera
+scales 0), executed by `calligrax.world.engine.Engine` — the same world, IK, servo, ink and camera
 that closed-loop evaluation uses. The demonstrations of one character run as one batch.
 Files are written atomically; existing valid files are kept (so an interrupted run
 resumes), unless `--force`.

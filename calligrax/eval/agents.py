@@ -23,7 +23,7 @@ class Agent:
 
     Attributes:
       name: what it is ("policy", "expert").
-      planner: the per-seed planner (`calligrax.sim` module docstring); reused across rollouts.
+      planner: the per-seed planner (`calligrax.world.engine` module docstring); reused across rollouts.
       initial_state: (character, batch size B) -> the planner state with a leading axis B.
       rules: the hand rules its planner applies, as report.json records them (None: none).
     """

@@ -132,7 +132,7 @@ def report_markdown(report: dict, offline: dict | None = None) -> str:
         "",
         "## Completion and scores",
         "",
-        "Completion: every stroke covered and little stray ink (`calligrax.metrics`). Means over "
+        "Completion: every stroke covered and little stray ink (`calligrax.task.metrics`). Means over "
         "episodes; DTW: pen-down tip path against the expert's nominal plan; departed: the tip "
         f"left the expert's by > {report['config']['score']['leave_tol_mm']:g} mm (x-y, same "
         "step, from the expert's first pen-down step on).",

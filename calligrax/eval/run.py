@@ -5,7 +5,7 @@
                              [--batch N] [--out DIR] [--no-video] [--expert]
                              [--rules none] [--rules FIELD=VALUE ...]
 
-The learned policy is the planner of the batched engine (`calligrax.sim.Engine`): each
+The learned policy is the planner of the batched engine (`calligrax.world.engine.Engine`): each
 control step it sees the rendered 64x64 image and the measured pen pose, predicts the next
 pose, and mink IK executes it. Every character x N seeds x two conditions:
 
@@ -15,7 +15,7 @@ pose, and mink IK executes it. Every character x N seeds x two conditions:
   its "interval" describes no randomness. The report says whether the copies came out
   bit-identical (`nominal_identical`).
 - `perturbed`: seeds first_seed .. first_seed + N - 1 at `lighting_scale` and `pose_scale`
-  (`calligrax.perturb`: light direction, intensity, colour and ambient; initial joints,
+  (`calligrax.world.perturb`: light direction, intensity, colour and ambient; initial joints,
   paper placement, camera pose and joint tracking noise).
 
 All 2N episodes of one character run as one batched rollout (`--batch` caps the rollout
@@ -25,7 +25,7 @@ since the engine caches its compiled functions per planner object. Episode lengt
 expert's nominal plan length x 1.25 (`EvalConfig.episode_factor`), as the policy may be
 slower than the expert.
 
-Scores per episode (`calligrax.metrics`, thresholds `ScoreConfig`):
+Scores per episode (`calligrax.task.metrics`, thresholds `ScoreConfig`):
 
 - canvas: the final ink under the writing box (`ink.box_image`) against KanjiVG:
   `completion`, per-stroke coverage, `chamfer_mm`, `iou`, `stray_fraction`. The writing box

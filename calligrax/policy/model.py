@@ -324,7 +324,7 @@ def decode_pen(
     The head sees the pen's height. (Tried without it, against its copying "pressed now":
     it then never fired in closed loop, since away from the height the press is ambiguous
     for the ~10 steps of the descent. The planner lets the height decoder lift instead,
-    see `calligrax.policy`.)
+    see `calligrax.policy.planner`.)
     """
     x = _decoder_input(cfg, z_BxZ, last_pose_Bx7, glyph_BxE)
     return nn.mlp(params["pen_decoder"], x)[..., 0]

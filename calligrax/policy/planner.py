@@ -274,7 +274,7 @@ def make_planner(
                 f"camera image {obs.image_HxWx3.shape} does not match ModelConfig.image_size="
                 f"{size}; render at RenderConfig(height={size}, width={size})"
             )
-        # The stroke clock sees the press that produced this frame (calligrax.strokes).
+        # The stroke clock sees the press that produced this frame (calligrax.policy.strokes).
         clock = strokes.advance(state.clock, state.pen_down, obs.step)
         if guided:
             slot = jnp.minimum(clock.index, last_slot)

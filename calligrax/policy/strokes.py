@@ -118,7 +118,7 @@ def count_strokes(pen_down_T) -> StrokeClock:
     """The clock over a recorded episode: a `StrokeClock` of (T,) int32 NumPy arrays.
 
     Entry t is the clock after frame t's flag, what the planner holds when it acts at step t
-    (`calligrax.policy`).
+    (`calligrax.policy.planner`).
     """
     flags = np.asarray(pen_down_T, bool)
     if flags.ndim != 1:

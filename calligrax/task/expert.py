@@ -13,7 +13,7 @@ lean of angle a towards the unit horizontal direction d is the rotation about z 
 
 A `Style` drawn from a style seed makes the demonstrations of one character alike but not
 identical: overall speed, a smooth spatial jitter, the lean, and the press depth (which
-sets the ink width through `calligrax.ink`).
+sets the ink width through `calligrax.world.ink`).
 
     python -m calligrax.expert 永 --out written.png
 """

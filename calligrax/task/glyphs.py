@@ -521,7 +521,7 @@ def render_stroke_guides(
     The stroke's ink coverage (as `render_reference` draws it) times 1 - fade * s, where s
     in [0, 1] is the arc-length position along the stroke of the centreline point nearest the
     pixel: full ink at the start, 1 - fade at the end. Why the fade: the policy conditioned on
-    one stroke (`calligrax.model.ModelConfig.stroke_guide`) must know at which end to press
+    one stroke (`calligrax.policy.model.ModelConfig.stroke_guide`) must know at which end to press
     and which way to move, and a stroke's outline alone does not say.
 
     Args:

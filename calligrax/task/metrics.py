@@ -4,7 +4,7 @@ Everything here is NumPy/OpenCV on the host; it runs once per episode after the 
 
 Canvas scores (`score_canvas`)
 ------------------------------
-The input is the writing-box image (`calligrax.ink.box_image`): uint8 (N, N), 255 white,
+The input is the writing-box image (`calligrax.world.ink.box_image`): uint8 (N, N), 255 white,
 0 full ink, row 0 the character's top, column 0 its left. The 109x109 KanjiVG box fills the
 image, so pixel (row r, column c) has its centre at KanjiVG (u, v) = ((c + 0.5), (r + 0.5))
 * 109 / N, and a pixel is `box_size_m / N` wide (0.5 mm for the default 0.1 m, N = 200).
@@ -296,7 +296,7 @@ def score_canvas(
 
     Args:
         box_image_NxN: (N, N) uint8 writing-box image, 255 paper, 0 full ink
-            (`calligrax.ink.box_image`).
+            (`calligrax.world.ink.box_image`).
         glyph: the character that should have been written.
         box_size_m: side of the writing box, metres (sets the mm per pixel).
         cfg: thresholds.

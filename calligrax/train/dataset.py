@@ -40,7 +40,7 @@ class DeviceData:
       start_N: int32, index of the first frame of the frame's demonstration.
       char_N: int32, index of the frame's character into guides_CxSxGxG.
       guide_N: int32, the frame's conditioning slot into guides_CxSxGxG (0 for whole-glyph
-        models; the stroke clock's index, `calligrax.strokes`, for stroke-guided ones).
+        models; the stroke clock's index, `calligrax.policy.strokes`, for stroke-guided ones).
       guides_CxSxGxG: conditioning images per character (`strokes.guide_images`), float32 in
         [0, 1], 1 = ink.
       along_CxSxGxG: where along its stroke each guide pixel is, KanjiVG units
@@ -193,7 +193,7 @@ def build_dataset(
             raise ConfigError(f"{where}: {e}") from None
         steps = np.arange(demo.steps)
         if guided:
-            # The stroke clock as the planner will hold it at each step (calligrax.strokes).
+            # The stroke clock as the planner will hold it at each step (calligrax.policy.strokes).
             clock_T = strokes.count_strokes(pens[-1])
             clocks.append(clock_T)
             guide_ids.append(clock_T.index)
@@ -276,7 +276,7 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int, ahead: float = 0
     """The training windows ending at frames t_B (with targets t_B + 1), gathered on the device.
 
     Window slot j (oldest first) holds frame max(start, t - (W - 1) + j): before the
-    demonstration's start the first frame repeats, as online (`calligrax.model`).
+    demonstration's start the first frame repeats, as online (`calligrax.policy.model`).
     """
     offsets_W = jnp.arange(window, dtype=jnp.int32) - (window - 1)
     idx_BxW = jnp.maximum(t_B[:, None] + offsets_W, data.start_N[t_B][:, None])

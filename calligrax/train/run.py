@@ -12,7 +12,7 @@ GPU size). On a GPU without `--config`, `full` is used. `--set field=value` (or 
 
 Data: every frame of the demonstrations stays on the device as uint8, with its normalized pose
 and time. A training sample is (demonstration, step t) for t in [0, T-2]: the window of frames
-max(start, t-W+1) .. t (the start padded by repeating frame 0, as `calligrax.model` says), and
+max(start, t-W+1) .. t (the start padded by repeating frame 0, as `calligrax.policy.model` says), and
 the targets of frame t+1. Demonstrations are split by index: per character, the first
 `val_per_character` are validation, the rest training.
 
@@ -24,7 +24,7 @@ waits for the device; a non-finite loss term or gradient raises `TrainingDiverge
 anything of that state is saved.
 
 A run folder `runs/<name>-<YYYYmmdd-HHMMSS>/` (or `--out`) gets config.json at the start,
-metrics.jsonl, loss_curves.png, ckpt_<step>/ (see `calligrax.checkpoint`), and at the end
+metrics.jsonl, loss_curves.png, ckpt_<step>/ (see `calligrax.train.checkpoint`), and at the end
 report.json + REPORT.md: the offline (teacher-forced) errors per character on the validation
 demonstrations and, for comparison, on as many training demonstrations.
 """

@@ -1,9 +1,9 @@
 """The writing cell in C MuJoCo: the expert's plan executed on the simulated arm, with ink.
 
 This is the reference execution: one arm, plain `mujoco.mj_step`, mink IK each control
-step, the shared joint servo of `calligrax.servo`, and the pure-JAX brush of
-`calligrax.ink` fed with the tip positions every `ink_every` physics substeps. The batched
-MJX engine (`calligrax.sim`) runs the same control law and is checked against this.
+step, the shared joint servo of `calligrax.world.servo`, and the pure-JAX brush of
+`calligrax.world.ink` fed with the tip positions every `ink_every` physics substeps. The batched
+MJX engine (`calligrax.world.engine`) runs the same control law and is checked against this.
 """
 
 from __future__ import annotations

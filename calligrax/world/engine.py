@@ -8,13 +8,13 @@ One call of `Engine.rollout` runs B seeds for T control steps inside one jit-com
 2. mink IK turns every target into joint targets in one host call (`jax.pure_callback`),
    warm-started from the previous targets; the seed's tracking noise is added;
 3. the arm tracks them over `substeps` MJX physics steps with the joint servo of
-   `calligrax.servo` (the same control law as the C MuJoCo cell);
-4. the brush of `calligrax.ink` inks the canvas from the tip positions every `ink_every`
+   `calligrax.world.servo` (the same control law as the C MuJoCo cell);
+4. the brush of `calligrax.world.ink` inks the canvas from the tip positions every `ink_every`
    substeps;
 5. the camera image is ray-cast from the new state with the seed's lighting
-   (`calligrax.render`), and the measured pen pose is read off the `pen_tip` site.
+   (`calligrax.world.render`), and the measured pen pose is read off the `pen_tip` site.
 
-Seeds differ by their `calligrax.perturb.Perturbation`: lighting (render only), and pose
+Seeds differ by their `calligrax.world.perturb.Perturbation`: lighting (render only), and pose
 (initial joints, paper position, camera pose, joint tracking noise).
 
 The planner interface::
@@ -145,7 +145,7 @@ class Engine:
     """Batched rollouts of one scene; compiled functions are cached per planner and length.
 
     Args:
-      model: the scene MjModel (`calligrax.scene.load_model()`).
+      model: the scene MjModel (`calligrax.world.scene.load_model()`).
       cfg: rollout settings.
     """
 

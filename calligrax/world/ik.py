@@ -8,7 +8,7 @@ target moves a few millimetres and `iterations` Gauss-Newton-like steps of mink'
 converge to well under 0.1 mm.
 
 mink is NumPy on the host. `IKSolver.solve_batch` solves one control step for every seed
-of a batched rollout in one host call; `calligrax.sim` calls it through `jax.pure_callback`.
+of a batched rollout in one host call; `calligrax.world.engine` calls it through `jax.pure_callback`.
 """
 
 from __future__ import annotations

@@ -139,7 +139,7 @@ def sample_perturbation(
       seed: integer seed (a traced int is fine, e.g. under vmap).
       lighting_scale: spread of the lighting perturbation (0 = nominal lighting).
       pose_scale: spread of the pose perturbation (0 = nominal poses, no tracking noise).
-      nominal: the unperturbed lighting (`calligrax.render.nominal_lighting`).
+      nominal: the unperturbed lighting (`calligrax.world.render.nominal_lighting`).
 
     Returns:
       The seed's `Perturbation`.
@@ -205,13 +205,13 @@ def apply_to_model(mjx_model: mjx.Model, pert: Perturbation, ids) -> mjx.Model:
     vanish into the table. The table is purely visual, so only the images see that.
 
     Vmap-friendly: `apply_to_batch` batches only the fields this changes (`model_axes`). Run
-    `calligrax.render.kinematics` (or `mjx.forward`) on the data afterwards so the poses follow.
+    `calligrax.world.render.kinematics` (or `mjx.forward`) on the data afterwards so the poses follow.
 
     Args:
       mjx_model: MJX model.
       pert: one (unbatched) perturbation.
       ids: static scene ids with int fields `paper_body` and `camera`
-        (`calligrax.scene.SceneIds`).
+        (`calligrax.world.scene.SceneIds`).
 
     Returns:
       The model with `body_pos[paper_body]`, `geom_pos` of the world body's geoms,

@@ -382,7 +382,7 @@ def render(
       lighting: the light (unbatched inside the call).
       cam_id: camera index (static).
       ids: static ids of the scene with int fields `paper_body` and `paper_geom`
-        (`calligrax.scene.SceneIds`).
+        (`calligrax.world.scene.SceneIds`).
       cfg: static render settings.
 
     Returns:

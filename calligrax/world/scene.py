@@ -108,7 +108,7 @@ def _require(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str, kind: str) ->
     obj_id = mujoco.mj_name2id(model, obj, name)
     if obj_id < 0:
         raise CalligraxError(
-            f"model has no {kind} named {name!r}; load the scene with calligrax.scene.load_model()"
+            f"model has no {kind} named {name!r}; load the scene with calligrax.world.scene.load_model()"
         )
     return obj_id
 

@@ -1,4 +1,4 @@
-"""Tests of calligrax.recordings: MCAP demonstrations, their reader and checker."""
+"""Tests of calligrax.data.recordings: MCAP demonstrations, their reader and checker."""
 
 from __future__ import annotations
 

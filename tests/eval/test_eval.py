@@ -1,4 +1,4 @@
-"""Closed-loop evaluation (calligrax.eval) and its figures (calligrax.figures).
+"""Closed-loop evaluation (calligrax.eval) and its figures (calligrax.viz.figures).
 
 The engine tests share ONE module-scoped pair of evaluations (the expert's open-loop replay on
 一, 2 seeds x 2 conditions, a 16x16 camera): the engine compile dominates (~50 s on the

@@ -1,4 +1,4 @@
-"""Data augmentation of calligrax.augment: switches, geometry, colour, jit and vmap."""
+"""Data augmentation of calligrax.policy.augment: switches, geometry, colour, jit and vmap."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The training loss of calligrax.loss: hand-computed values, sign invariance, gradients."""
+"""The training loss of calligrax.policy.loss: hand-computed values, sign invariance, gradients."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The policy network of calligrax.model: shapes, modes, the online window, overfitting."""
+"""The policy network of calligrax.policy.model: shapes, modes, the online window, overfitting."""
 
 from __future__ import annotations
 

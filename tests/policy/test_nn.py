@@ -1,4 +1,4 @@
-"""Layers of calligrax.nn against NumPy references written from the equations."""
+"""Layers of calligrax.policy.nn against NumPy references written from the equations."""
 
 from __future__ import annotations
 

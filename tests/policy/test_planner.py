@@ -1,4 +1,4 @@
-"""The learned policy as an engine planner (calligrax.policy), with a tiny random model.
+"""The learned policy as an engine planner (calligrax.policy.planner), with a tiny random model.
 
 References: `model.policy_step` on an observation normalized by hand here (NumPy), the safety
 box computed by hand from the paper's nominal placement, and the raw glyph rendering.

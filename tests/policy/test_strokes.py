@@ -1,4 +1,4 @@
-"""The stroke clock and the stroke guides (calligrax.strokes, glyphs.render_stroke_guides).
+"""The stroke clock and the stroke guides (calligrax.policy.strokes, glyphs.render_stroke_guides).
 
 References: the expert plan's own stroke ids (which stroke each pressed step writes), pen
 flag sequences counted by hand, and the reference rendering of the whole glyph.

@@ -1,4 +1,4 @@
-"""Tests of calligrax.glyphs: KanjiVG loading, arc-length sampling, writing box, renders."""
+"""Tests of calligrax.task.glyphs: KanjiVG loading, arc-length sampling, writing box, renders."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of calligrax.metrics against hand-built canvases, paths and independent references."""
+"""Tests of calligrax.task.metrics against hand-built canvases, paths and independent references."""
 
 from __future__ import annotations
 

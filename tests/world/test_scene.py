@@ -1,4 +1,4 @@
-"""Tests of our xArm7 + pen MJCF (assets/xarm7) and calligrax.scene.
+"""Tests of our xArm7 + pen MJCF (assets/xarm7) and calligrax.world.scene.
 
 References are independent of the XML: UFACTORY's modified-DH table for the kinematics, the
 published inertial/joint/actuator tables (xarm7 facts, transcribed below) for the dynamics,
