@@ -2,15 +2,9 @@
 
 The paper's two augmentations (its ablations show both matter for closed-loop success):
 
-- Pose: Gaussian noise on the window's input poses, not on the target. With the residual pose
-  head the policy then learns to steer a perturbed pen back to the expert's next pose instead
-  of only continuing its own drift: the noise stands in for the tracking error and the
-  distribution shift of closed-loop execution. Two parts: a small independent noise per frame
-  (the tracking jitter) and one offset shared by every frame of the window (the drift: a
-  closed loop that is off is off for many steps, and a per-frame noise large enough to cover
-  millimetres of drift would drown the window's velocity). Measured: with the per-frame
-  noise alone (0.4 mm) a policy that drifted 6 mm up during a stroke slid along at that
-  height and never pressed (`experiments/diagnose_closed_loop.py`).
+- Pose: Gaussian noise on the window's input poses, not on the target: a small noise per
+  frame (the tracking jitter) and one offset shared by every frame of the window (the drift
+  of a closed loop; docs/decisions.md#pose-drift).
 - Image: a random shift (pad by edge replication, random crop; Kostrikov et al., 2020, DrQ) and
   colour jitter of brightness, hue and saturation, against camera and lighting changes between
   recording and inference. Per sample, one shift and one colour transform are drawn and
@@ -52,11 +46,7 @@ class AugmentConfig:
         units (one unit is `normalize.Normalization.pose_std_3`, ~20 mm).
       pose_drift_std: std of the in-plane (x, y) offset shared by all frames of a window,
         normalized units.
-      pose_drift_z_std: the same for the height. Smaller, why: the height decides the press,
-        the closed loop measures it well (nothing drifts it but the soft contact), and a
-        3.75 mm height drift taught the policy not to trust the height it is shown:
-        measured, a five-character policy placed over 一's start within 0.4 mm hovered
-        there at 8 mm and never pressed.
+      pose_drift_z_std: the same for the height, smaller (docs/decisions.md#pose-drift-z).
       quat_noise_std: std of the noise on the window's quaternion components before
         renormalizing (a rotation of about 2 * this per axis, in radians).
       image_shift_px: maximum shift, pixels, each axis (uniform integer in [-n, n]).

@@ -1,14 +1,8 @@
 """Which stroke the pen is on: the stroke clock and the images the policy is conditioned on.
 
-A policy with `ModelConfig.stroke_guide` is shown, instead of the whole reference glyph, the
-one stroke it is writing or about to write (`glyphs.render_stroke_guides`: the stroke alone,
-shaded from its start to its end), and its time input counts from when that stroke's turn
-began instead of from the episode's start. Why: conditioned on the whole character, a
-five-character policy wrote the first stroke and then lost the order; it went to strokes
-already written or between two (measured, `experiments/diagnose_closed_loop.py`). Global time
-says which stroke is due only while the closed loop keeps the expert's pace, and it does not
-once a stroke has gone slower. Counting strokes from the pen's own presses keeps the order
-whatever the pace. (An extension of the paper's model, which sees the whole character.)
+A `ModelConfig.stroke_guide` policy is shown the one stroke it is writing or about to write
+(`glyphs.render_stroke_guides`), and its time input counts from when that stroke's turn
+began (docs/decisions.md#stroke-guide).
 
 The count, the same in training and online
 ------------------------------------------
@@ -16,8 +10,8 @@ The count, the same in training and online
 frame t (`recordings.expert_pen_down`), online the planner's own press decision of the step
 before (the command that produced frame t). A stroke's turn ends, and the next one's begins,
 once the pen has been down for at least `INPUT_RULES.min_down_steps` steps in a row and then
-up for `INPUT_RULES.up_steps` steps in a row. The two thresholds ignore a one-step flicker of the pen head: a
-blip down while hovering must not count as a stroke written, a blip up inside a stroke must
+up for `INPUT_RULES.up_steps` steps in a row. The two thresholds ignore a one-step flicker of
+the pen head: a blip down while hovering must not count as a stroke written, a blip up inside a stroke must
 not skip the rest of it. In the 100 default demonstrations every stroke is pressed for at
 least 10 steps and the pen is up for at least 16 between two, so on the expert's flags the
 count is exactly its stroke order (tested against the expert plan's stroke ids).

@@ -39,9 +39,8 @@ class DataConfig:
       val_per_character: per character, the first this many are validation.
       val_windows: windows of the fixed validation subset scored during training.
       target: what the policy learns to predict for step t + 1: "command", the pose the
-        expert commanded (`demo.expert_command`; the policy's output is executed as a
-        command, so this is the action to imitate), or "measured", the pose the pen reached
-        (the lagging servo makes a policy trained on it crawl at ~80 % of the expert's speed).
+        expert commanded (`demo.expert_command`), or "measured", the pose the pen reached
+        (docs/decisions.md#data-target).
     """
 
     demos: str = "data/demos"

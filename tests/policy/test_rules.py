@@ -44,9 +44,11 @@ def test_default_rules_by_hand():
     pred = jnp.asarray([0.9, 0.0, 0.0095, *_turned(40.0)], jnp.float32)
     down = APPLY(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True), PRESS_Z, box)
     # Pressed: 1.5 mm down from the tip, not to the predicted height; x clipped to the box;
-    # turned 3.3 deg towards the 40 deg prediction.
+    # turned by the 3.3 deg limit towards the 40 deg prediction.
     np.testing.assert_allclose(down.target_7[:3], [0.515, 0.0, 0.010 - 0.0015], atol=1e-6)
-    np.testing.assert_allclose(down.target_7[3:], _turned(3.3), atol=1e-5)
+    t = 3.3 / 40.0  # normalized linear interpolation, by hand
+    q = (1 - t) * np.array([1.0, 0, 0, 0]) + t * _turned(40.0)
+    np.testing.assert_allclose(down.target_7[3:], q / np.linalg.norm(q), atol=1e-6)
     assert bool(down.pen_down) and bool(down.risen)
     # A predicted rise of more than 0.3 mm is a lift: after a press, held up at 6 + 1 mm.
     rise = pred.at[2].set(0.0104)
