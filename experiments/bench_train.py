@@ -49,8 +49,15 @@ from calligrax.errors import ConfigError
 from calligrax.policy import augment, loss, model, nn, normalize
 from calligrax.policy.config import ModelConfig
 from calligrax.policy.inputs import Batch
+from calligrax.train.config import resolve_config
 
-CONFIGS = {"default": ModelConfig, "full": ModelConfig.full}
+
+def _named_model(name: str) -> ModelConfig:
+    """The model of a named config (`experiments/configs/NAME.json`)."""
+    return resolve_config([name]).model
+
+
+CONFIGS = {"default": lambda: _named_model("default"), "full": lambda: _named_model("full")}
 # Dense TF32 tensor-core peaks, TFLOP/s (NVIDIA datasheets; the "with sparsity" figures
 # are twice these).
 TF32_DENSE_TFLOPS = {"H100 PCIe": 378.0, "H100": 494.7, "H200": 494.7}

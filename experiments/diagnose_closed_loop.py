@@ -12,7 +12,7 @@ pace, does it come down to the paper and press, where does it drift, and which s
 it think it is writing. At the end: the hops (steps where the planner presses but the tip is
 more than 0.5 mm above the paper after touching it in the same press: the arm's dynamics, not
 a lift) and the largest turn the planner's target orientation asks of the measured one
-(`planner.MAX_TURN` caps it).
+(`PlannerRules.max_turn_deg` caps it).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ the prediction is one the policy does not use there.
 Why it exists: the make-train policy stood still, pressed, at the start of あ's third stroke
 for 150 steps. Probed there, its motion did not change with the time, the window or the
 image; only the guide did. The decoder had learned a field over position and guide alone.
-(`ModelConfig.time_skip`, the time fed to the decoders directly, came of it, and did not
+(a switch that fed the time to the decoders directly, `removed-time-skip` in docs/decisions.md, came of it, and did not
 help.)
 """
 
@@ -60,7 +60,7 @@ def main() -> None:
     )[0]
     obs = jax.tree.map(lambda x: x[args.step], obs_T)
     clock = strokes.advance(state.clock, state.pen_down, obs.step)
-    turn = int(strokes.clock_steps(clock, obs.step, cfg.stroke_time))
+    turn = int(strokes.clock_steps(clock, obs.step))
     slot_now = int(min(int(clock.index), state.guides_SxGxG.shape[0] - 1))
 
     @jax.jit
@@ -71,7 +71,6 @@ def main() -> None:
             norm,
             dataclasses.replace(obs, image_HxWx3=image),
             view.guide_GxG,
-            state.starts_Sx2[slot],
             seconds,
             view.glimpse_GxG,
         )

@@ -189,9 +189,9 @@ def test_score_episode_against_the_expert_itself():
 
 
 def test_groups_pad_to_one_shape():
-    assert [g.tolist() for g in episodes._groups(5, None)] == [[0, 1, 2, 3, 4]]
-    assert [g.tolist() for g in episodes._groups(5, 2)] == [[0, 1], [2, 3], [4, 4]]
-    assert [g.tolist() for g in episodes._groups(4, 9)] == [[0, 1, 2, 3]]
+    assert [g.tolist() for g in episodes.rollout_groups(5, None)] == [[0, 1, 2, 3, 4]]
+    assert [g.tolist() for g in episodes.rollout_groups(5, 2)] == [[0, 1], [2, 3], [4, 4]]
+    assert [g.tolist() for g in episodes.rollout_groups(4, 9)] == [[0, 1, 2, 3]]
 
 
 def test_eval_config_is_validated():
@@ -208,7 +208,7 @@ def test_eval_config_is_validated():
 
 
 def test_nan_becomes_null():
-    out = episodes._nan_to_none({"a": float("nan"), "b": (1, np.float32(2.5)), "c": np.bool_(True)})
+    out = episodes.nan_to_none({"a": float("nan"), "b": (1, np.float32(2.5)), "c": np.bool_(True)})
     assert json.dumps(out) == '{"a": null, "b": [1, 2.5], "c": true}'
 
 
