@@ -17,7 +17,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "calligrax"
 ROOMS = ("task", "viz", "world", "data", "policy", "train", "eval")
 SHARED = ("calligrax", "calligrax._platform", "calligrax.errors", "calligrax.cli",
           "calligrax.io", "calligrax.geometry")  # fmt: skip
-ENTRIES = ("calligrax.task.expert", "calligrax.demos")
+ENTRIES = ("calligrax.expert", "calligrax.demos")
 
 
 def module_name(path: Path) -> str:

@@ -45,14 +45,10 @@ def test_flickers_neither_count_nor_skip_a_stroke():
     # 1-step lift at 8 did not end it, the third lifted step after the press at 9 does.
     np.testing.assert_array_equal(clock.index, [0] * 12 + [1] * 5)
     np.testing.assert_array_equal(clock.start_step, [0] * 12 + [12] * 5)
-    # The time inputs: since the turn began, or how long the pen has been up or down.
+    # The time input: steps since the turn began.
     steps = np.arange(len(flags))
     turn = [*range(12), 0, 1, 2, 3, 4]
-    np.testing.assert_array_equal(strokes.clock_steps(clock, steps, "turn"), turn)
-    phase = [1, 1, 1, 2, 3, 1, 2, 3, 1, 1, 1, 2, 3, 4, 1, 2, 1]
-    np.testing.assert_array_equal(strokes.clock_steps(clock, steps, "phase"), phase)
-    with pytest.raises(ConfigError, match="must be one of turn, phase"):
-        strokes.clock_steps(clock, steps, "episode")
+    np.testing.assert_array_equal(strokes.clock_steps(clock, steps), turn)
     assert strokes.count_strokes([]).index.shape == (0,)
     with pytest.raises(ConfigError, match=r"expected \(T,\)"):
         strokes.count_strokes(np.zeros((2, 3), bool))

@@ -95,7 +95,7 @@ def test_written_character_matches_kanjivg(written_hito, model):
 
 def test_cli_unknown_character_is_one_line_error():
     out = subprocess.run(
-        [sys.executable, "-m", "calligrax.task.expert", "☃", "--out", "/nonexistent/x.png"],
+        [sys.executable, "-m", "calligrax.expert", "☃", "--out", "/nonexistent/x.png"],
         capture_output=True,
         text=True,
         check=False,
