@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from calligrax.eval import agents
 from calligrax.policy import model
 from calligrax.policy.config import ModelConfig
+from calligrax.task import expert, glyphs
+from calligrax.world import scene
 
 WHOLE_GLYPH = dict(glimpse=False, stroke_guide=False, glimpse_ahead=0.0)
 """The paper's whole-glyph conditioning: the tiny models leave the default's extensions off
@@ -51,3 +56,9 @@ def random_params(cfg: ModelConfig, seed: int = 0):
     last["w"] = 0.01 * last["w"]
     last["b"] = np.array([0, 0, 0, 1, 0, 0, 0], np.float64)
     return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), params)
+
+
+@functools.cache
+def reference_plan() -> expert.Plan:
+    """The expert's nominal plan of 一 in the default writing box (what evaluation scores against)."""
+    return agents.expert_reference(scene.load_model(), glyphs.load_glyph("一"), glyphs.WritingBox())

@@ -198,35 +198,35 @@ def apply_rules(
       The target (a non-finite one replaced by the measured pose: the arm holds still), the
       press decision and `risen` after this step.
     """
+    pose_7 = pred_7
     down = pen_logit > 0
-    z = pred_7[2]
     if press_z is not None:
         if rules.rise_before_press is not None:
             risen = risen | (tip_7[2] > press_z + rules.rise_before_press)
         if rules.lift_rise is not None:
-            down = down & ~(z > tip_7[2] + rules.lift_rise)
+            down = down & ~(pose_7[2] > tip_7[2] + rules.lift_rise)
         if rules.rise_before_press is not None:
             down = down & (risen | was_down)  # a press continues, or begins from above
             risen = risen & (down | ~was_down)  # a lift: rise again before pressing
         if rules.press:
-            floor = None
-            if rules.lift_above_press is not None:
-                floor = jnp.asarray(rules.lift_above_press)
+            z_up = pose_7[2]
             if rules.rise_before_press is not None:
                 held = rules.rise_before_press + rules.rise_margin
-                floor = jnp.where(risen, floor if floor is not None else -jnp.inf, held)
-            z_up = z if floor is None else jnp.maximum(z, press_z + floor)
-            z_down = jnp.asarray(press_z, z.dtype)
+                above = -jnp.inf if rules.lift_above_press is None else rules.lift_above_press
+                z_up = jnp.maximum(z_up, press_z + jnp.where(risen, above, held))
+            elif rules.lift_above_press is not None:
+                z_up = jnp.maximum(z_up, press_z + rules.lift_above_press)
+            z_down = jnp.full_like(z_up, press_z)
             if rules.press_step is not None:
                 z_down = jnp.maximum(press_z, tip_7[2] - rules.press_step)
-            z = jnp.where(down, z_down, z_up)
-    quat_4 = pred_7[3:]
+            pose_7 = pose_7.at[2].set(jnp.where(down, z_down, z_up))
+    quat_4 = pose_7[3:]
     if rules.max_turn_deg is not None:
-        quat_4 = geometry.limit_turn(tip_7[3:], quat_4, float(np.radians(rules.max_turn_deg)))
-    trans_3 = pred_7[:3].at[2].set(z)
+        quat_4 = geometry.limit_turn(tip_7[3:], pose_7[3:], float(np.radians(rules.max_turn_deg)))
+    trans_3 = pose_7[:3]
     if box is not None:
         lo_3, hi_3 = box
-        trans_3 = jnp.clip(trans_3, jnp.minimum(lo_3, tip_7[:3]), jnp.maximum(hi_3, tip_7[:3]))
+        trans_3 = jnp.clip(pose_7[:3], jnp.minimum(lo_3, tip_7[:3]), jnp.maximum(hi_3, tip_7[:3]))
     target_7 = jnp.concatenate([trans_3, quat_4])
     target_7 = jnp.where(jnp.all(jnp.isfinite(target_7)), target_7, tip_7)
     return RuledTarget(target_7, down, risen)

@@ -10,7 +10,6 @@ own plan for the trajectory scores.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 
@@ -19,197 +18,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import WHOLE_GLYPH, random_params
+from helpers import WHOLE_GLYPH, random_params, reference_plan
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import cli
 from calligrax.errors import CheckpointError, ConfigError
-from calligrax.eval import agents, episodes
+from calligrax.eval import agents
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import EvalConfig
 from calligrax.policy import normalize
 from calligrax.policy.config import ModelConfig
-from calligrax.task import expert, glyphs, metrics
+from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint, optim
 from calligrax.train.config import DataConfig, TrainConfig
-from calligrax.viz import figures
 from calligrax.world import engine as world_engine
 from calligrax.world import render, scene
 
 BOX = glyphs.WritingBox()
 TINY_RENDER = render.RenderConfig(16, 16, shadows=False)
-
-
-# --------------------------------------------------------------------------------------------
-# Figures (no engine).
-
-
-def test_xy_plot_reads_like_the_character():
-    # A pen-down stroke 40 mm above the box centre (+x = the character's top), from the
-    # character's left (+y) to its right: row (0.5 - 0.4) * 300 = 30, columns 60 .. 240.
-    y = np.linspace(0.03, -0.03, 50)
-    xy = np.stack([np.full_like(y, 0.42 + 0.04), y], axis=1)
-    down = np.ones(50, bool)
-    down[:5] = False  # the first 5 points (columns 60 .. 76) are pen-up: not drawn
-    # A rollout 20 mm below the centre (row 0.7 * 300 = 210).
-    roll = xy - [0.06, 0.0]
-    image = figures.xy_plot(xy, down, [(roll, np.ones(50, bool))], BOX, 300)
-    assert image.shape == (300, 300, 3) and image.dtype == np.uint8
-    blue = np.all(np.abs(image.astype(int) - figures.EXPERT_RGB) < 40, axis=-1)
-    red = np.all(np.abs(image.astype(int) - figures.ROLLOUT_RGB) < 40, axis=-1)
-    rows, cols = np.nonzero(blue)
-    assert abs(rows.mean() - 30) < 1.5
-    assert 78 <= cols.min() <= 84 and 236 <= cols.max() <= 242
-    rows, cols = np.nonzero(red)
-    assert abs(rows.mean() - 210) < 1.5 and cols.min() <= 62
-    titled = figures.xy_plot(xy, down, [], BOX, 300, title="U+4E00")
-    assert titled.shape[0] > 300
-
-
-def test_pen_down_segments():
-    xy = np.arange(16.0).reshape(8, 2)
-    down = np.array([1, 1, 0, 0, 1, 0, 1, 1], bool)
-    segs = figures.pen_down_segments(xy, down)
-    assert [s[:, 0].tolist() for s in segs] == [[0, 2], [8], [12, 14]]
-    assert figures.pen_down_segments(xy, np.zeros(8, bool)) == []
-    with pytest.raises(ConfigError):
-        figures.pen_down_segments(xy, down[:3])
-
-
-def test_grid_places_tiles_row_by_row():
-    tiles = [np.full((10, 12, 3), v, np.uint8) for v in (10, 20, 30)]
-    image = figures.grid(tiles, cols=2, pad=4, frames=[None, (0, 255, 0), None])
-    # 2 columns, 2 rows of 10x12 tiles with 4 px between and around.
-    assert image.shape == (4 + 2 * 14, 4 + 2 * 16, 3)
-    assert np.all(image[4:14, 4:16] == 10)
-    assert np.all(image[8:10, 24:26] == 20)  # inside the second tile, within its frame
-    assert np.all(image[4, 20:32] == (0, 255, 0))  # its frame
-    assert np.all(image[18:28, 4:16] == 30)  # row 2, column 1
-    assert np.all(image[18:28, 20:32] == 255)  # the empty cell stays white
-    grey = figures.grid([np.zeros((5, 5), np.uint8)], cols=3, labels=["a"])
-    assert grey.ndim == 3 and grey.shape[1] == 4 + 9
-    with pytest.raises(ConfigError, match="differ in shape"):
-        figures.grid([tiles[0], np.zeros((3, 3), np.uint8)], cols=2)
-
-
-def test_save_png_keeps_rgb_order_and_grey(tmp_path):
-    rgb = np.zeros((4, 6, 3), np.uint8)
-    rgb[..., 0] = 200  # red
-    figures.save_png(tmp_path / "a.png", rgb)
-    back = cv2.imread(str(tmp_path / "a.png"), cv2.IMREAD_UNCHANGED)
-    assert back.shape == (4, 6, 3) and np.all(back[..., 2] == 200) and np.all(back[..., 0] == 0)
-    grey = np.arange(24, dtype=np.uint8).reshape(4, 6)
-    figures.save_png(tmp_path / "sub" / "g.png", grey)
-    np.testing.assert_array_equal(
-        cv2.imread(str(tmp_path / "sub" / "g.png"), cv2.IMREAD_UNCHANGED), grey
-    )
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "sub"]  # no temp files
-
-
-def test_mp4_round_trip(tmp_path):
-    path = tmp_path / "v.mp4"
-    with figures.Mp4Writer(path, 20.0, (32, 24)) as writer:
-        for k in range(6):
-            frame = np.zeros((24, 32, 3), np.uint8)
-            frame[..., 0] = 40 * k  # red ramps up
-            writer.write(frame)
-        with pytest.raises(ConfigError, match="expected uint8"):
-            writer.write(np.zeros((32, 24, 3), np.uint8))
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        frames.append(frame)
-    assert len(frames) == 6 and frames[0].shape == (24, 32, 3)
-    assert abs(float(frames[5][..., 2].mean()) - 200) < 12  # BGR on disk: red is channel 2
-    assert [p.name for p in tmp_path.iterdir()] == ["v.mp4"]
-
-
-def test_mp4_interrupted_leaves_nothing(tmp_path):
-    with pytest.raises(RuntimeError):
-        with figures.Mp4Writer(tmp_path / "v.mp4", 20.0, (16, 16)) as writer:
-            writer.write(np.zeros((16, 16, 3), np.uint8))
-            raise RuntimeError("interrupted")
-    assert list(tmp_path.iterdir()) == []
-
-
-# --------------------------------------------------------------------------------------------
-# Host-side pieces of the evaluation (no engine).
-
-
-@functools.cache
-def _reference_plan() -> expert.Plan:
-    return agents.expert_reference(scene.load_model(), glyphs.load_glyph("一"), BOX)
-
-
-def test_score_episode_against_the_expert_itself():
-    glyph = glyphs.load_glyph("一")
-    plan = _reference_plan()
-    cfg = EvalConfig(seeds=1)
-    # The reference rendering at the expert's ink width is a perfect canvas.
-    width = cfg.score.reference_width_mm / 100.0 * glyphs.KANJIVG_SIZE
-    perfect = glyphs.render_reference(glyph, 200, width)
-    paper_z = float(scene.PAPER_CENTER[2])
-    tip = plan.pose_Tx7[:, :3].copy()
-    s = episodes.score_episode(tip, perfect, glyph, plan, paper_z, cfg)
-    assert s["completion"] and s["finite"] and not s["departed"]
-    assert s["dtw_mm"] == pytest.approx(0.0, abs=1e-9)
-    assert s["first_departure_step"] == -1
-    assert s["pen_down_steps"] == plan.pen_down_T.sum()
-
-    # 6 mm sideways from step 100 on: departs exactly there (tolerance 5 mm).
-    t0 = int(np.argmax(plan.pen_down_T))
-    moved = tip.copy()
-    moved[100:, 1] += 0.006
-    assert t0 < 100
-    s = episodes.score_episode(moved, perfect, glyph, plan, paper_z, cfg)
-    assert s["first_departure_step"] == 100 and s["departed"] and s["dtw_mm"] > 0
-
-    # Starting 3 cm away (a perturbed initial pose) is not a departure: the approach is left out.
-    start = tip.copy()
-    start[:t0, 0] += 0.03
-    assert (
-        episodes.score_episode(start, perfect, glyph, plan, paper_z, cfg)["first_departure_step"]
-        == -1
-    )
-
-    # A diverged path: scored up to the first non-finite step, departed there.
-    broken = tip.copy()
-    broken[120:] = np.nan
-    s = episodes.score_episode(broken, perfect, glyph, plan, paper_z, cfg)
-    assert not s["finite"] and s["first_departure_step"] == 120
-
-    # Never touching the paper: no DTW (NaN, written as null).
-    lifted = tip + [0, 0, 0.01]
-    blank = np.full((200, 200), 255, np.uint8)
-    s = episodes.score_episode(lifted, blank, glyph, plan, paper_z, cfg)
-    assert np.isnan(s["dtw_mm"]) and not s["completion"] and s["pen_down_steps"] == 0
-
-
-def test_groups_pad_to_one_shape():
-    assert [g.tolist() for g in episodes.rollout_groups(5, None)] == [[0, 1, 2, 3, 4]]
-    assert [g.tolist() for g in episodes.rollout_groups(5, 2)] == [[0, 1], [2, 3], [4, 4]]
-    assert [g.tolist() for g in episodes.rollout_groups(4, 9)] == [[0, 1, 2, 3]]
-
-
-def test_eval_config_is_validated():
-    for bad in (
-        dict(seeds=0),
-        dict(first_seed=-1),
-        dict(batch=0),
-        dict(lighting_scale=-1.0),
-        dict(max_steps=1),
-        dict(video_size=33),
-    ):
-        with pytest.raises(ConfigError):
-            EvalConfig(**bad)
-
-
-def test_nan_becomes_null():
-    out = episodes.nan_to_none({"a": float("nan"), "b": (1, np.float32(2.5)), "c": np.bool_(True)})
-    assert json.dumps(out) == '{"a": null, "b": [1, 2.5], "c": true}'
 
 
 def test_out_dir_is_never_overwritten(tmp_path):
@@ -347,7 +173,7 @@ def test_report_layout(expert_runs):
     assert [e["seed"] for e in entry["perturbed"]["episodes"]] == [3, 4]
     assert entry["perturbed"]["episodes"][1]["canvas"] == "canvases/04e00/perturbed/4.png"
     assert report["conditions"]["nominal"] == {"lighting_scale": 0.0, "pose_scale": 0.0}
-    assert entry["episode_steps"] == int(np.ceil(1.25 * _reference_plan().num_steps))
+    assert entry["episode_steps"] == int(np.ceil(1.25 * reference_plan().num_steps))
     md = (out / "REPORT.md").read_text()
     assert "| 一 (U+4E00) | nominal (identical) | 2/2 | 1.00 | [0.34, 1.00] |" in md
     # Wall times only in timing.json.

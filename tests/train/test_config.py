@@ -1,0 +1,114 @@
+"""The training config: JSON round trip, typed overrides, named configs, removed fields."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax.errors import ConfigError
+from calligrax.policy.config import ModelConfig
+from calligrax.train.config import (
+    TrainConfig,
+    apply_overrides,
+    available_configs,
+    config_from_dict,
+    config_to_dict,
+    parse_override,
+    resolve_config,
+)
+
+# ------------------------------------------------------------------------------------- config
+
+
+def test_config_round_trip_through_json():
+    cfg = resolve_config(["full"], ["model.window=4", "augment.pose=false", "name=x"])
+    d = json.loads(json.dumps(config_to_dict(cfg)))
+    assert config_from_dict(d) == cfg
+    assert cfg.model.window == 4 and cfg.augment.pose is False and cfg.name == "x"
+    assert cfg.model.channels == (32, 64, 128, 256)
+
+
+def test_overrides_parse_with_the_field_type():
+    cfg = apply_overrides(
+        TrainConfig(),
+        "model.latent_dim=32",
+        "model.channels=4,8",
+        "model.glyph_channels=[2, 4, 8]",
+        "optim.lr=2e-4",
+        "model.bidirectional=0",
+        "data.characters=永",
+    )
+    assert cfg.model.latent_dim == 32 and cfg.model.channels == (4, 8)
+    assert cfg.model.glyph_channels == (2, 4, 8)
+    assert cfg.optim.lr == 2e-4 and cfg.model.bidirectional is False
+    assert cfg.data.characters == "永"
+    assert TrainConfig().model.latent_dim == ModelConfig().latent_dim  # untouched
+
+
+def test_bad_overrides_name_the_field():
+    base = TrainConfig()
+    with pytest.raises(ConfigError, match=r"'model\.latnt_dim'.*latent_dim"):
+        apply_overrides(base, "model.latnt_dim=3")
+    with pytest.raises(ConfigError, match=r"'stepz'.*steps"):
+        apply_overrides(base, "stepz=3")
+    with pytest.raises(ConfigError, match=r"model\.latent_dim='abc': expected an int"):
+        apply_overrides(base, "model.latent_dim=abc")
+    with pytest.raises(ConfigError, match=r"augment\.pose='maybe': expected true or false"):
+        apply_overrides(base, "augment.pose=maybe")
+    with pytest.raises(ConfigError, match=r"model is a section"):
+        apply_overrides(base, "model=3")
+    with pytest.raises(ConfigError, match=r"encoder='vit'.*fpn"):
+        apply_overrides(base, "model.encoder=vit")
+    with pytest.raises(ConfigError, match="field=value"):
+        parse_override("steps")
+    with pytest.raises(ConfigError, match=r"unknown config 'nope'.*ablation_no_vae.*default.*full"):
+        resolve_config(["nope"])
+
+
+def test_named_configs_are_the_paper_ablations():
+    names = set(available_configs())
+    assert {"default", "full", "ablation_uni_lstm", "ablation_no_vae", "ablation_resnet",
+            "ablation_no_image_aug", "ablation_no_pose_aug"} <= names  # fmt: skip
+    default = resolve_config(["default"])
+    assert dataclasses.replace(default, name="x") == dataclasses.replace(TrainConfig(), name="x")
+    # One default: TrainConfig's model is ModelConfig(); the paper's model is a named config.
+    assert default.model == ModelConfig()
+    assert resolve_config(["paper"]).model == dataclasses.replace(
+        ModelConfig(), window=8, glimpse=False, stroke_guide=False, glimpse_ahead=0.0
+    )
+    full = resolve_config(["full"]).model
+    assert full.channels == (32, 64, 128, 256) and full.blocks_per_stage == 2
+    assert full.glimpse and full.stroke_guide and full.glimpse_ahead == 12.0
+    expect = {
+        "ablation_uni_lstm": ("model", "bidirectional", False),
+        "ablation_no_vae": ("model", "variational", False),
+        "ablation_resnet": ("model", "encoder", "resnet"),
+        "ablation_no_image_aug": ("augment", "image", False),
+        "ablation_no_pose_aug": ("augment", "pose", False),
+    }
+    for name, (section, field, value) in expect.items():
+        cfg = resolve_config([name])
+        assert getattr(getattr(cfg, section), field) == value, name
+        assert cfg.name == name
+        # Nothing else differs from the default but the ablated section (and the name).
+        for other in ("data", "model", "loss", "augment", "optim"):
+            if other != section and not (name == "ablation_no_vae" and other == "loss"):
+                assert getattr(cfg, other) == getattr(default, other), (name, other)
+    assert resolve_config(["ablation_no_vae"]).loss.kl == 0.0
+    stacked = resolve_config(["full", "ablation_uni_lstm"])
+    assert stacked.name == "full+ablation_uni_lstm" and not stacked.model.bidirectional
+    assert stacked.model.lstm_hidden == full.lstm_hidden
+
+
+def test_removed_fields_load_at_their_off_value_and_are_refused_otherwise():
+    saved = config_to_dict(TrainConfig())
+    old = {**saved, "model": {**saved["model"], "stroke_start": False, "stroke_time": "turn",
+                              "time_skip": False},
+           "augment": {**saved["augment"], "pose_drift_along": 1.0}}  # fmt: skip
+    assert config_from_dict(old) == TrainConfig()
+    on = {**saved, "model": {**saved["model"], "time_skip": True}}
+    with pytest.raises(ConfigError, match=r"model.time_skip=True was removed .*removed-time-skip"):
+        config_from_dict(on)

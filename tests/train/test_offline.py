@@ -1,0 +1,55 @@
+"""Offline errors: the sign-invariant angle and the evaluator against the loss's definitions."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tiny_train import tiny_config
+
+import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import geometry
+from calligrax.policy import loss, model
+from calligrax.train import dataset as train_dataset
+from calligrax.train import offline
+
+# ----------------------------------------------------------------------------------- offline
+
+
+def test_rotation_angle_is_sign_invariant():
+    angles = np.radians([0.0, 0.5, 10.0, 90.0, 179.0])
+    q = np.stack([np.cos(angles / 2), 0 * angles, 0 * angles, np.sin(angles / 2)], axis=1)
+    ident = np.tile([1.0, 0, 0, 0], (len(angles), 1))
+    got = jax.jit(geometry.rotation_angle_deg)(
+        jnp.asarray(q, jnp.float32), jnp.asarray(ident, jnp.float32)
+    )
+    np.testing.assert_allclose(got, np.degrees(angles), atol=2e-3)
+    flipped = geometry.rotation_angle_deg(
+        jnp.asarray(-q, jnp.float32), jnp.asarray(ident, jnp.float32)
+    )
+    np.testing.assert_allclose(flipped, got, atol=1e-5)
+
+
+def test_evaluator_agrees_with_the_loss_definitions(demos_dir, dataset, straight):
+    cfg = tiny_config(demos_dir)
+    evaluator = offline.Evaluator(cfg, dataset, chunk=4)
+    t = dataset.val_idx_V[:7]  # not a multiple of the chunk (4): padding must not leak in
+    e = evaluator.per_window(straight.state.params, t)
+
+    @jax.jit
+    def reference(params, t):
+        batch = train_dataset.gather_batch(dataset.device, t, cfg.model.window)
+        return batch, model.policy_apply(params, cfg.model, batch, None, train=False)
+
+    batch, out = reference(straight.state.params, jnp.asarray(t))
+    terms = loss.pose_errors(out["next_pose_Bx7"], batch.next_pose_Bx7)
+    for k, v in terms.items():
+        np.testing.assert_allclose(e[k].mean(), v, rtol=1e-5)
+    np.testing.assert_allclose(
+        e["mse_image"].mean(),
+        jnp.mean((out["next_image_BxHxWx3"] - batch.next_image_BxHxWx3) ** 2),
+        rtol=1e-5,
+    )
+    # Translation error in mm, by hand: de-normalize with the std and compare.
+    d = (out["next_pose_Bx7"][:, :3] - batch.next_pose_Bx7[:, :3]) * dataset.norm.pose_std_3
+    np.testing.assert_allclose(e["trans_err_mm"], 1e3 * np.linalg.norm(d, axis=1), rtol=1e-4)

@@ -1,0 +1,117 @@
+"""Training: config, data windows, the jitted step (compiles once), NaN guard, exact resume,
+run folders, the offline report and the loss-curve PNG, on a tiny model and tiny fake data."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import jax
+import numpy as np
+import pytest
+from tiny_train import CHARS, T, tiny_config
+
+import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import cli
+from calligrax.errors import CheckpointError, ConfigError
+from calligrax.train import checkpoint
+from calligrax.train import run as train_run
+from calligrax.train.config import (
+    config_to_dict,
+)
+
+# ---------------------------------------------------------------------------- run and resume
+
+
+def test_run_writes_its_folder(straight):
+    run_dir = straight.run_dir
+    assert straight.trace_count <= 1 and straight.step == 6
+    assert json.loads((run_dir / "config.json").read_text())["name"] == "tiny"
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if r["split"] == "train"] == [1, 2, 3, 4, 5, 6]
+    assert [r["step"] for r in records if r["split"] == "val"] == [3, 6]
+    assert [p.name for p in checkpoint.list_checkpoints(run_dir)] == [
+        "ckpt_00000003",
+        "ckpt_00000006",
+    ]
+    png = cv2.imread(str(run_dir / "loss_curves.png"))
+    assert png is not None and png.shape[0] > 100 and png.std() > 0
+
+
+def test_report_per_character(straight):
+    report = json.loads((straight.run_dir / "report.json").read_text())
+    for split in ("val", "train"):
+        rows = report["offline"][split]
+        assert set(rows) == {*CHARS, "all"}
+        for row in rows.values():
+            assert row["windows"] > 0
+            assert row["trans_rmse_mm"] > 0 and 0 <= row["rot_err_deg"] < 180
+            assert 0 < row["image_mse"] < 1
+    # One validation demo per character, T - 1 windows each.
+    assert report["offline"]["val"]["一"]["windows"] == T - 1
+    assert report["offline"]["val"]["all"]["windows"] == 2 * (T - 1)
+    md = (straight.run_dir / "REPORT.md").read_text()
+    assert "| 一 |" in md and "| 人 |" in md and "translation RMSE [mm]" in md
+
+
+def test_resume_is_bit_identical(demos_dir, dataset, straight, tmp_path):
+    cfg = tiny_config(demos_dir)
+    first = train_run.run(cfg, tmp_path / "r", stop_at=3, progress=False, dataset=dataset)
+    assert first.step == 3 and first.report is None
+    resumed = train_run.run(cfg, resume=tmp_path / "r", progress=False, dataset=dataset)
+    assert resumed.step == 6
+    a = jax.tree.leaves(jax.device_get(straight.state.params))
+    b = jax.tree.leaves(jax.device_get(resumed.state.params))
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    opt_a = jax.tree.leaves(jax.device_get(straight.state.opt_state))
+    opt_b = jax.tree.leaves(jax.device_get(resumed.state.opt_state))
+    for x, y in zip(opt_a, opt_b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+    def train_losses(run_dir):
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+        return [(r["step"], r["loss"]) for r in map(json.loads, lines) if r["split"] == "train"]
+
+    assert train_losses(tmp_path / "r") == train_losses(straight.run_dir)
+
+
+def test_resume_with_another_model_is_refused(demos_dir, dataset, straight):
+    cfg = tiny_config(demos_dir, a="model.latent_dim=6", b="model.window=2")
+    with pytest.raises(
+        CheckpointError, match=r"model\.latent_dim=4 \(expected 6\).*model\.window=3"
+    ):
+        train_run.run(cfg, resume=straight.run_dir, progress=False, dataset=dataset)
+
+
+def test_existing_run_folder_is_refused(demos_dir, dataset, tmp_path):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match=r"not empty: pass --overwrite.*--resume"):
+        train_run.run(tiny_config(demos_dir), tmp_path / "r", progress=False, dataset=dataset)
+    assert (tmp_path / "r" / "notes.txt").read_text() == "mine"
+
+
+def test_cli_errors_are_one_line(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.run_main(train_run.main, ["--config", "nope"])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: unknown config 'nope'") and err.count("\n") == 1
+    with pytest.raises(ConfigError, match="drop --config"):
+        train_run.main(["--resume", "runs/x", "--config", "full"])
+
+
+def test_cli_trains_from_a_config_file_and_refuses_a_finished_resume(
+    demos_dir, straight, tmp_path, capsys
+):
+    # The tiny config as a config file (same step config as `straight`: no new compile).
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(config_to_dict(tiny_config(demos_dir))))
+    out = tmp_path / "cli_run"
+    assert train_run.main(["--config", str(path), "--out", str(out), "--no-progress"]) == 0
+    stdout = capsys.readouterr().out
+    assert f"run folder: {out}" in stdout and "val: translation RMSE" in stdout
+    assert (out / "report.json").is_file()
+    with pytest.raises(ConfigError, match=r"at step 6 >= steps=6: pass --steps N with N > 6"):
+        train_run.main(["--resume", str(out), "--no-progress"])
