@@ -17,11 +17,11 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 import cv2
 import numpy as np
 
+from calligrax import io
 from calligrax.cli import ArgumentParser
 from calligrax.data.demo import Demo
 from calligrax.data.folders import check_dir, file_codepoint, list_demos
@@ -102,9 +102,7 @@ def make_sheet(
     Returns:
       (number of characters, number of demonstrations drawn).
     """
-    out = Path(out)
-    if out.suffix.lower() != ".png":
-        raise ConfigError(f"--out {out}: expected a .png file name")
+    out = io.check_output_file(out, "--out", ".png")
     if per_character < 1:
         raise ConfigError(f"--per-character {per_character}: expected >= 1")
     if cell < 8:

@@ -29,7 +29,9 @@ def file_codepoint(path: str | os.PathLike) -> int | None:
     return int(match.group(1), 16) if match else None
 
 
-def _read_checked(path: Path) -> Demo:
+def read_checked(path: str | os.PathLike) -> Demo:
+    """`read_demo`, and the character inside must be the one its file name encodes."""
+    path = Path(path)
     demo = read_demo(path)
     codepoint = file_codepoint(path)
     if codepoint is not None and codepoint != ord(demo.char):
@@ -76,7 +78,7 @@ def read_dir(directory: str | os.PathLike, characters: Iterable[str] | None = No
       RecordingError: see `list_demos` and `read_demo`; also when a file's name and the
         character it holds disagree.
     """
-    return [_read_checked(p) for p in list_demos(directory, characters)]
+    return [read_checked(p) for p in list_demos(directory, characters)]
 
 
 def _kib(n_bytes: int) -> str:
@@ -108,7 +110,7 @@ def check_dir(directory: str | os.PathLike, progress: bool = False) -> list[str]
         file=sys.stderr,
         leave=False,
     ):
-        demo = _read_checked(path)
+        demo = read_checked(path)
         n_bytes = path.stat().st_size
         steps += demo.steps
         size += n_bytes

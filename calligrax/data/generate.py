@@ -22,7 +22,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import calligrax
-from calligrax import cli
+from calligrax import cli, io
 from calligrax.data import demo as data_demo
 from calligrax.data import recordings
 from calligrax.errors import ConfigError, RecordingError
@@ -66,9 +66,10 @@ def generate(
     if per_character < 1:
         raise ConfigError(f"--per-character {per_character}: must be at least 1")
     chars = list(dict.fromkeys(characters))  # unique, in order
+    if not chars:
+        raise ConfigError("--characters is empty: give one or more characters, e.g. 一人")
     glyph_of = {c: glyphs.load_glyph(c) for c in chars}  # fails early on an unknown character
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = io.check_writable_dir(out, "--out")
     model = engine.model if engine is not None else scene.load_model()
     start_tip = cell.home_tip(model)
     paper_z = cell.paper_z(model)

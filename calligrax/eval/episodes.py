@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calligrax.eval.config import EvalConfig
+from calligrax.eval.config import CONDITIONS, EvalConfig
 from calligrax.task import expert, glyphs, metrics
+from calligrax.viz import figures
 from calligrax.world import engine as world_engine
-from calligrax.world import perturb
+from calligrax.world import ink, perturb
 
 # Per-episode fields of report.json that are not scores (left out of the aggregates).
 EPISODE_INFO = ("seed", "canvas", "paper_offset_mm")
@@ -106,3 +108,62 @@ def rollout_groups(n: int, batch: int | None) -> list[np.ndarray]:
         idx = np.arange(start, min(start + size, n))
         groups.append(np.concatenate([idx, np.full(size - len(idx), idx[-1])]))
     return groups
+
+
+def score_character(
+    out: Path,
+    glyph: glyphs.Glyph,
+    reference: expert.Plan,
+    n_steps: int,
+    tip_BxTx3: np.ndarray,
+    canvas_BxHxW: np.ndarray,
+    papers: tuple[np.ndarray, np.ndarray, np.ndarray],
+    ink_cfg: ink.InkConfig,
+    cfg: EvalConfig,
+) -> tuple[dict, dict[int, np.ndarray]]:
+    """Scores the 2N episodes of one character (N nominal, then N perturbed).
+
+    Writes each final writing box to `out/canvases/<codepoint>/<condition>/<seed>.png`.
+
+    Args:
+      papers: (paper_offset_Bx3, paper_xy_Bx2, paper_z_B) of the episodes, world m.
+
+    Returns:
+      (the character's report.json entry, the writing-box images by episode index).
+    """
+    paper_offset_Bx3, paper_xy_Bx2, paper_z_B = papers
+    n = cfg.seeds
+    seeds = range(cfg.first_seed, cfg.first_seed + n)
+    cp = f"{ord(glyph.char):05x}"
+    entry: dict[str, Any] = {"codepoint": cp, "strokes": glyph.num_strokes,
+                             "episode_steps": n_steps, "expert_steps": reference.num_steps}  # fmt: skip
+    boxes = {}
+    for ci, cond in enumerate(CONDITIONS):
+        episodes = []
+        for k, seed in enumerate(seeds):
+            b = ci * n + k
+            canvas = np.nan_to_num(canvas_BxHxW[b], nan=0.0, posinf=1.0, neginf=0.0)
+            box_img = ink.box_image(
+                canvas, cfg.box.center_xy, cfg.box.size, tuple(paper_xy_Bx2[b]), ink_cfg
+            )
+            boxes[b] = box_img
+            rel = f"canvases/{cp}/{cond}/{seed}.png"
+            figures.save_png(out / rel, box_img)
+            scores = score_episode(
+                tip_BxTx3[b], box_img, glyph, reference, float(paper_z_B[b]), cfg
+            )
+            episodes.append(
+                {
+                    "seed": seed,
+                    "canvas": rel,
+                    "paper_offset_mm": [round(1e3 * v, 6) for v in paper_offset_Bx3[b]],
+                    **scores,
+                }
+            )
+        score_dicts = [{k: v for k, v in e.items() if k not in EPISODE_INFO} for e in episodes]
+        entry[cond] = {"summary": metrics.aggregate(score_dicts), "episodes": episodes}
+    entry["nominal_identical"] = bool(
+        all(np.array_equal(canvas_BxHxW[k], canvas_BxHxW[0]) for k in range(n))
+        and all(np.array_equal(tip_BxTx3[k], tip_BxTx3[0]) for k in range(n))
+    )
+    return entry, boxes

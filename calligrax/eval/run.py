@@ -101,7 +101,7 @@ from calligrax.eval.episodes import (
     episode_perturbations,
     nan_to_none,
     rollout_groups,
-    score_episode,
+    score_character,
 )
 from calligrax.eval.report import (
     character_figures,
@@ -116,7 +116,7 @@ from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.viz import figures
-from calligrax.world import cell, ink, render, scene
+from calligrax.world import cell, render, scene
 from calligrax.world import engine as world_engine
 
 
@@ -195,17 +195,60 @@ def check_compatible(
     return "".join(dict.fromkeys(characters))
 
 
+OUT_HINT = "choose a new folder (reports are never overwritten)"
+
+
 def prepare_out_dir(out: str | Path) -> Path:
-    """Creates the report folder; refuses a file or a non-empty folder (`ConfigError`)."""
-    return io.prepare_dir(out, "--out", "choose a new folder (reports are never overwritten)")
+    """Checks, changing nothing, that the report folder may be written (`ConfigError` if not)."""
+    return io.check_output_dir(out, "--out", "eval", OUT_HINT)
 
 
 # --------------------------------------------------------------------------------------------
 # The evaluation.
 
 
-def _codepoint(char: str) -> str:
-    return f"{ord(char):05x}"
+def rollout_character(
+    engine: world_engine.Engine,
+    agent: Agent,
+    char: str,
+    n_steps: int,
+    pert_all,
+    groups: list[np.ndarray],
+    video_idx: list[int],
+    timing: dict,
+    progress: bool,
+) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
+    """Every episode of one character, in batched rollouts of the same shape.
+
+    Returns:
+      (tip_BxTx3, canvas_BxHxW, qpos of the video episodes by index); each rollout's timing
+      is appended to timing["rollouts"].
+    """
+    n = len(pert_all.paper_offset_3)
+    tip_BxTx3 = np.empty((n, n_steps, 3), np.float32)
+    canvas_BxHxW = np.empty((n, engine.cfg.ink.size, engine.cfg.ink.size), np.float32)
+    qpos_video = {}
+    for idx in groups:
+        pert = jax.tree.map(lambda x, idx=idx: x[idx], pert_all)
+        state = agent.initial_state(char, len(idx))
+        result = engine.rollout(agent.planner, state, pert, n_steps, progress=progress)
+        tip_BxTx3[idx] = result.pose_BxTx7[:, :, :3]
+        canvas_BxHxW[idx] = result.canvas_BxHxW
+        for j, b in enumerate(idx):
+            if b in video_idx:
+                qpos_video[int(b)] = result.qpos_BxTx7[j]
+        timing["rollouts"].append(
+            {
+                "character": char,
+                "episodes": len(idx),
+                "steps": n_steps,
+                "seconds": result.seconds,
+                "ik_seconds": result.ik_seconds,
+                "env_steps_per_s": len(idx) * (n_steps - 1) / result.seconds,
+            }
+        )
+
+    return tip_BxTx3, canvas_BxHxW, qpos_video
 
 
 def evaluate(
@@ -241,173 +284,129 @@ def evaluate(
     if not chars:
         raise ConfigError("no characters to evaluate: give one or more, e.g. 一人")
     glyph_of = {c: glyphs.load_glyph(c) for c in chars}  # fails early on an unknown character
-    out = prepare_out_dir(out_dir)
-    mj_model = engine.model
-    ids = engine.ids
-    nominal_paper_xyz = np.asarray(mj_model.body_pos[ids.paper_body], np.float64)
-    paper_z0 = cell.paper_z(mj_model)
-    n = cfg.seeds
-    seeds = list(range(cfg.first_seed, cfg.first_seed + n))
-    pert_all = episode_perturbations(engine, cfg)
-    paper_offset_Bx3 = np.asarray(pert_all.paper_offset_3, np.float64)
-    paper_xy_Bx2 = nominal_paper_xyz[:2] + paper_offset_Bx3[:, :2]
-    paper_z_B = paper_z0 + paper_offset_Bx3[:, 2]
-    groups = rollout_groups(2 * n, cfg.batch)
-    video_idx = [0, *range(n, n + min(cfg.video_seeds, n))]
-    video_labels = ["nominal", *(f"perturbed seed {s}" for s in seeds[: len(video_idx) - 1])]
+    out = Path(out_dir)
+    lock = io.claim_dir(out, "--out", "eval", OUT_HINT)  # written before any rollout
+    try:
+        mj_model = engine.model
+        ids = engine.ids
+        nominal_paper_xyz = np.asarray(mj_model.body_pos[ids.paper_body], np.float64)
+        paper_z0 = cell.paper_z(mj_model)
+        n = cfg.seeds
+        seeds = list(range(cfg.first_seed, cfg.first_seed + n))
+        pert_all = episode_perturbations(engine, cfg)
+        paper_offset_Bx3 = np.asarray(pert_all.paper_offset_3, np.float64)
+        paper_xy_Bx2 = nominal_paper_xyz[:2] + paper_offset_Bx3[:, :2]
+        paper_z_B = paper_z0 + paper_offset_Bx3[:, 2]
+        groups = rollout_groups(2 * n, cfg.batch)
+        video_idx = [0, *range(n, n + min(cfg.video_seeds, n))]
+        video_labels = ["nominal", *(f"perturbed seed {s}" for s in seeds[: len(video_idx) - 1])]
 
-    timing: dict[str, Any] = {"rollouts": [], "device": str(jax.devices()[0].device_kind)}
-    per_char: dict[str, dict] = {}
-    plots: dict[str, list[np.ndarray]] = {c: [] for c in CONDITIONS}
-    grid_rows: list[np.ndarray] = []
-    video_parts = []
-    t_score = t_fig = 0.0
+        timing: dict[str, Any] = {"rollouts": [], "device": str(jax.devices()[0].device_kind)}
+        per_char: dict[str, dict] = {}
+        plots: dict[str, list[np.ndarray]] = {c: [] for c in CONDITIONS}
+        grid_rows: list[np.ndarray] = []
+        video_parts = []
+        t_score = t_fig = 0.0
 
-    for char in chars:
-        glyph = glyph_of[char]
-        cp = _codepoint(char)
-        reference = expert_reference(mj_model, glyph, cfg.box)
-        n_steps = math.ceil(cfg.episode_factor * reference.num_steps)
-        if cfg.max_steps is not None:
-            n_steps = min(n_steps, cfg.max_steps)
-        if progress:
-            print(
-                f"{char} (U+{ord(char):04X}): {2 * n} episodes of {n_steps} control steps in "
-                f"{len(groups)} rollout(s) of {len(groups[0])}",
-                file=sys.stderr,
-            )
-        tip_BxTx3 = np.empty((2 * n, n_steps, 3), np.float32)
-        canvas_BxHxW = np.empty((2 * n, engine.cfg.ink.size, engine.cfg.ink.size), np.float32)
-        qpos_video = {}
-        for idx in groups:
-            pert = jax.tree.map(lambda x, idx=idx: x[idx], pert_all)
-            state = agent.initial_state(char, len(idx))
-            result = engine.rollout(agent.planner, state, pert, n_steps, progress=progress)
-            tip_BxTx3[idx] = result.pose_BxTx7[:, :, :3]
-            canvas_BxHxW[idx] = result.canvas_BxHxW
-            for j, b in enumerate(idx):
-                if b in video_idx:
-                    qpos_video[int(b)] = result.qpos_BxTx7[j]
-            timing["rollouts"].append(
-                {
-                    "character": char,
-                    "episodes": len(idx),
-                    "steps": n_steps,
-                    "seconds": result.seconds,
-                    "ik_seconds": result.ik_seconds,
-                    "env_steps_per_s": len(idx) * (n_steps - 1) / result.seconds,
-                }
+        for char in chars:
+            glyph = glyph_of[char]
+            reference = expert_reference(mj_model, glyph, cfg.box)
+            n_steps = math.ceil(cfg.episode_factor * reference.num_steps)
+            if cfg.max_steps is not None:
+                n_steps = min(n_steps, cfg.max_steps)
+            if progress:
+                print(
+                    f"{char} (U+{ord(char):04X}): {2 * n} episodes of {n_steps} control steps in "
+                    f"{len(groups)} rollout(s) of {len(groups[0])}",
+                    file=sys.stderr,
+                )
+            tip_BxTx3, canvas_BxHxW, qpos_video = rollout_character(
+                engine, agent, char, n_steps, pert_all, groups, video_idx, timing, progress
             )
 
-        t0 = time.perf_counter()
-        entry: dict[str, Any] = {"codepoint": cp, "strokes": glyph.num_strokes,
-                                 "episode_steps": n_steps, "expert_steps": reference.num_steps}  # fmt: skip
-        boxes = {}
-        for ci, cond in enumerate(CONDITIONS):
-            episodes = []
-            for k, seed in enumerate(seeds):
-                b = ci * n + k
-                canvas = np.nan_to_num(canvas_BxHxW[b], nan=0.0, posinf=1.0, neginf=0.0)
-                box_img = ink.box_image(
-                    canvas, cfg.box.center_xy, cfg.box.size, tuple(paper_xy_Bx2[b]),
-                    engine.cfg.ink,
-                )  # fmt: skip
-                boxes[b] = box_img
-                rel = f"canvases/{cp}/{cond}/{seed}.png"
-                figures.save_png(out / rel, box_img)
-                scores = score_episode(
-                    tip_BxTx3[b], box_img, glyph, reference, float(paper_z_B[b]), cfg
+            t0 = time.perf_counter()
+            entry, boxes = score_character(
+                out, glyph, reference, n_steps, tip_BxTx3, canvas_BxHxW,
+                (paper_offset_Bx3, paper_xy_Bx2, paper_z_B), engine.cfg.ink, cfg,
+            )  # fmt: skip
+            per_char[char] = entry
+            t_score += time.perf_counter() - t0
+
+            t0 = time.perf_counter()
+            plot_row, grid_row = character_figures(
+                out, char, glyph, reference, entry, tip_BxTx3, paper_z_B, boxes, cfg, n
+            )
+            for ci, cond in enumerate(CONDITIONS):
+                plots[cond].append(plot_row[ci])
+            grid_rows.append(grid_row)
+            t_fig += time.perf_counter() - t0
+            if cfg.video:
+                video_parts.append(
+                    (
+                        char,
+                        jax.tree.map(lambda x: x[np.asarray(video_idx)], pert_all),
+                        np.stack([qpos_video[b] for b in video_idx]),
+                        tip_BxTx3[video_idx],
+                        canvas_BxHxW[video_idx],
+                        paper_xy_Bx2[video_idx],
+                    )
                 )
-                episodes.append(
-                    {
-                        "seed": seed,
-                        "canvas": rel,
-                        "paper_offset_mm": [round(1e3 * v, 6) for v in paper_offset_Bx3[b]],
-                        **scores,
-                    }
-                )
-            score_dicts = [{k: v for k, v in e.items() if k not in EPISODE_INFO} for e in episodes]
-            entry[cond] = {"summary": metrics.aggregate(score_dicts), "episodes": episodes}
-        entry["nominal_identical"] = bool(
-            all(np.array_equal(canvas_BxHxW[k], canvas_BxHxW[0]) for k in range(n))
-            and all(np.array_equal(tip_BxTx3[k], tip_BxTx3[0]) for k in range(n))
-        )
-        per_char[char] = entry
-        t_score += time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        plot_row, grid_row = character_figures(
-            out, char, glyph, reference, entry, tip_BxTx3, paper_z_B, boxes, cfg, n
+        figures.save_png(
+            out / "figures" / "xy.png",
+            figures.vstack([figures.hstack(plots[c], pad=6) for c in CONDITIONS], pad=6),
         )
-        for ci, cond in enumerate(CONDITIONS):
-            plots[cond].append(plot_row[ci])
-        grid_rows.append(grid_row)
+        figures.save_png(out / "figures" / "canvases.png", figures.vstack(grid_rows, pad=6))
         t_fig += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
         if cfg.video:
-            video_parts.append(
-                (
-                    char,
-                    jax.tree.map(lambda x: x[np.asarray(video_idx)], pert_all),
-                    np.stack([qpos_video[b] for b in video_idx]),
-                    tip_BxTx3[video_idx],
-                    canvas_BxHxW[video_idx],
-                    paper_xy_Bx2[video_idx],
-                )
-            )
+            write_video(out / "rollouts.mp4", engine, cfg, video_parts, video_labels)
+            timing["video_s"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    figures.save_png(
-        out / "figures" / "xy.png",
-        figures.vstack([figures.hstack(plots[c], pad=6) for c in CONDITIONS], pad=6),
-    )
-    figures.save_png(out / "figures" / "canvases.png", figures.vstack(grid_rows, pad=6))
-    t_fig += time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    if cfg.video:
-        write_video(out / "rollouts.mp4", engine, cfg, video_parts, video_labels)
-        timing["video_s"] = time.perf_counter() - t0
-
-    report = nan_to_none(
-        {
-            "calligrax_version": calligrax.__version__,
-            "agent": agent.name,
-            "source": source or {},
-            "characters": "".join(chars),
-            "seeds": seeds,
-            "conditions": {
-                "nominal": {"lighting_scale": 0.0, "pose_scale": 0.0},
-                "perturbed": {
-                    "lighting_scale": float(cfg.lighting_scale),
-                    "pose_scale": float(cfg.pose_scale),
+        report = nan_to_none(
+            {
+                "calligrax_version": calligrax.__version__,
+                "agent": agent.name,
+                "source": source or {},
+                "characters": "".join(chars),
+                "seeds": seeds,
+                "conditions": {
+                    "nominal": {"lighting_scale": 0.0, "pose_scale": 0.0},
+                    "perturbed": {
+                        "lighting_scale": float(cfg.lighting_scale),
+                        "pose_scale": float(cfg.pose_scale),
+                    },
                 },
-            },
-            "config": config_dict(cfg),
-            "rules": agent.rules,
-            "rollout": {
-                "control_hz": engine.cfg.control_hz,
-                "image_size": [engine.cfg.render.height, engine.cfg.render.width],
-                "batch": len(groups[0]),
-            },
-            "summary": {
-                cond: metrics.aggregate(
-                    [
-                        {k: v for k, v in e.items() if k not in EPISODE_INFO}
-                        for c in chars
-                        for e in per_char[c][cond]["episodes"]
-                    ]
-                )
-                for cond in CONDITIONS
-            },
-            "distribution_shift": shift_table(chars, per_char, offline),
-            "per_character": per_char,
-        }
-    )
-    io.write_json(out / "report.json", report)
-    io.write_text_atomic(out / "REPORT.md", report_markdown(report, offline))
-    timing.update(scoring_s=t_score, figures_s=t_fig, total_s=time.perf_counter() - t_start)
-    io.write_json(out / "timing.json", timing)
-    return EvalResult(report=report, timing=timing, out_dir=out)
+                "config": config_dict(cfg),
+                "rules": agent.rules,
+                "rollout": {
+                    "control_hz": engine.cfg.control_hz,
+                    "image_size": [engine.cfg.render.height, engine.cfg.render.width],
+                    "batch": len(groups[0]),
+                },
+                "summary": {
+                    cond: metrics.aggregate(
+                        [
+                            {k: v for k, v in e.items() if k not in EPISODE_INFO}
+                            for c in chars
+                            for e in per_char[c][cond]["episodes"]
+                        ]
+                    )
+                    for cond in CONDITIONS
+                },
+                "distribution_shift": shift_table(chars, per_char, offline),
+                "per_character": per_char,
+            }
+        )
+        io.write_json(out / "report.json", report)
+        io.write_text_atomic(out / "REPORT.md", report_markdown(report, offline))
+        timing.update(scoring_s=t_score, figures_s=t_fig, total_s=time.perf_counter() - t_start)
+        io.write_json(out / "timing.json", timing)
+        return EvalResult(report=report, timing=timing, out_dir=out)
+    finally:
+        lock.release()
 
 
 def evaluate_checkpoint(

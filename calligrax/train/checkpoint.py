@@ -62,6 +62,8 @@ class Checkpoint:
       config: the `TrainConfig` it was trained with.
       norm: the normalization of its training data.
       version: calligrax version that wrote it.
+      log_window: the metrics of the steps since the last metrics.jsonl record ({"sums":
+        per-term sums, "count": steps}), so that a resume logs what the run would have.
     """
 
     path: Path
@@ -72,6 +74,7 @@ class Checkpoint:
     config: Any
     norm: normalize.Normalization
     version: str
+    log_window: dict = dataclasses.field(default_factory=lambda: {"sums": {}, "count": 0})
 
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
@@ -137,6 +140,7 @@ def save_checkpoint(
     key: jax.Array,
     config: Any,
     norm: normalize.Normalization,
+    log_window: dict | None = None,
 ) -> Path:
     """Writes `run_dir/ckpt_<step>` atomically (replacing one of the same step) and returns it.
 
@@ -147,6 +151,7 @@ def save_checkpoint(
       key: the training PRNG key (a typed key array).
       config: the `TrainConfig`.
       norm: the normalization of the training data.
+      log_window: the metrics not yet logged (`Checkpoint.log_window`).
     """
     run_dir = Path(run_dir)
     final = checkpoint_dir(run_dir, step)
@@ -169,7 +174,9 @@ def save_checkpoint(
             "leaves": {
                 k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in arrays.items()
             },
+            "log_window": log_window or {"sums": {}, "count": 0},
         }
+        meta["meta_sha256"] = _meta_sha256(meta)
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1, ensure_ascii=False) + "\n")
         tmp.chmod(0o755)  # mkdtemp makes it private
         if final.exists():
@@ -191,6 +198,19 @@ def prune_checkpoints(run_dir: str | os.PathLike, keep: int) -> None:
     if keep > 0:
         for path in list_checkpoints(run_dir)[:-keep]:
             shutil.rmtree(path)
+
+
+def _meta_sha256(meta: dict) -> str:
+    """The checksum of a meta.json's content (every field but the checksum itself)."""
+    body = {k: v for k, v in meta.items() if k != "meta_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def remove_partial(run_dir: str | os.PathLike) -> None:
+    """Removes the temporary folders of checkpoints whose writing was killed (`.ckpt_*`)."""
+    for path in Path(run_dir).glob(".ckpt_*"):
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
 
 
 def read_meta(path: str | os.PathLike) -> dict:
@@ -220,6 +240,12 @@ def read_meta(path: str | os.PathLike) -> dict:
     if meta["format"] != FORMAT:
         raise CheckpointError(
             f"{path / META_FILE} has format {meta['format']!r}; this calligrax reads format {FORMAT}"
+        )
+    # Checkpoints written before the metadata had a checksum have none to check.
+    if "meta_sha256" in meta and meta["meta_sha256"] != _meta_sha256(meta):
+        raise CheckpointError(
+            f"{path / META_FILE} does not match its own checksum (meta_sha256): the file was "
+            "changed or damaged; load an older ckpt_*"
         )
     return meta
 
@@ -329,6 +355,7 @@ def load_checkpoint(path_or_run_dir: str | os.PathLike, expect_config: Any = Non
         config=config,
         norm=norm,
         version=str(meta.get("calligrax_version", "")),
+        log_window=meta.get("log_window", {"sums": {}, "count": 0}),
     )
 
 

@@ -13,10 +13,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from calligrax.data import demo as data_demo
-from calligrax.data import generate, recordings
+from calligrax.data import folders, generate
 from calligrax.errors import ConfigError, RecordingError
 from calligrax.policy import normalize, strokes
 from calligrax.policy.inputs import Batch
+from calligrax.task import glyphs
 from calligrax.train.config import DataConfig, TrainConfig
 
 # --------------------------------------------------------------------------------------------
@@ -119,6 +120,8 @@ def ensure_demos(data: DataConfig, progress: bool = True) -> None:
     missing = [p for _, _, p in demo_paths(data) if not p.is_file()]
     if not missing:
         return
+    for char in data.characters:  # an unknown character fails before anything is generated
+        glyphs.load_glyph(char)
 
     print(
         f"{len(missing)} of {len(demo_paths(data))} demonstrations missing in {data.demos}: "
@@ -268,7 +271,7 @@ def load_dataset(cfg: TrainConfig, norm: normalize.Normalization | None = None, 
     ensure_demos(cfg.data, progress)
     paths = demo_paths(cfg.data)
     bar = tqdm(paths, desc="reading demonstrations", unit="demo", disable=not progress, leave=False)
-    demos = [(c, i, recordings.read_demo(p)) for c, i, p in bar]
+    demos = [(c, i, folders.read_checked(p)) for c, i, p in bar]
     return build_dataset(demos, cfg, norm)
 
 

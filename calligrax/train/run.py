@@ -32,6 +32,8 @@ demonstrations and, for comparison, on as many training demonstrations.
 from __future__ import annotations
 
 import json
+import shutil
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -68,17 +70,34 @@ def _default_run_dir(cfg: TrainConfig) -> Path:
     return io.RUNS_DIR / f"{cfg.name}-{io.timestamp()}"
 
 
-def prepare_run_dir(run_dir: Path, overwrite: bool) -> Path:
-    """Creates the run folder, refusing a non-empty one unless `overwrite` (which empties it)."""
-    hint = f"pass --overwrite to replace it, or --resume {run_dir} to continue it"
-    return io.prepare_dir(run_dir, "run folder", hint, overwrite)
+def _hint(run_dir: Path) -> str:
+    return f"pass --overwrite to replace it, or --resume {run_dir} to continue it"
 
 
-def _read_metrics(path: Path, max_step: int | None = None) -> list[dict]:
+def read_metrics(path: Path, max_step: int | None = None) -> list[dict]:
+    """The records of a run's metrics.jsonl up to `max_step`; a torn last line (a run killed
+    while writing it) is dropped with a note, any other bad line refused by name."""
     if not path.is_file():
         return []
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return [r for r in records if max_step is None or r["step"] <= max_step]
+    lines = path.read_text().splitlines()
+    records = []
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+            step = record["step"]
+        except (ValueError, KeyError, TypeError):
+            if n == len(lines):
+                print(f"{path}: dropping its torn last line {n}", file=sys.stderr)
+                continue
+            raise ConfigError(
+                f"{path} line {n} is not a metrics record: the run folder is damaged; "
+                "train into a new --out"
+            ) from None
+        if max_step is None or step <= max_step:
+            records.append(record)
+    return records
 
 
 @dataclass(frozen=True)
@@ -118,7 +137,8 @@ def run(
       cfg: the config (for a resume, the checkpoint's config with any overrides).
       run_dir: the folder; default `runs/<name>-<timestamp>` (a resume: the resumed folder).
       resume: a run folder or checkpoint to continue from (its model must equal cfg.model).
-      overwrite: empty an existing non-empty `run_dir` instead of refusing it.
+      overwrite: replace an existing calligrax run folder `run_dir` instead of refusing it
+        (after every input was checked; never a folder that is not a run's).
       stop_at: stop (with a checkpoint, without the report) after this many updates, as an
         interrupted run would; `cfg.steps` still sets the schedule.
       progress: show progress bars.
@@ -128,8 +148,6 @@ def run(
       ConfigError, CheckpointError, RecordingError, TrainingDivergedError.
     """
     t_start = time.perf_counter()
-    k_init, k_train, k_val = jax.random.split(jax.random.key(cfg.seed), 3)
-    del k_val  # reserved: evaluation is deterministic (z = mu, fixed windows)
     ckpt = None
     if resume is not None:
         ckpt = checkpoint.load_checkpoint(resume, expect_config=cfg)
@@ -139,17 +157,44 @@ def run(
                 f"N > {ckpt.step} to train further"
             )
         run_dir = Path(run_dir) if run_dir is not None else ckpt.path.parent
-        if run_dir.resolve() != ckpt.path.parent.resolve():
-            run_dir = prepare_run_dir(run_dir, overwrite)
+        fresh = run_dir.resolve() != ckpt.path.parent.resolve()
     else:
-        run_dir = prepare_run_dir(Path(run_dir) if run_dir else _default_run_dir(cfg), overwrite)
-
+        run_dir = Path(run_dir) if run_dir else _default_run_dir(cfg)
+        fresh = True
+    metrics_path = run_dir / "metrics.jsonl"
+    if fresh:  # every input is checked before the folder is touched
+        io.check_output_dir(run_dir, "run folder", "run", _hint(run_dir), overwrite)
+        records = []
+    else:
+        records = read_metrics(metrics_path, max_step=ckpt.step)  # drop what came after it
     if dataset is None:
         dataset = load_dataset(cfg, ckpt.norm if ckpt else None, progress)
+    if fresh:
+        lock = io.claim_dir(run_dir, "run folder", "run", _hint(run_dir), overwrite)
+    else:
+        lock = io.FolderLock(run_dir, "run folder").acquire()
+    started = []  # set once the first step has run
+    try:
+        return _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started)
+    except BaseException:
+        if fresh and not started:
+            shutil.rmtree(run_dir, ignore_errors=True)  # a run that never started leaves nothing
+        raise
+    finally:
+        lock.release()
+
+
+def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started):
+    """The body of `run`, inside the run folder's lock."""
+    k_init, k_train, _ = jax.random.split(jax.random.key(cfg.seed), 3)
+    checkpoint.remove_partial(run_dir)
+    sums: dict[str, float] = {}
+    count = 0
     if ckpt is not None:
         state = TrainState(ckpt.params, ckpt.opt_state, jnp.asarray(ckpt.step, jnp.int32))
         key = ckpt.key
         start = ckpt.step
+        sums, count = dict(ckpt.log_window["sums"]), int(ckpt.log_window["count"])
     else:
         state = init_state(k_init, cfg)
         key = k_train
@@ -157,7 +202,6 @@ def run(
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     io.write_json(run_dir / "config.json", config_to_dict(cfg), allow_nan=True)
     metrics_path = run_dir / "metrics.jsonl"
-    records = _read_metrics(metrics_path, max_step=start)  # drop what came after the checkpoint
     io.write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
 
     train_step = TrainStep(cfg, dataset)
@@ -167,8 +211,6 @@ def run(
     if len(val_t) > cfg.data.val_windows:
         val_t = val_t[np.linspace(0, len(val_t) - 1, cfg.data.val_windows).round().astype(int)]
 
-    sums: dict[str, float] = {}
-    count = 0
     t_first = None
     bar = tqdm(total=end, initial=start, desc=cfg.name, unit="step", disable=not progress)
 
@@ -181,7 +223,7 @@ def run(
             sums[k] = sums.get(k, 0.0) + v
         count += 1
         bar.update(1)
-        if step % cfg.log_every == 0 or step == end:
+        if step % cfg.log_every == 0 or step == cfg.steps:  # a stop_at keeps its window
             mean = {k: v / count for k, v in sums.items()}
             rate = (step - start - 1) / (time.perf_counter() - t_first) if t_first else 0.0
             record = {"step": step, "split": "train", **mean, "steps_per_s": rate}
@@ -203,6 +245,7 @@ def run(
     pending = None
     for i in range(start, end):
         state, metrics = train_step(state, key)
+        started.append(i)
         if t_first is None:
             jax.block_until_ready(metrics)
             t_first = time.perf_counter()
@@ -212,7 +255,7 @@ def run(
         pending = (i + 1, metrics)
         step = i + 1
         due_ckpt = step % cfg.ckpt_every == 0 or step == end
-        due_eval = step % cfg.eval_every == 0 or step == end
+        due_eval = step % cfg.eval_every == 0 or step == cfg.steps
         if due_ckpt or due_eval:
             handle(*pending)  # the NaN guard sees this step before anything is saved
             pending = None
@@ -220,7 +263,14 @@ def run(
                 validate(step, state.params)
             if due_ckpt:
                 checkpoint.save_checkpoint(
-                    run_dir, step, state.params, state.opt_state, key, cfg, dataset.norm
+                    run_dir,
+                    step,
+                    state.params,
+                    state.opt_state,
+                    key,
+                    cfg,
+                    dataset.norm,
+                    log_window={"sums": sums, "count": count},
                 )
                 checkpoint.prune_checkpoints(run_dir, cfg.keep_checkpoints)
     if pending is not None:

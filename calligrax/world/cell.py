@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from calligrax import cli
+from calligrax import cli, io
 from calligrax.errors import ConfigError
 from calligrax.task import expert, glyphs
 from calligrax.viz import figures
@@ -195,6 +195,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--plot", default=None, help="optional x-y plot PNG of commanded vs actual tip"
     )
     args = parser.parse_args(argv)
+    if args.style_seed is not None and args.style_seed < 0:
+        raise ConfigError(f"--style-seed {args.style_seed}: must be an integer >= 0")
+    io.check_output_file(args.out, "--out", ".png")
+    if args.plot:
+        io.check_output_file(args.plot, "--plot", ".png")
     if args.box_size <= 0 or args.box_size > 0.15:
         raise ConfigError(
             f"--box-size {args.box_size} m: must be in (0, 0.15] (the sheet is 0.15 m)"

@@ -68,6 +68,11 @@ _TINT_A_3 = (3.277e-3, -3.681e-4, -6.277e-3)  # per mired
 _TINT_B_3 = (-2.086e-6, -2.492e-6, -6.974e-6)  # per mired^2
 
 
+MAX_SCALE = 10.0
+"""The largest perturbation scale: at 10 the paper's height spread (0.5 mm) is 5 mm and the
+initial joints' 0.5 rad; beyond it the episode no longer measures writing."""
+
+
 @dataclasses.dataclass(frozen=True)
 class PerturbConfig:
     """How strongly evaluation conditions are perturbed (1 = the documented distributions).
@@ -85,8 +90,11 @@ class PerturbConfig:
     def __post_init__(self):
         for name in ("lighting_scale", "pose_scale"):
             value = getattr(self, name)
-            if not np.isfinite(value) or value < 0:
-                raise ConfigError(f"PerturbConfig.{name} = {value}; give a finite value >= 0")
+            if not np.isfinite(value) or not 0 <= value <= MAX_SCALE:
+                raise ConfigError(
+                    f"PerturbConfig.{name} = {value}; give a value in [0, {MAX_SCALE:g}] "
+                    "(1 is the documented distribution)"
+                )
 
 
 @jax.tree_util.register_dataclass

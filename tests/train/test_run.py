@@ -12,8 +12,8 @@ import pytest
 from tiny_train import CHARS, T, tiny_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import cli
-from calligrax.errors import CheckpointError, ConfigError
+from calligrax import cli, io
+from calligrax.errors import CalligraxError, CheckpointError, ConfigError
 from calligrax.train import checkpoint
 from calligrax.train import run as train_run
 from calligrax.train.config import (
@@ -115,3 +115,97 @@ def test_cli_trains_from_a_config_file_and_refuses_a_finished_resume(
     assert (out / "report.json").is_file()
     with pytest.raises(ConfigError, match=r"at step 6 >= steps=6: pass --steps N with N > 6"):
         train_run.main(["--resume", str(out), "--no-progress"])
+
+
+def _records(run_dir):
+    """metrics.jsonl without its wall-time field."""
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [{k: v for k, v in json.loads(line).items() if k != "steps_per_s"} for line in lines]
+
+
+@pytest.fixture(scope="module")
+def logged_every_2(demos_dir, dataset, tmp_path_factory):
+    """Six steps straight through, logging every 2 steps and checkpointing every 3."""
+    cfg = tiny_config(demos_dir, log="log_every=2")
+    run_dir = tmp_path_factory.mktemp("runs") / "every2"
+    train_run.run(cfg, run_dir, progress=False, dataset=dataset)
+    return cfg, run_dir
+
+
+def test_resume_logs_what_the_uninterrupted_run_logs(dataset, logged_every_2, tmp_path):
+    cfg, straight_dir = logged_every_2
+    # The checkpoint at step 3 falls inside the log window of steps 3-4.
+    train_run.run(cfg, tmp_path / "r", stop_at=3, progress=False, dataset=dataset)
+    train_run.run(cfg, resume=tmp_path / "r", progress=False, dataset=dataset)
+    assert _records(tmp_path / "r") == _records(straight_dir)
+
+
+def test_a_torn_last_metrics_line_is_dropped_and_any_other_refused(
+    dataset, logged_every_2, tmp_path, capsys
+):
+    cfg, straight_dir = logged_every_2
+    run_dir = tmp_path / "r"
+    train_run.run(cfg, run_dir, stop_at=3, progress=False, dataset=dataset)
+    metrics = run_dir / "metrics.jsonl"
+    good = metrics.read_text()
+    config = (run_dir / "config.json").read_text()
+    metrics.write_text(good + '{"step": 61, "split": "tra')  # killed mid-write
+    train_run.run(cfg, resume=run_dir, stop_at=4, progress=False, dataset=dataset)
+    assert "dropping its torn last line" in capsys.readouterr().err
+    good = metrics.read_text()
+    config = (run_dir / "config.json").read_text()
+    metrics.write_text('{"step": 1, "spl\n' + good)
+    with pytest.raises(ConfigError, match=r"metrics.jsonl line 1 is not a metrics record"):
+        train_run.run(cfg, resume=run_dir, progress=False, dataset=dataset)
+    assert (run_dir / "config.json").read_text() == config  # refused before any rewrite
+    metrics.write_text(good)
+    train_run.run(cfg, resume=run_dir, progress=False, dataset=dataset)
+    assert _records(run_dir) == _records(straight_dir)
+
+
+def test_partial_checkpoints_are_removed_on_the_next_start(demos_dir, dataset, tmp_path):
+    cfg = tiny_config(demos_dir)
+    train_run.run(cfg, tmp_path / "r", stop_at=3, progress=False, dataset=dataset)
+    partial = tmp_path / "r" / ".ckpt_00000004.k1ll3d"
+    partial.mkdir()
+    (partial / "arrays.npz").write_bytes(b"half")
+    train_run.run(cfg, resume=tmp_path / "r", stop_at=4, progress=False, dataset=dataset)
+    assert not partial.exists()
+
+
+def test_overwrite_replaces_a_run_only_after_the_inputs_are_checked(demos_dir, straight, tmp_path):
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "notes.txt").write_text("mine")
+    bad = tiny_config(demos_dir, d=f"data.demos={tmp_path / 'nothing'}", c="data.characters=Ω")
+    for folder in (victim, straight.run_dir):
+        before = sorted(p.name for p in folder.iterdir())
+        with pytest.raises(CalligraxError):
+            train_run.run(bad, folder, overwrite=True, progress=False)
+        assert sorted(p.name for p in folder.iterdir()) == before
+    with pytest.raises(ConfigError, match="is not a calligrax run folder"):
+        train_run.run(tiny_config(demos_dir), victim, overwrite=True, progress=False)
+    assert (victim / "notes.txt").read_text() == "mine"
+
+
+def test_a_second_writer_is_refused(demos_dir, dataset, tmp_path):
+    cfg = tiny_config(demos_dir)
+    train_run.run(cfg, tmp_path / "r", stop_at=3, progress=False, dataset=dataset)
+    with io.FolderLock(tmp_path / "r", "run folder"):  # as a run in progress holds it
+        with pytest.raises(ConfigError, match=r"r is being written by process \d+"):
+            train_run.run(cfg, resume=tmp_path / "r", progress=False, dataset=dataset)
+        with pytest.raises(ConfigError, match=r"being written by process|not empty"):
+            train_run.run(cfg, tmp_path / "r", overwrite=True, progress=False, dataset=dataset)
+    assert [p.name for p in checkpoint.list_checkpoints(tmp_path / "r")] == ["ckpt_00000003"]
+
+
+def test_a_run_that_fails_before_its_first_step_leaves_no_folder(
+    demos_dir, dataset, tmp_path, monkeypatch
+):
+    def broken(*args, **kwargs):
+        raise RuntimeError("no device")
+
+    monkeypatch.setattr(train_run, "TrainStep", broken)
+    with pytest.raises(RuntimeError, match="no device"):
+        train_run.run(tiny_config(demos_dir), tmp_path / "r", progress=False, dataset=dataset)
+    assert not (tmp_path / "r").exists()

@@ -1,0 +1,111 @@
+"""Output folders and files: nothing replaced that is not calligrax's, one writer at a time,
+unwritable places refused before any work, files written with the user's umask."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+
+import pytest
+
+from calligrax import io
+from calligrax.errors import ConfigError
+
+
+def _victim(path):
+    path.mkdir()
+    (path / "notes.txt").write_text("mine")
+    (path / "sub").mkdir()
+    (path / "sub" / "a.mcap").write_bytes(b"x")
+    return path
+
+
+def test_overwrite_replaces_only_a_marked_folder_of_the_same_kind(tmp_path):
+    victim = _victim(tmp_path / "victim")
+    with pytest.raises(ConfigError, match="not empty: hint"):
+        io.check_output_dir(victim, "run folder", "run", "hint")
+    with pytest.raises(ConfigError, match="is not a calligrax run folder .* no .calligrax marker"):
+        io.claim_dir(victim, "run folder", "run", "hint", overwrite=True)
+    assert (victim / "notes.txt").read_text() == "mine" and (victim / "sub" / "a.mcap").exists()
+    run = tmp_path / "run"
+    io.claim_dir(run, "run folder", "run", "hint").release()
+    (run / "config.json").write_text("{}")
+    with pytest.raises(ConfigError, match="not a calligrax eval folder"):
+        io.claim_dir(run, "--out", "eval", "hint", overwrite=True)
+    lock = io.claim_dir(run, "run folder", "run", "hint", overwrite=True)
+    assert sorted(p.name for p in run.iterdir()) == sorted([io.LOCK, io.MARKER])
+    assert json.loads((run / io.MARKER).read_text())["kind"] == "run"
+    lock.release()
+    assert not (run / io.LOCK).exists()
+
+
+def test_the_working_directory_is_never_replaced(tmp_path, monkeypatch):
+    here = tmp_path / "here"
+    io.claim_dir(here, "run folder", "run", "hint").release()
+    (here / "sub").mkdir()
+    (here / "sub" / "file.txt").write_text("keep")
+    monkeypatch.chdir(here / "sub")
+    for target in (".", ".."):
+        with pytest.raises(ConfigError, match="holds the working directory"):
+            io.claim_dir(target, "run folder", "run", "hint", overwrite=True)
+    assert (here / "sub" / "file.txt").read_text() == "keep"
+
+
+def test_a_file_is_not_a_folder(tmp_path):
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ConfigError, match="exists and is not a folder"):
+        io.check_output_dir(tmp_path / "f", "--out", "eval", "hint")
+    with pytest.raises(ConfigError, match="exists and is not a folder"):
+        io.check_writable_dir(tmp_path / "f", "--out")
+
+
+def test_one_writer_at_a_time_and_stale_locks_are_taken_over(tmp_path, capsys):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    with io.FolderLock(folder, "run folder"):
+        with pytest.raises(ConfigError, match=rf"being written by process {os.getpid()} on "):
+            io.FolderLock(folder, "run folder").acquire()
+    # A lock left by a process that has exited (SIGKILL) is reported and replaced.
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    holder = {"pid": int(dead.stdout), "host": os.uname().nodename, "since": "then"}
+    (folder / io.LOCK).write_text(json.dumps(holder))
+    with io.FolderLock(folder, "run folder"):
+        assert json.loads((folder / io.LOCK).read_text())["pid"] == os.getpid()
+    assert f"removing the stale lock of process {holder['pid']}" in capsys.readouterr().err
+    # A live holder on another host is never taken over.
+    (folder / io.LOCK).write_text(json.dumps({**holder, "host": "elsewhere"}))
+    with pytest.raises(ConfigError, match="on elsewhere since then"):
+        io.FolderLock(folder, "run folder").acquire()
+
+
+def test_output_files_are_checked_before_the_work(tmp_path):
+    with pytest.raises(ConfigError, match=r"x.jpg: expected a .png file name"):
+        io.check_output_file(tmp_path / "x.jpg", "--out", ".png")
+    (tmp_path / "dir.png").mkdir()
+    with pytest.raises(ConfigError, match="dir.png is a folder"):
+        io.check_output_file(tmp_path / "dir.png", "--out", ".png")
+    assert io.check_output_file(tmp_path / "new" / "x.png", "--out", ".png").parent.is_dir()
+    assert not list((tmp_path / "new").iterdir())  # the probe leaves nothing
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_unwritable_places_are_refused(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        with pytest.raises(ConfigError, match="cannot be written|is not writable"):
+            io.check_output_file(ro / "x.png", "--out", ".png")
+        with pytest.raises(ConfigError, match="is not writable"):
+            io.check_output_dir(ro / "run", "run folder", "run", "hint")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_atomic_files_follow_the_umask(tmp_path):
+    path = io.write_text_atomic(tmp_path / "a.json", "{}")
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~io._UMASK
