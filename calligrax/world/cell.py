@@ -197,14 +197,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.style_seed is not None and args.style_seed < 0:
         raise ConfigError(f"--style-seed {args.style_seed}: must be an integer >= 0")
-    io.check_output_file(args.out, "--out", ".png")
-    if args.plot:
-        io.check_output_file(args.plot, "--plot", ".png")
     if args.box_size <= 0 or args.box_size > 0.15:
         raise ConfigError(
             f"--box-size {args.box_size} m: must be in (0, 0.15] (the sheet is 0.15 m)"
         )
     glyph = glyphs.load_glyph(args.char)
+    io.check_output_file(args.out, "--out", ".png")  # before the arm moves
+    if args.plot:
+        io.check_output_file(args.plot, "--plot", ".png")
     model = scene.load_model()
     cfg = CellConfig()
     box = glyphs.WritingBox(size=args.box_size)

@@ -155,10 +155,15 @@ def test_sheet_usage_errors(demo_dir: Path, tmp_path: Path, capsys) -> None:
         1,
         f"error: --out {tmp_path}/s.jpg: expected a .png file name\n",
     )
+    (tmp_path / "dir.png").mkdir()
+    assert run_in_process(capsys, "sheet", str(demo_dir), "--out", str(tmp_path / "dir.png")) == (
+        1,
+        f"error: --out {tmp_path}/dir.png is a folder: give a .png file name\n",
+    )
     code, err = run_in_process(capsys, "sheet", str(demo_dir))
     assert code == 2
     assert "the following arguments are required: --out" in err
-    assert os.listdir(tmp_path) == ["demos"]
+    assert sorted(os.listdir(tmp_path)) == ["demos", "dir.png"]
 
 
 def test_check_many_files_with_progress(tmp_path: Path, capsys) -> None:

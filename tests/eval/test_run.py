@@ -21,7 +21,7 @@ import pytest
 from helpers import WHOLE_GLYPH, random_params, reference_plan
 
 import calligrax  # noqa: F401  (XLA flags before jax)
-from calligrax import cli
+from calligrax import cli, io
 from calligrax.errors import CheckpointError, ConfigError
 from calligrax.eval import agents
 from calligrax.eval import run as eval_run
@@ -43,7 +43,22 @@ def test_out_dir_is_never_overwritten(tmp_path):
     (tmp_path / "r" / "report.json").write_text("{}")
     with pytest.raises(ConfigError, match="not empty"):
         eval_run.prepare_out_dir(tmp_path / "r")
-    assert eval_run.prepare_out_dir(tmp_path / "new" / "deep").is_dir()
+    assert not eval_run.prepare_out_dir(tmp_path / "new" / "deep").exists()  # checks only
+
+
+def test_the_out_folder_is_claimed_before_any_rollout(tmp_path):
+    class Untouchable:
+        def __getattr__(self, name):
+            raise AssertionError(f"the engine was used ({name}) before --out was checked")
+
+    agent = agents.Agent("policy", None, None)
+    (tmp_path / "busy").mkdir()
+    with io.FolderLock(tmp_path / "busy", "--out"):  # another evaluation writes there
+        with pytest.raises(ConfigError, match="busy is being written by process"):
+            eval_run.evaluate(Untouchable(), agent, "一", EvalConfig(seeds=1), tmp_path / "busy")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="exists and is not a folder"):
+        eval_run.evaluate(Untouchable(), agent, "一", EvalConfig(seeds=1), tmp_path / "file")
 
 
 # --------------------------------------------------------------------------------------------

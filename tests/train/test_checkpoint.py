@@ -153,6 +153,20 @@ def test_missing_arrays_are_refused(tmp_path):
         checkpoint.load_checkpoint(tmp_path)
 
 
+def test_a_changed_digit_of_the_metadata_is_refused(saved):
+    _, _, _, path = saved
+    meta = json.loads((path / "meta.json").read_text())
+    meta["normalization"]["pose_mean_3"][0] += 0.1  # the pen 10 cm elsewhere
+    (path / "meta.json").write_text(json.dumps(meta, indent=1))
+    with pytest.raises(CheckpointError, match=r"meta.json does not match its own checksum"):
+        checkpoint.load_checkpoint(path)
+    del meta["meta_sha256"]  # a checkpoint written before the checksum: nothing to check
+    (path / "meta.json").write_text(json.dumps(meta, indent=1))
+    assert checkpoint.load_checkpoint(path).norm.pose_mean_3[0] == pytest.approx(
+        meta["normalization"]["pose_mean_3"][0]
+    )
+
+
 def test_corrupt_or_missing_files_are_refused(saved, tmp_path):
     _, _, _, path = saved
     data = bytearray((path / "arrays.npz").read_bytes())

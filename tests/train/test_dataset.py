@@ -12,7 +12,7 @@ from tiny_train import CHARS, SIZE, T, fake_demo, tiny_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.data import demo as data_demo
-from calligrax.errors import ConfigError
+from calligrax.errors import ConfigError, RecordingError
 from calligrax.policy import normalize
 from calligrax.task import glyphs
 from calligrax.train import dataset as train_dataset
@@ -145,4 +145,16 @@ def test_stroke_guided_dataset_conditions_each_frame_on_its_stroke(demos_dir):
 def test_image_size_mismatch_is_refused(demos_dir):
     cfg = tiny_config(demos_dir, o="model.image_size=32")
     with pytest.raises(ConfigError, match=r"16x16 images; model.image_size=32"):
+        train_dataset.load_dataset(cfg, progress=False)
+
+
+def test_a_recording_of_another_character_is_refused_by_name(demos_dir, tmp_path):
+    mislabeled = tmp_path / "mislabeled"
+    mislabeled.mkdir()
+    for i in range(3):
+        for c in CHARS:  # 人's files hold 一
+            src = data_demo.demo_path(demos_dir, "一", i)
+            data_demo.demo_path(mislabeled, c, i).write_bytes(src.read_bytes())
+    cfg = tiny_config(mislabeled)
+    with pytest.raises(RecordingError, match=r"04eba_000.mcap: holds '一' \(04e00\) but its name"):
         train_dataset.load_dataset(cfg, progress=False)

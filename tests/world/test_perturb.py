@@ -294,3 +294,6 @@ def test_config_validation():
         perturb.PerturbConfig(lighting_scale=-1.0)
     with pytest.raises(ConfigError, match="pose_scale"):
         perturb.PerturbConfig(pose_scale=float("nan"))
+    with pytest.raises(ConfigError, match=r"pose_scale = 1000000000.0; give a value in \[0, 10\]"):
+        perturb.PerturbConfig(pose_scale=1e9)
+    assert perturb.PerturbConfig(pose_scale=perturb.MAX_SCALE).pose_scale == 10.0
