@@ -2,12 +2,12 @@
 
     python experiments/kill_resume.py [--kills 5] [--seed 0] [--out runs/kill_resume]
 
-On a tiny model (60 steps, logs every 5, checkpoints every 7, so checkpoints fall inside log
+On a tiny model (140 steps, logs every 5, checkpoints every 7, so checkpoints fall inside log
 windows) and two recorded demonstrations of 一 (generated into `<out>/demos` when missing):
 
 1. an uninterrupted reference run;
-2. the same run killed `--kills` times, each time at a random moment after a randomly chosen
-   checkpoint appeared, and resumed (`--resume`) until it finishes;
+2. the same run killed `--kills` times, each time at a random moment after a checkpoint one
+   to three ahead of the newest appeared, and resumed (`--resume`) until it finishes;
 3. two trainings started into one folder: the second must be refused while the first runs,
    and the first must finish with the reference's results.
 
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 TINY = [
-    "steps=60", "batch_size=4", "log_every=5", "ckpt_every=7", "eval_every=30",
+    "steps=140", "batch_size=4", "log_every=5", "ckpt_every=7", "eval_every=30",
     "keep_checkpoints=0", "data.characters=一", "data.per_character=2",
     "data.val_per_character=1", "data.val_windows=8", "model.image_size=64",
     "model.channels=4,8", "model.fpn_channels=4", "model.glyph_size=16",
@@ -51,7 +51,7 @@ def records(run_dir: Path) -> list[dict]:
 
 
 def final_arrays(run_dir: Path) -> dict[str, np.ndarray]:
-    with np.load(run_dir / "ckpt_00000060" / "arrays.npz") as f:
+    with np.load(run_dir / "ckpt_00000140" / "arrays.npz") as f:
         return {k: f[k] for k in f.files}
 
 
@@ -80,24 +80,29 @@ def main() -> int:
     common = [*TINY, f"data.demos={demos}"]
 
     ref = out / "reference"
-    if not (ref / "ckpt_00000060").is_dir():
+    if not (ref / "ckpt_00000140").is_dir():
         done = train(["--out", str(ref), "--overwrite", *common])
         assert done.returncode == 0, done.stderr
 
     killed = out / "killed"
     proc = train(["--out", str(killed), "--overwrite", *common], wait=False)
     for k in range(args.kills):
-        target = 7 * rng.randint(k + 1, 7)  # a checkpoint step, later each time
+        # A checkpoint a few ahead of the newest, then a random moment after it (between
+        # checkpoints, with steps done since the checkpoint that the resume must redo).
+        newest = max([int(p.name[5:]) for p in killed.glob("ckpt_*")] or [0])
+        target = min(newest + 7 * rng.randint(1, 3), 133)
         while not (killed / f"ckpt_{target:08d}").is_dir() and proc.poll() is None:
-            time.sleep(0.05)
-        time.sleep(rng.uniform(0.0, 1.5))
+            time.sleep(0.01)
+        time.sleep(rng.uniform(0.0, 0.3))
         if proc.poll() is not None:
             print(f"kill {k + 1}: the run had already finished")
             break
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         steps = sorted(p.name for p in killed.glob("ckpt_*"))
-        print(f"kill {k + 1}: SIGKILL after {steps[-1]} (target ckpt_{target:08d})", flush=True)
+        logged = [json.loads(x)["step"] for x in (killed / "metrics.jsonl").read_text().split()]
+        print(f"kill {k + 1}: SIGKILL with {steps[-1]} the newest checkpoint and step "
+              f"{max(logged, default=0)} the last logged", flush=True)  # fmt: skip
         proc = train(["--resume", str(killed)], wait=False)
     proc.wait()
     if proc.returncode != 0:
