@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -100,7 +101,10 @@ def main() -> int:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         steps = sorted(p.name for p in killed.glob("ckpt_*"))
-        logged = [json.loads(x)["step"] for x in (killed / "metrics.jsonl").read_text().split()]
+        logged = [
+            int(m.group(1))
+            for m in re.finditer(r'"step": (\d+)', (killed / "metrics.jsonl").read_text())
+        ]
         print(f"kill {k + 1}: SIGKILL with {steps[-1]} the newest checkpoint and step "
               f"{max(logged, default=0)} the last logged", flush=True)  # fmt: skip
         proc = train(["--resume", str(killed)], wait=False)

@@ -12,7 +12,7 @@ from tiny_train import CHARS, SIZE, T, fake_demo, tiny_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.data import demo as data_demo
-from calligrax.errors import ConfigError, RecordingError
+from calligrax.errors import ConfigError, RecordingError, UnknownCharacterError
 from calligrax.policy import normalize
 from calligrax.task import glyphs
 from calligrax.train import dataset as train_dataset
@@ -158,3 +158,11 @@ def test_a_recording_of_another_character_is_refused_by_name(demos_dir, tmp_path
     cfg = tiny_config(mislabeled)
     with pytest.raises(RecordingError, match=r"04eba_000.mcap: holds '一' \(04e00\) but its name"):
         train_dataset.load_dataset(cfg, progress=False)
+
+
+def test_an_unknown_character_is_refused_before_anything_is_generated(tmp_path, capsys):
+    cfg = tiny_config(tmp_path / "nothing", c="data.characters=一Ω")
+    with pytest.raises(UnknownCharacterError, match="U\\+03A9"):
+        train_dataset.ensure_demos(cfg.data, progress=False)
+    assert "generating" not in capsys.readouterr().out
+    assert not (tmp_path / "nothing").exists()
