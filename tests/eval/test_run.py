@@ -170,8 +170,9 @@ def test_report_layout(expert_runs):
     out = result.out_dir
     files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
     canvases = [f"canvases/04e00/{c}/{s}.png" for c in ("nominal", "perturbed") for s in (3, 4)]
-    assert files == sorted(
+    assert files == sorted(  # the marker stays; the lock is gone once the report is written
         [
+            ".calligrax",
             "REPORT.md",
             "report.json",
             "timing.json",
