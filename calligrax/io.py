@@ -232,13 +232,7 @@ def check_output_file(path: str | os.PathLike, label: str, suffix: str) -> Path:
         raise ConfigError(f"{label} {path}: expected a {suffix} file name")
     if path.is_dir():
         raise ConfigError(f"{label} {path} is a folder: give a {suffix} file name")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".probe")
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as err:
-        raise ConfigError(f"{label} {path} cannot be written: {err.strerror or err}") from None
+    _probe(path.parent, label, path)
     return path
 
 
@@ -251,11 +245,16 @@ def check_writable_dir(path: str | os.PathLike, label: str) -> Path:
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{label} {path} exists and is not a folder")
+    _probe(path, label, path)
+    return path
+
+
+def _probe(folder: Path, label: str, path: Path) -> None:
+    """Creates `folder` if needed and writes (and removes) a file there; ConfigError if not."""
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=path, prefix=".probe.")
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".probe.")
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
         raise ConfigError(f"{label} {path} cannot be written: {err.strerror or err}") from None
-    return path
