@@ -5,8 +5,10 @@ One call of `Engine.rollout` runs B seeds for T control steps inside one jit-com
 
 1. the planner (a pure function, vmapped over seeds) sees the last camera image and the
    measured pen pose and returns the next target pen pose;
-2. mink IK turns every target into joint targets in one host call (`jax.pure_callback`),
-   warm-started from the previous targets; the seed's tracking noise is added;
+2. IK turns every target into joint targets, warm-started from the previous targets: mink's
+   QP solved in the graph (`calligrax.world.ik.graph_solve`, the default), or mink itself in
+   one host call per control step (`jax.pure_callback`, `RolloutConfig.ik_backend="mink"`);
+   the seed's tracking noise is added;
 3. the arm tracks them over `substeps` MJX physics steps with the joint servo of
    `calligrax.world.servo` (the same control law as the C MuJoCo cell);
 4. the brush of `calligrax.world.ink` inks the canvas from the tip positions every `ink_every`
@@ -38,6 +40,7 @@ import numpy as np
 from mujoco import mjx
 
 from calligrax import geometry
+from calligrax.errors import ConfigError
 from calligrax.world import ik as world_ik
 from calligrax.world import ink as world_ink
 from calligrax.world import perturb, scene, servo
@@ -56,7 +59,9 @@ class RolloutConfig:
       record_images: keep every camera frame in the output (B x T x H x W x 3 uint8);
         off for large batches where only the final canvases matter.
       ink: canvas and brush.
-      ik: mink settings.
+      ik: IK task weights and solver settings.
+      ik_backend: "graph" (mink's QP solved in the jitted rollout) or "mink" (mink on the host,
+        the reference, one callback per control step).
       render: camera image settings.
     """
 
@@ -67,10 +72,15 @@ class RolloutConfig:
     record_images: bool = True
     ink: world_ink.InkConfig = world_ink.InkConfig()
     ik: world_ik.IKConfig = world_ik.IKConfig()
+    ik_backend: str = "graph"
     # No shadows: the arm's shadow would hide the ink the policy must see, at 2x the cost.
     render: world_render.RenderConfig = world_render.RenderConfig(shadows=False)
 
     def __post_init__(self):
+        if self.ik_backend not in world_ik.BACKENDS:
+            raise ConfigError(
+                f"RolloutConfig.ik_backend={self.ik_backend!r}: choose one of {world_ik.BACKENDS}"
+            )
         if self.substeps % self.ink_every:
             raise ValueError(f"ink_every={self.ink_every} must divide substeps={self.substeps}")
 
@@ -209,6 +219,20 @@ class Engine:
         # Only the perturbed fields (paper, table, camera) carry a seed axis; the rest is shared.
         m_axes = perturb.model_axes(m0)
 
+        def solve_ik(q_Bx7, target_Bx7):
+            if cfg.ik_backend == "mink":
+                return jax.pure_callback(
+                    self._ik_host,
+                    jax.ShapeDtypeStruct(q_Bx7.shape, jnp.float32),
+                    q_Bx7,
+                    target_Bx7,
+                    vmap_method="broadcast_all",
+                )
+            # The arm's kinematics are not perturbed: one model serves every seed.
+            return jax.vmap(
+                lambda q, t: world_ik.graph_solve(m0, ids.tip_site, q, t, cfg.ik, home_7)
+            )(q_Bx7, target_Bx7)
+
         def models(pert):
             return perturb.apply_to_batch(m0, pert, ids)
 
@@ -240,13 +264,7 @@ class Engine:
                 with jax.named_scope("planner"):
                     target_Bx7, pstate_B = jax.vmap(planner)(pstate_B, obs_B)
                 with jax.named_scope("ik"):
-                    qnext_Bx7 = jax.pure_callback(
-                        self._ik_host,
-                        jax.ShapeDtypeStruct(qcmd_Bx7.shape, jnp.float32),
-                        qcmd_Bx7,
-                        target_Bx7.astype(jnp.float32),
-                        vmap_method="broadcast_all",
-                    )
+                    qnext_Bx7 = solve_ik(qcmd_Bx7, target_Bx7.astype(jnp.float32))
                 # The seed's joint tracking noise, a fresh draw per control step.
                 noise_Bx7 = jax.vmap(
                     lambda p: (
