@@ -3,11 +3,12 @@
     python -m calligrax.eval [--checkpoint RUN_OR_CKPT] [--characters 一人] [--seeds 64]
                              [--first-seed 0] [--lighting-scale 1.0] [--pose-scale 1.0]
                              [--batch N] [--out DIR] [--no-video] [--expert]
-                             [--rules none] [--rules FIELD=VALUE ...]
+                             [--rules none] [--rules FIELD=VALUE ...] [--ik graph|mink]
 
 The learned policy is the planner of the batched engine (`calligrax.world.engine.Engine`): each
 control step it sees the rendered 64x64 image and the measured pen pose, predicts the next
-pose, and mink IK executes it. Every character x N seeds x two conditions:
+pose, and IK executes it (mink's QP solved in the jitted rollout; `--ik mink` runs mink itself
+on the host, the reference). Every character x N seeds x two conditions:
 
 - `nominal`: perturbation scales 0 for every seed, i.e. exactly the demonstrations' world.
   The engine is deterministic and at scale 0 a seed changes nothing, so the N nominal
@@ -118,6 +119,7 @@ from calligrax.train import checkpoint
 from calligrax.viz import figures
 from calligrax.world import cell, render, scene
 from calligrax.world import engine as world_engine
+from calligrax.world import ik as world_ik
 
 
 @dataclasses.dataclass(frozen=True)
@@ -384,6 +386,7 @@ def evaluate(
                 "rollout": {
                     "control_hz": engine.cfg.control_hz,
                     "image_size": [engine.cfg.render.height, engine.cfg.render.width],
+                    "ik": engine.cfg.ik_backend,
                     "batch": len(groups[0]),
                 },
                 "summary": {
@@ -417,6 +420,7 @@ def evaluate_checkpoint(
     engine: world_engine.Engine | None = None,
     progress: bool = True,
     rules: PlannerRules = PlannerRules(),
+    ik: str = "graph",
 ) -> EvalResult:
     """Loads a checkpoint, checks it against the engine, and `evaluate`s its policy.
 
@@ -429,13 +433,16 @@ def evaluate_checkpoint(
         i.e. the demonstrations' 64x64 camera).
       progress: show progress bars.
       rules: the planner's hand rules.
+      ik: the engine's IK backend (`RolloutConfig.ik_backend`) when no engine is given.
 
     Raises:
       CheckpointError: a missing, corrupt or mismatched checkpoint.
     """
     ckpt = checkpoint.load_checkpoint(path)
     rollout_cfg = (
-        engine.cfg if engine is not None else world_engine.RolloutConfig(record_images=False)
+        engine.cfg
+        if engine is not None
+        else world_engine.RolloutConfig(record_images=False, ik_backend=ik)
     )
     chars = check_compatible(ckpt.config, rollout_cfg.render, characters, ckpt.path)
     run_dir = ckpt.path.parent
@@ -487,6 +494,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="override a planner rule (PlannerRules), e.g. --rules max_turn_deg=5 or "
         "press_step=none; `--rules none` switches every rule off (the learned policy alone)",
     )
+    parser.add_argument(
+        "--ik",
+        choices=world_ik.BACKENDS,
+        default="graph",
+        help="IK in the jitted rollout (graph, default) or mink on the host (the reference)",
+    )
     parser.add_argument("--no-video", action="store_true", help="skip rollouts.mp4")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
@@ -511,7 +524,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         out = prepare_out_dir(args.out or io.RUNS_DIR / f"eval-expert-{io.timestamp()}")
         engine = world_engine.Engine(
-            scene.load_model(), world_engine.RolloutConfig(record_images=False)
+            scene.load_model(),
+            world_engine.RolloutConfig(record_images=False, ik_backend=args.ik),
         )
         chars = args.characters or DEFAULT_CHARACTERS
         result = evaluate(
@@ -520,7 +534,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         path = args.checkpoint or latest_run(io.RUNS_DIR)
         result = evaluate_checkpoint(
-            path, cfg, args.characters, args.out, progress=progress, rules=rules
+            path, cfg, args.characters, args.out, progress=progress, rules=rules, ik=args.ik
         )
     for cond in CONDITIONS:
         s = result.report["summary"][cond]

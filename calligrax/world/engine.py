@@ -16,6 +16,12 @@ One call of `Engine.rollout` runs B seeds for T control steps inside one jit-com
 5. the camera image is ray-cast from the new state with the seed's lighting
    (`calligrax.world.render`), and the measured pen pose is read off the `pen_tip` site.
 
+With several local devices (GPUs, or CPU devices under
+`XLA_FLAGS=--xla_force_host_platform_device_count=N`) the seed axis is sharded across all of
+them (`jax.sharding`, a one-axis mesh "seeds"); the batch is padded with copies of its last seed
+to a multiple of the device count and the copies are cut from the outputs. Every seed's
+arithmetic is its own, so the shards compute what one device would.
+
 Seeds differ by their `calligrax.world.perturb.Perturbation`: lighting (render only), and pose
 (initial joints, paper position, camera pose, joint tracking noise).
 
@@ -184,6 +190,23 @@ class Engine:
             np.asarray(seeds), lighting_scale, pose_scale, self.nominal_lighting
         )
 
+    def _place(self, tree: Any, batch: int) -> Any:
+        """`tree` (leading axis `batch`) padded and sharded by seed over the local devices."""
+        devices = jax.local_devices()
+        if len(devices) == 1:
+            return tree
+        padded = -(-batch // len(devices)) * len(devices)
+        mesh = jax.sharding.Mesh(np.asarray(devices), ("seeds",))
+        by_seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+
+        def place(x):
+            x = jnp.asarray(x)  # (typed PRNG keys stay jax arrays)
+            if padded > batch:
+                x = jnp.concatenate([x, jnp.repeat(x[-1:], padded - batch, axis=0)])
+            return jax.device_put(x, by_seed)
+
+        return jax.tree.map(place, tree)
+
     def _ik_host(self, q_Bx7, pose_Bx7):
         t0 = time.perf_counter()
         out = self.ik_solver.solve_batch(np.asarray(q_Bx7), np.asarray(pose_Bx7)).astype(np.float32)
@@ -330,6 +353,8 @@ class Engine:
         init, chunk = self._compiled[planner]
         self._ik_seconds = 0.0
         t0 = time.perf_counter()
+        batch = len(pert.noise_key)
+        pert, planner_state = self._place((pert, planner_state), batch)
         carry, first = init(pert, planner_state)
         parts = [jax.tree.map(lambda x: np.asarray(x)[None], first)]
         n_chunks = -(-(num_steps - 1) // self.cfg.chunk)
@@ -339,11 +364,11 @@ class Engine:
             parts.append(jax.tree.map(np.asarray, outs))
             bar.update(min(self.cfg.chunk, num_steps - 1 - c * self.cfg.chunk))
         bar.close()
-        canvas = np.asarray(carry[3])
+        canvas = np.asarray(carry[3])[:batch]
         seconds = time.perf_counter() - t0
-        # (T, B, ...) -> (B, T, ...), cut to num_steps.
+        # (T, B, ...) -> (B, T, ...), cut to num_steps and to the seeds asked for.
         traj = {
-            k: np.swapaxes(np.concatenate([p[k] for p in parts], axis=0)[:num_steps], 0, 1)
+            k: np.swapaxes(np.concatenate([p[k] for p in parts], axis=0)[:num_steps, :batch], 0, 1)
             for k in parts[0]
         }
         return Rollout(

@@ -315,7 +315,8 @@ def solve_box_qp(
     lam = jnp.zeros_like(c_N)  # bound multipliers: H x + c + lam = 0
     scale_N = jnp.diagonal(H_NxN)
     eye = jnp.eye(n, dtype=H_NxN.dtype)
-    for _ in range(iterations):
+    def iterate(_, x_lam):
+        x, lam = x_lam
         at_hi = lam + scale_N * (x - hi_N) > 0
         at_lo = lam + scale_N * (x - lo_N) < 0
         fixed = at_hi | at_lo
@@ -324,7 +325,9 @@ def solve_box_qp(
         A = jnp.where(free[:, None] & free[None, :], H_NxN, 0.0) + eye * fixed
         rhs = jnp.where(free, -c_N - H_NxN @ jnp.where(fixed, x_fixed, 0.0), x_fixed)
         x = cholesky_solve(A, rhs)
-        lam = jnp.where(fixed, -(H_NxN @ x + c_N), 0.0)
+        return x, jnp.where(fixed, -(H_NxN @ x + c_N), 0.0)
+
+    x, _ = jax.lax.fori_loop(0, iterations, iterate, (x, lam))
     return jnp.clip(x, lo_N, hi_N)
 
 

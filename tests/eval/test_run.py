@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import subprocess
+import sys
 
 import cv2
 import jax
@@ -267,3 +269,58 @@ def test_policy_checkpoint_end_to_end(engine, tmp_path):
     shift = report["distribution_shift"]["一"]
     assert shift["offline_val_trans_rmse_mm"] == 1.5
     assert (tmp_path / "out" / "canvases/04e00/perturbed/0.png").is_file()
+
+
+SHARDED = """
+import sys
+import calligrax
+import jax
+from calligrax.eval import agents, run
+from calligrax.eval.config import EvalConfig
+from calligrax.task import glyphs
+from calligrax.world import engine, render, scene
+
+assert len(jax.local_devices()) == 3
+cfg = EvalConfig(seeds=2, first_seed=3, plot_seeds=2, grid_seeds=2, video_size=32)
+rollout = engine.RolloutConfig(
+    record_images=False, render=render.RenderConfig(16, 16, shadows=False)
+)
+eng = engine.Engine(scene.load_model(), rollout)
+agent = agents.expert_agent(eng.model, glyphs.WritingBox())
+run.evaluate(eng, agent, "一", cfg, sys.argv[1], progress=False)
+"""
+
+
+def _assert_same_report(a, b, where="report"):
+    """Equal JSON, floats to 1e-3 mm-scale round-off (XLA's CPU arithmetic varies with shapes)."""
+    assert type(a) is type(b), where
+    if isinstance(a, dict):
+        assert list(a) == list(b), where
+        for k in a:
+            _assert_same_report(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same_report(x, y, f"{where}[{i}]")
+    elif isinstance(a, float):
+        assert a == pytest.approx(b, rel=1e-3, abs=1e-3), where
+    else:
+        assert a == b, where
+
+
+def test_seeds_sharded_over_devices_give_the_same_report(expert_runs, tmp_path):
+    # Three CPU devices: the 4 episodes are padded to 6 and sharded 2 per device. Per-seed
+    # results are not bit-identical across batch shapes (docs/decisions.md#seed-sharding):
+    # every count, flag and identity must agree, every float to round-off.
+    one_device, _ = expert_runs
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=3")
+    out = subprocess.run(
+        [sys.executable, "-c", SHARDED, str(tmp_path / "sharded")],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    sharded = json.loads((tmp_path / "sharded" / "report.json").read_text())
+    _assert_same_report(json.loads((one_device.out_dir / "report.json").read_text()), sharded)
