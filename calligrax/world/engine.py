@@ -20,7 +20,8 @@ With several local devices (GPUs, or CPU devices under
 `XLA_FLAGS=--xla_force_host_platform_device_count=N`) the seed axis is sharded across all of
 them (`jax.sharding`, a one-axis mesh "seeds"); the batch is padded with copies of its last seed
 to a multiple of the device count and the copies are cut from the outputs. Every seed's
-arithmetic is its own, so the shards compute what one device would.
+arithmetic is its own; XLA's float round-off varies with the batch shape per device
+(docs/decisions.md#seed-sharding).
 
 Seeds differ by their `calligrax.world.perturb.Perturbation`: lighting (render only), and pose
 (initial joints, paper position, camera pose, joint tracking noise).
