@@ -10,7 +10,9 @@ timed rollouts of `--steps` control steps (median). Closed-loop control steps pe
 B x (steps - 1) / seconds. Then each part of a control step on its own at the same B, as
 jitted vmapped functions (median of 5 after two warm-ups): the planner (policy inference and
 its rules), IK (in the graph; mink's host time is measured inside the rollout's callback),
-physics (`substeps` MJX steps), ink, and the camera image. `--no-components` skips those.
+physics (`substeps` MJX steps), ink, and the camera image (`render_full`: every geom, the
+reference; `render_moving`: what the engine runs, the static scene traced once per episode).
+`--no-components` skips those.
 
 Every number comes from the same process and device; compare ratios within one output.
 """
@@ -70,6 +72,12 @@ def components(engine, agent, char, out, B) -> dict:
     def image(d, c, li):
         return render.render(m, d, c, li, ids.camera, ids, cfg.render)
 
+    def moving(d, c, li, static):
+        return render.render_moving(m, d, c, li, static, ids.camera, ids, cfg.render)
+
+    static_B = jax.jit(
+        jax.vmap(lambda d, li: render.prepare_static(m, d, li, ids.camera, ids, cfg.render))
+    )(d_B, lighting_B)
     obs_B = world_engine.Observation(
         image_HxWx3=jax.jit(jax.vmap(image))(d_B, canvas_B, lighting_B),
         pose_7=target_B,
@@ -89,7 +97,8 @@ def components(engine, agent, char, out, B) -> dict:
         "ink": _median_ms(
             jax.jit(jax.vmap(lambda c, t: ink.deposit_path(c, t, cfg.ink))), canvas_B, tips
         ),
-        "render": _median_ms(jax.jit(jax.vmap(image)), d_B, canvas_B, lighting_B),
+        "render_full": _median_ms(jax.jit(jax.vmap(image)), d_B, canvas_B, lighting_B),
+        "render_moving": _median_ms(jax.jit(jax.vmap(moving)), d_B, canvas_B, lighting_B, static_B),
     }
     return {k: round(v, 2) for k, v in parts.items()}
 

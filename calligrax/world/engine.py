@@ -14,7 +14,9 @@ One call of `Engine.rollout` runs B seeds for T control steps inside one jit-com
 4. the brush of `calligrax.world.ink` inks the canvas from the tip positions every `ink_every`
    substeps;
 5. the camera image is ray-cast from the new state with the seed's lighting
-   (`calligrax.world.render`), and the measured pen pose is read off the `pen_tip` site.
+   (`calligrax.world.render.render_moving`: the static scene's part, traced once per episode,
+   and the moving arm and pen where they may be seen), and the measured pen pose is read off
+   the `pen_tip` site.
 
 With several local devices (GPUs, or CPU devices under
 `XLA_FLAGS=--xla_force_host_platform_device_count=N`) the seed axis is sharded across all of
@@ -236,9 +238,12 @@ class Engine:
             d, tips_Sx3 = jax.lax.scan(sub, d, ctrl_Sx7)
             return d, tips_Sx3[cfg.ink_every - 1 :: cfg.ink_every]
 
-        def observe(m, d, canvas, lighting, step):
-            image = world_render.render(m, d, canvas, lighting, cam, ids, cfg.render)
+        def observe(m, d, canvas, lighting, static, step):
+            image = world_render.render_moving(m, d, canvas, lighting, static, cam, ids, cfg.render)
             return Observation(image_HxWx3=image, pose_7=pen_pose(d, ids.tip_site), step=step)
+
+        def prepare(m, d, lighting):
+            return world_render.prepare_static(m, d, lighting, cam, ids, cfg.render)
 
         # Only the perturbed fields (paper, table, camera) carry a seed axis; the rest is shared.
         m_axes = perturb.model_axes(m0)
@@ -271,10 +276,13 @@ class Engine:
             d_B = jax.vmap(init_data, in_axes=(m_axes, 0))(m_B, q0_Bx7)
             canvas_B = jnp.zeros((q0_Bx7.shape[0], cfg.ink.size, cfg.ink.size), jnp.float32)
             step0 = jnp.zeros(q0_Bx7.shape[0], jnp.int32)
-            obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0))(
-                m_B, d_B, canvas_B, pert.lighting, step0
+            # The table, the sheet, the camera and the light stay put within an episode: their
+            # part of every image is traced once (docs/decisions.md#static-image).
+            static_B = jax.vmap(prepare, in_axes=(m_axes, 0, 0))(m_B, d_B, pert.lighting)
+            obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0, 0))(
+                m_B, d_B, canvas_B, pert.lighting, static_B, step0
             )
-            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B)
+            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B, static_B)
             first = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=obs_B.pose_7)
             if cfg.record_images:
                 first["image"] = obs_B.image_HxWx3
@@ -284,7 +292,7 @@ class Engine:
             m_B = models(pert)
 
             def control_step(carry, k):
-                d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B = carry
+                d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B, static_B = carry
                 with jax.named_scope("planner"):
                     target_Bx7, pstate_B = jax.vmap(planner)(pstate_B, obs_B)
                 with jax.named_scope("ik"):
@@ -312,13 +320,13 @@ class Engine:
                 with jax.named_scope("ink"):
                     canvas_B = jax.vmap(inks)(canvas_B, obs_B.pose_7[:, :3], tips_BxNx3, d_B)
                 with jax.named_scope("render"):
-                    obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0))(
-                        m_B, d_B, canvas_B, pert.lighting, obs_B.step + 1
+                    obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0, 0))(
+                        m_B, d_B, canvas_B, pert.lighting, static_B, obs_B.step + 1
                     )
                 out = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=target_Bx7)
                 if cfg.record_images:
                     out["image"] = obs_B.image_HxWx3
-                return (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B), out
+                return (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B, static_B), out
 
             return jax.lax.scan(control_step, carry, k0 + jnp.arange(cfg.chunk))
 
