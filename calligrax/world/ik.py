@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from calligrax import geometry
 from calligrax.world import scene
 
 FRAME_LM_DAMPING = 1e-6
@@ -245,44 +246,6 @@ def _quat_mul(a_4: jax.Array, b_4: jax.Array) -> jax.Array:
     )
 
 
-def _site_quat(rot_3x3: jax.Array) -> jax.Array:
-    """Unit quaternion wxyz of a rotation matrix (Shepperd's method, branch-free)."""
-    m = rot_3x3
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    cands = jnp.stack(
-        [
-            jnp.stack([1 + tr, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]),
-            jnp.stack(
-                [
-                    m[2, 1] - m[1, 2],
-                    1 + m[0, 0] - m[1, 1] - m[2, 2],
-                    m[0, 1] + m[1, 0],
-                    m[0, 2] + m[2, 0],
-                ]
-            ),
-            jnp.stack(
-                [
-                    m[0, 2] - m[2, 0],
-                    m[0, 1] + m[1, 0],
-                    1 - m[0, 0] + m[1, 1] - m[2, 2],
-                    m[1, 2] + m[2, 1],
-                ]
-            ),
-            jnp.stack(
-                [
-                    m[1, 0] - m[0, 1],
-                    m[0, 2] + m[2, 0],
-                    m[1, 2] + m[2, 1],
-                    1 - m[0, 0] - m[1, 1] + m[2, 2],
-                ]
-            ),
-        ]
-    )
-    k = jnp.argmax(jnp.stack([tr, m[0, 0], m[1, 1], m[2, 2]]))
-    q = cands[k]
-    return q / jnp.linalg.norm(q)
-
-
 def cholesky_solve(A_NxN: jax.Array, b_N: jax.Array) -> jax.Array:
     """x with A x = b for a small SPD A, by an unrolled Cholesky (static N; vmaps into fused ops)."""
     n = A_NxN.shape[0]
@@ -315,6 +278,7 @@ def solve_box_qp(
     lam = jnp.zeros_like(c_N)  # bound multipliers: H x + c + lam = 0
     scale_N = jnp.diagonal(H_NxN)
     eye = jnp.eye(n, dtype=H_NxN.dtype)
+
     def iterate(_, x_lam):
         x, lam = x_lam
         at_hi = lam + scale_N * (x - hi_N) > 0
@@ -348,7 +312,7 @@ def qp_problem(
     q_7 = mjx_data.qpos
     pos_3 = mjx_data.site_xpos[tip_site]
     rot_3x3 = mjx_data.site_xmat[tip_site]
-    quat_4 = _site_quat(rot_3x3)
+    quat_4 = geometry.mat_to_quat(rot_3x3)
     tq_4 = target_7[3:] / jnp.linalg.norm(target_7[3:])
     # Frame error e = log(T_b^-1 T_t), Jacobian -jlog(T_tb) J_body = -ljacinv(e) J_body.
     rel_quat_4 = _quat_mul(_quat_conj(quat_4), tq_4)

@@ -77,47 +77,47 @@ def test_a_seed_reproduces_itself_exactly(setup):
     np.testing.assert_array_equal(out.pose_BxTx7, again.pose_BxTx7)
 
 
-def _expert_with_each_ik(char: str, pert_args: list, size: int = 8):
-    """The expert's rollout of `char` with the in-graph IK and with mink: (plan, graph, mink)."""
-    model = scene.load_model()
-    glyph = glyphs.load_glyph(char)
-    plan = expert.plan(glyph, start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model))
-    outs = []
-    for backend in ("graph", "mink"):
-        cfg = world_engine.RolloutConfig(
-            record_images=False,
-            ik_backend=backend,
-            render=render.RenderConfig(size, size, shadows=False),
-        )
-        engine = world_engine.Engine(model, cfg)
-        parts = [engine.perturbations(*args) for args in pert_args]
-        pert = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-        state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([plan.pose_Tx7] * len(parts)))}
-        outs.append(engine.rollout(world_engine.expert_planner, state, pert, plan.num_steps))
-    return glyph, *outs
+def _mink_rollout(model, plan, perts):
+    """The expert's rollout of `plan` with mink on the host (small camera, no images kept)."""
+    cfg = world_engine.RolloutConfig(
+        record_images=False, ik_backend="mink", render=render.RenderConfig(8, 8, shadows=False)
+    )
+    engine = world_engine.Engine(model, cfg)
+    pert = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[engine.perturbations(*p) for p in perts])
+    state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([plan.pose_Tx7] * len(perts)))}
+    return engine.rollout(world_engine.expert_planner, state, pert, plan.num_steps)
 
 
-def _assert_same_writing(glyph, graph, mink):
-    tip_mm = 1e3 * np.linalg.norm(graph.pose_BxTx7[..., :3] - mink.pose_BxTx7[..., :3], axis=-1)
-    assert tip_mm.max() < 0.05
+def _assert_same_writing(glyph, graph, mink, rows):
+    """The `rows` seeds of the graph-IK rollout write as the mink rollout's seeds do."""
     assert graph.ik_seconds == 0.0 and mink.ik_seconds > 0.0
-    for a, b in zip(graph.canvas_BxHxW, mink.canvas_BxHxW, strict=True):
-        scores = [
-            metrics.score_canvas(
-                ink.box_image(c, (0.42, 0.0), 0.1, (0.42, 0.0), ink.InkConfig()), glyph, 0.1
-            )
-            for c in (a, b)
-        ]
+    tips = graph.pose_BxTx7[rows, :, :3] - mink.pose_BxTx7[:, :, :3]
+    assert 1e3 * np.linalg.norm(tips, axis=-1).max() < 0.05
+    box = (0.42, 0.0), 0.1, (0.42, 0.0), ink.InkConfig()
+    for a, b in zip(graph.canvas_BxHxW[rows], mink.canvas_BxHxW, strict=True):
+        scores = [metrics.score_canvas(ink.box_image(c, *box), glyph, 0.1) for c in (a, b)]
         assert scores[0]["completion"] == scores[1]["completion"]
         assert abs(scores[0]["chamfer_mm"] - scores[1]["chamfer_mm"]) < 0.01
 
 
-def test_in_graph_ik_writes_as_mink_does():
-    glyph, graph, mink = _expert_with_each_ik("一", [([0], 0.0, 0.0), ([5], 0.0, 1.0)])
-    _assert_same_writing(glyph, graph, mink)
+def test_in_graph_ik_writes_as_mink_does(setup):
+    # The module's rollouts use the in-graph IK; mink reruns the nominal and pose-perturbed seeds.
+    plan, _, graph, _ = setup
+    mink = _mink_rollout(scene.load_model(), plan, [([0], 0.0, 0.0), ([3], 0.0, 1.0)])
+    _assert_same_writing(glyphs.load_glyph("一"), graph, mink, [0, 2])
 
 
 @pytest.mark.slow
 def test_in_graph_ik_writes_sho_as_mink_does():
-    glyph, graph, mink = _expert_with_each_ik("書", [([0], 0.0, 0.0)])
-    _assert_same_writing(glyph, graph, mink)
+    model = scene.load_model()
+    glyph = glyphs.load_glyph("書")
+    plan = expert.plan(glyph, start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model))
+    cfg = world_engine.RolloutConfig(
+        record_images=False, render=render.RenderConfig(8, 8, shadows=False)
+    )
+    engine = world_engine.Engine(model, cfg)
+    state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([plan.pose_Tx7]))}
+    graph = engine.rollout(
+        world_engine.expert_planner, state, engine.perturbations([0], 0.0, 0.0), plan.num_steps
+    )
+    _assert_same_writing(glyph, graph, _mink_rollout(model, plan, [([0], 0.0, 0.0)]), [0])
