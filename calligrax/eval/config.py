@@ -21,6 +21,8 @@ class EvalConfig:
       first_seed: the first perturbation seed.
       lighting_scale: scale of the lighting perturbation of the `perturbed` condition.
       pose_scale: scale of the pose perturbation of the `perturbed` condition.
+      factors: the quantities the `perturbed` condition perturbs (`perturb.FACTORS` names;
+        default all of them).
       batch: the most episodes per rollout (None: all 2N of a character at once).
       episode_factor: episode length / the expert's nominal plan length.
       max_steps: cap on the episode length in control steps (None: none; smoke tests).
@@ -38,6 +40,7 @@ class EvalConfig:
     first_seed: int = 0
     lighting_scale: float = 1.0
     pose_scale: float = 1.0
+    factors: tuple[str, ...] = perturb.FACTORS
     batch: int | None = None
     episode_factor: float = 1.25
     max_steps: int | None = None
@@ -52,6 +55,9 @@ class EvalConfig:
 
     def __post_init__(self):
         perturb.PerturbConfig(self.lighting_scale, self.pose_scale)  # validates the scales
+        perturb.check_factors(self.factors)
+        if not self.factors:
+            raise ConfigError(f"EvalConfig.factors is empty: give some of {perturb.FACTORS}")
         for name, low in (("seeds", 1), ("first_seed", 0), ("plot_seeds", 1), ("grid_seeds", 1)):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:

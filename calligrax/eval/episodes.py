@@ -96,7 +96,7 @@ def episode_perturbations(engine: world_engine.Engine, cfg: EvalConfig) -> pertu
     """The 2N perturbations of one character: N nominal, then N perturbed."""
     seeds = np.arange(cfg.first_seed, cfg.first_seed + cfg.seeds)
     nominal = engine.perturbations(seeds, 0.0, 0.0)
-    perturbed = engine.perturbations(seeds, cfg.lighting_scale, cfg.pose_scale)
+    perturbed = engine.perturbations(seeds, cfg.lighting_scale, cfg.pose_scale, cfg.factors)
     return jax.tree.map(lambda a, b: jnp.concatenate([a, b]), nominal, perturbed)
 
 

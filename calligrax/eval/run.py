@@ -2,6 +2,7 @@
 
     python -m calligrax.eval [--checkpoint RUN_OR_CKPT] [--characters 一人] [--seeds 64]
                              [--first-seed 0] [--lighting-scale 1.0] [--pose-scale 1.0]
+                             [--factor NAME ...]
                              [--batch N] [--out DIR] [--no-video] [--expert]
                              [--rules none] [--rules FIELD=VALUE ...] [--ik graph|mink]
 
@@ -17,7 +18,9 @@ on the host, the reference). Every character x N seeds x two conditions:
   bit-identical (`nominal_identical`).
 - `perturbed`: seeds first_seed .. first_seed + N - 1 at `lighting_scale` and `pose_scale`
   (`calligrax.world.perturb`: light direction, intensity, colour and ambient; initial joints,
-  paper placement, camera pose and joint tracking noise).
+  paper placement, camera pose and joint tracking noise); `--factor NAME` (repeatable)
+  perturbs only the named quantities (`perturb.FACTORS`), the others stay nominal, which is
+  how `experiments/factors.py` traces failures to their cause.
 
 All 2N episodes of one character run as one batched rollout (`--batch` caps the rollout
 size; the last rollout is padded with repeats of its last episode so that every rollout has
@@ -117,7 +120,7 @@ from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.viz import figures
-from calligrax.world import cell, render, scene
+from calligrax.world import cell, perturb, render, scene
 from calligrax.world import engine as world_engine
 from calligrax.world import ik as world_ik
 
@@ -379,6 +382,7 @@ def evaluate(
                     "perturbed": {
                         "lighting_scale": float(cfg.lighting_scale),
                         "pose_scale": float(cfg.pose_scale),
+                        "factors": list(cfg.factors),
                     },
                 },
                 "config": config_dict(cfg),
@@ -481,6 +485,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--first-seed", type=int, default=EvalConfig.first_seed)
     parser.add_argument("--lighting-scale", type=float, default=EvalConfig.lighting_scale)
     parser.add_argument("--pose-scale", type=float, default=EvalConfig.pose_scale)
+    parser.add_argument(
+        "--factor",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="perturb only this quantity in the perturbed condition (repeatable; default all): "
+        + ", ".join(perturb.FACTORS),
+    )
     parser.add_argument("--batch", type=int, help="most episodes per rollout (default: 2 x seeds)")
     parser.add_argument(
         "--max-steps", type=int, help="cap on the episode length in control steps (smoke runs)"
@@ -509,6 +521,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         first_seed=args.first_seed,
         lighting_scale=args.lighting_scale,
         pose_scale=args.pose_scale,
+        factors=tuple(args.factor) or perturb.FACTORS,
         batch=args.batch,
         max_steps=args.max_steps,
         video=not args.no_video,

@@ -186,11 +186,15 @@ class Engine:
         self._compiled: dict = {}
 
     def perturbations(
-        self, seeds, lighting_scale: float, pose_scale: float
+        self,
+        seeds,
+        lighting_scale: float,
+        pose_scale: float,
+        factors: tuple[str, ...] = perturb.FACTORS,
     ) -> perturb.Perturbation:
-        """Batched perturbations for integer `seeds` at the given scales."""
+        """Batched perturbations for integer `seeds` at the given scales, of `factors` only."""
         return perturb.sample_batch(
-            np.asarray(seeds), lighting_scale, pose_scale, self.nominal_lighting
+            np.asarray(seeds), lighting_scale, pose_scale, self.nominal_lighting, tuple(factors)
         )
 
     def _place(self, tree: Any, batch: int) -> Any:

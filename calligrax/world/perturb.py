@@ -68,6 +68,20 @@ _TINT_A_3 = (3.277e-3, -3.681e-4, -6.277e-3)  # per mired
 _TINT_B_3 = (-2.086e-6, -2.492e-6, -6.974e-6)  # per mired^2
 
 
+FACTORS = (
+    "light_direction",
+    "light_intensity",
+    "light_colour",
+    "ambient",
+    "initial_joints",
+    "sheet_xy",
+    "sheet_height",
+    "camera_pose",
+    "tracking_noise",
+)
+"""The perturbed quantities, as `sample_perturbation(factors=...)` names them: one factor each
+(`camera_pose` is the camera's position and rotation together)."""
+
 MAX_SCALE = 10.0
 """The largest perturbation scale: at 10 the paper's height spread (0.5 mm) is 5 mm and the
 initial joints' 0.5 rad; beyond it the episode no longer measures writing."""
@@ -140,6 +154,7 @@ def sample_perturbation(
     lighting_scale: float | jax.Array,
     pose_scale: float | jax.Array,
     nominal: Lighting,
+    factors: tuple[str, ...] = FACTORS,
 ) -> Perturbation:
     """Draws the perturbation of one seed (see the module docstring for the distributions).
 
@@ -148,10 +163,14 @@ def sample_perturbation(
       lighting_scale: spread of the lighting perturbation (0 = nominal lighting).
       pose_scale: spread of the pose perturbation (0 = nominal poses, no tracking noise).
       nominal: the unperturbed lighting (`calligrax.world.render.nominal_lighting`).
+      factors: the quantities perturbed (names from `FACTORS`, static); the others stay
+        nominal. A seed draws the same values whichever factors are on.
 
     Returns:
       The seed's `Perturbation`.
     """
+    check_factors(factors)
+    on = {f: float(f in factors) for f in FACTORS}
     key = jax.random.key(seed)
     (
         key_light_axis,
@@ -169,14 +188,22 @@ def sample_perturbation(
 
     axis_xy = normal(key_light_axis, (2,))
     axis_3 = jnp.append(axis_xy / jnp.maximum(jnp.linalg.norm(axis_xy), 1e-12), 0.0)
-    angle = jnp.abs(normal(key_light_angle, ())) * LIGHT_ANGLE_STD * lighting_scale
+    light = lambda name: lighting_scale * on[name]  # noqa: E731
+    pose = lambda name: pose_scale * on[name]  # noqa: E731
+    angle = jnp.abs(normal(key_light_angle, ())) * LIGHT_ANGLE_STD * light("light_direction")
     direction_3 = _rotate(nominal.direction_3, axis_3, angle)
-    intensity = jnp.exp(normal(key_intensity, ()) * LIGHT_INTENSITY_LOG_STD * lighting_scale)
+    intensity = jnp.exp(
+        normal(key_intensity, ()) * LIGHT_INTENSITY_LOG_STD * light("light_intensity")
+    )
     temperature = jnp.clip(
-        NOMINAL_TEMPERATURE + normal(key_temperature, ()) * TEMPERATURE_STD * lighting_scale,
+        NOMINAL_TEMPERATURE
+        + normal(key_temperature, ()) * TEMPERATURE_STD * light("light_colour"),
         *TEMPERATURE_RANGE,
     )
-    ambient = jnp.exp(normal(key_ambient, ()) * AMBIENT_LOG_STD * lighting_scale)
+    ambient = jnp.exp(normal(key_ambient, ()) * AMBIENT_LOG_STD * light("ambient"))
+    paper_scale_3 = jnp.asarray(
+        [pose("sheet_xy"), pose("sheet_xy"), pose("sheet_height")], jnp.float32
+    )
     lighting = Lighting(
         direction_3=direction_3,
         diffuse_3=nominal.diffuse_3 * intensity * temperature_tint(temperature),
@@ -184,13 +211,22 @@ def sample_perturbation(
     )
     return Perturbation(
         lighting=lighting,
-        qpos0_offset_7=normal(key_qpos, (N_JOINTS,)) * QPOS_STD * pose_scale,
-        paper_offset_3=normal(key_paper, (3,)) * jnp.asarray(PAPER_STD_3) * pose_scale,
-        camera_pos_offset_3=normal(key_camera_pos, (3,)) * CAMERA_POS_STD * pose_scale,
-        camera_rot_3=normal(key_camera_rot, (3,)) * CAMERA_ROT_STD * pose_scale,
-        tracking_noise_std=jnp.asarray(TRACKING_NOISE_STD * pose_scale, jnp.float32),
+        qpos0_offset_7=normal(key_qpos, (N_JOINTS,)) * QPOS_STD * pose("initial_joints"),
+        paper_offset_3=normal(key_paper, (3,)) * jnp.asarray(PAPER_STD_3) * paper_scale_3,
+        camera_pos_offset_3=normal(key_camera_pos, (3,)) * CAMERA_POS_STD * pose("camera_pose"),
+        camera_rot_3=normal(key_camera_rot, (3,)) * CAMERA_ROT_STD * pose("camera_pose"),
+        tracking_noise_std=jnp.asarray(TRACKING_NOISE_STD * pose("tracking_noise"), jnp.float32),
         noise_key=key_noise,
     )
+
+
+def check_factors(factors: tuple[str, ...]) -> None:
+    """Refuses factor names outside `FACTORS` (`ConfigError`, naming the valid ones)."""
+    unknown = [f for f in factors if f not in FACTORS]
+    if unknown or isinstance(factors, str):
+        raise ConfigError(
+            f"unknown perturbation factor(s) {unknown or factors!r}: choose among {', '.join(FACTORS)}"
+        )
 
 
 def sample_batch(
@@ -198,9 +234,13 @@ def sample_batch(
     lighting_scale: float | jax.Array,
     pose_scale: float | jax.Array,
     nominal: Lighting,
+    factors: tuple[str, ...] = FACTORS,
 ) -> Perturbation:
     """`sample_perturbation` vmapped over seeds_B; every leaf gets a leading axis B."""
-    sample = jax.vmap(sample_perturbation, in_axes=(0, None, None, None))
+    sample = jax.vmap(
+        lambda s, ls, ps, nom: sample_perturbation(s, ls, ps, nom, tuple(factors)),
+        in_axes=(0, None, None, None),
+    )
     return sample(jnp.asarray(seeds), lighting_scale, pose_scale, nominal)
 
 
