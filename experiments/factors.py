@@ -14,7 +14,6 @@ condition (the same in every evaluation: it is run again each time).
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -90,10 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     if "expert" in names:
         built["expert"] = agents.expert_agent(engine.model)
 
-    results: dict[str, dict] = {}
-    for name in names:
-        rows: dict[str, dict] = {}
-        for factor in (*factors, "all"):
+    results: dict[str, dict] = {name: {} for name in names}
+    for factor in (*factors, "all"):
+        for name in names:
             cfg = EvalConfig(
                 seeds=args.seeds,
                 first_seed=args.first_seed,
@@ -103,13 +101,14 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"{name}: {factor}", file=sys.stderr)
             rep = eval_run.evaluate(engine, built[name], chars, cfg, out / name / factor).report
+            rows = results[name]
             if "nominal" not in rows:
                 rows["nominal"] = _row(rep, chars, "nominal")
             rows[factor] = _row(rep, chars, "perturbed")
-        results[name] = rows
-    io.write_json(out / "factors.json", {"seeds": args.seeds, "first_seed": args.first_seed,
-                                         "characters": chars, "results": results})  # fmt: skip
-    io.write_text_atomic(out / "FACTORS.md", table(results, chars))
+        # Rewritten after every factor, so an interrupted run keeps what it measured.
+        io.write_json(out / "factors.json", {"seeds": args.seeds, "first_seed": args.first_seed,
+                                             "characters": chars, "results": results})  # fmt: skip
+        io.write_text_atomic(out / "FACTORS.md", table(results, chars))
     print(table(results, chars))
     print(f"wrote {out / 'FACTORS.md'}")
     return 0

@@ -196,8 +196,7 @@ def sample_perturbation(
         normal(key_intensity, ()) * LIGHT_INTENSITY_LOG_STD * light("light_intensity")
     )
     temperature = jnp.clip(
-        NOMINAL_TEMPERATURE
-        + normal(key_temperature, ()) * TEMPERATURE_STD * light("light_colour"),
+        NOMINAL_TEMPERATURE + normal(key_temperature, ()) * TEMPERATURE_STD * light("light_colour"),
         *TEMPERATURE_RANGE,
     )
     ambient = jnp.exp(normal(key_ambient, ()) * AMBIENT_LOG_STD * light("ambient"))
