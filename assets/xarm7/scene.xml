@@ -32,14 +32,13 @@
         material="paper_white" contype="0" conaffinity="0"/>
       <!-- The pen tip's contact surface (conaffinity 2 meets the tip's contype 2). Invisible:
            alpha 0 without a material, which mjx.ray and the renderer skip, and group 3.
-           priority 1 makes its condim/solref/solimp those of the contact. Soft like a brush
-           and frictionless: with solimp d = 0.3 an IK press 1-3 mm below the surface settles at
-           about 0.97 of that depth, linearly, and the small contact force barely deflects the
-           PD-servoed arm (with d = 0.9 it bent the arm, 0.2-0.65 of the depth depending on the
-           pen's lean); condim 3 would tie the normal compliance to the friction. -->
+           priority 1 makes its condim/solref/solimp those of the contact. Firm, as paper on a
+           table is: the pen's spring, not the paper, takes up the press (a 1.5 mm press
+           compresses the spring 1.5 mm and sinks the tip under 0.05 mm into the contact).
+           Frictionless: condim 3 would tie the normal compliance to the friction. -->
       <geom name="paper_contact" type="plane" size="0.075 0.075 0.01" rgba="0 0 0 0" group="3"
-        contype="0" conaffinity="2" priority="1" condim="1" solref="0.2 1"
-        solimp="0.3 0.3 0.001"/>
+        contype="0" conaffinity="2" priority="1" condim="1" solref="0.004 1"
+        solimp="0.95 0.99 0.001"/>
     </body>
 
     <!-- Behind-above the sheet on the robot's right (elevation 45 deg, azimuth 45 deg), 0.27 m

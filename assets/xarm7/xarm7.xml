@@ -124,19 +124,39 @@
                     <!-- Flange frame: the flange face, +z away from the arm. -->
                     <site name="flange" pos="0 0 0"/>
 
-                    <!-- The pen, 0.12 m along flange +z; 20 g so it cannot upset the servos. -->
-                    <body name="pen" pos="0 0 0" gravcomp="1">
-                      <inertial pos="0 0 0.06" mass="0.02" diaginertia="2.4e-05 2.4e-05 2.5e-07"/>
-                      <geom name="pen_barrel" type="capsule" fromto="0 0 0.005 0 0 0.11"
+                    <!-- The pen holder, 0.12 m along flange +z: a sprung pen holder (20 g
+                         sleeve) whose pen slides back along its axis against a spring when
+                         it meets the paper, as a pen plotter's sprung pen does. Its `pen_tip`
+                         site is where the tip is with the spring relaxed: the pose IK
+                         commands and the arm measures; the slide joint's position is the
+                         compression the holder's linear encoder reads. -->
+                    <body name="pen_holder" pos="0 0 0" gravcomp="1">
+                      <inertial pos="0 0 0.04" mass="0.01" diaginertia="6e-06 6e-06 1e-07"/>
+                      <geom name="pen_barrel" type="capsule" fromto="0 0 0.005 0 0 0.09"
                         size="0.005" material="pen_dark"/>
-                      <geom name="pen_nib" type="capsule" fromto="0 0 0.112 0 0 0.1175"
-                        size="0.0015" material="pen_dark"/>
-                      <!-- The only colliding geom of the arm: its bottom is at z = 0.12. The
-                           paper's contact plane has priority, so its condim/solref/solimp rule. -->
-                      <geom name="pen_tip" type="sphere" pos="0 0 0.119" size="0.001"
-                        material="pen_dark" contype="2" conaffinity="0" condim="1"/>
                       <!-- Rx(180 deg): z points from the tip back up the pen. -->
                       <site name="pen_tip" pos="0 0 0.12" quat="0 1 0 0"/>
+                      <!-- The pen: 10 g on a slide along flange -z (positive = pushed into
+                           the holder), 6 mm travel from its stop, spring 250 N/m, damping
+                           4.5 N s/m (critical for 20 g; docs/world.md#compliant-pen). -->
+                      <body name="pen" pos="0 0 0" gravcomp="1">
+                        <joint name="pen_slide" type="slide" axis="0 0 -1" range="0 0.006"
+                          stiffness="250" springref="0" damping="4.5" armature="0.01"
+                          frictionloss="0"/>
+                        <inertial pos="0 0 0.1" mass="0.01" diaginertia="2e-06 2e-06 1e-07"/>
+                        <geom name="pen_shaft" type="capsule" fromto="0 0 0.09 0 0 0.111"
+                          size="0.003" material="pen_dark"/>
+                        <geom name="pen_nib" type="capsule" fromto="0 0 0.112 0 0 0.1175"
+                          size="0.0015" material="pen_dark"/>
+                        <!-- The only colliding geom of the arm: its bottom is at z = 0.12. The
+                             paper's contact plane has priority, so its condim/solref/solimp
+                             rule. -->
+                        <geom name="pen_tip" type="sphere" pos="0 0 0.119" size="0.001"
+                          material="pen_dark" contype="2" conaffinity="0" condim="1"/>
+                        <!-- The tip itself, where the ink is: `pen_tip` moved up the pen by the
+                             compression. -->
+                        <site name="pen_nib" pos="0 0 0.12" quat="0 1 0 0"/>
+                      </body>
                     </body>
                   </body>
                 </body>
@@ -159,6 +179,6 @@
   </actuator>
 
   <keyframe>
-    <key name="home" qpos="0 -0.247 0 0.909 0 1.15644 0" ctrl="0 -0.247 0 0.909 0 1.15644 0"/>
+    <key name="home" qpos="0 -0.247 0 0.909 0 1.15644 0 0" ctrl="0 -0.247 0 0.909 0 1.15644 0"/>
   </keyframe>
 </mujoco>

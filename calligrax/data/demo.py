@@ -34,6 +34,7 @@ class Demo:
         unit quaternion (w, x, y, z).
       image_TxHxWx3: uint8 RGB camera frame per step.
       qpos_Tx7: float32 xArm7 joint angles per step [rad].
+      compression_T: float32 compression of the pen in its sprung holder per step [m].
       canvas_HxW: uint8 final written canvas, 255 = white paper, 0 = ink; row 0 is the
         character's top, column 0 its left (the writing-box PNG convention).
       version: calligrax version that made the demonstration.
@@ -52,6 +53,7 @@ class Demo:
     pose_Tx7: np.ndarray
     image_TxHxWx3: np.ndarray
     qpos_Tx7: np.ndarray
+    compression_T: np.ndarray
     canvas_HxW: np.ndarray
     version: str
     extra: dict[str, str] = dataclasses.field(default_factory=dict)
@@ -81,6 +83,9 @@ class Demo:
         if t < 1:
             raise RecordingError("Demo.pose_Tx7 has 0 steps: expected T >= 1")
         _check_array("qpos_Tx7", self.qpos_Tx7, np.float32, (t, 7))
+        _check_array("compression_T", self.compression_T, np.float32, (t,))
+        if not np.isfinite(self.compression_T).all():
+            raise RecordingError("Demo.compression_T is not finite (NaN or inf)")
         _check_array("image_TxHxWx3", self.image_TxHxWx3, np.uint8, (t, None, None, 3))
         _check_array("canvas_HxW", self.canvas_HxW, np.uint8, (None, None))
         if 0 in self.image_TxHxWx3.shape[1:3] or 0 in self.canvas_HxW.shape:

@@ -3,9 +3,12 @@
     python -m calligrax.demos --characters 一人あ永書 --per-character 20 --out data/demos
 
 Each demonstration is the scripted expert writing one character in its own style (style
-seed `codepoint * 1000 + index`) under the nominal condition (perturbation seed 0, both
-scales 0), executed by `calligrax.world.engine.Engine` — the same world, IK, servo, ink and camera
-that closed-loop evaluation uses. The demonstrations of one character run as one batch.
+seed `codepoint * 1000 + index`) under the nominal condition (both scales 0; the arm's
+tracking noise drawn from perturbation seed = the style seed, far above evaluation's seeds
+0..63), pressing by feel (`calligrax.task.press`), executed by
+`calligrax.world.engine.Engine` — the same world, IK, servo, ink and camera that closed-loop
+evaluation uses. The recorded expert command (metadata `expert_pose_Tx7`) is what the expert
+commanded, its heights pressed by feel. The demonstrations of one character run as one batch.
 Files are written atomically; existing valid files are kept (so an interrupted run
 resumes), unless `--force`.
 """
@@ -17,7 +20,6 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -101,8 +103,9 @@ def generate(
             for i, _ in batch
         ]
         t_max = max(p.num_steps for p in plans)
-        state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([p.pose_Tx7 for p in plans]))}
-        pert = engine.perturbations(np.zeros(len(plans), np.int32), 0.0, 0.0)
+        state = world_engine.expert_state(plans)
+        seeds = np.asarray([style_seed(c, i) for i, _ in batch], np.int32)
+        pert = engine.perturbations(seeds, 0.0, 0.0)
         t0 = time.perf_counter()
         result = engine.rollout(world_engine.expert_planner, state, pert, t_max, progress=progress)
         for b, ((i, path), plan) in enumerate(zip(batch, plans)):
@@ -113,20 +116,23 @@ def generate(
             demo = data_demo.Demo(
                 char=c,
                 style_seed=style_seed(c, i),
-                perturbation_seed=0,
+                perturbation_seed=style_seed(c, i),
                 lighting_scale=0.0,
                 pose_scale=0.0,
                 control_hz=engine.cfg.control_hz,
                 pose_Tx7=result.pose_BxTx7[b, :T].astype(np.float32),
                 image_TxHxWx3=result.image_BxTxHxWx3[b, :T],
                 qpos_Tx7=result.qpos_BxTx7[b, :T].astype(np.float32),
+                compression_T=result.compression_BxT[b, :T].astype(np.float32),
                 canvas_HxW=canvas,
                 version=calligrax.__version__,
                 extra={
                     "box_center_xy": json.dumps(list(box.center_xy)),
                     "box_size_m": repr(box.size),
                     "style": json.dumps({k: v for k, v in vars(plan.style).items() if k != "seed"}),
-                    "expert_pose_Tx7": json.dumps(np.round(plan.pose_Tx7, 7).tolist()),
+                    "expert_pose_Tx7": json.dumps(
+                        np.round(command_Tx7(result, b, plan), 7).tolist()
+                    ),
                     "expert_pen_down_T": "".join("1" if d else "0" for d in plan.pen_down_T),
                     "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
                 },
@@ -135,6 +141,15 @@ def generate(
             bar.update(1)
     bar.close()
     return paths
+
+
+def command_Tx7(result: world_engine.Rollout, b: int, plan: expert.Plan) -> np.ndarray:
+    """What the expert commanded in episode b, aligned with its plan's steps: step 0 the
+    plan's first pose, step k the target the planner sent at step k - 1 (the plan's pose k,
+    its height pressed by feel)."""
+    out = result.target_BxTx7[b, : plan.num_steps].astype(np.float64)
+    out[0] = plan.pose_Tx7[0]
+    return out
 
 
 def _valid(path: Path) -> bool:

@@ -6,6 +6,8 @@ starting at 0):
   `/pen/pose`     foxglove.PoseInFrame      pen_tip site pose in frame "world"
   `/camera/image` foxglove.CompressedImage  RGB camera frame as PNG
   `/arm/joints`   calligrax.JointPositions  the 7 xArm7 joint angles [rad]
+  `/pen/compression` calligrax.PenCompression  the pen's compression in its sprung holder [m]
+                  and the spring force [N] (Foxglove plots both in its Plot panel)
 
 plus one `/canvas` foxglove.CompressedImage (8-bit grey PNG of the final written canvas) at
 t_T = T / control_hz, and a metadata record "calligrax" with every scalar of the `Demo`.
@@ -16,6 +18,8 @@ Files are written uncompressed (PNG is already compressed, and the mcap package 
 optional zstandard/lz4 modules for chunk compression) with every CRC the format has: chunk,
 data-section and summary. `read_demo` checks all of them, so a truncated file or one with a
 flipped byte anywhere is reported as a `RecordingError`, never a stray exception or bad data.
+A recording without `/pen/compression` (made before the pen had its sprung holder) is refused
+with a message that says to regenerate it.
 
 Poses and joint angles are float32 in memory and float64 numbers in JSON; every float32 is
 exactly a float64 and Python prints floats in the shortest form that reads back the same, so
@@ -53,6 +57,7 @@ from calligrax.data.schemas import (
     METADATA_NAME,
     STEP_TOPICS,
     TOPIC_CANVAS,
+    TOPIC_COMPRESSION,
     TOPIC_IMAGE,
     TOPIC_JOINTS,
     TOPIC_POSE,
@@ -61,6 +66,7 @@ from calligrax.data.schemas import (
 )
 from calligrax.errors import RecordingError
 from calligrax.io import write_atomic
+from calligrax.world.scene import PEN_STIFFNESS
 
 _MAGIC = b"\x89MCAP0\r\n"
 # Footer record: opcode (1) + length (8) + summary_start (8) + summary_offset_start (8) + crc (4).
@@ -164,6 +170,11 @@ def _write_stream(stream: Any, demo: Demo) -> None:
             t_ns,
             {"name": list(JOINT_NAMES), "position": [float(v) for v in qpos]},
         )
+        compression = float(demo.compression_T[k])
+        if not math.isfinite(compression):
+            raise RecordingError(f"Demo step {k}: compression is not finite (NaN or inf)")
+        force = float(np.float32(PEN_STIFFNESS * compression))
+        add(TOPIC_COMPRESSION, k, t_ns, {"compression": compression, "force": force})
     add(
         TOPIC_CANVAS,
         0,
@@ -328,6 +339,11 @@ def _collect(
 def _parse(data: bytes) -> Demo:
     """Parses and checks one MCAP file's bytes; errors do not name the file yet."""
     topics, messages, metadata = _collect(data)
+    if TOPIC_COMPRESSION not in topics and TOPIC_POSE in topics:
+        raise RecordingError(
+            f"no {TOPIC_COMPRESSION} topic: a recording from before the sprung pen holder; "
+            "regenerate the demonstrations with python -m calligrax.demos --force"
+        )
     for topic, (schema_name, _) in TOPIC_SCHEMAS.items():
         if topic not in topics:
             raise RecordingError(f"missing topic {topic}; found {sorted(topics) or 'none'}")
@@ -423,6 +439,10 @@ def _parse(data: bytes) -> Demo:
             raise RecordingError(f"{where}: position {position!r}, expected 7 joint angles")
         qpos_Tx7[k] = [_number(v, f"{where} position[{i}]") for i, v in enumerate(position)]
 
+    compression_T = np.empty(steps, np.float32)
+    for k, (where, m) in enumerate(decoded(TOPIC_COMPRESSION)):
+        compression_T[k] = _number(_field(m, "compression", where), f"{where} compression")
+
     image_TxHxWx3 = np.empty((steps, *image_shape), np.uint8)
     for k, (where, m) in enumerate(decoded(TOPIC_IMAGE)):
         image_TxHxWx3[k] = _decode_png(m, where, image_shape)
@@ -444,6 +464,7 @@ def _parse(data: bytes) -> Demo:
         pose_Tx7=pose_Tx7,
         image_TxHxWx3=image_TxHxWx3,
         qpos_Tx7=qpos_Tx7,
+        compression_T=compression_T,
         canvas_HxW=canvas_HxW,
         version=_meta_value(meta, "version", str),
         extra=dict(metadata.get(EXTRA_METADATA_NAME, {})),

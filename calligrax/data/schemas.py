@@ -8,8 +8,9 @@ from typing import Any
 TOPIC_POSE = "/pen/pose"
 TOPIC_IMAGE = "/camera/image"
 TOPIC_JOINTS = "/arm/joints"
+TOPIC_COMPRESSION = "/pen/compression"
 TOPIC_CANVAS = "/canvas"
-STEP_TOPICS = (TOPIC_POSE, TOPIC_IMAGE, TOPIC_JOINTS)
+STEP_TOPICS = (TOPIC_POSE, TOPIC_IMAGE, TOPIC_JOINTS, TOPIC_COMPRESSION)
 METADATA_NAME = "calligrax"
 EXTRA_METADATA_NAME = "calligrax.extra"
 WORLD_FRAME = "world"
@@ -116,6 +117,24 @@ JOINT_POSITIONS_SCHEMA: dict[str, Any] = {
 }
 
 
+PEN_COMPRESSION_SCHEMA: dict[str, Any] = {
+    "title": "calligrax.PenCompression",
+    "description": "The pen's compression in its sprung holder at one control step",
+    "type": "object",
+    "properties": {
+        "timestamp": {**_TIME_SCHEMA, "description": "Timestamp of the reading"},
+        "compression": {
+            "type": "number",
+            "description": "How far the pen is pushed into its holder [m] (0: not touching)",
+        },
+        "force": {
+            "type": "number",
+            "description": "The spring force that compression makes [N] (stiffness x compression)",
+        },
+    },
+}
+
+
 def _schema_text(schema: dict[str, Any]) -> str:
     return json.dumps(schema, indent=2) + "\n"
 
@@ -123,11 +142,13 @@ def _schema_text(schema: dict[str, Any]) -> str:
 POSE_IN_FRAME_SCHEMA_TEXT = _schema_text(POSE_IN_FRAME_SCHEMA)
 COMPRESSED_IMAGE_SCHEMA_TEXT = _schema_text(COMPRESSED_IMAGE_SCHEMA)
 JOINT_POSITIONS_SCHEMA_TEXT = _schema_text(JOINT_POSITIONS_SCHEMA)
+PEN_COMPRESSION_SCHEMA_TEXT = _schema_text(PEN_COMPRESSION_SCHEMA)
 
 # topic -> (schema name, its JSON Schema text)
 TOPIC_SCHEMAS = {
     TOPIC_POSE: ("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA_TEXT),
     TOPIC_IMAGE: ("foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA_TEXT),
     TOPIC_JOINTS: ("calligrax.JointPositions", JOINT_POSITIONS_SCHEMA_TEXT),
+    TOPIC_COMPRESSION: ("calligrax.PenCompression", PEN_COMPRESSION_SCHEMA_TEXT),
     TOPIC_CANVAS: ("foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA_TEXT),
 }

@@ -1,4 +1,5 @@
-"""What the engine can evaluate: the learned policy and the expert's open-loop replay."""
+"""What the engine can evaluate: the learned policy and the expert's replay (its plan, pressed
+by feel)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
 from calligrax.policy import normalize, strokes
@@ -70,13 +70,13 @@ def expert_reference(mj_model, glyph: glyphs.Glyph, box: glyphs.WritingBox) -> e
 
 
 def expert_agent(mj_model, box: glyphs.WritingBox = glyphs.WritingBox()) -> Agent:
-    """The scripted expert replaying its nominal plan open loop (a baseline, and for tests)."""
+    """The scripted expert replaying its nominal plan, in x-y open loop, pressing by feel (a
+    baseline, and for tests)."""
     plans: dict[str, expert.Plan] = {}
 
     def initial_state(char: str, batch: int) -> dict:
         if char not in plans:
             plans[char] = expert_reference(mj_model, glyphs.load_glyph(char), box)
-        pose = plans[char].pose_Tx7.astype(np.float32)
-        return {"plan_Tx7": jnp.asarray(np.broadcast_to(pose, (batch, *pose.shape)))}
+        return engine.expert_state([plans[char]], batch)
 
     return Agent("expert", engine.expert_planner, initial_state)

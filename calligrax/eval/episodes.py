@@ -92,6 +92,11 @@ def score_episode(
     return scores
 
 
+def distinct(canvases_BxHxW: np.ndarray) -> int:
+    """How many different canvases there are among B (bit for bit)."""
+    return len({np.ascontiguousarray(c).tobytes() for c in canvases_BxHxW})
+
+
 def episode_perturbations(engine: world_engine.Engine, cfg: EvalConfig) -> perturb.Perturbation:
     """The 2N perturbations of one character: N nominal, then N perturbed."""
     seeds = np.arange(cfg.first_seed, cfg.first_seed + cfg.seeds)
@@ -162,8 +167,6 @@ def score_character(
             )
         score_dicts = [{k: v for k, v in e.items() if k not in EPISODE_INFO} for e in episodes]
         entry[cond] = {"summary": metrics.aggregate(score_dicts), "episodes": episodes}
-    entry["nominal_identical"] = bool(
-        all(np.array_equal(canvas_BxHxW[k], canvas_BxHxW[0]) for k in range(n))
-        and all(np.array_equal(tip_BxTx3[k], tip_BxTx3[0]) for k in range(n))
-    )
+    for ci, cond in enumerate(CONDITIONS):
+        entry[cond]["distinct_canvases"] = distinct(canvas_BxHxW[ci * n : (ci + 1) * n])
     return entry, boxes

@@ -150,7 +150,7 @@ def report_markdown(report: dict, offline: dict | None = None) -> str:
             s = entry[cond]["summary"]
             k = sum(e["completion"] for e in entry[cond]["episodes"])
             lo, hi = s["completion_ci95"]
-            note = " (identical)" if cond == "nominal" and entry["nominal_identical"] else ""
+            note = f" ({entry[cond]['distinct_canvases']} distinct canvases)"
             lines.append(
                 f"| {c} (U+{ord(c):04X}) | {cond}{note} | {k}/{s['n']} | "
                 f"{s['completion_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | "

@@ -11,11 +11,10 @@ control step it sees the rendered 64x64 image and the measured pen pose, predict
 pose, and IK executes it (mink's QP solved in the jitted rollout; `--ik mink` runs mink itself
 on the host, the reference). Every character x N seeds x two conditions:
 
-- `nominal`: perturbation scales 0 for every seed, i.e. exactly the demonstrations' world.
-  The engine is deterministic and at scale 0 a seed changes nothing, so the N nominal
-  episodes of a character are N copies of one episode: their completion is 0/N or N/N and
-  its "interval" describes no randomness. The report says whether the copies came out
-  bit-identical (`nominal_identical`).
+- `nominal`: perturbation scales 0 for every seed, i.e. the demonstrations' world: nominal
+  lighting, poses and sheet, with the arm's own repeatability (the joint tracking noise,
+  drawn per seed), so the N nominal episodes are N different episodes. The report counts
+  the distinct final canvases of each condition (`distinct_canvases`).
 - `perturbed`: seeds first_seed .. first_seed + N - 1 at `lighting_scale` and `pose_scale`
   (`calligrax.world.perturb`: light direction, intensity, colour and ambient; initial joints,
   paper placement, camera pose and joint tracking noise); `--factor NAME` (repeatable)
@@ -226,8 +225,8 @@ def rollout_character(
     """Every episode of one character, in batched rollouts of the same shape.
 
     Returns:
-      (tip_BxTx3, canvas_BxHxW, qpos of the video episodes by index); each rollout's timing
-      is appended to timing["rollouts"].
+      (tip_BxTx3, canvas_BxHxW, the video episodes' arm joints and compression (T x 8) by
+      index); each rollout's timing is appended to timing["rollouts"].
     """
     n = len(pert_all.paper_offset_3)
     tip_BxTx3 = np.empty((n, n_steps, 3), np.float32)
@@ -241,7 +240,9 @@ def rollout_character(
         canvas_BxHxW[idx] = result.canvas_BxHxW
         for j, b in enumerate(idx):
             if b in video_idx:
-                qpos_video[int(b)] = result.qpos_BxTx7[j]
+                qpos_video[int(b)] = np.concatenate(
+                    [result.qpos_BxTx7[j], result.compression_BxT[j][:, None]], axis=1
+                )
         timing["rollouts"].append(
             {
                 "character": char,
@@ -351,7 +352,6 @@ def evaluate(
                         char,
                         jax.tree.map(lambda x: x[np.asarray(video_idx)], pert_all),
                         np.stack([qpos_video[b] for b in video_idx]),
-                        tip_BxTx3[video_idx],
                         canvas_BxHxW[video_idx],
                         paper_xy_Bx2[video_idx],
                     )

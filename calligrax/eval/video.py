@@ -24,20 +24,22 @@ _VIDEO_FNS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _video_step(engine: world_engine.Engine, size: int):
-    """jit(vmap(step)): (pert, qpos_7, canvas, prev_tip_3, tip_3) -> (image, canvas), per seed."""
+    """jit(vmap(step)): (pert, prev_qpos_8, qpos_8, canvas) -> (image, canvas), per seed; qpos_8
+    is the 7 arm joints and the pen's compression."""
     cache = _VIDEO_FNS.setdefault(engine, {})
     if size in cache:
         return cache[size]
     ids, m0, ink_cfg = engine.ids, engine.mjx_model, engine.cfg.ink
     render_cfg = dataclasses.replace(engine.cfg.render, height=size, width=size)
 
-    def step(pert, qpos_7, canvas_HxW, prev_tip_3, tip_3):
+    def step(pert, prev_qpos_8, qpos_8, canvas_HxW):
         m = perturb.apply_to_model(m0, pert, ids)
-        d = render.kinematics(m, mjx.make_data(m).replace(qpos=qpos_7))
-        pts = ink.world_to_paper(
-            jnp.stack([prev_tip_3, tip_3]), d.xpos[ids.paper_body], d.xmat[ids.paper_body]
-        )
-        canvas_HxW = ink.deposit_path(canvas_HxW, pts, ink_cfg)
+        d0 = render.kinematics(m, mjx.make_data(m).replace(qpos=prev_qpos_8))
+        d = render.kinematics(m, mjx.make_data(m).replace(qpos=qpos_8))
+        nibs = jnp.stack([d0.site_xpos[ids.nib_site], d.site_xpos[ids.nib_site]])
+        pts = ink.world_to_paper(nibs, d.xpos[ids.paper_body], d.xmat[ids.paper_body])
+        brush = ink.brush_points(pts, jnp.stack([prev_qpos_8[7], qpos_8[7]]))
+        canvas_HxW = ink.deposit_path(canvas_HxW, brush, ink_cfg)
         image = render.render(m, d, canvas_HxW, pert.lighting, ids.camera, ids, render_cfg)
         return image, canvas_HxW
 
@@ -51,18 +53,16 @@ def _video_frames(
     char: str,
     pert: perturb.Perturbation,
     labels: Sequence[str],
-    qpos_VxTx7: np.ndarray,
-    tip_VxTx3: np.ndarray,
+    qpos_VxTx8: np.ndarray,
     final_canvas_VxHxW: np.ndarray,
     paper_xy_Vx2: np.ndarray,
 ):
     """Yields the video frames (RGB) of V episodes of one character, one row per episode."""
     size = cfg.video_size
     step = _video_step(engine, size)
-    n_video, n_steps = qpos_VxTx7.shape[:2]
+    n_video, n_steps = qpos_VxTx8.shape[:2]
     canvas = jnp.zeros((n_video, engine.cfg.ink.size, engine.cfg.ink.size), jnp.float32)
-    tips = jnp.asarray(tip_VxTx3, jnp.float32)
-    qpos = jnp.asarray(qpos_VxTx7, jnp.float32)
+    qpos = jnp.asarray(qpos_VxTx8, jnp.float32)
     hz = engine.cfg.control_hz
 
     def frame(images, canvases, t):
@@ -82,8 +82,7 @@ def _video_frames(
 
     images = None
     for t in range(n_steps):
-        prev = tips[:, max(t - 1, 0)]
-        images, canvas = step(pert, qpos[:, t], canvas, prev, tips[:, t])
+        images, canvas = step(pert, qpos[:, max(t - 1, 0)], qpos[:, t], canvas)
         last = frame(np.asarray(images), np.asarray(canvas), t)
         yield last
     held = frame(np.asarray(images), final_canvas_VxHxW, n_steps - 1)
@@ -95,8 +94,6 @@ def write_video(path: Path, engine, cfg: EvalConfig, parts, labels) -> None:
     size = cfg.video_size
     width, height = 2 * size, len(labels) * size
     with figures.Mp4Writer(path, engine.cfg.control_hz, (width, height)) as writer:
-        for char, pert, qpos, tips, canvases, paper_xy in parts:
-            for frame in _video_frames(
-                engine, cfg, char, pert, labels, qpos, tips, canvases, paper_xy
-            ):
+        for char, pert, qpos, canvases, paper_xy in parts:
+            for frame in _video_frames(engine, cfg, char, pert, labels, qpos, canvases, paper_xy):
                 writer.write(frame)

@@ -84,7 +84,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     else:
         image_encoder = nn.init_resnet_encoder(k_img, 3, cfg.channels, cfg.blocks_per_stage)
 
-    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.use_time)
+    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + 1 + int(cfg.use_time)
     head_out = 2 * z if cfg.variational else z
     lstm_in = z + cfg.glyph_dim
     if cfg.bidirectional:
@@ -227,6 +227,7 @@ def _encode_with_glyph(
     pose_BxTx7: jax.Array,
     time_BxT: jax.Array,
     glyph_BxE: jax.Array,
+    compression_BxT: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     b, t = image_BxTxHxWx3.shape[:2]
     with jax.named_scope("image_encoder"):
@@ -237,6 +238,7 @@ def _encode_with_glyph(
         feat_BxTxF,
         jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1])),
         pose_BxTx7,
+        compression_BxT[..., None],
     ]
     if cfg.use_time:
         parts.append(time_BxT[..., None])
@@ -256,15 +258,18 @@ def encode(
     pose_BxTx7: jax.Array,
     glyph_BxGxG: jax.Array,
     time_BxT: jax.Array,
+    compression_BxT: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
-    """The encoder q(z|s) at every window step.
+    """The encoder q(z|s) at every window step (the image, the pose and the compression).
 
     Returns:
       (mu_BxTxZ, logstd_BxTxZ): mean and log standard deviation of the diagonal Gaussian
       (logstd is zeros, and unused, when not `cfg.variational`).
     """
     glyph_BxE = embed_glyph(params, cfg, glyph_BxGxG)
-    return _encode_with_glyph(params, cfg, image_BxTxHxWx3, pose_BxTx7, time_BxT, glyph_BxE)
+    return _encode_with_glyph(
+        params, cfg, image_BxTxHxWx3, pose_BxTx7, time_BxT, glyph_BxE, compression_BxT
+    )
 
 
 def predict_latent(
@@ -350,6 +355,7 @@ def _check_batch(cfg: ModelConfig, batch: Batch) -> None:
         "pose_BxTx7": (b, cfg.window, 7),
         "glyph_BxGxG": (b, cfg.glyph_size, cfg.glyph_size),
         "time_BxT": (b, cfg.window),
+        "compression_BxT": (b, cfg.window),
     }
     for name, shape in want.items():
         got = getattr(batch, name).shape
@@ -377,8 +383,9 @@ def policy_apply(
     _check_batch(cfg, batch)
     glyph_BxE = embed_glyph(params, cfg, batch.glyph_BxGxG)
     mu, logstd = _encode_with_glyph(
-        params, cfg, batch.image_BxTxHxWx3, batch.pose_BxTx7, batch.time_BxT, glyph_BxE
-    )
+        params, cfg, batch.image_BxTxHxWx3, batch.pose_BxTx7, batch.time_BxT, glyph_BxE,
+        batch.compression_BxT,
+    )  # fmt: skip
     if train and cfg.variational:
         if key is None:
             raise ConfigError("policy_apply(train=True) of a variational model needs a PRNG key")
@@ -445,6 +452,7 @@ def policy_step(
         obs.pose_7[None, None],
         jnp.reshape(obs.time, (1, 1)),
         glyph_1xE,
+        jnp.reshape(obs.compression, (1, 1)),
     )
     mu_Z = mu[0, 0]
     slid = jnp.concatenate([state.mu_WxZ[1:], mu_Z[None]], axis=0)

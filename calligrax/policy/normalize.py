@@ -32,8 +32,11 @@ class Normalization:
         of the demonstrations (floored at 1 mm).
       time_scale: seconds per unit of the policy's time input.
       press_z: mean commanded tip height of the pen-down steps, world m (None: not known);
-        where a pen-head policy says "pressed" it presses to this height. (None, not NaN:
+        the lift rules and the glimpse's cut-off are heights above it. (None, not NaN:
         a static field must equal itself, or every jit call would recompile.)
+      press_compression: mean measured compression of the pen-down steps, m (None: not
+        known); where a pen-head policy says "pressed" it presses by feel to this compression
+        (`task.press`).
       box_center_xy, box_size: the writing box of the demonstrations (`glyphs.WritingBox`),
         world m: where the reference glyph lies on the paper, for `glyph_uv`.
     """
@@ -42,6 +45,7 @@ class Normalization:
     pose_std_3: jax.Array
     time_scale: float = dataclasses.field(default=10.0, metadata=dict(static=True))
     press_z: float | None = dataclasses.field(default=None, metadata=dict(static=True))
+    press_compression: float | None = dataclasses.field(default=None, metadata=dict(static=True))
     box_center_xy: tuple[float, float] = dataclasses.field(
         default=_BOX.center_xy, metadata=dict(static=True)
     )
@@ -53,6 +57,7 @@ class Normalization:
             pose_std_3=np.asarray(self.pose_std_3).tolist(),
             time_scale=self.time_scale,
             press_z=self.press_z,
+            press_compression=self.press_compression,
             box_center_xy=list(self.box_center_xy),
             box_size=self.box_size,
         )
@@ -64,6 +69,9 @@ class Normalization:
             pose_std_3=jnp.asarray(d["pose_std_3"], jnp.float32),
             time_scale=float(d["time_scale"]),
             press_z=None if d.get("press_z") is None else float(d["press_z"]),
+            press_compression=(
+                None if d.get("press_compression") is None else float(d["press_compression"])
+            ),
             # Checkpoints from before the box was saved used the default box.
             box_center_xy=tuple(float(v) for v in d.get("box_center_xy", _BOX.center_xy)),
             box_size=float(d.get("box_size", _BOX.size)),
@@ -77,28 +85,43 @@ def fit(
     pen_down_N: np.ndarray | None = None,
     box_center_xy: tuple[float, float] = _BOX.center_xy,
     box_size: float = _BOX.size,
+    compression_N: np.ndarray | None = None,
 ) -> Normalization:
     """Statistics of a stack of pen poses (all steps of all training demonstrations).
 
     `targets_Nx7` (the commanded poses) and `pen_down_N` (their pen-down flags), when given,
-    set `press_z`, the mean commanded height of the pressed steps.
+    set `press_z`, the mean commanded height of the pressed steps, and with `compression_N`
+    (the measured compressions) `press_compression`, their mean compression.
     """
     t = np.asarray(poses_Nx7, np.float64)[:, :3]
     # One isotropic scale from the in-plane spread (the writing, ~25 mm): the height's spread
     # is dominated by the approach from the home pose (~90 mm) and would make the millimetres
     # that decide pen-down and pen-up nearly invisible to the loss.
     scale = max(float(np.sqrt(t[:, :2].var(axis=0).mean())), 1e-3)
-    press_z = None
+    press_z = press_compression = None
     if targets_Nx7 is not None and pen_down_N is not None and np.any(pen_down_N):
-        press_z = float(np.asarray(targets_Nx7, np.float64)[np.asarray(pen_down_N, bool), 2].mean())
+        down = np.asarray(pen_down_N, bool)
+        press_z = float(np.asarray(targets_Nx7, np.float64)[down, 2].mean())
+        if compression_N is not None:
+            press_compression = float(np.asarray(compression_N, np.float64)[down].mean())
     return Normalization(
         pose_mean_3=jnp.asarray(t.mean(axis=0), jnp.float32),
         pose_std_3=jnp.full(3, scale, jnp.float32),
         time_scale=time_scale,
         press_z=press_z,
+        press_compression=press_compression,
         box_center_xy=(float(box_center_xy[0]), float(box_center_xy[1])),
         box_size=float(box_size),
     )
+
+
+COMPRESSION_SCALE = 1e-3
+"""Metres of compression per unit of the policy's compression input."""
+
+
+def compression_in(compression: jax.Array) -> jax.Array:
+    """The pen's compression (m) -> the policy's input (`COMPRESSION_SCALE` per unit)."""
+    return jnp.asarray(compression, jnp.float32) / COMPRESSION_SCALE
 
 
 def pose_in(norm: Normalization, pose_x7: jax.Array) -> jax.Array:

@@ -168,7 +168,7 @@ def model_observation(
 
     Args:
       norm: the policy's normalization.
-      obs: the engine's observation (uint8 image, measured world pen pose).
+      obs: the engine's observation (uint8 image, measured world pen pose, compression).
       guide_GxG: the conditioning image (the whole glyph, or the guide of the clock's stroke).
       seconds: the time the time input counts, s.
       glimpse_GxG: what the glimpse samples (`ModelConfig.glimpse_ahead` models).
@@ -177,6 +177,7 @@ def model_observation(
     return Observation(
         image_HxWx3=normalize.image_in(obs.image_HxWx3),
         pose_7=pose_n_7,
+        compression=normalize.compression_in(obs.compression),
         glyph_GxG=guide_GxG,
         time=normalize.time_in(norm, seconds),
         pen_uv_2=normalize.glimpse_uv(norm, pose_n_7),
@@ -263,7 +264,7 @@ def make_planner(
     if rules.safety_box:
         lo_3, hi_3 = rules_mod.safety_bounds(rules, paper_center_3, scene.PAPER_HALF)
         box = (jnp.asarray(lo_3), jnp.asarray(hi_3))
-    press_z = norm.press_z if model_cfg.pen_head else None
+    press = rules_mod.PressHeights.of(norm) if model_cfg.pen_head else None
     size = model_cfg.image_size
     guided = model_cfg.stroke_guide
 
@@ -293,8 +294,9 @@ def make_planner(
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pred_7 = normalize.pose_out(norm, pose_n_7)
         target_7, down, risen = rules_mod.apply_rules(
-            rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press_z, box
-        )
+            rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
+            obs.compression,
+        )  # fmt: skip
         return target_7, dataclasses.replace(
             state,
             window=window,

@@ -21,6 +21,7 @@ import numpy as np
 
 from calligrax import geometry
 from calligrax.errors import ConfigError
+from calligrax.task import press as task_press
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,9 +29,11 @@ class PlannerRules:
     """The output rules of the planner (m, deg; None switches a rule off).
 
     Attributes:
-      press: where the pen head says "down" the target height is the demonstrations' press
-        height, `norm.press_z`, never deeper; off: the pose decoder's own height (#press-height).
-      press_step: a press descends at most this far in one control step, m (#press-step).
+      press: where the pen head says "down" the target height presses by feel to the
+        demonstrations' compression, `norm.press_compression` (`task.press.press_height`);
+        off: the pose decoder's own height (#press-by-feel).
+      press_step: a press that does not touch the paper yet goes this far below the
+        measured tip in one control step, m (#press-step); off: the holder's travel, 6 mm.
       lift_rise: a predicted height this far above the measured one is a lift, whatever the
         pen head says, m (#lift-rise).
       lift_above_press: where the pen head says "up" the target is at least this far above
@@ -163,6 +166,20 @@ def safety_bounds(rules: PlannerRules, paper_center_3, paper_half: float):
     return lo, hi
 
 
+class PressHeights(NamedTuple):
+    """What the press rules know of the demonstrations' presses (`Normalization` fields)."""
+
+    z: float  # mean commanded height of the pressed steps, world m
+    compression: float  # mean measured compression of the pressed steps, m
+
+    @classmethod
+    def of(cls, norm) -> PressHeights | None:
+        """From a `normalize.Normalization` (None where it knows no press)."""
+        if norm.press_z is None or norm.press_compression is None:
+            return None
+        return cls(float(norm.press_z), float(norm.press_compression))
+
+
 class RuledTarget(NamedTuple):
     """What `apply_rules` returns."""
 
@@ -178,8 +195,9 @@ def apply_rules(
     tip_7: jax.Array,
     was_down: jax.Array,
     risen: jax.Array,
-    press_z: float | None,
+    press: PressHeights | None,
     box: tuple[jax.Array, jax.Array] | None,
+    compression: jax.Array | None = None,
 ) -> RuledTarget:
     """The target pen pose from the network's prediction and the measured pose (one seed).
 
@@ -191,8 +209,10 @@ def apply_rules(
       was_down: bool, the last step's press decision.
       risen: bool, the tip has been `rise_before_press` above the press height since its
         last lift (True at the start).
-      press_z: the demonstrations' press height, world m (None: no pen head; no press rules).
+      press: the demonstrations' press height and compression (None: no pen head; no press
+        rules).
       box: the safety box (`safety_bounds`), or None.
+      compression: the measured compression, m (needed with `rules.press`).
 
     Returns:
       The target (a non-finite one replaced by the measured pose: the arm holds still), the
@@ -200,7 +220,8 @@ def apply_rules(
     """
     pose_7 = pred_7
     down = pen_logit > 0
-    if press_z is not None:
+    if press is not None:
+        press_z = press.z
         if rules.rise_before_press is not None:
             risen = risen | (tip_7[2] > press_z + rules.rise_before_press)
         if rules.lift_rise is not None:
@@ -216,9 +237,15 @@ def apply_rules(
                 z_up = jnp.maximum(z_up, press_z + jnp.where(risen, above, held))
             elif rules.lift_above_press is not None:
                 z_up = jnp.maximum(z_up, press_z + rules.lift_above_press)
-            z_down = jnp.full_like(z_up, press_z)
-            if rules.press_step is not None:
-                z_down = jnp.maximum(press_z, tip_7[2] - rules.press_step)
+            if compression is None:
+                raise ConfigError("the press rule presses by feel: pass the measured compression")
+            # Until it touches, a press goes down press_step below the measured tip a step (off:
+            # the holder's travel, 6 mm).
+            step = min(0.0059, max(rules.press_step or 0.0059, 1e-6))
+            z_down = task_press.press_height(
+                jnp.inf, True, tip_7, compression, press.compression,
+                task_press.PressConfig(search_step=step),
+            )  # fmt: skip
             pose_7 = pose_7.at[2].set(jnp.where(down, z_down, z_up))
     quat_4 = pose_7[3:]
     if rules.max_turn_deg is not None:

@@ -36,6 +36,7 @@ class DeviceData:
         expert's command issued at step n - 1; `DataConfig.target`), or pose_Nx7's.
       pen_down_N: float32, 1.0 where the expert's command at frame n presses the pen (zeros
         for models without a pen head).
+      compression_N: the pen's compression inputs (`normalize.compression_in`).
       time_N: time inputs (`normalize.time_in` of k / control_hz; with
         `ModelConfig.stroke_guide`, of the stroke clock's time, `strokes.clock_steps`).
       start_N: int32, index of the first frame of the frame's demonstration.
@@ -56,6 +57,7 @@ class DeviceData:
     target_Nx7: jax.Array
     pen_down_N: jax.Array
     time_N: jax.Array
+    compression_N: jax.Array
     start_N: jax.Array
     char_N: jax.Array
     guide_N: jax.Array
@@ -152,6 +154,7 @@ def build_dataset(
     chars = list(cfg.data.characters)
     guided = cfg.model.stroke_guide
     refs, frames, poses, targets, pens, times, starts, char_ids, guide_ids = ([] for _ in range(9))
+    compressions: list[np.ndarray] = []
     clocks = []
     control_hz = None
     box = None
@@ -183,6 +186,7 @@ def build_dataset(
         refs.append(DemoRef(c, i, split, start, demo.steps))
         frames.append(demo.image_TxHxWx3)
         poses.append(demo.pose_Tx7)
+        compressions.append(demo.compression_T)
         try:
             targets.append(
                 data_demo.expert_command(demo) if cfg.data.target == "command" else demo.pose_Tx7
@@ -219,6 +223,7 @@ def build_dataset(
         train_concat(poses),
         targets_Nx7=train_concat(targets),
         pen_down_N=train_concat(pens),
+        compression_N=train_concat(compressions),
         box_center_xy=box[0],
         box_size=box[1],
     )
@@ -248,6 +253,7 @@ def build_dataset(
         target_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(targets))),
         pen_down_N=jnp.asarray(np.concatenate(pens), jnp.float32),
         time_N=normalize.time_in(norm, np.concatenate(times)),
+        compression_N=normalize.compression_in(np.concatenate(compressions)),
         start_N=jnp.asarray(np.concatenate(starts)),
         char_N=jnp.asarray(np.concatenate(char_ids)),
         guide_N=jnp.asarray(np.minimum(np.concatenate(guide_ids), slots - 1), jnp.int32),
@@ -288,6 +294,7 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int, ahead: float = 0
         pose_BxTx7=data.pose_Nx7[idx_BxW],
         glyph_BxGxG=data.guides_CxSxGxG[data.char_N[t_B], data.guide_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
+        compression_BxT=data.compression_N[idx_BxW],
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
         next_pen_down_B=data.pen_down_N[t_B + 1],

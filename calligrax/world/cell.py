@@ -2,7 +2,9 @@
 
 This is the reference execution: one arm, plain `mujoco.mj_step`, mink IK each control
 step, the shared joint servo of `calligrax.world.servo`, and the pure-JAX brush of
-`calligrax.world.ink` fed with the tip positions every `ink_every` physics substeps. The batched
+`calligrax.world.ink` fed with the tip positions and the compression every `ink_every` physics
+substeps. The plan's presses are pressed by feel (`calligrax.task.press`): the commanded
+height follows the compression the pen's holder measures. The batched
 MJX engine (`calligrax.world.engine`) runs the same control law and is checked against this.
 """
 
@@ -21,6 +23,7 @@ import numpy as np
 from calligrax import cli, io
 from calligrax.errors import ConfigError
 from calligrax.task import expert, glyphs
+from calligrax.task import press as task_press
 from calligrax.viz import figures
 from calligrax.world import ik as world_ik
 from calligrax.world import ink as world_ink
@@ -57,7 +60,9 @@ class Execution:
       pose_Tx7: measured pen pose at each control step (tip xyz m + quat wxyz).
       qpos_Tx7: measured joint positions, rad.
       qcmd_Tx7: IK joint targets, rad.
-      depth_T: measured press depth of the tip below the paper surface, m (negative above).
+      command_Tx7: the commanded pen pose (the plan's, with the height pressed by feel).
+      compression_T: the pen's measured compression in its holder, m.
+      depth_T: height of the paper surface above the tip (`pen_nib`), m (negative above).
       canvas_HxW: the ink canvas at the end, float32 in [0, 1].
       ik_seconds: total time spent in IK, s.
       seconds: total wall time, s.
@@ -67,6 +72,8 @@ class Execution:
     pose_Tx7: np.ndarray
     qpos_Tx7: np.ndarray
     qcmd_Tx7: np.ndarray
+    command_Tx7: np.ndarray
+    compression_T: np.ndarray
     depth_T: np.ndarray
     canvas_HxW: np.ndarray
     ik_seconds: float
@@ -74,7 +81,7 @@ class Execution:
 
     def tracking_error_m(self) -> np.ndarray:
         """Distance between commanded and measured tip per control step, m (T,)."""
-        return np.linalg.norm(self.pose_Tx7[:, :3] - self.plan.pose_Tx7[:, :3], axis=1)
+        return np.linalg.norm(self.pose_Tx7[:, :3] - self.command_Tx7[:, :3], axis=1)
 
     def writing_error_m(self) -> np.ndarray:
         """In-plane (x, y) tip error while the pen is commanded down, m."""
@@ -128,35 +135,51 @@ def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConf
     pose = np.zeros((T, 7))
     qpos = np.zeros((T, 7))
     qcmd = np.zeros((T, 7))
+    command = plan.pose_Tx7.copy()
+    comp = np.zeros(T)
+    nib_z = np.zeros(T)
     pose[0] = scene.pen_pose(model, data)
     qpos[0] = data.qpos[list(ids.qpos_adr)]
     qcmd[0] = data.ctrl.copy()
+    nib_z[0] = data.site_xpos[ids.nib_site][2]
+    press_cfg = task_press.PressConfig()
+    slide = ids.slide_qpos_adr
     n_ink = cfg.substeps // cfg.ink_every
     ik_seconds = 0.0
     for k in range(T - 1):
+        command[k + 1, 2] = float(
+            task_press.press_height(
+                plan.pose_Tx7[k + 1, 2], plan.pen_down_T[k + 1], pose[k], comp[k],
+                plan.style.press_depth, press_cfg,
+            )
+        )  # fmt: skip
         t0 = time.perf_counter()
-        qcmd[k + 1] = solver.solve(qcmd[k], plan.pose_Tx7[k + 1])
+        qcmd[k + 1] = solver.solve(qcmd[k], command[k + 1])
         ik_seconds += time.perf_counter() - t0
         ctrl_Sx7 = servo.substep_ctrl(qcmd[k], qcmd[k + 1], lag, cfg.substeps, dt_control)
-        tips = np.zeros((n_ink + 1, 3))
-        tips[0] = data.site_xpos[ids.tip_site]
+        nibs = np.zeros((n_ink + 1, 4))
+        nibs[0] = (*data.site_xpos[ids.nib_site], data.qpos[slide])
         for s in range(cfg.substeps):
             data.ctrl[:] = ctrl_Sx7[s]
             mujoco.mj_step(model, data)
             if (s + 1) % cfg.ink_every == 0:
-                tips[(s + 1) // cfg.ink_every] = data.site_xpos[ids.tip_site]
-        tips_paper = world_ink.world_to_paper(tips, paper_pos, paper_mat)
-        if (tips_paper[:, 2] < 0).any():  # skip the device call while the pen is in the air
-            canvas = deposit(canvas, jnp.asarray(tips_paper, jnp.float32), cfg=cfg.ink)
+                nibs[(s + 1) // cfg.ink_every] = (*data.site_xpos[ids.nib_site], data.qpos[slide])
+        nibs_paper = world_ink.world_to_paper(nibs[:, :3], paper_pos, paper_mat)
+        if (nibs[:, 3] > world_ink.TOUCH).any():  # skip the device call while the pen is up
+            brush = world_ink.brush_points(jnp.asarray(nibs_paper), jnp.asarray(nibs[:, 3]))
+            canvas = deposit(canvas, brush.astype(jnp.float32), cfg=cfg.ink)
         pose[k + 1] = scene.pen_pose(model, data)
         qpos[k + 1] = data.qpos[list(ids.qpos_adr)]
-    depth = paper_pos[2] - pose[:, 2]
+        comp[k + 1] = data.qpos[slide]
+        nib_z[k + 1] = data.site_xpos[ids.nib_site][2]
     return Execution(
         plan=plan,
         pose_Tx7=pose,
         qpos_Tx7=qpos,
         qcmd_Tx7=qcmd,
-        depth_T=depth,
+        command_Tx7=command,
+        compression_T=comp,
+        depth_T=paper_pos[2] - nib_z,
         canvas_HxW=np.asarray(canvas),
         ik_seconds=ik_seconds,
         seconds=time.perf_counter() - t_start,
@@ -221,7 +244,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     figures.save_png(args.out, image)
     track = result.tracking_error_m() * 1e3
     writing = result.writing_error_m() * 1e3
-    depth = result.depth_T[plan.pen_down_T] * 1e3
+    compression = result.compression_T[plan.pen_down_T] * 1e3
     print(
         f"tracking error (3-D, all steps): median {np.median(track):.2f} mm, max {track.max():.2f} mm"
     )
@@ -229,7 +252,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"writing error (x-y, pen down):   median {np.median(writing):.2f} mm, max {writing.max():.2f} mm"
     )
     print(
-        f"press depth (pen down): median {np.median(depth):.2f} mm (commanded {plan.style.press_depth * 1e3:.2f})"
+        f"compression (pen down): median {np.median(compression):.2f} mm "
+        f"(target {plan.style.press_depth * 1e3:.2f})"
     )
     print(
         f"IK: {result.ik_seconds / max(1, plan.num_steps - 1) * 1e3:.2f} ms per solve; "

@@ -3,20 +3,21 @@
 One call of `Engine.rollout` runs B seeds for T control steps inside one jit-compiled
 `lax.scan`. Each control step, for every seed at once:
 
-1. the planner (a pure function, vmapped over seeds) sees the last camera image and the
-   measured pen pose and returns the next target pen pose;
+1. the planner (a pure function, vmapped over seeds) sees the last camera image, the
+   measured pen pose and the pen's compression in its sprung holder, and returns the next
+   target pen pose;
 2. IK turns every target into joint targets, warm-started from the previous targets: mink's
    QP solved in the graph (`calligrax.world.ik.graph_solve`, the default), or mink itself in
    one host call per control step (`jax.pure_callback`, `RolloutConfig.ik_backend="mink"`);
    the seed's tracking noise is added;
 3. the arm tracks them over `substeps` MJX physics steps with the joint servo of
    `calligrax.world.servo` (the same control law as the C MuJoCo cell);
-4. the brush of `calligrax.world.ink` inks the canvas from the tip positions every `ink_every`
-   substeps;
+4. the brush of `calligrax.world.ink` inks the canvas from the tip (`pen_nib`) positions and
+   the compression every `ink_every` substeps;
 5. the camera image is ray-cast from the new state with the seed's lighting
    (`calligrax.world.render.render_moving`: the static scene's part, traced once per episode,
-   and the moving arm and pen where they may be seen), and the measured pen pose is read off
-   the `pen_tip` site.
+   and the moving arm and pen where they may be seen), the measured pen pose is read off
+   the `pen_tip` site and the compression off the `pen_slide` joint.
 
 With several local devices (GPUs, or CPU devices under
 `XLA_FLAGS=--xla_force_host_platform_device_count=N`) the seed axis is sharded across all of
@@ -32,7 +33,8 @@ The planner interface::
 
     planner(state, obs: Observation) -> (target_pose_7, state)
 
-is written for one seed; the engine vmaps it. `expert_planner` replays precomputed plans.
+is written for one seed; the engine vmaps it. `expert_planner` replays precomputed plans,
+pressing by feel (`calligrax.task.press`).
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from mujoco import mjx
 
 from calligrax import geometry
 from calligrax.errors import ConfigError
+from calligrax.task import press as task_press
 from calligrax.world import ik as world_ik
 from calligrax.world import ink as world_ink
 from calligrax.world import perturb, scene, servo
@@ -101,12 +104,15 @@ class Observation:
 
     Attributes:
       image_HxWx3: the camera image, uint8 RGB.
-      pose_7: measured pen pose: tip xyz (m, world) + quaternion wxyz (w >= 0).
+      pose_7: measured pen pose: tip xyz (m, world) + quaternion wxyz (w >= 0), of the
+        `pen_tip` site (the tip with the holder's spring relaxed).
+      compression: the pen's compression in its holder, m (>= 0; 0 = not touching).
       step: control step index, int32.
     """
 
     image_HxWx3: jax.Array
     pose_7: jax.Array
+    compression: jax.Array
     step: jax.Array
 
 
@@ -116,7 +122,8 @@ class Rollout:
 
     Attributes:
       pose_BxTx7: measured pen pose per control step.
-      qpos_BxTx7: joint positions, rad.
+      qpos_BxTx7: arm joint positions, rad.
+      compression_BxT: the pen's compression in its holder, m.
       target_BxTx7: planner targets (row 0: the initial pose).
       image_BxTxHxWx3: camera images, uint8 (None unless `record_images`).
       canvas_BxHxW: the final ink canvases, float32 in [0, 1].
@@ -126,11 +133,18 @@ class Rollout:
 
     pose_BxTx7: np.ndarray
     qpos_BxTx7: np.ndarray
+    compression_BxT: np.ndarray
     target_BxTx7: np.ndarray
     image_BxTxHxWx3: np.ndarray | None
     canvas_BxHxW: np.ndarray
     seconds: float
     ik_seconds: float
+
+
+def brush_sample(data: mjx.Data, ids: scene.SceneIds) -> jax.Array:
+    """What the brush needs of one state, (4,): the `pen_nib` world position and the
+    compression, m."""
+    return jnp.append(data.site_xpos[ids.nib_site], data.qpos[ids.slide_qpos_adr])
 
 
 def pen_pose(data: mjx.Data, tip_site: int) -> jax.Array:
@@ -144,16 +158,33 @@ Planner = Callable[[Any, Observation], tuple[jax.Array, Any]]
 
 
 def expert_planner(state: dict, obs: Observation) -> tuple[jax.Array, dict]:
-    """Replays a plan: `state["plan_Tx7"]`, returns the pose for step + 1 (held at the end)."""
+    """Replays a plan, pressing by feel: the pose of `state["plan_Tx7"]` for step + 1 (held at
+    the end), its height from `task.press.press_height` where `state["down_T"]` says press,
+    with the target compression `state["press"]`."""
     plan = state["plan_Tx7"]
     k = jnp.minimum(obs.step + 1, plan.shape[0] - 1)
-    return plan[k], state
+    z = task_press.press_height(
+        plan[k, 2], state["down_T"][k], obs.pose_7, obs.compression, state["press"],
+        task_press.PressConfig(),
+    )  # fmt: skip
+    return plan[k].at[2].set(z), state
+
+
+def expert_state(plans: list, batch: int | None = None) -> dict:
+    """The batched `expert_planner` state of `task.expert.Plan`s (padded to the longest; the
+    first plan repeated to `batch` rows when given)."""
+    plans = list(plans) * (batch if batch is not None else 1)
+    return {
+        "plan_Tx7": jnp.asarray(pad_plans([p.pose_Tx7 for p in plans])),
+        "down_T": jnp.asarray(pad_plans([p.pen_down_T[:, None] for p in plans])[..., 0] > 0),
+        "press": jnp.asarray([p.style.press_depth for p in plans], jnp.float32),
+    }
 
 
 def pad_plans(plans_Tx7: list[np.ndarray]) -> np.ndarray:
-    """Stacks plans of different lengths into (B, T_max, 7), holding each last pose."""
+    """Stacks plans of different lengths into (B, T_max, D), holding each last row."""
     t_max = max(len(p) for p in plans_Tx7)
-    out = np.empty((len(plans_Tx7), t_max, 7), np.float32)
+    out = np.empty((len(plans_Tx7), t_max, plans_Tx7[0].shape[1]), np.float32)
     for b, p in enumerate(plans_Tx7):
         out[b, : len(p)] = p
         out[b, len(p) :] = p[-1]
@@ -237,14 +268,19 @@ class Engine:
 
             def sub(d, ctrl_7):
                 d = mjx.step(m, d.replace(ctrl=ctrl_7))
-                return d, d.site_xpos[ids.tip_site]
+                return d, brush_sample(d, ids)
 
-            d, tips_Sx3 = jax.lax.scan(sub, d, ctrl_Sx7)
-            return d, tips_Sx3[cfg.ink_every - 1 :: cfg.ink_every]
+            d, nibs_Sx4 = jax.lax.scan(sub, d, ctrl_Sx7)
+            return d, nibs_Sx4[cfg.ink_every - 1 :: cfg.ink_every]
 
         def observe(m, d, canvas, lighting, static, step):
             image = world_render.render_moving(m, d, canvas, lighting, static, cam, ids, cfg.render)
-            return Observation(image_HxWx3=image, pose_7=pen_pose(d, ids.tip_site), step=step)
+            return Observation(
+                image_HxWx3=image,
+                pose_7=pen_pose(d, ids.tip_site),
+                compression=d.qpos[ids.slide_qpos_adr],
+                step=step,
+            )
 
         def prepare(m, d, lighting):
             return world_render.prepare_static(m, d, lighting, cam, ids, cfg.render)
@@ -274,7 +310,7 @@ class Engine:
             q0_Bx7 = jax.vmap(lambda p: perturb.initial_qpos(home_7, p))(pert)
 
             def init_data(m, q0):
-                d = mjx.make_data(m).replace(qpos=q0, ctrl=q0)
+                d = mjx.make_data(m).replace(qpos=jnp.append(q0, 0.0), ctrl=q0)  # slide relaxed
                 return mjx.forward(m, d)
 
             d_B = jax.vmap(init_data, in_axes=(m_axes, 0))(m_B, q0_Bx7)
@@ -286,8 +322,11 @@ class Engine:
             obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0, 0))(
                 m_B, d_B, canvas_B, pert.lighting, static_B, step0
             )
-            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B, static_B)
-            first = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=obs_B.pose_7)
+            nib_Bx4 = jax.vmap(brush_sample, in_axes=(0, None))(d_B, ids)
+            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B, static_B, nib_Bx4)
+            first = dict(
+                pose=obs_B.pose_7, qpos=d_B.qpos[:, :7], comp=obs_B.compression, target=obs_B.pose_7
+            )
             if cfg.record_images:
                 first["image"] = obs_B.image_HxWx3
             return carry, first
@@ -296,7 +335,7 @@ class Engine:
             m_B = models(pert)
 
             def control_step(carry, k):
-                d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B, static_B = carry
+                d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B, static_B, nib_Bx4 = carry
                 with jax.named_scope("planner"):
                     target_Bx7, pstate_B = jax.vmap(planner)(pstate_B, obs_B)
                 with jax.named_scope("ik"):
@@ -310,27 +349,33 @@ class Engine:
                 )(pert)
                 qsent_Bx7 = qnext_Bx7 + noise_Bx7
                 with jax.named_scope("physics"):
-                    d_B, tips_BxNx3 = jax.vmap(physics, in_axes=(m_axes, 0, 0, 0))(
+                    d_B, nibs_BxNx4 = jax.vmap(physics, in_axes=(m_axes, 0, 0, 0))(
                         m_B, d_B, qsent_prev_Bx7, qsent_Bx7
                     )
 
-                def inks(canvas, prev_tip_3, tips_Nx3, d):
-                    pts = jnp.concatenate([prev_tip_3[None], tips_Nx3], axis=0)
+                def inks(canvas, prev_nib_4, nibs_Nx4, d):
+                    pts = jnp.concatenate([prev_nib_4[None], nibs_Nx4], axis=0)
                     paper = world_ink.world_to_paper(
-                        pts, d.xpos[ids.paper_body], d.xmat[ids.paper_body]
+                        pts[:, :3], d.xpos[ids.paper_body], d.xmat[ids.paper_body]
                     )
-                    return world_ink.deposit_path(canvas, paper, cfg.ink)
+                    brush = world_ink.brush_points(paper, pts[:, 3])
+                    return world_ink.deposit_path(canvas, brush, cfg.ink)
 
                 with jax.named_scope("ink"):
-                    canvas_B = jax.vmap(inks)(canvas_B, obs_B.pose_7[:, :3], tips_BxNx3, d_B)
+                    canvas_B = jax.vmap(inks)(canvas_B, nib_Bx4, nibs_BxNx4, d_B)
                 with jax.named_scope("render"):
                     obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0, 0))(
                         m_B, d_B, canvas_B, pert.lighting, static_B, obs_B.step + 1
                     )
-                out = dict(pose=obs_B.pose_7, qpos=d_B.qpos, target=target_Bx7)
+                out = dict(
+                    pose=obs_B.pose_7, qpos=d_B.qpos[:, :7], comp=obs_B.compression,
+                    target=target_Bx7,
+                )  # fmt: skip
                 if cfg.record_images:
                     out["image"] = obs_B.image_HxWx3
-                return (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B, static_B), out
+                carry = (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B, static_B,
+                         nibs_BxNx4[:, -1])  # fmt: skip
+                return carry, out
 
             return jax.lax.scan(control_step, carry, k0 + jnp.arange(cfg.chunk))
 
@@ -387,6 +432,7 @@ class Engine:
         return Rollout(
             pose_BxTx7=traj["pose"],
             qpos_BxTx7=traj["qpos"],
+            compression_BxT=traj["comp"],
             target_BxTx7=traj["target"],
             image_BxTxHxWx3=traj.get("image"),
             canvas_BxHxW=canvas,

@@ -68,14 +68,21 @@ class IKConfig:
 class IKSolver:
     """Pen pose -> joint targets for one model; reusable across solves and seeds.
 
+    The scene's configuration is the 7 arm joints and the pen's slide (nq = 8). `pen_tip` sits
+    on the holder, so the slide's Jacobian column is zero and, held at 0 (its posture target
+    and lower limit), it decouples from the QP: the arm's solution is the 7-joint one.
+
     Args:
-      model: the scene's MjModel (7 arm joints, nq == 7).
+      model: the scene's MjModel (`scene.load_model()`).
       cfg: task weights and solver settings.
     """
 
     def __init__(self, model: mujoco.MjModel, cfg: IKConfig = IKConfig()):
-        if model.nq != len(scene.ARM_JOINTS):
-            raise ValueError(f"IKSolver expects the 7-joint arm scene, got nq={model.nq}")
+        n = len(scene.ARM_JOINTS)
+        if model.nq != n + 1 or scene.scene_ids(model).qpos_adr != tuple(range(n)):
+            raise ValueError(
+                f"IKSolver expects the scene's 7 arm joints and pen slide, got nq={model.nq}"
+            )
         self.cfg = cfg
         self.model = model
         self.configuration = mink.Configuration(model)
@@ -87,7 +94,7 @@ class IKSolver:
             lm_damping=FRAME_LM_DAMPING,
         )
         self.posture_task = mink.PostureTask(model, cost=cfg.posture_cost)
-        self.posture_task.set_target(np.asarray(scene.HOME_QPOS, np.float64))
+        self.posture_task.set_target(np.append(np.asarray(scene.HOME_QPOS, np.float64), 0.0))
         self.tasks = [self.tip_task, self.posture_task]
         self.limits = [mink.ConfigurationLimit(model, gain=LIMIT_GAIN)]
 
@@ -102,7 +109,7 @@ class IKSolver:
           Joint targets, rad, float64 (7,).
         """
         cfg = self.cfg
-        self.configuration.update(np.asarray(q_7, np.float64))
+        self.configuration.update(np.append(np.asarray(q_7, np.float64), 0.0))
         wxyz = np.asarray(pose_7[3:], np.float64)
         target = mink.SE3.from_rotation_and_translation(
             mink.SO3(wxyz / np.linalg.norm(wxyz)), np.asarray(pose_7[:3], np.float64)
@@ -118,7 +125,7 @@ class IKSolver:
                 limits=self.limits,
             )
             self.configuration.integrate_inplace(vel, cfg.dt)
-        return self.configuration.q.copy()
+        return self.configuration.q[:7].copy()
 
     def solve_batch(self, q_Bx7: np.ndarray, pose_Bx7: np.ndarray) -> np.ndarray:
         """`solve` for every row: one host call per control step of a batched rollout."""
@@ -131,7 +138,7 @@ class IKSolver:
 
     def tip_error(self, q_7: np.ndarray, pose_7: np.ndarray) -> tuple[float, float]:
         """(position error m, orientation error rad) of the pen at `q_7` against `pose_7`."""
-        self.configuration.update(np.asarray(q_7, np.float64))
+        self.configuration.update(np.append(np.asarray(q_7, np.float64), 0.0))
         T = self.configuration.get_transform_frame_to_world(scene.PEN_TIP_SITE, "site")
         pos_err = float(np.linalg.norm(T.translation() - pose_7[:3]))
         q_have = T.rotation().wxyz
@@ -309,7 +316,7 @@ def qp_problem(
     (position_cost, orientation_cost, lm_damping `FRAME_LM_DAMPING`), PostureTask (posture_cost,
     target `posture_7`), ConfigurationLimit (`LIMIT_GAIN`), and the global `damping`.
     """
-    q_7 = mjx_data.qpos
+    q_7 = mjx_data.qpos[:7]
     pos_3 = mjx_data.site_xpos[tip_site]
     rot_3x3 = mjx_data.site_xmat[tip_site]
     quat_4 = geometry.mat_to_quat(rot_3x3)
@@ -318,8 +325,8 @@ def qp_problem(
     rel_quat_4 = _quat_mul(_quat_conj(quat_4), tq_4)
     err_6 = se3_log(rel_quat_4, rot_3x3.T @ (target_7[:3] - pos_3))
     # Body Jacobian of the site: hinge columns (axis x (p - anchor), axis), in the site frame.
-    axis_7x3 = mjx_data.xaxis
-    jacp_7x3 = jnp.cross(axis_7x3, pos_3 - mjx_data.xanchor)
+    axis_7x3 = mjx_data.xaxis[:7]
+    jacp_7x3 = jnp.cross(axis_7x3, pos_3 - mjx_data.xanchor[:7])
     jac_body_6x7 = jnp.concatenate([jacp_7x3 @ rot_3x3, axis_7x3 @ rot_3x3], axis=1).T
     jac_frame_6x7 = -se3_ljacinv(err_6) @ jac_body_6x7
     cost_6 = jnp.array([cfg.position_cost] * 3 + [cfg.orientation_cost] * 3, q_7.dtype)
@@ -330,8 +337,8 @@ def qp_problem(
     e_post_7 = w_post * -(q_7 - posture_7)
     H = w_frame_6x7.T @ w_frame_6x7 + (w_post**2 + cfg.damping + mu) * jnp.eye(7, dtype=q_7.dtype)
     c = -(e_frame_6 @ w_frame_6x7 + w_post * e_post_7)
-    lower_7 = mjx_model.jnt_range[:, 0]
-    upper_7 = mjx_model.jnt_range[:, 1]
+    lower_7 = mjx_model.jnt_range[:7, 0]
+    upper_7 = mjx_model.jnt_range[:7, 1]
     lo = -LIMIT_GAIN * (q_7 - lower_7)
     hi = LIMIT_GAIN * (upper_7 - q_7)
     return H, c, lo, hi
@@ -348,14 +355,15 @@ def graph_solve(
     """Joint targets (7,) that put the pen at `target_7`, from `q_7`: `IKSolver.solve` in JAX.
 
     `cfg.iterations` QP steps, each from MJX kinematics at the current joints; pure, so it jits
-    and vmaps over seeds inside a rollout. `mjx_model` is the scene's (7 hinge joints).
+    and vmaps over seeds inside a rollout. `mjx_model` is the scene's (7 hinge joints, then the
+    pen's slide, held at 0 as in `IKSolver`).
     """
     if posture_7 is None:
         posture_7 = jnp.asarray(scene.HOME_QPOS, q_7.dtype)
     data0 = mjx.make_data(mjx_model)
 
     def step(q, _):
-        d = mjx.kinematics(mjx_model, data0.replace(qpos=q))
+        d = mjx.kinematics(mjx_model, data0.replace(qpos=jnp.append(q, 0.0)))
         H, c, lo, hi = qp_problem(mjx_model, d, tip_site, target_7, posture_7, cfg)
         return q + solve_box_qp(H, c, lo, hi, cfg.qp_iterations), None
 

@@ -10,8 +10,11 @@ so row 0 is the far edge (+x, the character's top) and column 0 the left edge (+
 canvas reads like the written character, and with the default writing box its central
 200x200 crop is exactly the writing-box image.
 
-Brush model: wherever the tip is below the paper's top surface by a press depth d > 0 it
-inks a disc of radius r(d) = radius_min + radius_per_depth * d (capped at radius_max).
+Brush model: the pen rides in a sprung holder (`calligrax.world.scene`), and like a brush it
+inks wider the harder it presses. Wherever the tip (`pen_nib`) touches the paper with the
+compression p > `TOUCH` it inks a disc of radius r(p) = radius_min + radius_per_depth * p (capped at
+radius_max). `brush_points` turns tip positions and compressions into the brush's samples
+(x, y, -p): the deposit functions read a sample's -z as the press p.
 A control step moves the tip along a segment; the segment is inked as the union of the
 discs swept along it (depth interpolated linearly), so fast strokes leave no gaps. The
 edge is anti-aliased over one texel and canvases combine with `max`, so ink never fades.
@@ -41,7 +44,7 @@ class InkConfig:
       resolution: metres per texel.
       half_size: half the side of the (square) sheet, metres; the canvas covers it all.
       radius_min: ink radius at the lightest touch, metres.
-      radius_per_depth: ink radius growth per metre of press depth (dimensionless).
+      radius_per_depth: ink radius growth per metre of compression (dimensionless).
       radius_max: cap on the ink radius, metres.
       window: side of the square texel patch one segment may touch.
     """
@@ -71,9 +74,29 @@ def blank_canvas(cfg: InkConfig) -> jax.Array:
 
 
 def ink_radius(depth: jax.Array, cfg: InkConfig) -> jax.Array:
-    """Ink radius in metres for a press depth in metres (0 where the pen is lifted)."""
+    """Ink radius in metres for a press (the compression) in metres (0 where lifted)."""
     radius = jnp.minimum(cfg.radius_min + cfg.radius_per_depth * depth, cfg.radius_max)
     return jnp.where(depth > 0.0, radius, 0.0)
+
+
+TOUCH = 1e-6
+"""A compression above this (m), with the tip within `NIB_CLEARANCE` of the paper, means the
+tip touches it."""
+NIB_CLEARANCE = 5e-5
+"""How far above the paper (m) the `pen_nib` point may be while the tip touches: a pen leaning
+by a touches with the side of its round tip (radius 1 mm), 1 mm x (1 - cos a) above the point
+on its axis (15 um at 10 deg). The compression alone cannot say it: accelerating the arm along
+the pen presses the pen into its holder in the air too (up to 0.03 mm while the expert
+writes)."""
+
+
+def brush_points(nib_paper_Nx3: jax.Array, compression_N: jax.Array) -> jax.Array:
+    """The brush's samples (N, 3) from tip positions (paper frame, m) and compressions (m):
+    (x, y, -compression) where the tip touches the paper (`TOUCH`, `NIB_CLEARANCE`), else
+    (x, y, 1), which inks nothing."""
+    touching = (compression_N > TOUCH) & (nib_paper_Nx3[:, 2] <= NIB_CLEARANCE)
+    z = jnp.where(touching, -compression_N, 1.0)
+    return jnp.concatenate([nib_paper_Nx3[:, :2], z[:, None]], axis=1)
 
 
 def texel_coords(xy_paper: jax.Array, cfg: InkConfig) -> jax.Array:
@@ -93,8 +116,8 @@ def deposit_segment(
 
     Args:
       canvas_HxW: float32 ink canvas.
-      tip0_paper_3: tip position at the start of the segment, in the paper body frame
-        (metres; z is height above the paper's top surface, negative when pressed in).
+      tip0_paper_3: brush sample at the start of the segment (`brush_points`): paper-frame
+        x, y (m) and z, the press as a negative number (m; >= 0: lifted, no ink).
       tip1_paper_3: tip position at the end of the segment, same frame.
       cfg: canvas and brush parameters.
 

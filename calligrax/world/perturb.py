@@ -4,7 +4,9 @@ A seed fixes one perturbation. Every quantity is drawn as standard normals from
 `jax.random.key(seed)` (one named key per quantity) and only then scaled, so a seed's perturbation
 has the same direction at every scale: offsets, angles, log-intensities and the temperature shift
 are proportional to the scale (up to the temperature clip), and scale 0 gives exactly the nominal
-condition, bit for bit.
+condition, bit for bit. The nominal condition is the arm's own: its joints track with the
+documented repeatability noise at every scale (0 included), drawn per seed, so the nominal
+episodes of different seeds are different episodes.
 
 Distributions at scale 1 (`lighting_scale` scales the first four rows, `pose_scale` the rest; every
 z is its own standard normal):
@@ -16,10 +18,10 @@ z is its own standard normal):
 | colour temperature | T = clip(6500 K + 1500 K z, 2500 K, 10000 K), tint on the diffuse (below) |
 | ambient | ambient x exp(0.4 z) |
 | initial joints | home qpos + 0.05 rad z, each of the 7 joints |
-| paper position | x, y: 5 mm z each; height: 0.5 mm z (the table moves with it) |
+| paper position | x, y: 5 mm z each; height: 1 mm z (a table levelled by hand; the table moves with it) |
 | camera position | 1 cm z per world axis (in the camera's parent frame) |
 | camera rotation | axis-angle 2 deg z per axis, in the camera's own frame |
-| tracking noise | std 0.0002 rad per joint per control step (the rollout draws it from `noise_key`) |
+| tracking noise | std 0.0002 rad per joint per control step at every scale, nominal too (the rollout draws it from `noise_key`) |
 
 Colour temperature tint: tint_c = exp(a_c dm + b_c dm^2), dm = 1e6 (6500 - T) / (6500 T) the shift
 in mired, a = (3.277e-3, -3.681e-4, -6.277e-3), b = (-2.086e-6, -2.492e-6, -6.974e-6). The
@@ -51,7 +53,7 @@ TEMPERATURE_STD = 1500.0  # K
 TEMPERATURE_RANGE = (2500.0, 10000.0)  # K
 AMBIENT_LOG_STD = 0.4
 QPOS_STD = 0.05  # rad
-PAPER_STD_3 = (0.005, 0.005, 0.0005)  # m
+PAPER_STD_3 = (0.005, 0.005, 0.001)  # m
 CAMERA_POS_STD = 0.01  # m
 CAMERA_ROT_STD = np.deg2rad(2.0)  # rad
 TRACKING_NOISE_STD = 0.0002  # rad
@@ -77,13 +79,12 @@ FACTORS = (
     "sheet_xy",
     "sheet_height",
     "camera_pose",
-    "tracking_noise",
 )
 """The perturbed quantities, as `sample_perturbation(factors=...)` names them: one factor each
 (`camera_pose` is the camera's position and rotation together)."""
 
 MAX_SCALE = 10.0
-"""The largest perturbation scale: at 10 the paper's height spread (0.5 mm) is 5 mm and the
+"""The largest perturbation scale: at 10 the paper's height spread (1 mm) is 10 mm and the
 initial joints' 0.5 rad; beyond it the episode no longer measures writing."""
 
 
@@ -94,8 +95,8 @@ class PerturbConfig:
     Attributes:
       lighting_scale: multiplies the spreads of light direction, intensity, colour temperature
         and ambient (0 = nominal lighting).
-      pose_scale: multiplies the spreads of initial joints, paper and camera placement, and the
-        tracking noise (0 = nominal).
+      pose_scale: multiplies the spreads of initial joints, paper and camera placement (0 =
+        nominal; the tracking noise is the arm's and does not scale).
     """
 
     lighting_scale: float = 1.0
@@ -122,7 +123,7 @@ class Perturbation:
       paper_offset_3: offset of the paper body: x, y in-plane, z height [m].
       camera_pos_offset_3: offset of the camera position in its parent frame [m].
       camera_rot_3: small rotation of the camera in its own frame, axis-angle [rad].
-      tracking_noise_std: std of the per-step joint tracking noise [rad].
+      tracking_noise_std: std of the per-step joint tracking noise [rad] (`TRACKING_NOISE_STD`).
       noise_key: jax key for drawing the per-step tracking noise (fold in the step index).
     """
 
@@ -161,7 +162,7 @@ def sample_perturbation(
     Args:
       seed: integer seed (a traced int is fine, e.g. under vmap).
       lighting_scale: spread of the lighting perturbation (0 = nominal lighting).
-      pose_scale: spread of the pose perturbation (0 = nominal poses, no tracking noise).
+      pose_scale: spread of the pose perturbation (0 = nominal poses).
       nominal: the unperturbed lighting (`calligrax.world.render.nominal_lighting`).
       factors: the quantities perturbed (names from `FACTORS`, static); the others stay
         nominal. A seed draws the same values whichever factors are on.
@@ -214,7 +215,7 @@ def sample_perturbation(
         paper_offset_3=normal(key_paper, (3,)) * jnp.asarray(PAPER_STD_3) * paper_scale_3,
         camera_pos_offset_3=normal(key_camera_pos, (3,)) * CAMERA_POS_STD * pose("camera_pose"),
         camera_rot_3=normal(key_camera_rot, (3,)) * CAMERA_ROT_STD * pose("camera_pose"),
-        tracking_noise_std=jnp.asarray(TRACKING_NOISE_STD * pose("tracking_noise"), jnp.float32),
+        tracking_noise_std=jnp.asarray(TRACKING_NOISE_STD, jnp.float32),
         noise_key=key_noise,
     )
 

@@ -7,6 +7,13 @@ The paper body `paper` sits at `PAPER_CENTER`, the centre of the sheet's top sur
 The pen pose used everywhere is the 7-vector (tip xyz [m], tip site quaternion wxyz, w >= 0).
 The `pen_tip` site's z axis points from the tip back up the pen, so a pen pointing straight
 down with flange x = world +x has the identity quaternion (1, 0, 0, 0).
+
+The pen rides in a sprung holder: the `pen_tip` site is fixed to the holder (where the tip is
+with the spring relaxed), and the pen slides back along its axis on the joint `pen_slide`
+against a spring when it meets the paper. Its position is the `compression` [m, >= 0], what
+the holder's encoder reads; the tip itself (site `pen_nib`, where the ink is) sits that far up
+the pen from `pen_tip`. IK plans for the seven arm joints with the slide relaxed: `pen_tip`
+is on the holder, so its kinematics do not depend on the slide.
 """
 
 from __future__ import annotations
@@ -36,6 +43,9 @@ PAPER_CENTER.setflags(write=False)
 PEN_LENGTH = 0.12
 
 PEN_TIP_SITE = "pen_tip"
+PEN_NIB_SITE = "pen_nib"
+PEN_SLIDE_JOINT = "pen_slide"
+PEN_STIFFNESS = 250.0  # N/m, the pen_slide spring (assets/xarm7/xarm7.xml)
 FLANGE_SITE = "flange"
 PAPER_BODY = "paper"
 PAPER_GEOM = "paper"
@@ -80,7 +90,8 @@ class SceneIds:
     """MuJoCo ids of the scene elements calligrax uses.
 
     Attributes:
-      tip_site: site `pen_tip`.
+      tip_site: site `pen_tip` (on the holder: the tip with the spring relaxed).
+      nib_site: site `pen_nib` (on the sliding pen: the tip itself).
       flange_site: site `flange` (the link7 origin).
       paper_body: body `paper`.
       paper_geom: the visual sheet box `paper`.
@@ -90,9 +101,11 @@ class SceneIds:
       light: light `sun`.
       qpos_adr: qpos addresses of joint1..joint7 (7 ints).
       dof_adr: dof (qvel) addresses of joint1..joint7 (7 ints).
+      slide_qpos_adr: qpos address of `pen_slide` (the compression).
     """
 
     tip_site: int
+    nib_site: int
     flange_site: int
     paper_body: int
     paper_geom: int
@@ -102,6 +115,7 @@ class SceneIds:
     light: int
     qpos_adr: tuple[int, ...]
     dof_adr: tuple[int, ...]
+    slide_qpos_adr: int
 
 
 def _require(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str, kind: str) -> int:
@@ -123,6 +137,7 @@ def scene_ids(model: mujoco.MjModel) -> SceneIds:
     joints = [_require(model, obj.mjOBJ_JOINT, name, "joint") for name in ARM_JOINTS]
     return SceneIds(
         tip_site=_require(model, obj.mjOBJ_SITE, PEN_TIP_SITE, "site"),
+        nib_site=_require(model, obj.mjOBJ_SITE, PEN_NIB_SITE, "site"),
         flange_site=_require(model, obj.mjOBJ_SITE, FLANGE_SITE, "site"),
         paper_body=_require(model, obj.mjOBJ_BODY, PAPER_BODY, "body"),
         paper_geom=_require(model, obj.mjOBJ_GEOM, PAPER_GEOM, "geom"),
@@ -132,7 +147,15 @@ def scene_ids(model: mujoco.MjModel) -> SceneIds:
         light=_require(model, obj.mjOBJ_LIGHT, LIGHT, "light"),
         qpos_adr=tuple(int(model.jnt_qposadr[j]) for j in joints),
         dof_adr=tuple(int(model.jnt_dofadr[j]) for j in joints),
+        slide_qpos_adr=int(
+            model.jnt_qposadr[_require(model, obj.mjOBJ_JOINT, PEN_SLIDE_JOINT, "joint")]
+        ),
     )
+
+
+def compression(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    """The pen's compression in its holder, m (the `pen_slide` position; 0 = relaxed)."""
+    return float(data.qpos[scene_ids(model).slide_qpos_adr])
 
 
 def pen_pose(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
