@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import subprocess
 import sys
 
@@ -21,7 +22,7 @@ def model():
 
 def _fk_tip(model, q):
     data = mujoco.MjData(model)
-    data.qpos[:] = q
+    data.qpos[:7] = q
     mujoco.mj_kinematics(model, data)
     return scene.pen_pose(model, data)
 
@@ -41,7 +42,7 @@ def test_ik_reaches_writing_poses_within_a_tenth_of_a_millimetre(model):
         q = solver.solve(q, target)
     pos_err, rot_err = solver.tip_error(q, target)
     assert pos_err < 1e-4 and np.rad2deg(rot_err) < 0.1
-    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    lo, hi = model.jnt_range[:7, 0], model.jnt_range[:7, 1]
     assert ((q >= lo - 1e-9) & (q <= hi + 1e-9)).all()
     np.testing.assert_allclose(_fk_tip(model, q)[:3], target[:3], atol=1e-4)
 
@@ -78,9 +79,10 @@ def test_expert_tracks_its_plan(written_hito):
     _, plan, result = written_hito
     track_mm = result.tracking_error_m() * 1e3
     assert np.median(track_mm) < 1.5 and track_mm.max() < 4.0
-    depth = result.depth_T[plan.pen_down_T & (plan.pose_Tx7[:, 2] < 0.0005 - 0.0014)]
-    assert (depth > 0).all()  # the pen stays on the paper through every stroke
-    assert abs(np.median(depth) - plan.style.press_depth) < 0.5e-3
+    pressed = plan.pen_down_T & (plan.pose_Tx7[:, 2] < 0.0005 - 0.0014)
+    compression = result.compression_T[pressed]
+    assert (compression > 0.5e-3).all()  # the pen stays on the paper through every stroke
+    assert abs(np.median(compression) - plan.style.press_depth) < 0.1e-3
 
 
 def test_written_character_matches_kanjivg(written_hito, model):
@@ -124,3 +126,27 @@ def test_cli_checks_its_arguments_before_the_arm_moves(tmp_path):
     with pytest.raises(ConfigError, match=r"d.png is a folder"):
         cell.main(["永", "--out", str(tmp_path / "d.png")])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.png"]
+
+
+def _sheet_moved(model, dz: float):
+    moved = copy.copy(model)
+    moved.body_pos[scene.scene_ids(model).paper_body, 2] += dz
+    return moved
+
+
+def test_expert_presses_by_feel_whatever_the_sheet_height(model):
+    # The expert plans for the nominal sheet; on a sheet 1.5 mm higher or lower it still
+    # presses with its target compression, because it presses by feel (calligrax.task.press).
+    g = glyphs.load_glyph("一")
+    plan = expert.plan(g, start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model))
+    medians, canvases = [], []
+    for dz in (-0.0015, 0.0, 0.0015):
+        result = cell.execute(_sheet_moved(model, dz), plan)
+        medians.append(np.median(result.compression_T[plan.pen_down_T & (result.compression_T > 0)]))
+        canvases.append(result.canvas_HxW)
+    assert np.ptp(medians) < 0.2e-3, medians
+    # Below the target by the arm's own height error while it moves (0.2 mm along 一).
+    assert abs(medians[1] - plan.style.press_depth) < 0.25e-3
+    # The same press writes the same stroke width: as much ink on each sheet (within 10 %).
+    ink_area = [float((c > 0.5).sum()) for c in canvases]
+    assert np.ptp(ink_area) < 0.1 * np.mean(ink_area), ink_area

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,6 +12,12 @@ import pytest
 from calligrax.task import expert, glyphs, metrics
 from calligrax.world import cell, ink, render, scene
 from calligrax.world import engine as world_engine
+
+
+def _noiseless(pert):
+    """`pert` without the arm's tracking noise, so that physics compares with C MuJoCo and
+    across seeds exactly (the noise itself: tests/world/test_perturb.py)."""
+    return dataclasses.replace(pert, tracking_noise_std=jnp.zeros_like(pert.tracking_noise_std))
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +36,8 @@ def setup():
         engine.perturbations([3], 0.0, 1.0),  # 2: seed 3, pose only
         engine.perturbations([0], 0.0, 0.0),  # 3: nominal again
     ]
-    pert = jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts)
-    state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([plan.pose_Tx7] * 4))}
+    pert = _noiseless(jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts))
+    state = world_engine.expert_state([plan], 4)
     first = engine.rollout(world_engine.expert_planner, state, pert, plan.num_steps)
     again = engine.rollout(world_engine.expert_planner, state, pert, plan.num_steps)
     return plan, reference, first, again
@@ -50,7 +58,13 @@ def test_shapes_and_targets(setup):
     assert out.pose_BxTx7.shape == (B, T, 7) and out.qpos_BxTx7.shape == (B, T, 7)
     assert out.image_BxTxHxWx3.shape == (B, T, 24, 24, 3)
     assert out.image_BxTxHxWx3.dtype == np.uint8
-    np.testing.assert_allclose(out.target_BxTx7[0, 1:], plan.pose_Tx7[1:], atol=1e-6)
+    # The plan's poses; only the heights of its presses are pressed by feel.
+    np.testing.assert_allclose(out.target_BxTx7[0, 1:, :2], plan.pose_Tx7[1:, :2], atol=1e-6)
+    np.testing.assert_allclose(out.target_BxTx7[0, 1:, 3:], plan.pose_Tx7[1:, 3:], atol=1e-6)
+    up = ~plan.pen_down_T[1:] & (plan.pose_Tx7[1:, 2] > cell.paper_z(scene.load_model()) + 0.002)
+    np.testing.assert_allclose(out.target_BxTx7[0, 1:, 2][up], plan.pose_Tx7[1:, 2][up], atol=1e-6)
+    assert out.compression_BxT.shape == (B, T)
+    assert np.median(out.compression_BxT[0][plan.pen_down_T]) == pytest.approx(0.0015, abs=3e-4)
     np.testing.assert_allclose(np.linalg.norm(out.pose_BxTx7[..., 3:], axis=-1), 1.0, atol=1e-4)
 
 
@@ -84,7 +98,8 @@ def _mink_rollout(model, plan, perts):
     )
     engine = world_engine.Engine(model, cfg)
     pert = jax.tree.map(lambda *xs: jnp.concatenate(xs), *[engine.perturbations(*p) for p in perts])
-    state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([plan.pose_Tx7] * len(perts)))}
+    state = world_engine.expert_state([plan], len(perts))
+    pert = _noiseless(pert)
     return engine.rollout(world_engine.expert_planner, state, pert, plan.num_steps)
 
 
@@ -116,8 +131,9 @@ def test_in_graph_ik_writes_sho_as_mink_does():
         record_images=False, render=render.RenderConfig(8, 8, shadows=False)
     )
     engine = world_engine.Engine(model, cfg)
-    state = {"plan_Tx7": jnp.asarray(world_engine.pad_plans([plan.pose_Tx7]))}
+    state = world_engine.expert_state([plan])
     graph = engine.rollout(
-        world_engine.expert_planner, state, engine.perturbations([0], 0.0, 0.0), plan.num_steps
-    )
+        world_engine.expert_planner, state, _noiseless(engine.perturbations([0], 0.0, 0.0)),
+        plan.num_steps,
+    )  # fmt: skip
     _assert_same_writing(glyph, graph, _mink_rollout(model, plan, [([0], 0.0, 0.0)]), [0])

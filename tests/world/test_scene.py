@@ -111,8 +111,9 @@ def _rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
 
 
 def _forward(model: mujoco.MjModel, q_7: np.ndarray) -> mujoco.MjData:
+    """Data at arm joints q_7 with the pen's slide relaxed (0)."""
     data = mujoco.MjData(model)
-    data.qpos[:] = q_7
+    data.qpos[:7] = q_7
     mujoco.mj_forward(model, data)
     return data
 
@@ -122,7 +123,7 @@ def _ik_tip_down(
 ) -> np.ndarray:
     """Damped least squares: pen tip at `tip_xyz` [m], tip site frame = world frame."""
     data = mujoco.MjData(model)
-    data.qpos[:] = q0_7
+    data.qpos[:7] = q0_7
     jac_pos, jac_rot = np.zeros((3, model.nv)), np.zeros((3, model.nv))
     for _ in range(100):
         mujoco.mj_kinematics(model, data)
@@ -133,12 +134,12 @@ def _ik_tip_down(
         if np.linalg.norm(err_6) < 1e-10:
             break
         mujoco.mj_jacSite(model, data, jac_pos, jac_rot, ids.tip_site)
-        jac_6xn = np.vstack([jac_pos, jac_rot])
+        jac_6xn = np.vstack([jac_pos, jac_rot])[:, :7]  # the arm's columns (the slide's are 0)
         dq = jac_6xn.T @ np.linalg.solve(jac_6xn @ jac_6xn.T + 1e-9 * np.eye(6), err_6)
         # The arm is redundant: pull the null space toward home so the pose stays home-like.
-        null = np.eye(model.nv) - np.linalg.pinv(jac_6xn) @ jac_6xn
-        data.qpos[:] += dq + null @ (0.1 * (scene.HOME_QPOS - data.qpos))
-    return data.qpos.copy()
+        null = np.eye(7) - np.linalg.pinv(jac_6xn) @ jac_6xn
+        data.qpos[:7] += dq + null @ (0.1 * (scene.HOME_QPOS - data.qpos[:7]))
+    return data.qpos[:7].copy()
 
 
 def _camera_pixels(
@@ -211,7 +212,8 @@ def test_inertials_match_facts(model):
         )
     arm_mass = sum(model.body_mass[model.body(b).id] for b in _INERTIALS)
     assert arm_mass == pytest.approx(11.31706, abs=1e-5)
-    assert model.body_subtreemass[model.body("pen").id] == pytest.approx(0.02)
+    assert model.body_subtreemass[model.body("pen_holder").id] == pytest.approx(0.02)
+    assert model.body_mass[model.body("pen").id] == pytest.approx(0.01)  # what slides
     for body in [*list(_INERTIALS)[1:], "pen"]:
         assert model.body_gravcomp[model.body(body).id] == 1.0
 
@@ -227,7 +229,12 @@ def test_joints_match_facts(model, ids):
         assert model.dof_damping[dof] == _DAMPING[j]
         assert model.dof_frictionloss[dof] == 1.0
         assert model.dof_armature[dof] == pytest.approx(0.1)
-    assert ids.qpos_adr == tuple(range(7)) and model.nq == 7 and model.nv == 7
+    assert ids.qpos_adr == tuple(range(7)) and model.nq == 8 and model.nv == 8
+    slide = model.joint(scene.PEN_SLIDE_JOINT)
+    assert slide.type[0] == mujoco.mjtJoint.mjJNT_SLIDE and ids.slide_qpos_adr == 7
+    np.testing.assert_allclose(slide.range, [0.0, 0.006])
+    assert model.jnt_stiffness[slide.id] == scene.PEN_STIFFNESS == 250.0
+    assert model.dof_damping[7] == 4.5 and model.dof_frictionloss[7] == 0.0
 
 
 def test_actuators_are_pd_servos(model):
@@ -250,7 +257,7 @@ def test_options_and_keyframe(model):
     assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     assert model.opt.iterations == 10 and model.opt.ls_iterations == 10
     key = model.key(scene.HOME_KEY)
-    np.testing.assert_allclose(key.qpos, scene.HOME_QPOS)
+    np.testing.assert_allclose(key.qpos, [*scene.HOME_QPOS, 0.0])
     np.testing.assert_allclose(key.ctrl, scene.HOME_QPOS)
 
 
@@ -337,25 +344,44 @@ def test_tip_touching_paper_contacts_only_the_plane(model, ids):
     assert data.ncon == 0
 
 
-def test_press_depth_is_linear_in_commanded_depth(model, ids):
-    # Soft contact tuned so a 1-3 mm IK press gives 60-70 % of it (measured in README.md).
+def _settle(model, q_start_7, q_target_7, seconds=0.8) -> mujoco.MjData:
+    data = _forward(model, q_start_7)
+    data.ctrl[:] = q_target_7
+    for _ in range(int(seconds / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    mujoco.mj_forward(model, data)  # positions and contact forces of the final state
+    return data
+
+
+@pytest.mark.parametrize("press_mm", [1.0, 2.0, 3.0])
+def test_holder_compression_balances_the_contact_force(model, ids, press_mm):
+    # The pen holder's tip commanded press_mm below the paper: at rest the pen has slid back by
+    # about that (the firm paper gives under 0.05 mm), and the spring's force k x c equals the
+    # paper's normal force on the tip (the pen is weightless under gravcomp).
     q_above = _ik_tip_down(model, ids, scene.PAPER_CENTER + [0, 0, 0.005], scene.HOME_QPOS)
-    commanded = np.array([0.001, 0.002, 0.003])
-    actual = np.array(
-        [
-            _settled_depth(
-                model,
-                ids,
-                q_above,
-                _ik_tip_down(model, ids, scene.PAPER_CENTER - [0, 0, c], q_above),
-            )
-            for c in commanded
-        ]
-    )
-    ratio = actual / commanded
-    assert np.all(np.diff(actual) > 0)
-    assert np.all((ratio > 0.8) & (ratio < 1.0))  # soft, brush-like paper: ~97% static
-    assert np.ptp(ratio) < 0.03
+    q_press = _ik_tip_down(model, ids, scene.PAPER_CENTER - [0, 0, press_mm / 1e3], q_above)
+    data = _settle(model, q_above, q_press)
+    c = scene.compression(model, data)
+    tip_z = data.site_xpos[ids.tip_site][2]
+    # Where the holder's tip actually is (the arm gives a little) decides the compression.
+    expected = scene.PAPER_CENTER[2] - tip_z
+    assert c == pytest.approx(expected, abs=5e-5)
+    assert abs(c - press_mm / 1e3) < 0.3e-3
+    assert data.ncon == 1
+    force_6 = np.zeros(6)
+    mujoco.mj_contactForce(model, data, 0, force_6)
+    assert force_6[0] == pytest.approx(scene.PEN_STIFFNESS * c, rel=2e-3)
+    # The tip (pen_nib) is on the paper, the compression above the holder's tip.
+    nib_z = data.site_xpos[ids.nib_site][2]
+    assert abs(nib_z - scene.PAPER_CENTER[2]) < 5e-5
+    axis_z = data.site_xmat[ids.tip_site][8]  # the pen's axis, up the pen, in world z
+    assert nib_z - tip_z == pytest.approx(c * axis_z, abs=1e-9)
+
+
+def test_pen_in_the_air_is_relaxed(model, ids):
+    q_above = _ik_tip_down(model, ids, scene.PAPER_CENTER + [0, 0, 0.005], scene.HOME_QPOS)
+    data = _settle(model, scene.HOME_QPOS, q_above)
+    assert data.ncon == 0 and abs(scene.compression(model, data)) < 1e-6
 
 
 def test_home_holds_still(model, ids):
@@ -445,7 +471,7 @@ def test_load_model_errors(tmp_path):
 
 def test_mjx_put_model(model):
     mjx_model = mjx.put_model(model)
-    assert mjx_model.nq == 7
+    assert mjx_model.nq == 8
 
 
 @pytest.mark.slow
@@ -460,13 +486,16 @@ def test_mjx_press_matches_c_mujoco(model, ids):
     def rollout(mjx_data):
         def step(carry, _):
             carry = mjx.step(mjx_model, carry)
-            return carry, carry.site_xpos[ids.tip_site, 2]
+            return carry, (carry.site_xpos[ids.tip_site, 2], carry.qpos[ids.slide_qpos_adr])
 
         return jax.lax.scan(step, mjx_data, None, length=300)
 
-    _, tip_z_mjx = rollout(mjx_data)
-    tip_z_c = []
+    _, (tip_z_mjx, comp_mjx) = rollout(mjx_data)
+    tip_z_c, comp_c = [], []
     for _ in range(300):
         mujoco.mj_step(model, data)
         tip_z_c.append(data.site_xpos[ids.tip_site, 2])
+        comp_c.append(scene.compression(model, data))
     np.testing.assert_allclose(np.asarray(tip_z_mjx), tip_z_c, atol=2e-6)
+    np.testing.assert_allclose(np.asarray(comp_mjx), comp_c, atol=2e-6)
+    assert comp_c[-1] > 1.5e-3  # pressed 2 mm: the pen slid back into its holder
