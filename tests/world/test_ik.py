@@ -21,7 +21,7 @@ def model():
 
 def _tip(model, q_7):
     data = mujoco.MjData(model)
-    data.qpos[:] = q_7
+    data.qpos[:7] = q_7  # the pen's slide relaxed
     mujoco.mj_kinematics(model, data)
     return scene.pen_pose(model, data)
 
@@ -29,7 +29,7 @@ def _tip(model, q_7):
 def _cases(model, seed: int):
     """(q, target, kind) of 240 states: 200 nearby targets, 20 far ones, 20 pushing at a limit."""
     rng = np.random.default_rng(seed)
-    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    lo, hi = model.jnt_range[:7, 0], model.jnt_range[:7, 1]
     out = []
     for i in range(240):
         q = scene.HOME_QPOS + rng.normal(0, 0.3, 7)
@@ -68,7 +68,7 @@ def test_one_step_equals_minks_solve_ik(model, dtype):
     with jax.enable_x64(dtype == "float64"):
         ours = _solve_all(model, cases, cfg, getattr(jnp, dtype))
     theirs = _mink_all(model, cases, cfg)
-    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    lo, hi = model.jnt_range[:7, 0], model.jnt_range[:7, 1]
     cases_q = np.stack([c[0] for c in cases])
     step_lo = -ik.LIMIT_GAIN * (cases_q - lo)
     step_hi = ik.LIMIT_GAIN * (hi - cases_q)
@@ -96,7 +96,7 @@ def test_iterated_solves_reach_the_same_tip_pose(model):
         a, b = _tip(model, q_ours), _tip(model, q_theirs)
         assert np.linalg.norm(a[:3] - b[:3]) < 1e-5  # 0.01 mm
         assert abs(abs(a[3:] @ b[3:]) - 1) < 1e-8
-    lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
+    lo, hi = model.jnt_range[:7, 0], model.jnt_range[:7, 1]
     assert ((ours >= lo - 1e-6) & (ours <= hi + 1e-6)).all()
 
 

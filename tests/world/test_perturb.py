@@ -90,14 +90,36 @@ def test_scale_zero_is_exactly_nominal(jit):
     for offset in (pert.qpos0_offset_7, pert.paper_offset_3, pert.camera_pos_offset_3):
         np.testing.assert_array_equal(offset, 0.0)
     np.testing.assert_array_equal(pert.camera_rot_3, 0.0)
-    assert float(pert.tracking_noise_std) == 0.0
+    # The arm's repeatability stays: nominal episodes of different seeds differ by their noise.
+    assert float(pert.tracking_noise_std) == pytest.approx(perturb.TRACKING_NOISE_STD)
+    other = fn(124, 0.0, 0.0, NOMINAL)
+    assert np.any(jax.random.key_data(other.noise_key) != jax.random.key_data(pert.noise_key))
+
+
+def test_factors_perturb_only_their_quantities():
+    full = sample(7, 1.0, 1.0, NOMINAL)
+    height = perturb.sample_perturbation(7, 1.0, 1.0, NOMINAL, ("sheet_height",))
+    np.testing.assert_array_equal(height.paper_offset_3[:2], 0.0)
+    assert float(height.paper_offset_3[2]) == float(full.paper_offset_3[2]) != 0.0
+    for name in ("qpos0_offset_7", "camera_pos_offset_3", "camera_rot_3"):
+        np.testing.assert_array_equal(getattr(height, name), 0.0)
+    for got, want in zip(jax.tree.leaves(height.lighting), jax.tree.leaves(NOMINAL)):
+        np.testing.assert_array_equal(got, want)
+    light = perturb.sample_perturbation(7, 1.0, 1.0, NOMINAL, ("light_direction",))
+    np.testing.assert_array_equal(light.lighting.direction_3, full.lighting.direction_3)
+    np.testing.assert_array_equal(light.lighting.diffuse_3, NOMINAL.diffuse_3)
+    everything = perturb.sample_perturbation(7, 1.0, 1.0, NOMINAL, perturb.FACTORS)
+    for x, y in zip(_leaves(everything), _leaves(full)):  # (full is jitted: to round-off)
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-12)
+    with pytest.raises(ConfigError, match="unknown perturbation factor.*choose among light_direction"):
+        perturb.sample_perturbation(7, 1.0, 1.0, NOMINAL, ("sheet_tilt",))
 
 
 def test_scales_scale_along_the_same_direction():
     one, two = sample(5, 1.0, 1.0, NOMINAL), sample(5, 2.0, 2.0, NOMINAL)
     for name in ("qpos0_offset_7", "paper_offset_3", "camera_pos_offset_3", "camera_rot_3"):
         np.testing.assert_allclose(getattr(two, name), 2 * getattr(one, name), rtol=1e-6)
-    np.testing.assert_allclose(two.tracking_noise_std, 2 * perturb.TRACKING_NOISE_STD, rtol=1e-6)
+    np.testing.assert_allclose(two.tracking_noise_std, perturb.TRACKING_NOISE_STD, rtol=1e-6)
     axis_one, angle_one = _light_rotation(one.lighting.direction_3)
     axis_two, angle_two = _light_rotation(two.lighting.direction_3)
     np.testing.assert_allclose(axis_two, axis_one, atol=1e-4)
@@ -133,7 +155,7 @@ def test_golden_values_seed_0():
         rtol=1e-5,
     )
     np.testing.assert_allclose(
-        pert.paper_offset_3, [0.0058174967, -0.0048528695, 0.0001287716], rtol=1e-5
+        pert.paper_offset_3, [0.0058174967, -0.0048528695, 0.0002575432], rtol=1e-5
     )
     np.testing.assert_allclose(
         pert.camera_pos_offset_3, [-0.0006259047, -0.0146144088, -0.0089374706], rtol=1e-5
@@ -158,7 +180,7 @@ def test_documented_distributions():
     batch = sample_batch(jnp.arange(4000), 1.0, 1.0, NOMINAL)
     std = lambda x: np.std(np.asarray(x), axis=0)  # noqa: E731
     np.testing.assert_allclose(std(batch.qpos0_offset_7), 0.05, rtol=0.07)
-    np.testing.assert_allclose(std(batch.paper_offset_3), [0.005, 0.005, 0.0005], rtol=0.07)
+    np.testing.assert_allclose(std(batch.paper_offset_3), [0.005, 0.005, 0.001], rtol=0.07)
     np.testing.assert_allclose(std(batch.camera_pos_offset_3), 0.01, rtol=0.07)
     np.testing.assert_allclose(std(batch.camera_rot_3), np.deg2rad(2.0), rtol=0.07)
     # Half-normal light angle: mean sigma sqrt(2 / pi).
