@@ -52,7 +52,9 @@ def fake_demo(char: str, index: int) -> data_demo.Demo:
         control_hz=20.0,
         pose_Tx7=pose,
         image_TxHxWx3=rng.integers(0, 256, (T, SIZE, SIZE, 3), dtype=np.uint8),
-        qpos_Tx7=np.zeros((T, 7), np.float32), canvas_HxW=np.full((8, 8), 255, np.uint8),
+        qpos_Tx7=np.zeros((T, 7), np.float32),
+        compression_T=np.where((np.arange(T) >= 3) & (np.arange(T) < 8), 0.0015, 0.0).astype(np.float32),
+        canvas_HxW=np.full((8, 8), 255, np.uint8),
         version="test",
         extra={
             "expert_pose_Tx7": json.dumps(command.tolist()),

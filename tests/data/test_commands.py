@@ -36,6 +36,7 @@ def make_demo(char: str, seed: int) -> Demo:
         pose_Tx7=np.concatenate([rng.normal(size=(T, 3)), quat_Tx4], axis=1).astype(np.float32),
         image_TxHxWx3=rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
         qpos_Tx7=np.zeros((T, 7), np.float32),
+        compression_T=np.zeros(T, np.float32),
         canvas_HxW=rng.integers(0, 256, (CANVAS, CANVAS), dtype=np.uint8),
         version="test",
     )

@@ -39,6 +39,8 @@ def make_demo(char: str = "永", seed: int = 0, steps: int = T, **overrides) -> 
     # Values whose decimal text is long or special: must still read back bit-identical.
     pose_Tx7[0, :3] = [np.float32(0.1), np.float32(-0.0), np.float32(1e-40)]
     qpos_Tx7[0, :3] = [np.finfo(np.float32).max, np.finfo(np.float32).tiny, np.float32(1 / 3)]
+    compression_T = rng.uniform(0, 0.003, size=steps).astype(np.float32)
+    compression_T[0] = np.float32(1 / 3000)
     fields = dict(
         char=char,
         style_seed=seed,
@@ -49,6 +51,7 @@ def make_demo(char: str = "永", seed: int = 0, steps: int = T, **overrides) -> 
         pose_Tx7=pose_Tx7,
         image_TxHxWx3=rng.integers(0, 256, (steps, H, W, 3), dtype=np.uint8),
         qpos_Tx7=qpos_Tx7,
+        compression_T=compression_T,
         # Not square, so a transposed canvas cannot pass.
         canvas_HxW=rng.integers(0, 256, (12, 10), dtype=np.uint8),
         version="test-1",
@@ -109,6 +112,7 @@ def test_file_layout_read_independently(demo_file: Path) -> None:
         "/pen/pose": T,
         "/camera/image": T,
         "/arm/joints": T,
+        "/pen/compression": T,
         "/canvas": 1,
     }
     names = {t: {name for name, _ in m} for t, m in messages.items()}
@@ -116,6 +120,7 @@ def test_file_layout_read_independently(demo_file: Path) -> None:
         "/pen/pose": {"foxglove.PoseInFrame"},
         "/camera/image": {"foxglove.CompressedImage"},
         "/arm/joints": {"calligrax.JointPositions"},
+        "/pen/compression": {"calligrax.PenCompression"},
         "/canvas": {"foxglove.CompressedImage"},
     }
     # 20 Hz: t_k = k * 50 ms; the canvas at T / 20 Hz.
@@ -129,6 +134,11 @@ def test_file_layout_read_independently(demo_file: Path) -> None:
     x, y, z, qw, qx, qy, qz = demo.pose_Tx7[2].tolist()
     assert pose["pose"]["position"] == {"x": x, "y": y, "z": z}
     assert pose["pose"]["orientation"] == {"x": qx, "y": qy, "z": qz, "w": qw}
+
+    pressed = json.loads(messages["/pen/compression"][0][1].data)
+    assert pressed["compression"] == float(np.float32(1 / 3000))
+    # The spring force of that compression (250 N/m, the pen_slide joint), N.
+    assert pressed["force"] == pytest.approx(250.0 / 3000, rel=1e-6)
 
     joints = json.loads(messages["/arm/joints"][4][1].data)
     assert joints["name"] == [f"joint{i}" for i in range(1, 8)]
@@ -177,6 +187,9 @@ def test_schemas_are_foxglove_json_schemas() -> None:
     assert image["properties"]["data"]["contentEncoding"] == "base64"
     joints = json.loads(data_schemas.JOINT_POSITIONS_SCHEMA_TEXT)
     assert list(joints["properties"]) == ["timestamp", "name", "position"]
+    pressed = json.loads(data_schemas.PEN_COMPRESSION_SCHEMA_TEXT)
+    assert pressed["title"] == "calligrax.PenCompression"
+    assert list(pressed["properties"]) == ["timestamp", "compression", "force"]
     # Foxglove's generator writes 2-space indented JSON with a final newline.
     assert data_schemas.POSE_IN_FRAME_SCHEMA_TEXT.startswith('{\n  "title": "foxglove.PoseInFrame"')
     assert data_schemas.COMPRESSED_IMAGE_SCHEMA_TEXT.endswith("  }\n}\n")
@@ -447,6 +460,34 @@ def test_rebuild_without_edits_reads_back(demo_file: Path, tmp_path: Path) -> No
     assert_same_demo(read_demo(rebuild(demo_file, tmp_path / "copy.mcap")), make_demo())
 
 
+def test_recording_from_before_the_sprung_pen_is_refused(demo_file: Path, tmp_path: Path) -> None:
+    # A file as calligrax wrote them before the pen had its holder: no /pen/compression.
+    old = tmp_path / "old.mcap"
+    with open(demo_file, "rb") as f:
+        records = list(StreamReader(f).records)
+    with open(old, "wb") as f:
+        writer = Writer(f, compression=CompressionType.NONE)
+        writer.start()
+        schema_ids, channel_ids = {}, {}
+        for r in records:
+            if isinstance(r, Schema) and r.name != "calligrax.PenCompression":
+                schema_ids[r.id] = writer.register_schema(r.name, r.encoding, r.data)
+            elif isinstance(r, Channel) and r.topic != "/pen/compression" and r.id not in channel_ids:
+                channel_ids[r.id] = writer.register_channel(
+                    r.topic, r.message_encoding, schema_ids[r.schema_id]
+                )
+            elif isinstance(r, Message) and r.channel_id in channel_ids:
+                writer.add_message(channel_ids[r.channel_id], r.log_time, r.data, r.publish_time)
+            elif isinstance(r, Metadata):
+                writer.add_metadata(r.name, r.metadata)
+        writer.finish()
+    with pytest.raises(RecordingError) as err:
+        read_demo(old)
+    message = str(err.value)
+    assert "\n" not in message and message.startswith(f"{old}: no /pen/compression topic")
+    assert "regenerate the demonstrations with python -m calligrax.demos --force" in message
+
+
 def test_missing_channel(demo_file: Path, tmp_path: Path) -> None:
     bad = tmp_path / "bad.mcap"
     with open(bad, "wb") as f:
@@ -467,6 +508,8 @@ def test_missing_channel(demo_file: Path, tmp_path: Path) -> None:
         (dict(pose_Tx7=np.zeros((T, 6), np.float32)), r"pose_Tx7 has shape \(5, 6\)"),
         (dict(pose_Tx7=np.zeros((T, 7))), r"pose_Tx7 has dtype float64: expected float32"),
         (dict(qpos_Tx7=np.zeros((T + 1, 7), np.float32)), r"qpos_Tx7 has shape \(6, 7\)"),
+        (dict(compression_T=np.zeros((T, 1), np.float32)), r"compression_T has shape \(5, 1\)"),
+        (dict(compression_T=np.full(T, np.nan, np.float32)), r"compression_T is not finite"),
         (dict(image_TxHxWx3=np.zeros((T, H, W), np.uint8)), r"image_TxHxWx3 has shape"),
         (dict(image_TxHxWx3=np.zeros((T, H, W, 3), np.float32)), r"dtype float32"),
         (dict(canvas_HxW=np.zeros((4, 4, 3), np.uint8)), r"canvas_HxW has shape"),
@@ -499,6 +542,7 @@ def test_demo_validates_values() -> None:
         make_demo(
             pose_Tx7=np.zeros((0, 7), np.float32),
             qpos_Tx7=np.zeros((0, 7), np.float32),
+            compression_T=np.zeros(0, np.float32),
             image_TxHxWx3=np.zeros((0, H, W, 3), np.uint8),
         )
 
