@@ -15,8 +15,10 @@ from calligrax.policy import rules
 from calligrax.policy.rules import PlannerRules
 
 PRESS_Z = 0.002
+PRESS = rules.PressHeights(z=PRESS_Z, compression=0.0015)
 TIP = jnp.asarray([0.42, 0.0, 0.010, 1.0, 0.0, 0.0, 0.0], jnp.float32)
-APPLY = jax.jit(rules.apply_rules, static_argnames=("rules", "press_z"))
+AIR = jnp.float32(0.0)  # the pen's compression in the air
+APPLY = jax.jit(rules.apply_rules, static_argnames=("rules", "press"))
 
 
 def _turned(deg: float) -> np.ndarray:
@@ -28,13 +30,13 @@ def test_without_rules_the_prediction_is_the_target():
     pred = jnp.asarray([0.9, -0.5, -0.2, *_turned(40.0)], jnp.float32)  # far, deep, turned
     for logit in (5.0, -5.0):
         out = APPLY(PlannerRules.none(), pred, jnp.float32(logit), TIP, jnp.bool_(False),
-                    jnp.bool_(False), PRESS_Z, None)  # fmt: skip
+                    jnp.bool_(False), PRESS, None, AIR)  # fmt: skip
         np.testing.assert_array_equal(out.target_7, pred)
         assert bool(out.pen_down) == (logit > 0)
     # Only a non-finite prediction is still replaced by the measured pose.
     bad = pred.at[0].set(jnp.nan)
     out = APPLY(PlannerRules.none(), bad, jnp.float32(1.0), TIP, jnp.bool_(False),
-                jnp.bool_(True), PRESS_Z, None)  # fmt: skip
+                jnp.bool_(True), PRESS, None, AIR)  # fmt: skip
     np.testing.assert_array_equal(out.target_7, TIP)
 
 
@@ -42,7 +44,7 @@ def test_default_rules_by_hand():
     r = PlannerRules()
     box = tuple(jnp.asarray(v) for v in rules.safety_bounds(r, (0.42, 0.0, 0.0005), 0.075))
     pred = jnp.asarray([0.9, 0.0, 0.0095, *_turned(40.0)], jnp.float32)
-    down = APPLY(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True), PRESS_Z, box)
+    down = APPLY(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True), PRESS, box, AIR)
     # Pressed: 1.5 mm down from the tip, not to the predicted height; x clipped to the box;
     # turned by the 3.3 deg limit towards the 40 deg prediction.
     np.testing.assert_allclose(down.target_7[:3], [0.515, 0.0, 0.010 - 0.0015], atol=1e-6)
@@ -52,7 +54,7 @@ def test_default_rules_by_hand():
     assert bool(down.pen_down) and bool(down.risen)
     # A predicted rise of more than 0.3 mm is a lift: after a press, held up at 6 + 1 mm.
     rise = pred.at[2].set(0.0104)
-    up = APPLY(r, rise, jnp.float32(5.0), TIP, jnp.bool_(True), jnp.bool_(True), PRESS_Z, box)
+    up = APPLY(r, rise, jnp.float32(5.0), TIP, jnp.bool_(True), jnp.bool_(True), PRESS, box, AIR)
     assert not bool(up.pen_down) and not bool(up.risen)
     np.testing.assert_allclose(up.target_7[2], max(0.0104, PRESS_Z + 0.007), atol=1e-6)
 
@@ -72,3 +74,25 @@ def test_overrides_and_presets():
     with pytest.raises(ConfigError, match=r"max_turn_deg=-1.0: must be a finite number >= 0"):
         PlannerRules(max_turn_deg=-1.0)
     assert PlannerRules.none().to_dict()["max_turn_deg"] is None
+
+
+def test_press_by_feel_holds_the_compression_on_any_sheet():
+    # Touching with 0.5 mm too little or too much compression, on a sheet of unknown height:
+    # the target goes to the felt surface minus the demonstrations' 1.5 mm, whatever the
+    # prediction asks.
+    r = PlannerRules()
+    pred = jnp.asarray([0.42, 0.0, -0.01, 1.0, 0.0, 0.0, 0.0], jnp.float32)  # far down
+    for sheet_z in (-0.0015, 0.0, 0.0015):
+        for c in (0.001, 0.002):
+            tip = TIP.at[2].set(sheet_z - c)  # the holder's tip is c under the felt surface
+            out = APPLY(r, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
+                        PRESS, None, jnp.float32(c))  # fmt: skip
+            assert bool(out.pen_down)
+            np.testing.assert_allclose(out.target_7[2], sheet_z - 0.0015, atol=1e-7)
+    # Not touching yet: down by press_step from the measured tip, past any planned height.
+    out = APPLY(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True), PRESS,
+                None, AIR)  # fmt: skip
+    np.testing.assert_allclose(out.target_7[2], 0.010 - r.press_step, atol=1e-7)
+    with pytest.raises(ConfigError, match="presses by feel: pass the measured compression"):
+        rules.apply_rules(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True),
+                          PRESS, None)  # fmt: skip
