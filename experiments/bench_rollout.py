@@ -81,6 +81,7 @@ def components(engine, agent, char, out, B) -> dict:
     obs_B = world_engine.Observation(
         image_HxWx3=jax.jit(jax.vmap(image))(d_B, canvas_B, lighting_B),
         pose_7=target_B,
+        compression=jnp.full(B, 0.0015, jnp.float32),
         step=jnp.full(B, T // 2, jnp.int32),
     )
     state_B = agent.initial_state(char, B)

@@ -51,6 +51,7 @@ def nominal_rollout(
     obs_T = world_engine.Observation(
         image_HxWx3=jnp.asarray(result.image_BxTxHxWx3[0]),
         pose_7=jnp.asarray(result.pose_BxTx7[0], jnp.float32),
+        compression=jnp.asarray(result.compression_BxT[0], jnp.float32),
         step=jnp.arange(steps, dtype=jnp.int32),
     )
     return agent, obs_T, jax.tree.map(lambda x: x[0], agent.initial_state(char, 1))

@@ -36,6 +36,7 @@ def make_batch(seed, cfg, b=2):
         pose_BxTx7=pose,
         glyph_BxGxG=rng.uniform(size=(b, cfg.glyph_size, cfg.glyph_size)),
         time_BxT=np.sort(rng.uniform(size=(b, t)), axis=1),
+        compression_BxT=rng.uniform(0, 2, size=(b, t)),
         next_pose_Bx7=next_pose,
         next_image_BxHxWx3=rng.uniform(size=(b, s, s, 3)),
         next_pen_down_B=rng.integers(0, 2, size=b),
@@ -191,6 +192,7 @@ def _window_batch(obs_seq, k, w):
         pose_BxTx7=obs_seq.pose_7[None, idx],
         glyph_BxGxG=obs_seq.glyph_GxG[None, 0],
         time_BxT=obs_seq.time[None, idx],
+        compression_BxT=obs_seq.compression[None, idx],
     )
 
 
@@ -205,6 +207,7 @@ def test_policy_step_equals_policy_apply_on_the_window():
         pose_7=seq.pose_BxTx7,
         glyph_GxG=jnp.broadcast_to(seq.glyph_BxGxG[:, None], (seeds, steps, 8, 8)),
         time=seq.time_BxT,
+        compression=seq.compression_BxT,
     )
 
     def rollout(obs_K):

@@ -72,6 +72,7 @@ def _observations(step: int, pose_Bx7=None) -> world_engine.Observation:
     return world_engine.Observation(
         image_HxWx3=jnp.asarray(rng.integers(0, 256, (B, 16, 16, 3), dtype=np.uint8)),
         pose_7=jnp.asarray(pose_Bx7, jnp.float32),
+        compression=jnp.zeros(B, jnp.float32),  # the pen in the air
         step=jnp.full((B,), step, jnp.int32),
     )
 
@@ -95,7 +96,8 @@ def _with_pose_bias(params, bias_7):
 
 
 PRESS_Z = -0.001
-NORM_PRESS = dataclasses.replace(NORM, press_z=PRESS_Z)
+PRESS_COMPRESSION = 0.0015
+NORM_PRESS = dataclasses.replace(NORM, press_z=PRESS_Z, press_compression=PRESS_COMPRESSION)
 
 
 @jax.jit
@@ -149,6 +151,7 @@ def test_planner_equals_policy_step_on_hand_normalized_observation(params):
             pose_7=jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1)),
             glyph_GxG=jnp.asarray(glyph),
             time=jnp.full((B,), step / HZ / 10.0, jnp.float32),
+            compression=jnp.asarray(obs.compression) / 1e-3,
         )
         ref_n_Bx7, ref_window = reference(ref_window, hand)
         ref_n_Bx7 = np.asarray(ref_n_Bx7)
@@ -215,18 +218,23 @@ def test_box_grows_to_the_measured_tip_so_the_start_descends_instead_of_jumping(
         np.testing.assert_allclose(np.asarray(target)[:, :2], pose[:, :2], atol=1e-6)
 
 
-def test_pen_head_presses_to_the_press_height_only_where_it_says_so(params):
+def test_pen_head_presses_by_feel_only_where_it_says_so(params):
     press_z = PRESS_Z
     still = _with_pose_bias(params, [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # next = last pose
     obs = _observations(1)
     pose = np.asarray(obs.pose_7).copy()
-    pose[0, 2] = 0.0  # the first seed's pen on the paper, below the lift floor
-    obs = dataclasses.replace(obs, pose_7=jnp.asarray(pose))
+    pose[0, 2] = 0.0  # the first seed's pen on the paper, pressed 0.8 mm into its holder
+    compression = np.zeros(B, np.float32)
+    compression[0] = 0.0008
+    obs = dataclasses.replace(obs, pose_7=jnp.asarray(pose), compression=jnp.asarray(compression))
     last_z = pose[:, 2]
     lifted_z = np.maximum(last_z, press_z + PlannerRules().lift_above_press)  # "up": off the paper
-    pressed_z = np.maximum(press_z, last_z - PlannerRules().press_step)  # at most PRESS_STEP down
-    assert np.any(pressed_z == press_z) and np.any(pressed_z > press_z)
-    # A height decoder that asks for 8 mm below the pen does not press deeper than press_z.
+    # Pressed, by hand (calligrax.task.press): touching, the felt surface z + c a_z minus the
+    # demonstrations' compression; in the air, press_step below the measured tip.
+    a_z = 1 - 2 * (pose[:, 4] ** 2 + pose[:, 5] ** 2)
+    pressed_z = last_z - PlannerRules().press_step
+    pressed_z[0] = last_z[0] + (compression[0] - PRESS_COMPRESSION) * a_z[0]
+    # A height decoder that asks for 8 mm below the pen does not press deeper than that.
     sink = _with_pose_bias(params, [0.0, 0.0, -10.0, 1.0, 0.0, 0.0, 0.0])
     for model_p, logit, want_z in (
         (still, 5.0, pressed_z),
@@ -263,7 +271,9 @@ def test_wrong_sizes_and_rates_raise(params):
     with pytest.raises(ConfigError, match="image_size=16"):
         planner = jax.vmap(policy_planner.make_planner(params, CFG, NORM, HZ))
         bad = _observations(0)
-        bad = world_engine.Observation(jnp.zeros((B, 24, 24, 3), jnp.uint8), bad.pose_7, bad.step)
+        bad = world_engine.Observation(
+            jnp.zeros((B, 24, 24, 3), jnp.uint8), bad.pose_7, bad.compression, bad.step
+        )
         jax.jit(planner)(policy_planner.initial_state(CFG, _guides_BxSxGxG()), bad)
     with pytest.raises(ConfigError, match=r"\(B, S, 16, 16\)"):
         policy_planner.initial_state(CFG, np.zeros((B, 1, 32, 32), np.float32))
@@ -394,6 +404,7 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
             pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
             glimpse_GxG=jnp.asarray(glimpse_B, jnp.float32),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
+            compression=jnp.asarray(obs.compression) / 1e-3,
         )
         want, ref_window = reference(ref_window, hand)
         got_xy = np.asarray(target)[:, :2]
