@@ -108,7 +108,7 @@ def report_markdown(report: dict, offline: dict | None = None) -> str:
     if src.get("path"):
         what = f"Policy of checkpoint `{src['path']}` (step {src.get('step')})"
     else:
-        what = f"The {report['agent']} (open-loop replay of its nominal plan)"
+        what = f"The {report['agent']} (replay of its nominal plan, pressing by feel)"
     pert = report["conditions"]["perturbed"]
     seeds = report["seeds"]
     lines = [

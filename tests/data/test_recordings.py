@@ -472,7 +472,9 @@ def test_recording_from_before_the_sprung_pen_is_refused(demo_file: Path, tmp_pa
         for r in records:
             if isinstance(r, Schema) and r.name != "calligrax.PenCompression":
                 schema_ids[r.id] = writer.register_schema(r.name, r.encoding, r.data)
-            elif isinstance(r, Channel) and r.topic != "/pen/compression" and r.id not in channel_ids:
+            elif (
+                isinstance(r, Channel) and r.topic != "/pen/compression" and r.id not in channel_ids
+            ):
                 channel_ids[r.id] = writer.register_channel(
                     r.topic, r.message_encoding, schema_ids[r.schema_id]
                 )

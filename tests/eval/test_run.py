@@ -34,7 +34,7 @@ from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint, optim
 from calligrax.train.config import DataConfig, TrainConfig
 from calligrax.world import engine as world_engine
-from calligrax.world import render, scene
+from calligrax.world import perturb, render, scene
 
 BOX = glyphs.WritingBox()
 TINY_RENDER = render.RenderConfig(16, 16, shadows=False)
@@ -191,9 +191,10 @@ def test_report_layout(expert_runs):
     assert [e["seed"] for e in entry["perturbed"]["episodes"]] == [3, 4]
     assert entry["perturbed"]["episodes"][1]["canvas"] == "canvases/04e00/perturbed/4.png"
     assert report["conditions"]["nominal"] == {"lighting_scale": 0.0, "pose_scale": 0.0}
+    assert report["conditions"]["perturbed"]["factors"] == list(perturb.FACTORS)
     assert entry["episode_steps"] == int(np.ceil(1.25 * reference_plan().num_steps))
     md = (out / "REPORT.md").read_text()
-    assert "| 一 (U+4E00) | nominal (identical) | 2/2 | 1.00 | [0.34, 1.00] |" in md
+    assert "| 一 (U+4E00) | nominal (2 distinct canvases) | 2/2 | 1.00 | [0.34, 1.00] |" in md
     # Wall times only in timing.json.
     assert "seconds" not in (out / "report.json").read_text()
     timing = json.loads((out / "timing.json").read_text())
@@ -237,7 +238,8 @@ def test_report_is_deterministic(expert_runs):
 def test_the_expert_completes_nominal(expert_runs):
     result, _ = expert_runs
     entry = result.report["per_character"]["一"]
-    assert entry["nominal_identical"]
+    # The arm's repeatability noise makes the nominal seeds two episodes, not one copied.
+    assert entry["nominal"]["distinct_canvases"] == 2
     summary = entry["nominal"]["summary"]
     assert summary["completion_rate"] == 1.0 and summary["departed_rate"] == 0.0
     assert summary["completion_ci95"] == pytest.approx(metrics.wilson_interval(2, 2))

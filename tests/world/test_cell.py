@@ -142,7 +142,9 @@ def test_expert_presses_by_feel_whatever_the_sheet_height(model):
     medians, canvases = [], []
     for dz in (-0.0015, 0.0, 0.0015):
         result = cell.execute(_sheet_moved(model, dz), plan)
-        medians.append(np.median(result.compression_T[plan.pen_down_T & (result.compression_T > 0)]))
+        medians.append(
+            np.median(result.compression_T[plan.pen_down_T & (result.compression_T > 0)])
+        )
         canvases.append(result.canvas_HxW)
     assert np.ptp(medians) < 0.2e-3, medians
     # Below the target by the arm's own height error while it moves (0.2 mm along 一).

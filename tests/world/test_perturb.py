@@ -111,7 +111,9 @@ def test_factors_perturb_only_their_quantities():
     everything = perturb.sample_perturbation(7, 1.0, 1.0, NOMINAL, perturb.FACTORS)
     for x, y in zip(_leaves(everything), _leaves(full)):  # (full is jitted: to round-off)
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-12)
-    with pytest.raises(ConfigError, match="unknown perturbation factor.*choose among light_direction"):
+    with pytest.raises(
+        ConfigError, match="unknown perturbation factor.*choose among light_direction"
+    ):
         perturb.sample_perturbation(7, 1.0, 1.0, NOMINAL, ("sheet_tilt",))
 
 
