@@ -138,7 +138,7 @@
                       <site name="pen_tip" pos="0 0 0.12" quat="0 1 0 0"/>
                       <!-- The pen: 10 g on a slide along flange -z (positive = pushed into
                            the holder), 6 mm travel from its stop, spring 250 N/m, damping
-                           4.5 N s/m (critical for 20 g; docs/world.md#compliant-pen). -->
+                           4.5 N s/m (critical for 20 g; docs/decisions.md#compliant-pen). -->
                       <body name="pen" pos="0 0 0" gravcomp="1">
                         <joint name="pen_slide" type="slide" axis="0 0 -1" range="0 0.006"
                           stiffness="250" springref="0" damping="4.5" armature="0.01"
