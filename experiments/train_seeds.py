@@ -1,0 +1,121 @@
+"""The make-train recipe over several training seeds: is a result the recipe's or one run's?
+
+    python experiments/train_seeds.py [--seeds-train 0 1 2] [--seeds 64] [--config default]
+                                      [--runs runs/train_seeds]
+
+Trains the recipe (`--config`, the one `make train` uses on this machine by default) once per
+training seed (`seed=S`, the root of every PRNG key of a run) into `<runs>/seed<S>/`, and
+evaluates each in closed loop with `calligrax.eval` over `--seeds` perturbation seeds (both
+conditions, no video) into `<runs>/seed<S>/eval/`. A seed whose run or evaluation is complete
+is not redone, so an interrupted study resumes. It writes `<runs>/SEEDS.md`: per character and
+condition, each seed's completion and the pooled completion over all of them with its 95 %
+Wilson interval (episodes of every seed together), and `<runs>/seeds.json` with the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import jax
+
+import calligrax  # noqa: F401, I001  (XLA flags before jax)
+from calligrax import io
+from calligrax.errors import CalligraxError
+from calligrax.eval import run as eval_run
+from calligrax.eval.config import CONDITIONS, EvalConfig
+from calligrax.task import metrics
+from calligrax.train import checkpoint
+from calligrax.train import run as train_run
+from calligrax.train.config import resolve_config
+
+
+def _complete_run(run_dir: Path, steps: int) -> bool:
+    try:
+        return checkpoint.load_checkpoint(run_dir).step >= steps
+    except CalligraxError:
+        return False
+
+
+def run_seed(seed: int, args) -> dict:
+    """Trains (unless done) and evaluates (unless done) one training seed; its report.json."""
+    run_dir = Path(args.runs) / f"seed{seed}"
+    cfg = resolve_config([args.config], [f"seed={seed}", f"name=seed{seed}"])
+    if not _complete_run(run_dir, cfg.steps):
+        resume = run_dir if any(run_dir.glob("ckpt_*")) else None
+        print(f"[seed {seed}] training {cfg.steps} steps into {run_dir}", file=sys.stderr)
+        if resume is not None:
+            train_run.run(cfg, resume=resume)
+        else:
+            train_run.run(cfg, run_dir, overwrite=run_dir.exists())
+    eval_dir = run_dir / "eval"
+    report_path = eval_dir / "report.json"
+    if report_path.is_file():
+        report = json.loads(report_path.read_text())
+        if report["seeds"] == list(range(args.seeds)):
+            return report
+    if eval_dir.exists():
+        shutil.rmtree(eval_dir)  # an incomplete or different evaluation
+    print(f"[seed {seed}] evaluating {args.seeds} seeds into {eval_dir}", file=sys.stderr)
+    return eval_run.evaluate_checkpoint(
+        run_dir, EvalConfig(seeds=args.seeds, video=False), None, eval_dir
+    ).report
+
+
+def seeds_markdown(reports: dict[int, dict]) -> tuple[str, dict]:
+    """SEEDS.md and its numbers: per character and condition, each seed's and the pooled rate."""
+    chars = next(iter(reports.values()))["characters"]
+    numbers: dict = {}
+    head = " | ".join(f"seed {s}" for s in reports)
+    lines = [
+        "# The make-train recipe over training seeds",
+        "",
+        f"Completed episodes per training seed and pooled over {len(reports)} seeds (95 % "
+        "Wilson interval over the pooled episodes).",
+        "",
+        f"| character | condition | {head} | pooled [95 % CI] |",
+        "| --- | --- |" + " ---: |" * (len(reports) + 1),
+    ]
+    for c in [*chars, "all"]:
+        for cond in CONDITIONS:
+            ks, ns = [], []
+            for rep in reports.values():
+                per = rep["per_character"]
+                eps = [e for cc in (chars if c == "all" else c) for e in per[cc][cond]["episodes"]]
+                ks.append(sum(bool(e["completion"]) for e in eps))
+                ns.append(len(eps))
+            lo, hi = metrics.wilson_interval(sum(ks), sum(ns))
+            numbers.setdefault(c, {})[cond] = {"per_seed": ks, "n_per_seed": ns, "ci95": [lo, hi]}
+            cells = " | ".join(f"{k}/{n}" for k, n in zip(ks, ns, strict=True))
+            lines.append(
+                f"| {c} | {cond} | {cells} | {sum(ks)}/{sum(ns)} "
+                f"{sum(ks) / max(1, sum(ns)):.2f} [{lo:.2f}, {hi:.2f}] |"
+            )
+    return "\n".join(lines) + "\n", numbers
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds-train", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
+    parser.add_argument("--config", default="full" if jax.default_backend() == "gpu" else "default")
+    parser.add_argument("--runs", default="runs/train_seeds")
+    args = parser.parse_args()
+    try:
+        reports = {s: run_seed(s, args) for s in args.seeds_train}
+    except CalligraxError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    text, numbers = seeds_markdown(reports)
+    io.write_text_atomic(Path(args.runs) / "SEEDS.md", text)
+    io.write_json(Path(args.runs) / "seeds.json", {"config": args.config, "seeds": args.seeds,
+                                                   "numbers": numbers})  # fmt: skip
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
