@@ -24,7 +24,7 @@ from calligrax import scene
 batch, steps = int(sys.argv[1]), int(sys.argv[2])
 m = mjx.put_model(scene.load_model())
 d0 = mjx.make_data(m)
-qpos = jnp.tile(jnp.asarray(scene.HOME_QPOS, jnp.float32), (batch, 1))
+qpos = jnp.tile(jnp.append(jnp.asarray(scene.HOME_QPOS, jnp.float32), 0.0), (batch, 1))
 ds = jax.vmap(lambda q: d0.replace(qpos=q))(qpos)
 kin = jax.jit(jax.vmap(lambda d: mjx.kinematics(m, d)))
 def roll(d):

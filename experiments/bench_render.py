@@ -31,14 +31,14 @@ def _pen_down_qpos(model: mujoco.MjModel, ids, targets_Bx3: np.ndarray) -> np.nd
     jac = np.zeros((3, model.nv))
     qpos = []
     for target_3 in targets_Bx3:
-        data.qpos[:] = scene.HOME_QPOS
+        data.qpos[:7], data.qpos[7] = scene.HOME_QPOS, 0.0
         for _ in range(100):
             mujoco.mj_kinematics(model, data)
             mujoco.mj_comPos(model, data)
             err = target_3 - data.site_xpos[ids.tip_site]
             mujoco.mj_jacSite(model, data, jac, None, ids.tip_site)
             data.qpos[:] += jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(3), err)
-        qpos.append(data.qpos.copy())
+        qpos.append(data.qpos[:7].copy())
     return np.asarray(qpos, np.float32)
 
 
@@ -90,7 +90,10 @@ def main() -> None:
 
     data0 = mjx.make_data(mjx_model)
     kinematics = jax.jit(
-        jax.vmap(lambda m, q: render.kinematics(m, data0.replace(qpos=q)), in_axes=(axes, 0))
+        jax.vmap(
+            lambda m, q: render.kinematics(m, data0.replace(qpos=jnp.append(q, 0.0))),
+            in_axes=(axes, 0),
+        )
     )
     full = jax.jit(
         jax.vmap(

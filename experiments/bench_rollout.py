@@ -57,7 +57,8 @@ def components(engine, agent, char, out, B) -> dict:
     """ms per control step of each part at batch B, from a mid-rollout state of `out`."""
     m, ids, cfg = engine.mjx_model, engine.ids, engine.cfg
     T = out.qpos_BxTx7.shape[1]
-    d = mjx.forward(m, mjx.make_data(m).replace(qpos=jnp.asarray(out.qpos_BxTx7[0, T // 2])))
+    qpos_8 = jnp.append(out.qpos_BxTx7[0, T // 2], out.compression_BxT[0, T // 2])
+    d = mjx.forward(m, mjx.make_data(m).replace(qpos=qpos_8))
     d_B = _batch(d, B)
     q_B = jnp.asarray(out.qpos_BxTx7[:, T // 2])
     target_B = jnp.asarray(out.pose_BxTx7[:, T // 2 + 1])

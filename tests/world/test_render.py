@@ -496,13 +496,16 @@ def test_render_moving_equals_render_real_scene():
     data = mujoco.MjData(model)
     for b in range(1, 8, 2):  # the pen tip up to 5 cm off the paper centre, 2 cm above it
         offset_3 = np.r_[rng.uniform(-0.05, 0.05, 2), rng.uniform(0.0, 0.02)]
-        data.qpos[:] = world_scene.HOME_QPOS
+        data.qpos[:7], data.qpos[7] = world_scene.HOME_QPOS, 0.0
         _pen_to(model, data, ids, world_scene.PAPER_CENTER + offset_3)
-        qpos_Bx7[b] = data.qpos
+        qpos_Bx7[b] = data.qpos[:7]
     axes = perturb.model_axes(mjx_model)
     data0 = mjx.make_data(mjx_model)
     datas = jax.jit(
-        jax.vmap(lambda m, q: render.kinematics(m, data0.replace(qpos=q)), in_axes=(axes, 0))
+        jax.vmap(
+            lambda m, q: render.kinematics(m, data0.replace(qpos=jnp.append(q, 0.0))),
+            in_axes=(axes, 0),
+        )
     )(models, jnp.asarray(qpos_Bx7, jnp.float32))
     canvas_BxHxW = jax.vmap(_random_canvas)(jax.random.split(jax.random.key(2), 8))
     reference = jax.jit(
