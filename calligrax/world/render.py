@@ -177,7 +177,15 @@ def kinematics(mjx_model: mjx.Model, mjx_data: mjx.Data) -> mjx.Data:
 
     Returns:
       mjx_data with xpos/xmat, geom_xpos/geom_xmat, cam_xpos/cam_xmat and light poses set.
+
+    Raises:
+      ConfigError: qpos is not nq long (JAX would clamp the missing indices silently).
     """
+    if mjx_data.qpos.shape[-1] != mjx_model.nq:
+        raise ConfigError(
+            f"qpos has {mjx_data.qpos.shape[-1]} entries, the model {mjx_model.nq}: give the 7 arm"
+            " joints and the pen's compression (calligrax.world.scene)"
+        )
     mjx_data = mjx.kinematics(mjx_model, mjx_data)
     mjx_data = mjx.com_pos(mjx_model, mjx_data)
     return mjx.camlight(mjx_model, mjx_data)
