@@ -28,29 +28,16 @@ from calligrax.errors import CalligraxError
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import CONDITIONS, EvalConfig
 from calligrax.task import metrics
-from calligrax.train import checkpoint
 from calligrax.train import run as train_run
 from calligrax.train.config import resolve_config
-
-
-def _complete_run(run_dir: Path, steps: int) -> bool:
-    try:
-        return checkpoint.load_checkpoint(run_dir).step >= steps
-    except CalligraxError:
-        return False
 
 
 def run_seed(seed: int, args) -> dict:
     """Trains (unless done) and evaluates (unless done) one training seed; its report.json."""
     run_dir = Path(args.runs) / f"seed{seed}"
     cfg = resolve_config([args.config], [f"seed={seed}", f"name=seed{seed}"])
-    if not _complete_run(run_dir, cfg.steps):
-        resume = run_dir if any(run_dir.glob("ckpt_*")) else None
-        print(f"[seed {seed}] training {cfg.steps} steps into {run_dir}", file=sys.stderr)
-        if resume is not None:
-            train_run.run(cfg, resume=resume)
-        else:
-            train_run.run(cfg, run_dir, overwrite=run_dir.exists())
+    print(f"[seed {seed}] {cfg.steps} training steps into {run_dir}", file=sys.stderr)
+    train_run.train_or_resume(cfg, run_dir)
     eval_dir = run_dir / "eval"
     report_path = eval_dir / "report.json"
     if report_path.is_file():

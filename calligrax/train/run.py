@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 
 import calligrax
 from calligrax import cli, io
-from calligrax.errors import ConfigError
+from calligrax.errors import CalligraxError, ConfigError
 from calligrax.train import checkpoint
 from calligrax.train.config import (
     TrainConfig,
@@ -120,6 +120,23 @@ class RunResult:
     report: dict | None
     steps_per_s: float
     trace_count: int
+
+
+def train_or_resume(cfg: TrainConfig, run_dir: str | Path, progress: bool = True) -> bool:
+    """Trains `cfg` into `run_dir` unless a checkpoint there has reached `cfg.steps`; resumes a
+    folder with an earlier checkpoint (for studies that resume). Returns whether it trained."""
+    run_dir = Path(run_dir)
+    try:
+        if checkpoint.load_checkpoint(run_dir).step >= cfg.steps:
+            return False
+        resume = run_dir
+    except CalligraxError:
+        resume = None
+    if resume is not None:
+        run(cfg, resume=resume, progress=progress)
+    else:
+        run(cfg, run_dir, overwrite=run_dir.exists(), progress=progress)
+    return True
 
 
 def run(

@@ -32,11 +32,9 @@ from pathlib import Path
 import jax
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
-from calligrax.errors import CalligraxError
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import EvalConfig
 from calligrax.task import glyphs
-from calligrax.train import checkpoint
 from calligrax.train import run as train_run
 from calligrax.train.config import resolve_config
 
@@ -52,13 +50,6 @@ VARIANTS = (
 READING_MARK = "<!-- reading -->"
 
 
-def _complete_run(run_dir: Path, steps: int) -> bool:
-    try:
-        return checkpoint.load_checkpoint(run_dir).step >= steps
-    except CalligraxError:
-        return False
-
-
 def run_variant(name, ablation, args) -> dict:
     """Trains (unless done) and evaluates (unless done) one variant; returns its report.json."""
     run_dir = Path(args.runs) / name
@@ -66,13 +57,8 @@ def run_variant(name, ablation, args) -> dict:
     sets = [f"name={name}", f"data.characters={args.characters}"]
     sets += [f"steps={args.steps}"] if args.steps else []
     cfg = resolve_config(names, sets)
-    if not _complete_run(run_dir, cfg.steps):
-        resume = run_dir if (run_dir / "latest").exists() or any(run_dir.glob("ckpt_*")) else None
-        print(f"[{name}] training {cfg.steps} steps into {run_dir}", file=sys.stderr, flush=True)
-        if resume is not None:
-            train_run.run(cfg, resume=resume)
-        else:
-            train_run.run(cfg, run_dir, overwrite=run_dir.exists())
+    print(f"[{name}] {cfg.steps} training steps into {run_dir}", file=sys.stderr, flush=True)
+    train_run.train_or_resume(cfg, run_dir)
     eval_dir = run_dir / "eval"
     report_path = eval_dir / "report.json"
     if report_path.is_file():

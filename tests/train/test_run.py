@@ -209,3 +209,16 @@ def test_a_run_that_fails_before_its_first_step_leaves_no_folder(
     with pytest.raises(RuntimeError, match="no device"):
         train_run.run(tiny_config(demos_dir), tmp_path / "r", progress=False, dataset=dataset)
     assert not (tmp_path / "r").exists()
+
+
+def test_train_or_resume_skips_a_finished_run_and_resumes_a_partial_one(
+    demos_dir, straight, tmp_path
+):
+    cfg = tiny_config(demos_dir)
+    assert not train_run.train_or_resume(cfg, straight.run_dir, progress=False)  # 6 of 6 done
+    partial = tmp_path / "partial"
+    train_run.run(cfg, partial, stop_at=3, progress=False)
+    assert train_run.train_or_resume(cfg, partial, progress=False)
+    assert checkpoint.load_checkpoint(partial).step == 6
+    assert train_run.train_or_resume(cfg, tmp_path / "new", progress=False)
+    assert checkpoint.load_checkpoint(tmp_path / "new").step == 6
