@@ -326,6 +326,11 @@ def load_checkpoint(path_or_run_dir: str | os.PathLike, expect_config: Any = Non
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise CheckpointError(f"{arrays_path} is unreadable: {err}") from None
 
+    if "press_compression" not in meta.get("normalization", {}):
+        raise CheckpointError(
+            f"checkpoint {path} is from before the pen had its sprung holder (its policy does not "
+            "sense the compression): train a new one with make train"
+        )
     params_spec, opt_spec = _templates(config)
     wanted = set(_flatten_names("params", params_spec)) | set(_flatten_names("opt_state", opt_spec))
     wanted.add("key")

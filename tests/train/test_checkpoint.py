@@ -189,3 +189,14 @@ def test_corrupt_or_missing_files_are_refused(saved, tmp_path):
     empty.mkdir()
     with pytest.raises(CheckpointError, match="holds no complete checkpoint"):
         checkpoint.load_checkpoint(empty)
+
+
+def test_a_checkpoint_from_before_the_sprung_pen_is_refused_in_one_line(saved):
+    _, _, _, path = saved
+    meta_path = path / checkpoint.META_FILE
+    meta = json.loads(meta_path.read_text())
+    del meta["normalization"]["press_compression"]
+    meta["meta_sha256"] = checkpoint._meta_sha256(meta)  # as such a checkpoint was written
+    meta_path.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="before the pen had its sprung holder.*make train"):
+        checkpoint.load_checkpoint(path)
