@@ -24,24 +24,25 @@ _VIDEO_FNS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _video_step(engine: world_engine.Engine, size: int):
-    """jit(vmap(step)): (pert, prev_qpos_8, qpos_8, canvas) -> (image, canvas), per seed; qpos_8
-    is the 7 arm joints and the pen's compression."""
+    """jit(vmap(step)): (pert, qpos_8, canvas, prev_sample_4) -> (image, canvas, sample_4), per
+    seed; qpos_8 is the 7 arm joints and the pen's compression, sample_4 the brush's
+    (`engine.brush_sample`) at qpos_8, prev_sample_4 the last frame's."""
     cache = _VIDEO_FNS.setdefault(engine, {})
     if size in cache:
         return cache[size]
     ids, m0, ink_cfg = engine.ids, engine.mjx_model, engine.cfg.ink
     render_cfg = dataclasses.replace(engine.cfg.render, height=size, width=size)
 
-    def step(pert, prev_qpos_8, qpos_8, canvas_HxW):
+    def step(pert, qpos_8, canvas_HxW, prev_sample_4):
         m = perturb.apply_to_model(m0, pert, ids)
-        d0 = render.kinematics(m, mjx.make_data(m).replace(qpos=prev_qpos_8))
         d = render.kinematics(m, mjx.make_data(m).replace(qpos=qpos_8))
-        nibs = jnp.stack([d0.site_xpos[ids.nib_site], d.site_xpos[ids.nib_site]])
-        pts = ink.world_to_paper(nibs, d.xpos[ids.paper_body], d.xmat[ids.paper_body])
-        brush = ink.brush_points(pts, jnp.stack([prev_qpos_8[7], qpos_8[7]]))
-        canvas_HxW = ink.deposit_path(canvas_HxW, brush, ink_cfg)
+        sample_4 = world_engine.brush_sample(d, ids)
+        canvas_HxW = ink.deposit_samples(
+            canvas_HxW, jnp.stack([prev_sample_4, sample_4]), d.xpos[ids.paper_body],
+            d.xmat[ids.paper_body], ink_cfg,
+        )  # fmt: skip
         image = render.render(m, d, canvas_HxW, pert.lighting, ids.camera, ids, render_cfg)
-        return image, canvas_HxW
+        return image, canvas_HxW, sample_4
 
     cache[size] = jax.jit(jax.vmap(step))
     return cache[size]
@@ -81,8 +82,10 @@ def _video_frames(
         return figures.vstack(rows)
 
     images = None
+    # The first frame inks from its own sample (a segment of length 0): one step to get it.
+    _, _, sample = step(pert, qpos[:, 0], canvas, jnp.zeros((n_video, 4), jnp.float32))
     for t in range(n_steps):
-        images, canvas = step(pert, qpos[:, max(t - 1, 0)], qpos[:, t], canvas)
+        images, canvas, sample = step(pert, qpos[:, t], canvas, sample)
         last = frame(np.asarray(images), np.asarray(canvas), t)
         yield last
     held = frame(np.asarray(images), final_canvas_VxHxW, n_steps - 1)

@@ -128,7 +128,7 @@ def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConf
     lag = servo.lag_seconds(model)
     paper_pos = data.xpos[ids.paper_body].copy()
     paper_mat = data.xmat[ids.paper_body].reshape(3, 3).copy()
-    deposit = jax.jit(world_ink.deposit_path, static_argnames="cfg")
+    deposit = jax.jit(world_ink.deposit_samples, static_argnames="cfg")
     canvas = world_ink.blank_canvas(cfg.ink)
 
     T = plan.num_steps
@@ -136,20 +136,23 @@ def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConf
     qpos = np.zeros((T, 7))
     qcmd = np.zeros((T, 7))
     command = plan.pose_Tx7.copy()
-    comp = np.zeros(T)
-    nib_z = np.zeros(T)
+
+    def brush_sample() -> np.ndarray:
+        """`engine.brush_sample` of the C data: the `pen_nib` position and the compression."""
+        return np.array([*data.site_xpos[ids.nib_site], data.qpos[ids.slide_qpos_adr]])
+
+    samples = np.zeros((T, 4))  # per control step
     pose[0] = scene.pen_pose(model, data)
     qpos[0] = data.qpos[list(ids.qpos_adr)]
     qcmd[0] = data.ctrl.copy()
-    nib_z[0] = data.site_xpos[ids.nib_site][2]
+    samples[0] = brush_sample()
     press_cfg = task_press.PressConfig()
-    slide = ids.slide_qpos_adr
     n_ink = cfg.substeps // cfg.ink_every
     ik_seconds = 0.0
     for k in range(T - 1):
         command[k + 1, 2] = float(
             task_press.press_height(
-                plan.pose_Tx7[k + 1, 2], plan.pen_down_T[k + 1], pose[k], comp[k],
+                plan.pose_Tx7[k + 1, 2], plan.pen_down_T[k + 1], pose[k], samples[k, 3],
                 plan.style.press_depth, press_cfg,
             )
         )  # fmt: skip
@@ -158,28 +161,27 @@ def execute(model: mujoco.MjModel, plan: expert.Plan, cfg: CellConfig = CellConf
         ik_seconds += time.perf_counter() - t0
         ctrl_Sx7 = servo.substep_ctrl(qcmd[k], qcmd[k + 1], lag, cfg.substeps, dt_control)
         nibs = np.zeros((n_ink + 1, 4))
-        nibs[0] = (*data.site_xpos[ids.nib_site], data.qpos[slide])
+        nibs[0] = samples[k]
         for s in range(cfg.substeps):
             data.ctrl[:] = ctrl_Sx7[s]
             mujoco.mj_step(model, data)
             if (s + 1) % cfg.ink_every == 0:
-                nibs[(s + 1) // cfg.ink_every] = (*data.site_xpos[ids.nib_site], data.qpos[slide])
-        nibs_paper = world_ink.world_to_paper(nibs[:, :3], paper_pos, paper_mat)
+                nibs[(s + 1) // cfg.ink_every] = brush_sample()
         if (nibs[:, 3] > world_ink.TOUCH).any():  # skip the device call while the pen is up
-            brush = world_ink.brush_points(jnp.asarray(nibs_paper), jnp.asarray(nibs[:, 3]))
-            canvas = deposit(canvas, brush.astype(jnp.float32), cfg=cfg.ink)
+            canvas = deposit(
+                canvas, jnp.asarray(nibs, jnp.float32), paper_pos, paper_mat, cfg=cfg.ink
+            )
         pose[k + 1] = scene.pen_pose(model, data)
         qpos[k + 1] = data.qpos[list(ids.qpos_adr)]
-        comp[k + 1] = data.qpos[slide]
-        nib_z[k + 1] = data.site_xpos[ids.nib_site][2]
+        samples[k + 1] = nibs[-1]  # the last substep's: this control step's state
     return Execution(
         plan=plan,
         pose_Tx7=pose,
         qpos_Tx7=qpos,
         qcmd_Tx7=qcmd,
         command_Tx7=command,
-        compression_T=comp,
-        depth_T=paper_pos[2] - nib_z,
+        compression_T=samples[:, 3],
+        depth_T=paper_pos[2] - samples[:, 2],
         canvas_HxW=np.asarray(canvas),
         ik_seconds=ik_seconds,
         seconds=time.perf_counter() - t_start,

@@ -322,8 +322,7 @@ class Engine:
             obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0, 0))(
                 m_B, d_B, canvas_B, pert.lighting, static_B, step0
             )
-            nib_Bx4 = jax.vmap(brush_sample, in_axes=(0, None))(d_B, ids)
-            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B, static_B, nib_Bx4)
+            carry = (d_B, q0_Bx7, q0_Bx7, canvas_B, planner_state, obs_B, static_B)
             first = dict(
                 pose=obs_B.pose_7, qpos=d_B.qpos[:, :7], comp=obs_B.compression, target=obs_B.pose_7
             )
@@ -335,7 +334,7 @@ class Engine:
             m_B = models(pert)
 
             def control_step(carry, k):
-                d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B, static_B, nib_Bx4 = carry
+                d_B, qcmd_Bx7, qsent_prev_Bx7, canvas_B, pstate_B, obs_B, static_B = carry
                 with jax.named_scope("planner"):
                     target_Bx7, pstate_B = jax.vmap(planner)(pstate_B, obs_B)
                 with jax.named_scope("ik"):
@@ -348,6 +347,7 @@ class Engine:
                     )
                 )(pert)
                 qsent_Bx7 = qnext_Bx7 + noise_Bx7
+                prev_nib_Bx4 = jax.vmap(brush_sample, in_axes=(0, None))(d_B, ids)
                 with jax.named_scope("physics"):
                     d_B, nibs_BxNx4 = jax.vmap(physics, in_axes=(m_axes, 0, 0, 0))(
                         m_B, d_B, qsent_prev_Bx7, qsent_Bx7
@@ -355,14 +355,12 @@ class Engine:
 
                 def inks(canvas, prev_nib_4, nibs_Nx4, d):
                     pts = jnp.concatenate([prev_nib_4[None], nibs_Nx4], axis=0)
-                    paper = world_ink.world_to_paper(
-                        pts[:, :3], d.xpos[ids.paper_body], d.xmat[ids.paper_body]
+                    return world_ink.deposit_samples(
+                        canvas, pts, d.xpos[ids.paper_body], d.xmat[ids.paper_body], cfg.ink
                     )
-                    brush = world_ink.brush_points(paper, pts[:, 3])
-                    return world_ink.deposit_path(canvas, brush, cfg.ink)
 
                 with jax.named_scope("ink"):
-                    canvas_B = jax.vmap(inks)(canvas_B, nib_Bx4, nibs_BxNx4, d_B)
+                    canvas_B = jax.vmap(inks)(canvas_B, prev_nib_Bx4, nibs_BxNx4, d_B)
                 with jax.named_scope("render"):
                     obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0, 0))(
                         m_B, d_B, canvas_B, pert.lighting, static_B, obs_B.step + 1
@@ -373,9 +371,7 @@ class Engine:
                 )  # fmt: skip
                 if cfg.record_images:
                     out["image"] = obs_B.image_HxWx3
-                carry = (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B, static_B,
-                         nibs_BxNx4[:, -1])  # fmt: skip
-                return carry, out
+                return (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B, static_B), out
 
             return jax.lax.scan(control_step, carry, k0 + jnp.arange(cfg.chunk))
 

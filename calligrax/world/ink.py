@@ -164,6 +164,20 @@ def deposit_path(canvas_HxW: jax.Array, tips_paper_Nx3: jax.Array, cfg: InkConfi
     return canvas_HxW
 
 
+def deposit_samples(
+    canvas_HxW: jax.Array,
+    samples_Nx4: jax.Array,
+    paper_pos_3: jax.Array,
+    paper_mat_3x3: jax.Array,
+    cfg: InkConfig,
+) -> jax.Array:
+    """Inks the path of N tip samples: world `pen_nib` xyz (m) and compression (m) each, as
+    the cell, the engine and the video record them (`world_to_paper`, `brush_points`,
+    `deposit_path`)."""
+    paper_Nx3 = world_to_paper(samples_Nx4[:, :3], paper_pos_3, paper_mat_3x3)
+    return deposit_path(canvas_HxW, brush_points(paper_Nx3, samples_Nx4[:, 3]), cfg)
+
+
 def world_to_paper(
     points_world_Nx3: jax.Array, paper_pos_3: jax.Array, paper_mat_3x3: jax.Array
 ) -> jax.Array:
