@@ -30,14 +30,15 @@ from calligrax.errors import ConfigError
 class PressConfig:
     """How a press is regulated (m).
 
+    The compression a press holds is an argument of `press_height` (the expert's style's,
+    or the demonstrations' mean for the policy).
+
     Attributes:
-      target_compression: the compression a press holds (the expert's style varies it).
       touch: a compression above this means the pen touches the paper.
       search_step: a press that does not touch yet goes at most this far a control step
         below the measured tip.
     """
 
-    target_compression: float = 0.0015
     touch: float = 0.0001
     search_step: float = 0.0015
 
