@@ -1,7 +1,7 @@
 """The make-train recipe over several training seeds: is a result the recipe's or one run's?
 
     python experiments/train_seeds.py [--seeds-train 0 1 2] [--seeds 64] [--config default]
-                                      [--runs runs/train_seeds]
+                                      [--runs runs/train_seeds] [field=value ...]
 
 Trains the recipe (`--config`, the one `make train` uses on this machine by default) once per
 training seed (`seed=S`, the root of every PRNG key of a run) into `<runs>/seed<S>/`, and
@@ -35,7 +35,7 @@ from calligrax.train.config import resolve_config
 def run_seed(seed: int, args) -> dict:
     """Trains (unless done) and evaluates (unless done) one training seed; its report.json."""
     run_dir = Path(args.runs) / f"seed{seed}"
-    cfg = resolve_config([args.config], [f"seed={seed}", f"name=seed{seed}"])
+    cfg = resolve_config([args.config], [*args.overrides, f"seed={seed}", f"name=seed{seed}"])
     print(f"[seed {seed}] {cfg.steps} training steps into {run_dir}", file=sys.stderr)
     train_run.train_or_resume(cfg, run_dir)
     eval_dir = run_dir / "eval"
@@ -90,6 +90,7 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
     parser.add_argument("--config", default="full" if jax.default_backend() == "gpu" else "default")
     parser.add_argument("--runs", default="runs/train_seeds")
+    parser.add_argument("overrides", nargs="*", help="config overrides, field=value")
     args = parser.parse_args()
     try:
         reports = {s: run_seed(s, args) for s in args.seeds_train}
@@ -98,8 +99,8 @@ def main() -> int:
         return 1
     text, numbers = seeds_markdown(reports)
     io.write_text_atomic(Path(args.runs) / "SEEDS.md", text)
-    io.write_json(Path(args.runs) / "seeds.json", {"config": args.config, "seeds": args.seeds,
-                                                   "numbers": numbers})  # fmt: skip
+    io.write_json(Path(args.runs) / "seeds.json", {"config": args.config, "overrides": args.overrides,
+                                                   "seeds": args.seeds, "numbers": numbers})  # fmt: skip
     print(text)
     return 0
 

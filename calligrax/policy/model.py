@@ -84,7 +84,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     else:
         image_encoder = nn.init_resnet_encoder(k_img, 3, cfg.channels, cfg.blocks_per_stage)
 
-    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + 1 + int(cfg.use_time)
+    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.compression_input) + int(cfg.use_time)
     head_out = 2 * z if cfg.variational else z
     lstm_in = z + cfg.glyph_dim
     if cfg.bidirectional:
@@ -238,8 +238,9 @@ def _encode_with_glyph(
         feat_BxTxF,
         jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1])),
         pose_BxTx7,
-        compression_BxT[..., None],
     ]
+    if cfg.compression_input:
+        parts.append(compression_BxT[..., None])
     if cfg.use_time:
         parts.append(time_BxT[..., None])
     with jax.named_scope("encoder_head"):

@@ -9,9 +9,9 @@ paper, so the paper's height is felt, not assumed:
 with tip_z the measured height of the `pen_tip` site (the tip with the spring relaxed) and a_z
 the z component of the pen's axis (up the pen; 1 for a vertical pen). To press with the
 target compression c* the holder's tip goes to `surface - c* a_z`. Until the pen touches, a
-press that was asked for goes down at most `search_step` a control step below the measured
-tip, past the planned height if the paper is lower than planned, so it finds the paper
-wherever it is. A higher sheet is met earlier and never pressed deeper than c*.
+press that was asked for goes down `search_step` a control step below the measured tip,
+whatever the planned height, so it finds the paper wherever it is and meets it at most one
+search step deep. A higher sheet is met earlier and never pressed deeper than c*.
 
 One pure function, vmapped by the engine, used by the expert's replay (`world.engine`), the
 C MuJoCo writing cell (`world.cell`) and the policy's planner rules (`policy.rules`).
@@ -35,7 +35,7 @@ class PressConfig:
 
     Attributes:
       touch: a compression above this means the pen touches the paper.
-      search_step: a press that does not touch yet goes at most this far a control step
+      search_step: a press that does not touch yet goes this far a control step
         below the measured tip.
     """
 
@@ -74,14 +74,13 @@ def press_height(z_plan, press, tip_7, compression, target_compression, cfg: Pre
       cfg: `touch` and `search_step`.
 
     Returns:
-      Where pressing: surface - c* a_z when touching, else at most `search_step` below the
-      measured tip and no higher than planned. Where lifted: the planned height, but never
+      Where pressing: surface - c* a_z when touching, else `search_step` below the measured
+      tip. Where lifted: the planned height, but never
       deeper than the target press on a touching pen (a high sheet met on the way down).
     """
     touching = compression > cfg.touch
     a_z = axis_z(tip_7[..., 3:])
     z_press = felt_surface(tip_7, compression) - target_compression * a_z
-    z_search = jnp.minimum(z_plan, tip_7[..., 2] - cfg.search_step)
-    z_down = jnp.where(touching, z_press, z_search)
+    z_down = jnp.where(touching, z_press, tip_7[..., 2] - cfg.search_step)
     z_up = jnp.where(touching, jnp.maximum(z_plan, z_press), z_plan)
     return jnp.where(press, z_down, z_up)

@@ -155,6 +155,17 @@ def test_pose_skip_lets_the_decoder_see_the_last_pose(skip):
         np.testing.assert_allclose(moved[:, 3:], 0, atol=1e-6)
 
 
+@pytest.mark.parametrize("on", [False, True])
+def test_compression_reaches_the_encoder_only_when_asked(on):
+    cfg = dataclasses.replace(TINY, compression_input=on)
+    params = model.init_policy(jax.random.key(0), cfg)
+    batch = make_batch(0, cfg)
+    pressed = dataclasses.replace(batch, compression_BxT=batch.compression_BxT + 1.0)
+    mu = model.policy_apply(params, cfg, batch, None, train=False)["mu_BxTxZ"]
+    mu_pressed = model.policy_apply(params, cfg, pressed, None, train=False)["mu_BxTxZ"]
+    assert np.allclose(mu, mu_pressed) != on
+
+
 def test_config_validation():
     with pytest.raises(ConfigError, match="encoder"):
         ModelConfig(encoder="vit")

@@ -79,7 +79,12 @@ def test_expert_tracks_its_plan(written_hito):
     _, plan, result = written_hito
     track_mm = result.tracking_error_m() * 1e3
     assert np.median(track_mm) < 1.5 and track_mm.max() < 4.0
-    pressed = plan.pen_down_T & (plan.pose_Tx7[:, 2] < 0.0005 - 0.0014)
+    # Steps into each press: the search for the paper (1.5 mm a step below the lagging tip)
+    # takes the first two of them.
+    into_T = np.zeros(len(plan.pen_down_T), int)
+    for t in range(1, len(into_T)):
+        into_T[t] = into_T[t - 1] + 1 if plan.pen_down_T[t] and plan.pen_down_T[t - 1] else 0
+    pressed = plan.pen_down_T & (into_T >= 2)
     compression = result.compression_T[pressed]
     assert (compression > 0.5e-3).all()  # the pen stays on the paper through every stroke
     assert abs(np.median(compression) - plan.style.press_depth) < 0.1e-3
