@@ -121,14 +121,15 @@ def report_markdown(report: dict, offline: dict | None = None) -> str:
         f"{report['rollout']['image_size'][0]}x{report['rollout']['image_size'][1]} camera, "
         f"{report['rollout']['control_hz']:g} Hz.",
         "",
-        "The nominal condition is exactly nominal for every seed, so its episodes are copies "
-        "of one episode (completion is 0/N or N/N; the interval then describes no "
-        "randomness): `identical` says whether they came out bit-identical.",
+        "The nominal condition keeps the arm's own repeatability: each seed draws its joint "
+        "tracking noise (`calligrax.world.perturb`), so its episodes are different episodes; "
+        "the table says how many distinct canvases each condition wrote.",
         "",
         "Canvas scores use the writing box at its world place (where the expert writes), cut "
         "from the seed's possibly moved sheet. Trajectory scores compare the measured tip "
         "with the expert's nominal plan; the closed loop's pen is down where the tip is below "
-        "the seed's paper surface. Definitions: `calligrax/eval.py`, `calligrax/metrics.py`.",
+        "the seed's paper surface. Definitions: `calligrax/eval/episodes.py`, "
+        "`calligrax/task/metrics.py`.",
         "",
         "## Completion and scores",
         "",
