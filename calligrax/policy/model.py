@@ -84,7 +84,9 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     else:
         image_encoder = nn.init_resnet_encoder(k_img, 3, cfg.channels, cfg.blocks_per_stage)
 
-    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.compression_input) + int(cfg.use_time)
+    head_in = (
+        cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.compression_input) + int(cfg.use_time)
+    )
     head_out = 2 * z if cfg.variational else z
     lstm_in = z + cfg.glyph_dim
     if cfg.bidirectional:

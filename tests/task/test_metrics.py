@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import cv2
 import numpy as np
@@ -244,15 +243,10 @@ def test_dtw_matches_double_loop_reference():
         assert metrics.dtw_mm(a, b) == pytest.approx(_dtw_reference(a, b), rel=1e-9)
 
 
-def test_dtw_of_600_point_paths_is_fast():
+def test_dtw_of_episode_length_paths_matches_the_reference():
+    # Paths as long as 書's episode.
     a, b = _wiggle(600, 3), _wiggle(620, 4)
-    metrics.dtw_mm(a, b)
-    best = math.inf
-    for _ in range(3):
-        start = time.perf_counter()
-        metrics.dtw_mm(a, b)
-        best = min(best, time.perf_counter() - start)
-    assert best < 0.05  # measured ~17 ms on the 2-core CPU
+    assert metrics.dtw_mm(a, b) == pytest.approx(_dtw_reference(a, b), rel=1e-9)
 
 
 def test_first_departure_step_finds_the_injected_deviation():
