@@ -99,8 +99,9 @@ def main() -> int:
         return 1
     text, numbers = seeds_markdown(reports)
     io.write_text_atomic(Path(args.runs) / "SEEDS.md", text)
-    io.write_json(Path(args.runs) / "seeds.json", {"config": args.config, "overrides": args.overrides,
-                                                   "seeds": args.seeds, "numbers": numbers})  # fmt: skip
+    summary = {"config": args.config, "overrides": args.overrides, "seeds": args.seeds,
+               "numbers": numbers}  # fmt: skip
+    io.write_json(Path(args.runs) / "seeds.json", summary)
     print(text)
     return 0
 

@@ -243,7 +243,7 @@ def apply_rules(
             # the holder's travel, 6 mm).
             step = min(0.0059, max(rules.press_step or 0.0059, 1e-6))
             z_down = task_press.press_height(
-                jnp.inf, True, tip_7, compression, press.compression,
+                pose_7[2], True, tip_7, compression, press.compression,
                 task_press.PressConfig(search_step=step),
             )  # fmt: skip
             pose_7 = pose_7.at[2].set(jnp.where(down, z_down, z_up))

@@ -75,8 +75,8 @@ def press_height(z_plan, press, tip_7, compression, target_compression, cfg: Pre
 
     Returns:
       Where pressing: surface - c* a_z when touching, else `search_step` below the measured
-      tip. Where lifted: the planned height, but never
-      deeper than the target press on a touching pen (a high sheet met on the way down).
+      tip (the planned height is not used). Where lifted: the planned height, but never deeper
+      than the target press on a touching pen (a high sheet met on the way down).
     """
     touching = compression > cfg.touch
     a_z = axis_z(tip_7[..., 3:])
