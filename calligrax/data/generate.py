@@ -11,15 +11,26 @@ evaluation uses. The recorded expert command (metadata `expert_pose_Tx7`) is wha
 commanded, its heights pressed by feel. The demonstrations of one character run as one batch.
 Files are written atomically; existing valid files are kept (so an interrupted run
 resumes), unless `--force`.
+
+With `--noise MM` (and `--holds RATE`) the demonstrations are DART's (docs/decisions.md#dart):
+the expert executes its own label plus a smooth x-y drift of that std and stalls
+(`task.feedback.NoiseConfig`), and what is recorded as the command is its label of the state
+the pen is in (`task.feedback`), not what was executed. A noise-free replay of each plan first
+gives the expert its reference tips. The metadata key "dart_noise" records the noise.
+
+    python -m calligrax.demos --noise 2 --holds 0.02 --out data/demos_dart
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -28,13 +39,16 @@ from calligrax import cli, io
 from calligrax.data import demo as data_demo
 from calligrax.data import recordings
 from calligrax.errors import ConfigError, RecordingError
-from calligrax.task import expert, glyphs
+from calligrax.task import expert, feedback, glyphs
 from calligrax.world import cell, ink, scene
 from calligrax.world import engine as world_engine
 
 DEFAULT_CHARACTERS = "一人あ永書"
 DEFAULT_PER_CHARACTER = 20
 DEFAULT_OUT = "data/demos"
+DART_LENGTH = 1.5
+"""A DART episode runs up to this many times its plan's length (stalls and corrections delay
+it); it ends where the expert's phase reaches the plan's last step."""
 
 
 def style_seed(char: str, index: int) -> int:
@@ -50,6 +64,7 @@ def generate(
     progress: bool = True,
     box: glyphs.WritingBox = glyphs.WritingBox(),
     engine: world_engine.Engine | None = None,
+    noise: feedback.NoiseConfig = feedback.NoiseConfig(),
 ) -> list[Path]:
     """Generates the missing demonstrations and returns the paths of all requested ones.
 
@@ -61,6 +76,7 @@ def generate(
       progress: show progress bars.
       box: the writing box.
       engine: a prebuilt engine (tests pass a small one).
+      noise: DART's injected noise (none: the expert's own execution).
 
     Returns:
       The MCAP paths, in character then index order.
@@ -82,7 +98,7 @@ def generate(
         for i in range(per_character):
             path = data_demo.demo_path(out, c, i)
             paths.append(path)
-            if force or not _valid(path):
+            if force or not _valid(path, noise):
                 todo.append((c, i, path))
     if not todo:
         return paths
@@ -107,9 +123,16 @@ def generate(
         seeds = np.asarray([style_seed(c, i) for i, _ in batch], np.int32)
         pert = engine.perturbations(seeds, 0.0, 0.0)
         t0 = time.perf_counter()
-        result = engine.rollout(world_engine.expert_planner, state, pert, t_max, progress=progress)
+        if noise.any:
+            result, labels = dart_rollout(engine, plans, seeds, pert, noise, progress)
+        else:
+            result = engine.rollout(
+                world_engine.expert_planner, state, pert, t_max, progress=progress
+            )
+            labels = [(command_Tx7(result, b, p), p.pen_down_T) for b, p in enumerate(plans)]
         for b, ((i, path), plan) in enumerate(zip(batch, plans)):
-            T = plan.num_steps
+            command, pen_down = labels[b]
+            T = len(command)
             canvas = ink.box_image(
                 result.canvas_BxHxW[b], box.center_xy, box.size, paper_xy, engine.cfg.ink
             )
@@ -130,11 +153,10 @@ def generate(
                     "box_center_xy": json.dumps(list(box.center_xy)),
                     "box_size_m": repr(box.size),
                     "style": json.dumps({k: v for k, v in vars(plan.style).items() if k != "seed"}),
-                    "expert_pose_Tx7": json.dumps(
-                        np.round(command_Tx7(result, b, plan), 7).tolist()
-                    ),
-                    "expert_pen_down_T": "".join("1" if d else "0" for d in plan.pen_down_T),
+                    "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
+                    "expert_pen_down_T": "".join("1" if d else "0" for d in pen_down),
                     "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
+                    **noise_meta(noise),
                 },
             )
             recordings.write_demo(path, demo)
@@ -152,14 +174,71 @@ def command_Tx7(result: world_engine.Rollout, b: int, plan: expert.Plan) -> np.n
     return out
 
 
-def _valid(path: Path) -> bool:
+def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progress: bool):
+    """DART episodes of `plans`: the rollout and, per plan, (command_Tx7, pen_down_T), the
+    expert's labels aligned as `command_Tx7`'s, cut where it sends the plan's last command."""
+    t_max = max(p.num_steps for p in plans)
+    t_long = int(np.ceil(DART_LENGTH * t_max))
+    quiet = dataclasses.replace(
+        pert, tracking_noise_std=np.zeros_like(np.asarray(pert.tracking_noise_std))
+    )
+    replay = engine.rollout(
+        world_engine.expert_planner, world_engine.expert_state(plans), quiet, t_max,
+        progress=progress,
+    )  # fmt: skip
+    refs = feedback.Reference(
+        pose_Tx7=jnp.asarray(world_engine.pad_plans([p.pose_Tx7 for p in plans], t_long)),
+        down_T=jnp.asarray(
+            world_engine.pad_plans([p.pen_down_T[:, None] for p in plans], t_long)[..., 0] > 0
+        ),
+        tip_Tx3=jnp.asarray(
+            world_engine.pad_plans(
+                [replay.pose_BxTx7[b, : p.num_steps, :3] for b, p in enumerate(plans)], t_long
+            )
+        ),
+        press=jnp.asarray([p.style.press_depth for p in plans], jnp.float32),
+        last=jnp.asarray([p.num_steps - 1 for p in plans], jnp.int32),
+    )
+    keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(DART_KEY), s))(jnp.asarray(seeds))
+    start = np.stack([p.pose_Tx7[0] for p in plans])
+    state = feedback.initial_state(refs, keys, start, noise, engine.cfg.control_hz)
+    result = engine.rollout(feedback.planner, state, pert, t_long, progress=progress)
+    labels = []
+    for b, p in enumerate(plans):
+        # Row j holds the label of step j - 1; the plan's last command is sent from phase last - 1.
+        done = 1 + np.flatnonzero(result.trace.phase[b, 1:] >= p.num_steps - 2)
+        T = int(done[0]) + 1 if len(done) else t_long
+        command = result.trace.pose_7[b, :T].astype(np.float64)
+        command[0] = p.pose_Tx7[0]
+        down = result.trace.down[b, :T].copy()
+        down[0] = p.pen_down_T[0]
+        labels.append((command, down))
+    return result, labels
+
+
+DART_KEY = 0xDA27
+"""Root of the DART noise keys (folded with the style seed)."""
+
+
+def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
+    """The metadata that says a demonstration is DART's ({} for the expert's own)."""
+    if not noise.any:
+        return {}
+    return {
+        "dart_noise": json.dumps(dataclasses.asdict(noise)),
+        "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
+    }
+
+
+def _valid(path: Path, noise: feedback.NoiseConfig) -> bool:
+    """An existing demonstration that reads and was made with the same noise."""
     if not path.exists():
         return False
     try:
-        recordings.read_demo(path)
+        demo = recordings.read_demo(path)
     except RecordingError:
         return False
-    return True
+    return demo.extra.get("dart_noise") == noise_meta(noise).get("dart_noise")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -169,9 +248,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--per-character", type=int, default=DEFAULT_PER_CHARACTER)
     parser.add_argument("--out", default=DEFAULT_OUT, help="output directory")
     parser.add_argument("--force", action="store_true", help="regenerate existing files")
+    parser.add_argument(
+        "--noise", type=float, default=0.0, metavar="MM",
+        help="DART: std of the x-y drift injected into the expert's execution, mm (0: none)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--holds", type=float, default=0.0, metavar="RATE",
+        help="DART: per-step chance that the execution stalls for "
+        f"{feedback.NoiseConfig.hold_steps} steps",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    noise = feedback.NoiseConfig(drift_m=args.noise * 1e-3, hold_rate=args.holds)
     t0 = time.perf_counter()
-    paths = generate(args.characters, args.per_character, args.out, args.force)
+    paths = generate(args.characters, args.per_character, args.out, args.force, noise=noise)
     size = sum(p.stat().st_size for p in paths)
     print(
         f"{len(paths)} demonstrations in {args.out} ({size / 2**20:.1f} MiB) "

@@ -41,6 +41,10 @@ class DataConfig:
       target: what the policy learns to predict for step t + 1: "command", the pose the
         expert commanded (`demo.expert_command`), or "measured", the pose the pen reached
         (docs/decisions.md#data-target).
+      dart_noise_mm, dart_holds: DART's noise in the demonstrations (`calligrax.demos
+        --noise --holds`, docs/decisions.md#dart): the x-y drift's std, mm, and the per-step
+        chance of a stall; 0 and 0: the expert's own execution. The folder's demonstrations
+        must have been made with the same (checked when they are read).
     """
 
     demos: str = "data/demos"
@@ -49,8 +53,14 @@ class DataConfig:
     val_per_character: int = 2
     val_windows: int = 256
     target: str = "command"
+    dart_noise_mm: float = 0.0
+    dart_holds: float = 0.0
 
     def __post_init__(self):
+        if not 0 <= self.dart_noise_mm <= 10:
+            raise ConfigError(f"data.dart_noise_mm={self.dart_noise_mm}: must be in [0, 10] mm")
+        if not 0 <= self.dart_holds < 1:
+            raise ConfigError(f"data.dart_holds={self.dart_holds}: must be in [0, 1) per step")
         if self.target not in TARGETS:
             raise ConfigError(f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}")
         if not self.characters or len(set(self.characters)) != len(self.characters):

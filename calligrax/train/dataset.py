@@ -17,7 +17,7 @@ from calligrax.data import folders, generate
 from calligrax.errors import ConfigError, RecordingError
 from calligrax.policy import normalize, strokes
 from calligrax.policy.inputs import Batch
-from calligrax.task import glyphs
+from calligrax.task import feedback, glyphs
 from calligrax.train.config import DataConfig, TrainConfig
 
 # --------------------------------------------------------------------------------------------
@@ -130,7 +130,26 @@ def ensure_demos(data: DataConfig, progress: bool = True) -> None:
         "generating them with the expert (a few minutes on a CPU)",
         flush=True,
     )
-    generate.generate(data.characters, data.per_character, data.demos, progress=progress)
+    generate.generate(
+        data.characters, data.per_character, data.demos, progress=progress, noise=dart_noise(data)
+    )
+
+
+def dart_noise(data: DataConfig) -> feedback.NoiseConfig:
+    """The DART noise the config's demonstrations are made with."""
+    return feedback.NoiseConfig(drift_m=data.dart_noise_mm * 1e-3, hold_rate=data.dart_holds)
+
+
+def check_noise(data: DataConfig, path: Path, demo: data_demo.Demo) -> None:
+    """Refuses a demonstration made with other DART noise than the config asks for."""
+    want = generate.noise_meta(dart_noise(data)).get("dart_noise")
+    have = demo.extra.get("dart_noise")
+    if have != want:
+        raise ConfigError(
+            f"{path}: made with DART noise {have or 'none'}, but the config asks for "
+            f"{want or 'none'} (data.dart_noise_mm={data.dart_noise_mm:g}, "
+            f"data.dart_holds={data.dart_holds:g}): point data.demos at another folder"
+        )
 
 
 def build_dataset(
@@ -278,6 +297,8 @@ def load_dataset(cfg: TrainConfig, norm: normalize.Normalization | None = None, 
     paths = demo_paths(cfg.data)
     bar = tqdm(paths, desc="reading demonstrations", unit="demo", disable=not progress, leave=False)
     demos = [(c, i, folders.read_checked(p)) for c, i, p in bar]
+    for (_, _, demo), (_, _, path) in zip(demos, paths):
+        check_noise(cfg.data, path, demo)
     return build_dataset(demos, cfg, norm)
 
 

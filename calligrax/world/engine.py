@@ -34,7 +34,9 @@ The planner interface::
     planner(state, obs: Observation) -> (target_pose_7, state)
 
 is written for one seed; the engine vmaps it. `expert_planner` replays precomputed plans,
-pressing by feel (`calligrax.task.press`).
+pressing by feel (`calligrax.task.press`). A planner state with a `trace` attribute (a pytree)
+has it recorded every step (`Rollout.trace`): what a planner decided besides its target, such
+as the expert's label of a state it did not command (`calligrax.task.feedback`).
 """
 
 from __future__ import annotations
@@ -129,6 +131,8 @@ class Rollout:
       canvas_BxHxW: the final ink canvases, float32 in [0, 1].
       seconds: wall time of the call, s (including compilation on a first call).
       ik_seconds: host time spent in IK, s.
+      trace: the planner state's `trace` per step, leaves (B, T, ...) (row 0: the initial
+        state's; row k: after the planner's call at step k - 1, as `target_BxTx7`), or None.
     """
 
     pose_BxTx7: np.ndarray
@@ -139,6 +143,7 @@ class Rollout:
     canvas_BxHxW: np.ndarray
     seconds: float
     ik_seconds: float
+    trace: Any = None
 
 
 def brush_sample(data: mjx.Data, ids: scene.SceneIds) -> jax.Array:
@@ -181,9 +186,10 @@ def expert_state(plans: list, batch: int | None = None) -> dict:
     }
 
 
-def pad_plans(plans_Tx7: list[np.ndarray]) -> np.ndarray:
-    """Stacks plans of different lengths into (B, T_max, D), holding each last row."""
-    t_max = max(len(p) for p in plans_Tx7)
+def pad_plans(plans_Tx7: list[np.ndarray], length: int | None = None) -> np.ndarray:
+    """Stacks plans of different lengths into (B, T, D), T the longest (or `length`), holding
+    each last row."""
+    t_max = max(*(len(p) for p in plans_Tx7), length or 0)
     out = np.empty((len(plans_Tx7), t_max, plans_Tx7[0].shape[1]), np.float32)
     for b, p in enumerate(plans_Tx7):
         out[b, : len(p)] = p
@@ -328,6 +334,8 @@ class Engine:
             )
             if cfg.record_images:
                 first["image"] = obs_B.image_HxWx3
+            if hasattr(planner_state, "trace"):
+                first["trace"] = planner_state.trace
             return carry, first
 
         def chunk(carry, pert: perturb.Perturbation, k0):
@@ -371,6 +379,8 @@ class Engine:
                 )  # fmt: skip
                 if cfg.record_images:
                     out["image"] = obs_B.image_HxWx3
+                if hasattr(pstate_B, "trace"):
+                    out["trace"] = pstate_B.trace
                 return (d_B, qnext_Bx7, qsent_Bx7, canvas_B, pstate_B, obs_B, static_B), out
 
             return jax.lax.scan(control_step, carry, k0 + jnp.arange(cfg.chunk))
@@ -420,11 +430,12 @@ class Engine:
         bar.close()
         canvas = np.asarray(carry[3])[:batch]
         seconds = time.perf_counter() - t0
+
         # (T, B, ...) -> (B, T, ...), cut to num_steps and to the seeds asked for.
-        traj = {
-            k: np.swapaxes(np.concatenate([p[k] for p in parts], axis=0)[:num_steps, :batch], 0, 1)
-            for k in parts[0]
-        }
+        def stack(*leaves):
+            return np.swapaxes(np.concatenate(leaves, axis=0)[:num_steps, :batch], 0, 1)
+
+        traj = {k: jax.tree.map(stack, *[p[k] for p in parts]) for k in parts[0]}
         return Rollout(
             pose_BxTx7=traj["pose"],
             qpos_BxTx7=traj["qpos"],
@@ -434,4 +445,5 @@ class Engine:
             canvas_BxHxW=canvas,
             seconds=seconds,
             ik_seconds=self._ik_seconds,
+            trace=traj.get("trace"),
         )

@@ -1,11 +1,19 @@
-"""`calligrax.demos`: its arguments are checked before any rollout."""
+"""`calligrax.demos`: its arguments are checked before any rollout; DART's demonstrations."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
+import numpy as np
 import pytest
 
-from calligrax.data import generate
+from calligrax.data import demo as data_demo
+from calligrax.data import generate, recordings
 from calligrax.errors import ConfigError
+from calligrax.task import expert, feedback, glyphs
+from calligrax.world import cell, render, scene
+from calligrax.world import engine as world_engine
 
 
 def test_arguments_are_refused_before_any_rollout(tmp_path):
@@ -17,3 +25,48 @@ def test_arguments_are_refused_before_any_rollout(tmp_path):
     with pytest.raises(ConfigError, match=r"--out .*file exists and is not a folder"):
         generate.generate("一", 1, tmp_path / "file")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+@pytest.fixture(scope="module")
+def small_engine():
+    return world_engine.Engine(
+        scene.load_model(),
+        world_engine.RolloutConfig(render=render.RenderConfig(24, 24, shadows=False)),
+    )
+
+
+def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
+    small_engine, tmp_path
+):
+    model = small_engine.model
+    plan = expert.plan(
+        glyphs.load_glyph("一"), glyphs.WritingBox(), expert.sample_style(generate.style_seed("一", 0)),
+        start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model),
+    )  # fmt: skip
+    seeds = np.asarray([generate.style_seed("一", 0)], np.int32)
+    pert = small_engine.perturbations(seeds, 0.0, 0.0)
+    quiet = dataclasses.replace(pert, tracking_noise_std=np.zeros(1, np.float32))
+    # Its own noise-free states: the label is the plan's command, the phase the step.
+    result, [(command, down)] = generate.dart_rollout(
+        small_engine, [plan], seeds, quiet, feedback.NoiseConfig(), progress=False
+    )
+    T = plan.num_steps
+    assert len(command) == T
+    np.testing.assert_array_equal(result.trace.phase[0, 1:T], np.arange(T - 1))
+    np.testing.assert_allclose(command[1:, :2], plan.pose_Tx7[1:, :2], atol=1e-6)
+    np.testing.assert_allclose(command[1:, 3:], plan.pose_Tx7[1:, 3:], atol=1e-6)
+    np.testing.assert_array_equal(down, plan.pen_down_T)
+
+    noise = feedback.NoiseConfig(drift_m=0.002, hold_rate=0.05)
+    [path] = generate.generate("一", 1, tmp_path, progress=False, engine=small_engine, noise=noise)
+    demo = recordings.read_demo(path)
+    assert json.loads(demo.extra["dart_noise"])["drift_m"] == 0.002
+    label = data_demo.expert_command(demo)
+    assert 0.95 * T <= demo.steps <= int(np.ceil(generate.DART_LENGTH * T))
+    # The pen went where the noisy execution sent it, off the path by about the drift; the
+    # label is the expert's correction from there, within max_correction of the plan's next.
+    off = np.linalg.norm(demo.pose_Tx7[1:, :2] - label[1:, :2], axis=1)
+    assert 0.001 < np.median(off) < 0.01
+    assert data_demo.expert_pen_down(demo).sum() >= plan.pen_down_T.sum() - 2
+    # The same folder asked for plain demonstrations regenerates the file, not keeps it.
+    assert not generate._valid(path, feedback.NoiseConfig())

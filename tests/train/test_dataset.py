@@ -172,3 +172,16 @@ def test_an_unknown_character_is_refused_before_anything_is_generated(tmp_path, 
         train_dataset.ensure_demos(cfg.data, progress=False)
     assert "generating" not in capsys.readouterr().out
     assert not (tmp_path / "nothing").exists()
+
+
+def test_demonstrations_of_other_dart_noise_are_refused_in_one_line(demos_dir):
+    cfg = tiny_config(demos_dir)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, dart_noise_mm=2.0))
+    with pytest.raises(
+        ConfigError,
+        match=r"04e00_000.mcap: made with DART noise none, but the config asks for "
+        r'\{"drift_m": 0.002.*data.dart_noise_mm=2.*point data.demos at another folder',
+    ):
+        train_dataset.load_dataset(cfg, progress=False)
+    with pytest.raises(ConfigError, match=r"data.dart_holds=1.5: must be in \[0, 1\) per step"):
+        DataConfig(dart_holds=1.5)

@@ -1,0 +1,245 @@
+"""The expert you can ask: its command from any state of the pen, not only from its own.
+
+The scripted expert's `task.expert.Plan` is a pose series in time. `command` turns it into
+feedback for one seed (pure JAX; the engine vmaps it), so the expert can label the states a
+learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-expert):
+
+- **reference.** Besides the plan's commands, the expert knows where its pen goes when it
+  executes them without noise (`tip_Tx3`, the measured tip of a noise-free replay): the
+  servo lags its commands, so a pen that is on the plan is at the reference tip, not at the
+  commanded pose.
+- **phase** (`next_phase`): the plan step the pen is at. Of the steps phase .. phase +
+  `max_skip`, the one whose reference tip is nearest in x-y, where waiting costs
+  `wait_cost` and each step beyond the next `skip_cost`: it advances one step while the pen
+  is near its path (the plan's own timing), waits for a slow or stalled pen, catches up with
+  one clearly ahead, never goes backwards, and does not skip through a pause (a press, a
+  hold) where the reference tips lie together. Skipping costs more than waiting, so a pen
+  pushed ahead by noise is brought back rather than followed.
+- **x-y**: the plan's next command plus `gain` times the pen's offset from the reference,
+  at most `max_correction` a step.
+- **pen**: down where the plan is down, once the pen touches or is within `press_tol` of the
+  reference (a press does not start off the path; until the pen is back it holds its height).
+- **height** by feel (`task.press.press_height`, as the replay); orientation the plan's.
+
+On the expert's own noise-free states the offset is zero and the phase is the step, so the
+command is the plan's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from calligrax.errors import ConfigError
+from calligrax.task import press as task_press
+
+
+@dataclasses.dataclass(frozen=True)
+class FeedbackConfig:
+    """How the expert corrects a pen that is off its plan (m, steps).
+
+    Attributes:
+      wait_cost: the phase staying where it was costs this much distance, m.
+      skip_cost: each step the phase moves beyond the next costs this much distance, m.
+      max_skip: the phase moves at most this many steps in one control step.
+      gain: the share of the pen's offset from the reference corrected in one command.
+      max_correction: the correction added to the plan's command is at most this long, m.
+      press_tol: a press that is due starts only within this of the reference (x-y), m.
+    """
+
+    wait_cost: float = 0.0005
+    skip_cost: float = 0.002
+    max_skip: int = 4
+    gain: float = 1.0
+    max_correction: float = 0.003
+    press_tol: float = 0.002
+
+    def __post_init__(self):
+        for name in ("wait_cost", "skip_cost", "gain", "max_correction", "press_tol"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and value > 0):
+                raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be a number > 0")
+        if not (isinstance(self.max_skip, int) and self.max_skip >= 1):
+            raise ConfigError(f"FeedbackConfig.max_skip={self.max_skip!r}: must be an int >= 1")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Reference:
+    """One plan as the expert executes it (one seed; leading axes when batched).
+
+    Attributes:
+      pose_Tx7: the plan's command per step (tip xyz m + quaternion wxyz).
+      down_T: bool, the plan presses at that step.
+      tip_Tx3: the measured tip of the plan's noise-free replay at each control step, m (the
+        engine's `pose_BxTx7[b, :, :3]`: row k is where the pen is when command k + 1 is sent).
+      press: the compression the expert presses with, m.
+      last: int32, the plan's last step (rows after it repeat it).
+    """
+
+    pose_Tx7: jax.Array
+    down_T: jax.Array
+    tip_Tx3: jax.Array
+    press: jax.Array
+    last: jax.Array
+
+
+def next_phase(ref: Reference, phase, tip_xy, cfg: FeedbackConfig = FeedbackConfig()):
+    """The plan step the pen at `tip_xy` is at, given the phase of the step before (int32):
+    of steps phase .. phase + max_skip the nearest reference tip, waiting costing `wait_cost`
+    and each step beyond the next `skip_cost`."""
+    offsets = jnp.arange(cfg.max_skip + 1)
+    ahead = jnp.clip(phase + offsets, 0, ref.last)
+    dist = jnp.linalg.norm(ref.tip_Tx3[ahead, :2] - tip_xy, axis=-1)
+    cost = jnp.where(offsets == 0, cfg.wait_cost, cfg.skip_cost * jnp.maximum(offsets - 1, 0))
+    return ahead[jnp.argmin(dist + cost)].astype(jnp.int32)
+
+
+def command(
+    ref: Reference, phase, pose_7, compression, cfg: FeedbackConfig = FeedbackConfig(),
+    press_cfg: task_press.PressConfig = task_press.PressConfig(),
+):  # fmt: skip
+    """The expert's command for a pen at plan step `phase`: (target_7, pen_down bool).
+
+    Args:
+      ref: the plan and its reference tips.
+      phase: the pen's plan step (`next_phase`), int32.
+      pose_7: the measured pen pose (tip xyz m + quaternion wxyz).
+      compression: the measured compression, m.
+    """
+    k = jnp.minimum(phase + 1, ref.last)
+    offset_xy = ref.tip_Tx3[phase, :2] - pose_7[:2]
+    corr = cfg.gain * offset_xy
+    norm = jnp.linalg.norm(corr)
+    corr = corr * jnp.minimum(1.0, cfg.max_correction / jnp.maximum(norm, 1e-12))
+    touching = compression > press_cfg.touch
+    near = jnp.linalg.norm(offset_xy) <= cfg.press_tol
+    down = ref.down_T[k] & (touching | near)
+    z_plan = jnp.where(ref.down_T[k] & ~down, jnp.maximum(ref.pose_Tx7[k, 2], pose_7[2]),
+                       ref.pose_Tx7[k, 2])  # fmt: skip
+    z = task_press.press_height(z_plan, down, pose_7, compression, ref.press, press_cfg)
+    target = ref.pose_Tx7[k].at[:2].add(corr).at[2].set(z)
+    return target, down
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseConfig:
+    """DART's injected noise: what the executed command adds to the expert's label.
+
+    Attributes:
+      drift_m: std of a smooth x-y drift (Ornstein-Uhlenbeck) added to the command, m.
+      drift_time_s: its correlation time, s.
+      hold_rate: per control step, the chance that the executed command freezes (a stall).
+      hold_steps: how many steps a stall lasts.
+    """
+
+    drift_m: float = 0.0
+    drift_time_s: float = 0.5
+    hold_rate: float = 0.0
+    hold_steps: int = 4
+
+    def __post_init__(self):
+        if not (isinstance(self.drift_m, int | float) and 0 <= self.drift_m <= 0.01):
+            raise ConfigError(f"--noise {self.drift_m * 1e3!r} mm: must be in [0, 10] mm")
+        if not (isinstance(self.drift_time_s, int | float) and self.drift_time_s > 0):
+            raise ConfigError(f"NoiseConfig.drift_time_s={self.drift_time_s!r}: must be > 0")
+        if not (isinstance(self.hold_rate, int | float) and 0 <= self.hold_rate < 1):
+            raise ConfigError(f"--holds {self.hold_rate!r}: must be in [0, 1) per step")
+        if not (isinstance(self.hold_steps, int) and self.hold_steps >= 1):
+            raise ConfigError(f"NoiseConfig.hold_steps={self.hold_steps!r}: must be an int >= 1")
+
+    @property
+    def any(self) -> bool:
+        return self.drift_m > 0 or self.hold_rate > 0
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Label:
+    """The expert's answer at one step (what the engine records as `Rollout.trace`).
+
+    Attributes:
+      pose_7: its command, tip xyz m + quaternion wxyz.
+      down: bool, it presses.
+      phase: int32, the plan step it found the pen at.
+    """
+
+    pose_7: jax.Array
+    down: jax.Array
+    phase: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PlannerState:
+    """`planner`'s state for one seed (`initial_state` batches it).
+
+    Attributes:
+      ref: the plan and its reference tips.
+      phase: the plan step the pen was at last step (-1 before the first).
+      trace: the last step's `Label` (recorded by the engine).
+      key: the seed's noise key (typed PRNG key; a fresh fold per step).
+      drift_xy: the current drift, m.
+      hold_left: steps the current stall still lasts.
+      sent_7: the last executed command (what a stall holds).
+      decay, drift_std, hold_rate, hold_steps: the `NoiseConfig` as numbers (0 std and rate:
+        the expert's own execution, label = command).
+    """
+
+    ref: Reference
+    phase: jax.Array
+    trace: Label
+    key: jax.Array
+    drift_xy: jax.Array
+    hold_left: jax.Array
+    sent_7: jax.Array
+    decay: jax.Array
+    drift_std: jax.Array
+    hold_rate: jax.Array
+    hold_steps: jax.Array
+
+
+def initial_state(refs: Reference, keys, start_7, noise: NoiseConfig, control_hz: float):
+    """The batched `planner` state: references (leading axis B), one noise key per seed, the
+    start poses (B, 7) (the plans' first rows), the noise of every seed."""
+    B = refs.last.shape[0]
+    f32 = jnp.float32
+    full = lambda v, dtype=f32: jnp.full((B,), v, dtype)  # noqa: E731
+    start_7 = jnp.asarray(start_7, f32)
+    return PlannerState(
+        ref=refs,
+        phase=full(-1, jnp.int32),
+        trace=Label(start_7, jnp.zeros(B, bool), full(0, jnp.int32)),
+        key=keys,
+        drift_xy=jnp.zeros((B, 2), f32),
+        hold_left=full(0, jnp.int32),
+        sent_7=start_7,
+        decay=full(math.exp(-1.0 / (noise.drift_time_s * control_hz))),
+        drift_std=full(noise.drift_m),
+        hold_rate=full(noise.hold_rate),
+        hold_steps=full(noise.hold_steps, jnp.int32),
+    )
+
+
+def planner(state: PlannerState, obs):
+    """The engine planner (`world.engine`): the expert's label of the measured state, executed
+    with the state's DART noise (a drift in x-y and stalls); the label is the trace."""
+    phase = next_phase(state.ref, state.phase, obs.pose_7[:2])
+    target, down = command(state.ref, phase, obs.pose_7, obs.compression)
+    k_drift, k_hold = jax.random.split(jax.random.fold_in(state.key, obs.step))
+    a = state.decay
+    drift = a * state.drift_xy + jnp.sqrt(1 - a * a) * state.drift_std * jax.random.normal(
+        k_drift, (2,)
+    )
+    start = (state.hold_left == 0) & (jax.random.uniform(k_hold) < state.hold_rate)
+    hold_left = jnp.where(start, state.hold_steps - 1, jnp.maximum(state.hold_left - 1, 0))
+    holding = start | (state.hold_left > 0)
+    sent = jnp.where(holding, state.sent_7, target.at[:2].add(drift))
+    new = dataclasses.replace(
+        state, phase=phase, trace=Label(target, down, phase), drift_xy=drift,
+        hold_left=hold_left, sent_7=sent,
+    )  # fmt: skip
+    return sent, new

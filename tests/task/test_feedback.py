@@ -1,0 +1,163 @@
+"""The expert you can ask (`task.feedback`) in a kinematic world: its own states, a displaced
+pen, a stalled one, and DART's noise."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from calligrax.errors import ConfigError
+from calligrax.task import feedback
+
+LAG = 0.6
+"""The kinematic pen moves this share of the way to its command each step (a servo's lag)."""
+
+
+class Obs:
+    """The fields of `world.engine.Observation` the feedback planner reads."""
+
+    def __init__(self, pose_7, compression, step):
+        self.pose_7, self.compression, self.step = pose_7, compression, step
+
+
+def _plan(T: int = 80):
+    """A 12 cm stroke along x: 30 steps in the air, T - 40 pressed (3 mm a step for T = 80),
+    10 in the air; the reference tips are the lagged pen's."""
+    n = T - 40
+    x = np.concatenate([np.zeros(30), 0.12 / n * np.arange(n), np.full(10, 0.12 / n * (n - 1))])
+    pose = np.zeros((T, 7), np.float32)
+    pose[:, 0], pose[:, 1], pose[:, 3] = x, 0.01, 1.0
+    pose[:, 2] = np.where((np.arange(T) >= 30) & (np.arange(T) < T - 10), 0.0, 0.01)
+    down = (np.arange(T) >= 30) & (np.arange(T) < T - 10)
+    tip = np.zeros((T, 3), np.float32)
+    tip[0] = pose[0, :3]
+    for k in range(1, T):
+        tip[k] = tip[k - 1] + LAG * (pose[k, :3] - tip[k - 1])
+    return feedback.Reference(
+        pose_Tx7=jnp.asarray(pose), down_T=jnp.asarray(down), tip_Tx3=jnp.asarray(tip),
+        press=jnp.float32(0.0015), last=jnp.int32(T - 1),
+    )  # fmt: skip
+
+
+@jax.jit
+def _kinematic_rollout(ref, start_tip_3, kick_step, kick_xy, noise_state):
+    """Runs `feedback.planner` on the lagged pen for the plan's length; at `kick_step` the pen
+    is pushed by `kick_xy`. Returns (tips_Tx3, labels, sent_Tx7)."""
+    T = ref.pose_Tx7.shape[0]
+
+    def step(carry, k):
+        tip, state = carry
+        tip = tip.at[:2].add(jnp.where(k == kick_step, kick_xy, 0.0))
+        obs = Obs(jnp.concatenate([tip, ref.pose_Tx7[0, 3:]]), jnp.float32(0.0), k)
+        sent, state = feedback.planner(state, obs)
+        new_tip = tip + LAG * (sent[:3] - tip)
+        return (new_tip, state), (tip, state.trace, sent)
+
+    _, (tips, labels, sent) = jax.lax.scan(step, (start_tip_3, noise_state), jnp.arange(T - 1))
+    return tips, labels, sent
+
+
+def _state(ref, noise=feedback.NoiseConfig(), seed=0):
+    refs = jax.tree.map(lambda x: jnp.asarray(x)[None], ref)
+    state = feedback.initial_state(
+        refs, jax.random.key(seed)[None], ref.pose_Tx7[:1], noise, control_hz=20.0
+    )
+    return jax.tree.map(lambda x: x[0], state)
+
+
+def test_on_its_own_states_the_expert_commands_its_plan():
+    ref = _plan()
+    tips, labels, sent = _kinematic_rollout(ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref))
+    np.testing.assert_array_equal(np.asarray(labels.phase), np.arange(79))
+    # (x-y: the kinematic pen feels no paper, so a press searches down rather than lagging.)
+    np.testing.assert_allclose(np.asarray(tips)[:, :2], ref.tip_Tx3[:79, :2], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(labels.pose_7[:, :2]), ref.pose_Tx7[1:, :2], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(labels.pose_7[:, 3:]), ref.pose_Tx7[1:, 3:], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(labels.down), np.asarray(ref.down_T[1:]))
+    # Lifted, the height is the plan's; without noise the label is what is executed.
+    up = ~np.asarray(ref.down_T[1:])
+    np.testing.assert_allclose(np.asarray(labels.pose_7[up, 2]), ref.pose_Tx7[1:][up, 2], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(sent), np.asarray(labels.pose_7))
+
+
+@pytest.mark.parametrize("kick_mm", [(0.0, 10.0), (0.0, -10.0), (-7.0, 7.0)])
+def test_a_displaced_pen_returns_to_the_path_within_eight_steps(kick_mm):
+    ref = _plan()
+    kick = jnp.asarray(kick_mm, jnp.float32) * 1e-3
+    tips, labels, _ = _kinematic_rollout(ref, ref.tip_Tx3[0], 40, kick, _state(ref))
+    tips, phase = np.asarray(tips), np.asarray(labels.phase)
+    off = np.linalg.norm(tips[:, :2] - np.asarray(ref.tip_Tx3)[phase, :2], axis=1)
+    assert off[40] > 0.006
+    back = 40 + int(np.flatnonzero(off[40:] < 0.0005)[0])
+    assert back - 40 <= 8, f"back on the path after {back - 40} steps"
+    # It goes on along the stroke, never backwards, and finishes the plan.
+    assert np.all(np.diff(phase) >= 0) and phase[-1] >= 75
+    # Corrections are bounded: the label is never more than max_correction off the plan's next.
+    cfg = feedback.FeedbackConfig()
+    dev = np.linalg.norm(
+        np.asarray(labels.pose_7[:, :2]) - np.asarray(ref.pose_Tx7)[np.minimum(phase + 1, 79), :2],
+        axis=1,
+    )
+    assert dev.max() <= cfg.max_correction + 1e-6
+
+
+def test_a_pen_pushed_ahead_along_its_stroke_moves_the_phase_ahead():
+    ref = _plan()
+    _, labels, _ = _kinematic_rollout(
+        ref, ref.tip_Tx3[0], 40, jnp.asarray([0.009, 0.0], jnp.float32), _state(ref)
+    )
+    phase = np.asarray(labels.phase)
+    assert phase[40] - phase[39] >= 3  # 9 mm ahead: three of the plan's 3 mm steps
+    assert np.all(np.diff(phase) >= 0)
+
+
+def test_the_phase_waits_for_a_stalled_pen_and_then_goes_on():
+    ref = _plan()
+    noise = feedback.NoiseConfig(hold_rate=0.2, hold_steps=4)
+    tips, labels, sent = _kinematic_rollout(
+        ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref, noise)
+    )
+    sent, phase = np.asarray(sent), np.asarray(labels.phase)
+    held = np.all(sent[1:] == sent[:-1], axis=1) & (
+        np.asarray(ref.pose_Tx7)[1:79, 0] != np.asarray(ref.pose_Tx7)[:78, 0]
+    )
+    assert held.sum() >= 4  # some stalls fell on the moving part
+    assert phase[-1] < 78  # the stalls cost time: the phase is behind the clock
+    assert np.all(np.diff(phase) >= 0)
+    # A label never stalls: it is the plan's next command plus a bounded correction.
+    assert not np.any(
+        np.all(np.asarray(labels.pose_7)[1:] == np.asarray(labels.pose_7)[:-1], axis=1) & held
+    )
+
+
+def test_dart_drift_has_the_asked_size_and_the_label_corrects_it():
+    ref = _plan(400)
+    noise = feedback.NoiseConfig(drift_m=0.002, drift_time_s=0.5)
+    tips, labels, sent = _kinematic_rollout(
+        ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref, noise, seed=3)
+    )
+    executed_minus_label = np.asarray(sent)[:, :2] - np.asarray(labels.pose_7)[:, :2]
+    assert 0.0012 < executed_minus_label.std() < 0.0028
+    # The pen is off the path by the drift, and the label points back: it is on the other side.
+    phase = np.asarray(labels.phase)
+    off = np.asarray(tips)[:, :2] - np.asarray(ref.tip_Tx3)[phase, :2]
+    corr = (
+        np.asarray(labels.pose_7)[:, :2] - np.asarray(ref.pose_Tx7)[np.minimum(phase + 1, 399), :2]
+    )
+    big = np.linalg.norm(off, axis=1) > 0.001
+    assert big.sum() > 50
+    assert np.all(np.sum(off[big] * corr[big], axis=1) < 0)
+
+
+def test_bad_settings_are_refused_in_one_line():
+    with pytest.raises(ConfigError, match=r"--noise 20.0 mm: must be in \[0, 10\] mm"):
+        feedback.NoiseConfig(drift_m=0.02)
+    with pytest.raises(ConfigError, match=r"--holds 1.5: must be in \[0, 1\) per step"):
+        feedback.NoiseConfig(hold_rate=1.5)
+    with pytest.raises(ConfigError, match=r"FeedbackConfig.max_skip=0"):
+        feedback.FeedbackConfig(max_skip=0)
+    assert dataclasses.asdict(feedback.NoiseConfig())["drift_m"] == 0.0
