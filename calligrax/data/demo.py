@@ -216,9 +216,21 @@ def expert_pen_down(demo: Demo) -> np.ndarray:
             "pen-down flags (metadata 'expert_pen_down_T'): regenerate it with python -m "
             "calligrax.demos --force, or train with model.pen_head=false"
         )
+    return _flags(demo, "expert_pen_down_T", text)
+
+
+def clock_pen_down(demo: Demo) -> np.ndarray:
+    """The pen flag the stroke clock counts per step, (T,) bool: in a DAgger recording the
+    policy's own press decisions (metadata "clock_pen_down_T"; the clock as the policy held it
+    online), else the expert's (`expert_pen_down`)."""
+    text = demo.extra.get("clock_pen_down_T")
+    return expert_pen_down(demo) if text is None else _flags(demo, "clock_pen_down_T", text)
+
+
+def _flags(demo: Demo, key: str, text: str) -> np.ndarray:
     if len(text) != demo.steps or set(text) - {"0", "1"}:
         raise RecordingError(
-            f"metadata 'expert_pen_down_T' has {len(text)} characters: expected {demo.steps}"
+            f"metadata '{key}' has {len(text)} characters: expected {demo.steps}"
             " characters, each 0 or 1"
         )
     return np.frombuffer(text.encode(), np.uint8) == ord("1")

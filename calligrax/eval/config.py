@@ -62,9 +62,10 @@ class EvalConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ConfigError(f"EvalConfig.{name}={value!r}: must be an integer >= {low}")
-        if self.first_seed + self.seeds > 2**31:
+        if self.first_seed + self.seeds > perturb.EVAL_SEED_LIMIT:
             raise ConfigError(
-                f"seeds {self.first_seed}..{self.first_seed + self.seeds - 1} exceed 2^31 - 1"
+                f"seeds {self.first_seed}..{self.first_seed + self.seeds - 1}: evaluation's "
+                f"seeds stay below {perturb.EVAL_SEED_LIMIT} (training rollouts use those above)"
             )
         if self.batch is not None and self.batch < 1:
             raise ConfigError(f"EvalConfig.batch={self.batch}: must be >= 1 (or None: no cap)")

@@ -119,12 +119,53 @@ class OptimConfig:
 
 
 @dataclass(frozen=True)
+class DaggerConfig:
+    """DAgger rounds at the end of training (`calligrax.train.dagger`, docs/decisions.md#dagger).
+
+    Attributes:
+      rounds: rounds of (roll out the policy, label its states with the expert, train on);
+        0: plain behaviour cloning.
+      episodes: episodes per character per round.
+      steps_per_round: optimizer updates after each round's rollouts (part of `steps`).
+      beta: per control step, the chance that the expert's command is executed instead of the
+        policy's (beta-mixing); 0: the policy alone.
+      lighting_scale, pose_scale: the rollouts' perturbation, as evaluation's.
+    """
+
+    rounds: int = 0
+    episodes: int = 16
+    steps_per_round: int = 1400
+    beta: float = 0.0
+    lighting_scale: float = 1.0
+    pose_scale: float = 1.0
+
+    def __post_init__(self):
+        for name in ("rounds",):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 0")
+        for name in ("episodes", "steps_per_round"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 1")
+        if self.rounds > 99 or self.episodes > 1000:
+            raise ConfigError(
+                f"dagger.rounds={self.rounds}, dagger.episodes={self.episodes}: at most 99 "
+                "rounds of 1000 episodes (their seeds, calligrax.train.dagger.dagger_seed)"
+            )
+        if not 0 <= self.beta <= 1:
+            raise ConfigError(f"dagger.beta={self.beta}: must be in [0, 1]")
+        for name in ("lighting_scale", "pose_scale"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 0")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run depends on (written into its folder and every checkpoint).
 
     Attributes:
-      data, model, loss, augment, optim: the sections.
-      steps: optimizer updates in all (the cosine schedule spans them).
+      data, model, loss, augment, optim, dagger: the sections.
+      steps: optimizer updates in all, DAgger rounds included (the cosine schedule spans
+        them; the last `dagger.rounds * dagger.steps_per_round` come after rollouts).
       batch_size: windows per update.
       log_every: steps per line of metrics.jsonl (means over those steps).
       ckpt_every: steps between checkpoints (one is also written at the end).
@@ -139,6 +180,7 @@ class TrainConfig:
     loss: policy_loss.LossConfig = field(default_factory=policy_loss.LossConfig)
     augment: policy_augment.AugmentConfig = field(default_factory=policy_augment.AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    dagger: DaggerConfig = field(default_factory=DaggerConfig)
     steps: int = 5600  # docs/decisions.md#steps-5600
     batch_size: int = 16
     log_every: int = 25
@@ -152,6 +194,12 @@ class TrainConfig:
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "eval_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}={getattr(self, name)}: must be >= 1")
+        if self.steps - self.dagger.rounds * self.dagger.steps_per_round < 1:
+            raise ConfigError(
+                f"steps={self.steps} leaves no updates before the DAgger rounds "
+                f"({self.dagger.rounds} x dagger.steps_per_round={self.dagger.steps_per_round})"
+                ": raise steps or lower the rounds"
+            )
         if self.keep_checkpoints < 0:
             raise ConfigError(f"keep_checkpoints={self.keep_checkpoints}: must be >= 0 (0 = all)")
         if not self.name or any(c in self.name for c in "/\\\0") or self.name.startswith("."):

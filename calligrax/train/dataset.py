@@ -215,12 +215,13 @@ def build_dataset(
                 if cfg.model.pen_head
                 else np.zeros(demo.steps, bool)
             )
+            clock_flags = data_demo.clock_pen_down(demo) if cfg.model.pen_head else pens[-1]
         except RecordingError as e:
             raise ConfigError(f"{where}: {e}") from None
         steps = np.arange(demo.steps)
         if guided:
             # The stroke clock as the planner will hold it at each step (calligrax.policy.strokes).
-            clock_T = strokes.count_strokes(pens[-1])
+            clock_T = strokes.count_strokes(clock_flags)
             clocks.append(clock_T)
             guide_ids.append(clock_T.index)
             times.append(strokes.clock_steps(clock_T, steps) / control_hz)
@@ -291,15 +292,18 @@ def build_dataset(
     )
 
 
-def load_dataset(cfg: TrainConfig, norm: normalize.Normalization | None = None, progress=True):
-    """Reads (generating first when missing) the demonstrations of `cfg.data` -> `Dataset`."""
+def load_dataset(
+    cfg: TrainConfig, norm: normalize.Normalization | None = None, progress=True, extra=()
+):
+    """Reads (generating first when missing) the demonstrations of `cfg.data` -> `Dataset`;
+    `extra` (character, index, demo) recordings (DAgger's) join them for training."""
     ensure_demos(cfg.data, progress)
     paths = demo_paths(cfg.data)
     bar = tqdm(paths, desc="reading demonstrations", unit="demo", disable=not progress, leave=False)
     demos = [(c, i, folders.read_checked(p)) for c, i, p in bar]
     for (_, _, demo), (_, _, path) in zip(demos, paths):
         check_noise(cfg.data, path, demo)
-    return build_dataset(demos, cfg, norm)
+    return build_dataset([*demos, *extra], cfg, norm)
 
 
 def gather_batch(data: DeviceData, t_B: jax.Array, window: int, ahead: float = 0.0) -> Batch:

@@ -133,10 +133,60 @@ def train_or_resume(cfg: TrainConfig, run_dir: str | Path, progress: bool = True
     except CalligraxError:
         resume = None
     if resume is not None:
-        run(cfg, resume=resume, progress=progress)
+        train_all(cfg, resume=resume, progress=progress)
     else:
-        run(cfg, run_dir, overwrite=run_dir.exists(), progress=progress)
+        train_all(cfg, run_dir, overwrite=run_dir.exists(), progress=progress)
     return True
+
+
+def train_all(
+    cfg: TrainConfig,
+    run_dir: str | Path | None = None,
+    resume: str | Path | None = None,
+    overwrite: bool = False,
+    stop_at: int | None = None,
+    progress: bool = True,
+    engine=None,
+) -> RunResult:
+    """`run` up to the DAgger rounds, then each round of `cfg.dagger` (`calligrax.train.dagger`):
+    its rollouts unless complete, then its updates on the grown dataset, resuming the run.
+    Arguments as `run`'s, and the rollouts' engine (default `dagger.make_engine()`); without
+    rounds it is `run`."""
+    from calligrax.train import dagger  # noqa: PLC0415  (the engine only where rounds run)
+
+    rounds, per_round = cfg.dagger.rounds, cfg.dagger.steps_per_round
+    if not rounds:
+        return run(cfg, run_dir, resume, overwrite, stop_at, progress)
+    base = cfg.steps - rounds * per_round
+    limit = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    result = None
+    if resume is None or checkpoint.load_checkpoint(resume).step < base:
+        result = run(cfg, run_dir, resume, overwrite, min(base, limit), progress)
+        run_dir = result.run_dir
+    else:
+        run_dir = checkpoint.resolve(resume).parent
+    engine = None
+    for r in range(1, rounds + 1):
+        end = base + r * per_round
+        if limit <= end - per_round:
+            break
+        ckpt = checkpoint.load_checkpoint(run_dir)
+        if ckpt.step >= end:
+            continue
+        folder = dagger.round_dir(run_dir, r)
+        if not (folder / dagger.COMPLETE).is_file():
+            engine = engine or dagger.make_engine()
+            dagger.rollout_round(engine, ckpt, cfg, r, folder, progress)
+        extra = [
+            rec for k in range(1, r + 1)
+            for rec in dagger.round_recordings(run_dir, k, cfg.data.characters)
+        ]  # fmt: skip
+        dataset = load_dataset(cfg, ckpt.norm, progress, extra=extra)
+        result = run(cfg, resume=run_dir, stop_at=min(end, limit), progress=progress,
+                     dataset=dataset)  # fmt: skip
+    if result is None:  # every round was done already
+        raise ConfigError(f"{run_dir} is at step {cfg.steps} = steps: nothing left to train")
+    return result
 
 
 def run(
@@ -372,7 +422,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("GPU found and no --config given: training the 'full' config")
             names = ["full"]
         cfg = resolve_config(names, sets)
-    result = run(
+    result = train_all(
         cfg,
         run_dir=args.out,
         resume=args.resume,

@@ -57,6 +57,9 @@ PAPER_STD_3 = (0.005, 0.005, 0.001)  # m
 CAMERA_POS_STD = 0.01  # m
 CAMERA_ROT_STD = np.deg2rad(2.0)  # rad
 TRACKING_NOISE_STD = 0.0002  # rad
+EVAL_SEED_LIMIT = 1_000_000
+"""Evaluation draws its perturbation seeds below this; training's rollouts (DAgger's,
+`calligrax.train.dagger`) draw theirs from here up, so the two never share a seed."""
 """Why this size: while writing the tip moves ||J|| = 1.0 m per rad of joint motion (the
 Frobenius norm of the tip's translation Jacobian over the seven joints; median over 永's
 pen-down steps, 0.97 to 1.07), so 0.0002 rad per joint is 0.2 mm RMS of commanded tip jitter

@@ -1,0 +1,249 @@
+"""DAgger: the policy writes, the expert labels every state it visits, and the policy trains on.
+
+After the first `TrainConfig.steps`, each of `dagger.rounds` rounds (docs/decisions.md#dagger):
+
+1. rolls out the newest checkpoint's policy in the batched engine for `dagger.episodes`
+   perturbed seeds per character (`dagger_seed`: far above evaluation's seeds), with the
+   planner rules of evaluation; where `dagger.beta` > 0 the expert's command is executed
+   instead of the policy's on that share of the steps;
+2. labels every visited state with the expert (`task.feedback`, on the reference of its
+   nominal plan's noise-free replay) and writes each episode as a recording under
+   `<run>/dagger/round<r>/` (the expert's command and pen as the targets, the policy's own
+   press decisions as the flags the stroke clock counts, as it counted them online);
+3. trains `dagger.steps_per_round` more steps on the demonstrations plus every round's
+   recordings so far (the first run's normalization kept).
+
+A round whose recordings are complete is not rolled out again, and training resumes from the
+run's newest checkpoint, so an interrupted run continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+import calligrax
+from calligrax import io
+from calligrax.data import demo as data_demo
+from calligrax.data import folders, recordings
+from calligrax.errors import ConfigError
+from calligrax.policy import planner as policy_planner
+from calligrax.policy import strokes
+from calligrax.task import expert, feedback, glyphs
+from calligrax.train import checkpoint
+from calligrax.train.config import TrainConfig
+from calligrax.world import cell, ink, perturb, scene
+from calligrax.world import engine as world_engine
+
+SEED_BASE = perturb.EVAL_SEED_LIMIT
+"""DAgger's perturbation seeds start where evaluation's end (`dagger_seed`)."""
+INDEX_BASE = 1000
+"""Recording index of round r, episode j: r * INDEX_BASE + j (above any demonstration's)."""
+EPISODE_FACTOR = 1.25
+"""An episode runs this many times the expert's nominal plan, as evaluation's."""
+COMPLETE = "complete.json"
+
+
+def dagger_seed(round_: int, char_index: int, episode: int) -> int:
+    """The perturbation seed of one DAgger episode: distinct per round (< 100), character
+    (< 100) and episode (< 1000), below the demonstrations' (codepoint x 1000 + index, from
+    12 353 000 for the first kana)."""
+    if not (0 <= round_ < 100 and 0 <= char_index < 100 and 0 <= episode < 1000):
+        raise ConfigError(
+            f"DAgger seed of round {round_}, character {char_index}, episode {episode}: "
+            "rounds, characters and episodes must stay below 100, 100 and 1000"
+        )
+    return SEED_BASE + round_ * 100_000 + char_index * 1000 + episode
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Trace:
+    """What a labeled rollout records per step: the expert's label and what the policy did.
+
+    Attributes:
+      label: the expert's command, pen and phase (`feedback.Label`).
+      clock_down: the press decision the policy's stroke clock counts (the executed one).
+    """
+
+    label: feedback.Label
+    clock_down: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LabeledState:
+    """`labeled_planner`'s state (one seed): the policy's, the expert's, the beta draw."""
+
+    policy: policy_planner.PlannerState
+    expert: feedback.PlannerState
+    key: jax.Array
+    beta: jax.Array
+    trace: Trace
+
+
+def labeled_planner(policy):
+    """An engine planner that executes the policy's command (or, with probability beta per
+    step, the expert's) and traces the expert's label of every state."""
+
+    def planner(state: LabeledState, obs):
+        target, ps = policy(state.policy, obs)
+        _, es = feedback.planner(state.expert, obs)
+        label = es.trace
+        expert_drives = jax.random.uniform(jax.random.fold_in(state.key, obs.step)) < state.beta
+        sent = jnp.where(expert_drives, label.pose_7, target)
+        down = jnp.where(expert_drives, label.down, ps.pen_down)
+        ps = dataclasses.replace(ps, pen_down=down)
+        trace = Trace(label, down)
+        return sent, dataclasses.replace(state, policy=ps, expert=es, trace=trace)
+
+    return planner
+
+
+def reference(engine: world_engine.Engine, char: str, box: glyphs.WritingBox):
+    """The expert's nominal plan of `char` and its noise-free replay (`feedback.Reference`)."""
+    model = engine.model
+    plan = expert.plan(
+        glyphs.load_glyph(char), box, start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model)
+    )
+    pert = engine.perturbations([0], 0.0, 0.0)
+    pert = dataclasses.replace(pert, tracking_noise_std=np.zeros(1, np.float32))
+    replay = engine.rollout(
+        world_engine.expert_planner, world_engine.expert_state([plan]), pert, plan.num_steps
+    )
+    ref = feedback.Reference(
+        pose_Tx7=jnp.asarray(plan.pose_Tx7, jnp.float32),
+        down_T=jnp.asarray(plan.pen_down_T),
+        tip_Tx3=jnp.asarray(replay.pose_BxTx7[0, :, :3]),
+        press=jnp.float32(plan.style.press_depth),
+        last=jnp.int32(plan.num_steps - 1),
+    )
+    return plan, ref
+
+
+def rollout_round(
+    engine: world_engine.Engine,
+    ckpt: checkpoint.Checkpoint,
+    cfg: TrainConfig,
+    round_: int,
+    out: Path,
+    progress: bool = True,
+) -> list[Path]:
+    """Rolls out `ckpt`'s policy for one round, labels it, and writes the recordings to `out`
+    (`<codepoint>_<index>.mcap`, then `complete.json`). Returns their paths."""
+    dcfg = cfg.dagger
+    model_cfg = ckpt.config.model
+    chars = cfg.data.characters
+    box = glyphs.WritingBox()
+    paper_xy = tuple(
+        float(v) for v in engine.model.body_pos[scene.scene_ids(engine.model).paper_body][:2]
+    )
+    policy = policy_planner.make_planner(ckpt.params, model_cfg, ckpt.norm, engine.cfg.control_hz)
+    planner = labeled_planner(policy)
+    slots = strokes.guide_slots(chars, model_cfg.stroke_guide)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    bar = tqdm(total=len(chars) * dcfg.episodes, desc=f"dagger round {round_}", unit="episode",
+               disable=not progress)  # fmt: skip
+    for ci, char in enumerate(chars):
+        plan, ref = reference(engine, char, box)
+        n = dcfg.episodes
+        seeds = np.asarray([dagger_seed(round_, ci, j) for j in range(n)], np.int64)
+        pert = engine.perturbations(seeds, dcfg.lighting_scale, dcfg.pose_scale)
+        stacks = policy_planner.guide_stack(model_cfg, char, slots)
+        ps = policy_planner.initial_state(
+            model_cfg, *(np.broadcast_to(a, (n, *a.shape)) for a in stacks)
+        )
+        refs = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), ref)
+        start = np.broadcast_to(plan.pose_Tx7[0], (n, 7))
+        es = feedback.initial_state(
+            refs, jax.random.split(jax.random.key(0), n), start, feedback.NoiseConfig(),
+            engine.cfg.control_hz,
+        )  # fmt: skip
+        beta_key = jax.random.fold_in(jax.random.key(cfg.seed), round_ * 1000 + ci)
+        state = LabeledState(
+            policy=ps, expert=es, key=jax.random.split(beta_key, n),
+            beta=jnp.full(n, dcfg.beta, jnp.float32),
+            trace=Trace(es.trace, jnp.zeros(n, bool)),
+        )  # fmt: skip
+        T = int(np.ceil(EPISODE_FACTOR * plan.num_steps))
+        t0 = time.perf_counter()
+        result = engine.rollout(planner, state, pert, T)
+        for j in range(n):
+            path = data_demo.demo_path(out, char, round_ * INDEX_BASE + j)
+            recordings.write_demo(path, _recording(result, j, char, int(seeds[j]), plan, dcfg,
+                                                   round_, box, paper_xy, engine, t0))  # fmt: skip
+            paths.append(path)
+            bar.update(1)
+    bar.close()
+    io.write_json(out / COMPLETE, {"round": round_, "recordings": [p.name for p in paths]})
+    return paths
+
+
+def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine, t0):
+    """One labeled episode as a `data_demo.Demo` (row k's targets: the label of step k - 1)."""
+    command = result.trace.label.pose_7[j].astype(np.float64)
+    command[0] = plan.pose_Tx7[0]
+    down = result.trace.label.down[j].copy()
+    clock = result.trace.clock_down[j].copy()
+    down[0] = clock[0] = False
+    canvas = ink.box_image(
+        result.canvas_BxHxW[j], box.center_xy, box.size, paper_xy, engine.cfg.ink
+    )
+
+    def flags(a):
+        return "".join("1" if d else "0" for d in a)
+
+    return data_demo.Demo(
+        char=char,
+        style_seed=-1,
+        perturbation_seed=seed,
+        lighting_scale=dcfg.lighting_scale,
+        pose_scale=dcfg.pose_scale,
+        control_hz=engine.cfg.control_hz,
+        pose_Tx7=result.pose_BxTx7[j].astype(np.float32),
+        image_TxHxWx3=result.image_BxTxHxWx3[j],
+        qpos_Tx7=result.qpos_BxTx7[j].astype(np.float32),
+        compression_T=result.compression_BxT[j].astype(np.float32),
+        canvas_HxW=canvas,
+        version=calligrax.__version__,
+        extra={
+            "box_center_xy": json.dumps(list(box.center_xy)),
+            "box_size_m": repr(box.size),
+            "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
+            "expert_pen_down_T": flags(down),
+            "clock_pen_down_T": flags(clock),
+            "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),
+            "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
+            "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
+        },
+    )
+
+
+def make_engine() -> world_engine.Engine:
+    """The engine of the rollouts: the scene, recording the camera frames."""
+    return world_engine.Engine(scene.load_model(), world_engine.RolloutConfig())
+
+
+def round_dir(run_dir: Path, round_: int) -> Path:
+    return Path(run_dir) / "dagger" / f"round{round_}"
+
+
+def round_recordings(run_dir: Path, round_: int, chars: str) -> list[tuple[str, int, object]]:
+    """(character, index, demo) of a complete round's recordings, read and checked."""
+    folder = round_dir(run_dir, round_)
+    meta = json.loads((folder / COMPLETE).read_text())
+    out = []
+    for name in meta["recordings"]:
+        demo = folders.read_checked(folder / name)
+        if demo.char not in chars:
+            raise ConfigError(f"{folder / name}: holds {demo.char!r}, not one of {chars!r}")
+        out.append((demo.char, int(name.split("_")[1].split(".")[0]), demo))
+    return out

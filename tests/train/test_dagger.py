@@ -1,0 +1,127 @@
+"""DAgger (`train.dagger`): the labeled planner, disjoint seeds, and rounds that resume exactly."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from tiny_train import tiny_config
+
+from calligrax.data import demo as data_demo
+from calligrax.errors import ConfigError
+from calligrax.eval.config import EvalConfig
+from calligrax.task import feedback
+from calligrax.train import checkpoint, dagger
+from calligrax.train import run as train_run
+from calligrax.train.config import DaggerConfig, apply_overrides
+from calligrax.world import engine as world_engine
+from calligrax.world import perturb, render, scene
+
+
+def test_training_rollouts_never_use_an_evaluation_seed():
+    seeds = {dagger.dagger_seed(r, c, j) for r in range(1, 4) for c in range(5) for j in (0, 999)}
+    assert len(seeds) == 30
+    assert min(seeds) >= perturb.EVAL_SEED_LIMIT
+    # The demonstrations' seeds (codepoint x 1000 + index) lie above every DAgger seed.
+    assert dagger.dagger_seed(99, 99, 999) < 0x3041 * 1000
+    with pytest.raises(ConfigError, match=r"evaluation's seeds stay below 1000000"):
+        EvalConfig(seeds=64, first_seed=perturb.EVAL_SEED_LIMIT - 10)
+    with pytest.raises(ConfigError, match=r"must stay below 100, 100 and 1000"):
+        dagger.dagger_seed(1, 0, 1000)
+    with pytest.raises(ConfigError, match=r"at most 99 rounds of 1000 episodes"):
+        DaggerConfig(rounds=100)
+    with pytest.raises(ConfigError, match=r"leaves no updates before the DAgger rounds"):
+        apply_overrides(tiny_config("x"), "dagger.rounds=2", "dagger.steps_per_round=3")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _PolicyState:
+    pen_down: jax.Array
+
+
+class _Obs:
+    def __init__(self, pose_7, step):
+        self.pose_7, self.compression, self.step = pose_7, jnp.float32(0.0), step
+
+
+def _labeled(beta):
+    """One step of the labeled planner around a policy that always sends the same pose."""
+    T = 10
+    pose = np.tile(np.array([0.4, 0.0, 0.02, 1, 0, 0, 0], np.float32), (T, 1))
+    pose[:, 0] += 0.001 * np.arange(T)
+    ref = feedback.Reference(
+        jnp.asarray(pose), jnp.zeros(T, bool), jnp.asarray(pose[:, :3]), jnp.float32(0.0015),
+        jnp.int32(T - 1),
+    )  # fmt: skip
+    refs = jax.tree.map(lambda x: x[None], ref)
+    es = jax.tree.map(
+        lambda x: x[0],
+        feedback.initial_state(
+            refs, jax.random.key(1)[None], pose[:1], feedback.NoiseConfig(), 20.0
+        ),
+    )
+    policy_target = jnp.asarray([0.3, 0.1, 0.05, 1, 0, 0, 0], jnp.float32)
+
+    def policy(state, obs):
+        return policy_target, _PolicyState(jnp.bool_(True))
+
+    state = dagger.LabeledState(
+        policy=_PolicyState(jnp.bool_(False)), expert=es, key=jax.random.key(2),
+        beta=jnp.float32(beta), trace=dagger.Trace(es.trace, jnp.bool_(False)),
+    )  # fmt: skip
+    planner = dagger.labeled_planner(policy)
+    obs = _Obs(jnp.asarray(pose[0]), jnp.int32(0))
+    sent, new = jax.jit(lambda st, p, k: planner(st, _Obs(p, k)))(state, obs.pose_7, obs.step)
+    return np.asarray(sent), new, np.asarray(policy_target), pose
+
+
+def test_the_policy_drives_and_the_expert_labels():
+    sent, new, target, pose = _labeled(0.0)
+    np.testing.assert_array_equal(sent, target)
+    np.testing.assert_allclose(np.asarray(new.trace.label.pose_7), pose[1], atol=1e-6)
+    assert bool(new.trace.clock_down) and bool(new.policy.pen_down)  # the policy's press
+    sent, new, _, pose = _labeled(1.0)  # beta = 1: the expert drives, its pen is counted
+    np.testing.assert_allclose(sent, pose[1], atol=1e-6)
+    assert not bool(new.trace.clock_down) and not bool(new.policy.pen_down)
+
+
+@pytest.mark.slow
+def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
+    cfg = apply_overrides(
+        tiny_config(demos_dir), "steps=9", "dagger.rounds=1", "dagger.episodes=2",
+        "dagger.steps_per_round=3", "ckpt_every=100", "keep_checkpoints=0",
+    )  # fmt: skip
+    engine = world_engine.Engine(
+        scene.load_model(),
+        world_engine.RolloutConfig(render=render.RenderConfig(16, 16, shadows=False)),
+    )
+    straight = train_run.train_all(cfg, tmp_path / "a", progress=False, engine=engine)
+    round1 = dagger.round_dir(straight.run_dir, 1)
+    meta = json.loads((round1 / dagger.COMPLETE).read_text())
+    assert meta["recordings"] == ["04e00_1000.mcap", "04e00_1001.mcap", "04eba_1000.mcap",
+                                  "04eba_1001.mcap"]  # fmt: skip
+    recs = dagger.round_recordings(straight.run_dir, 1, cfg.data.characters)
+    demo = recs[0][2]
+    assert json.loads(demo.extra["dagger"])["seed"] >= perturb.EVAL_SEED_LIMIT
+    assert demo.steps == int(
+        np.ceil(1.25 * dagger.reference(engine, "一", dagger.glyphs.WritingBox())[0].num_steps)
+    )
+    label, flags = data_demo.expert_command(demo), data_demo.clock_pen_down(demo)
+    assert label.shape == (demo.steps, 7) and flags.shape == (demo.steps,)
+    assert straight.step == 9 and straight.report is not None
+
+    # Stopped inside the round's updates, then resumed: the same weights, the rollouts kept.
+    part = train_run.train_all(cfg, tmp_path / "b", stop_at=7, progress=False, engine=engine)
+    assert part.step == 7
+    mtime = (dagger.round_dir(part.run_dir, 1) / dagger.COMPLETE).stat().st_mtime
+    done = train_run.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
+    assert done.step == 9
+    assert (dagger.round_dir(part.run_dir, 1) / dagger.COMPLETE).stat().st_mtime == mtime
+    a = checkpoint.load_checkpoint(straight.run_dir).params
+    b = checkpoint.load_checkpoint(done.run_dir).params
+    jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a, b)
