@@ -48,7 +48,7 @@ from tqdm.auto import tqdm
 import calligrax
 from calligrax import cli, io
 from calligrax.errors import CalligraxError, ConfigError
-from calligrax.train import checkpoint
+from calligrax.train import checkpoint, dagger
 from calligrax.train.config import (
     TrainConfig,
     apply_overrides,
@@ -152,8 +152,6 @@ def train_all(
     its rollouts unless complete, then its updates on the grown dataset, resuming the run.
     Arguments as `run`'s, and the rollouts' engine (default `dagger.make_engine()`); without
     rounds it is `run`."""
-    from calligrax.train import dagger  # noqa: PLC0415  (the engine only where rounds run)
-
     rounds, per_round = cfg.dagger.rounds, cfg.dagger.steps_per_round
     if not rounds:
         return run(cfg, run_dir, resume, overwrite, stop_at, progress)
