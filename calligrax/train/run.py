@@ -163,7 +163,6 @@ def train_all(
         run_dir = result.run_dir
     else:
         run_dir = checkpoint.resolve(resume).parent
-    engine = None
     for r in range(1, rounds + 1):
         end = base + r * per_round
         if limit <= end - per_round:
