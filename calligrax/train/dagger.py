@@ -36,7 +36,7 @@ from calligrax.data import folders, recordings
 from calligrax.errors import ConfigError
 from calligrax.policy import planner as policy_planner
 from calligrax.policy import strokes
-from calligrax.task import expert, feedback, glyphs
+from calligrax.task import expert, feedback, glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.train.config import TrainConfig
 from calligrax.world import cell, ink, perturb, scene
@@ -137,7 +137,8 @@ def rollout_round(
     progress: bool = True,
 ) -> list[Path]:
     """Rolls out `ckpt`'s policy for one round, labels it, and writes the recordings to `out`
-    (`<codepoint>_<index>.mcap`, then `complete.json`). Returns their paths."""
+    (`<codepoint>_<index>.mcap`, then `complete.json` with the policy's completion per
+    character, `task.metrics`). Returns their paths."""
     dcfg = cfg.dagger
     model_cfg = ckpt.config.model
     chars = cfg.data.characters
@@ -150,6 +151,7 @@ def rollout_round(
     slots = strokes.guide_slots(chars, model_cfg.stroke_guide)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
+    completed: dict[str, str] = {}
     bar = tqdm(total=len(chars) * dcfg.episodes, desc=f"dagger round {round_}", unit="episode",
                disable=not progress)  # fmt: skip
     for ci, char in enumerate(chars):
@@ -176,14 +178,25 @@ def rollout_round(
         T = int(np.ceil(EPISODE_FACTOR * plan.num_steps))
         t0 = time.perf_counter()
         result = engine.rollout(planner, state, pert, T)
+        done = 0
         for j in range(n):
             path = data_demo.demo_path(out, char, round_ * INDEX_BASE + j)
-            recordings.write_demo(path, _recording(result, j, char, int(seeds[j]), plan, dcfg,
-                                                   round_, box, paper_xy, engine, t0))  # fmt: skip
+            demo = _recording(result, j, char, int(seeds[j]), plan, dcfg, round_, box, paper_xy,
+                              engine, t0)  # fmt: skip
+            recordings.write_demo(path, demo)
+            done += metrics.score_canvas(demo.canvas_HxW, glyphs.load_glyph(char),
+                                         box.size)["completion"]  # fmt: skip
             paths.append(path)
             bar.update(1)
+        completed[char] = f"{done}/{n}"
     bar.close()
-    io.write_json(out / COMPLETE, {"round": round_, "recordings": [p.name for p in paths]})
+    io.write_json(
+        out / COMPLETE,
+        {"round": round_, "completed": completed, "recordings": [p.name for p in paths]},
+    )
+    if progress:
+        print(f"dagger round {round_}: the policy completed " + ", ".join(
+            f"{c} {v}" for c, v in completed.items()))  # fmt: skip
     return paths
 
 

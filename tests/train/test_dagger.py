@@ -105,6 +105,7 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
     meta = json.loads((round1 / dagger.COMPLETE).read_text())
     assert meta["recordings"] == ["04e00_1000.mcap", "04e00_1001.mcap", "04eba_1000.mcap",
                                   "04eba_1001.mcap"]  # fmt: skip
+    assert set(meta["completed"]) == {"一", "人"} and meta["completed"]["一"].endswith("/2")
     recs = dagger.round_recordings(straight.run_dir, 1, cfg.data.characters)
     demo = recs[0][2]
     assert json.loads(demo.extra["dagger"])["seed"] >= perturb.EVAL_SEED_LIMIT
