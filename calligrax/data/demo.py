@@ -227,6 +227,12 @@ def clock_pen_down(demo: Demo) -> np.ndarray:
     return expert_pen_down(demo) if text is None else _flags(demo, "clock_pen_down_T", text)
 
 
+def flags_text(flags_T) -> str:
+    """Per-step bool flags as the metadata string `expert_pen_down` and `clock_pen_down` read
+    ("0" and "1" per step)."""
+    return "".join("1" if f else "0" for f in flags_T)
+
+
 def _flags(demo: Demo, key: str, text: str) -> np.ndarray:
     if len(text) != demo.steps or set(text) - {"0", "1"}:
         raise RecordingError(

@@ -118,8 +118,6 @@ def generate(
             )
             for i, _ in batch
         ]
-        t_max = max(p.num_steps for p in plans)
-        state = world_engine.expert_state(plans)
         seeds = np.asarray([style_seed(c, i) for i, _ in batch], np.int32)
         pert = engine.perturbations(seeds, 0.0, 0.0)
         t0 = time.perf_counter()
@@ -127,8 +125,9 @@ def generate(
             result, labels = dart_rollout(engine, plans, seeds, pert, noise, progress)
         else:
             result = engine.rollout(
-                world_engine.expert_planner, state, pert, t_max, progress=progress
-            )
+                world_engine.expert_planner, world_engine.expert_state(plans), pert,
+                max(p.num_steps for p in plans), progress=progress,
+            )  # fmt: skip
             labels = [(command_Tx7(result, b, p), p.pen_down_T) for b, p in enumerate(plans)]
         for b, ((i, path), plan) in enumerate(zip(batch, plans)):
             command, pen_down = labels[b]
@@ -154,7 +153,7 @@ def generate(
                     "box_size_m": repr(box.size),
                     "style": json.dumps({k: v for k, v in vars(plan.style).items() if k != "seed"}),
                     "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
-                    "expert_pen_down_T": "".join("1" if d else "0" for d in pen_down),
+                    "expert_pen_down_T": data_demo.flags_text(pen_down),
                     "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
                     **noise_meta(noise),
                 },
@@ -174,31 +173,37 @@ def command_Tx7(result: world_engine.Rollout, b: int, plan: expert.Plan) -> np.n
     return out
 
 
-def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progress: bool):
-    """DART episodes of `plans`: the rollout and, per plan, (command_Tx7, pen_down_T), the
-    expert's labels aligned as `command_Tx7`'s, cut where it sends the plan's last command."""
-    t_max = max(p.num_steps for p in plans)
-    t_long = int(np.ceil(DART_LENGTH * t_max))
+def references(engine, plans, pert, length: int, progress: bool = False) -> feedback.Reference:
+    """The plans' noise-free replay under `pert` without its tracking noise, as the feedback
+    expert's references (leading axis B), padded to `length` steps."""
     quiet = dataclasses.replace(
         pert, tracking_noise_std=np.zeros_like(np.asarray(pert.tracking_noise_std))
     )
+    t_max = max(p.num_steps for p in plans)
     replay = engine.rollout(
         world_engine.expert_planner, world_engine.expert_state(plans), quiet, t_max,
         progress=progress,
     )  # fmt: skip
-    refs = feedback.Reference(
-        pose_Tx7=jnp.asarray(world_engine.pad_plans([p.pose_Tx7 for p in plans], t_long)),
+    return feedback.Reference(
+        pose_Tx7=jnp.asarray(world_engine.pad_plans([p.pose_Tx7 for p in plans], length)),
         down_T=jnp.asarray(
-            world_engine.pad_plans([p.pen_down_T[:, None] for p in plans], t_long)[..., 0] > 0
+            world_engine.pad_plans([p.pen_down_T[:, None] for p in plans], length)[..., 0] > 0
         ),
         tip_Tx3=jnp.asarray(
             world_engine.pad_plans(
-                [replay.pose_BxTx7[b, : p.num_steps, :3] for b, p in enumerate(plans)], t_long
+                [replay.pose_BxTx7[b, : p.num_steps, :3] for b, p in enumerate(plans)], length
             )
         ),
         press=jnp.asarray([p.style.press_depth for p in plans], jnp.float32),
         last=jnp.asarray([p.num_steps - 1 for p in plans], jnp.int32),
     )
+
+
+def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progress: bool):
+    """DART episodes of `plans`: the rollout and, per plan, (command_Tx7, pen_down_T), the
+    expert's labels aligned as `command_Tx7`'s, cut where it sends the plan's last command."""
+    t_long = int(np.ceil(DART_LENGTH * max(p.num_steps for p in plans)))
+    refs = references(engine, plans, pert, t_long, progress)
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(DART_KEY), s))(jnp.asarray(seeds))
     start = np.stack([p.pose_Tx7[0] for p in plans])
     state = feedback.initial_state(refs, keys, start, noise, engine.cfg.control_hz)

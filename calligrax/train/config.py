@@ -140,9 +140,8 @@ class DaggerConfig:
     pose_scale: float = 1.0
 
     def __post_init__(self):
-        for name in ("rounds",):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 0")
+        if self.rounds < 0:
+            raise ConfigError(f"dagger.rounds={self.rounds}: must be >= 0")
         for name in ("episodes", "steps_per_round"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 1")

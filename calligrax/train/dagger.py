@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 import calligrax
 from calligrax import io
 from calligrax.data import demo as data_demo
-from calligrax.data import folders, recordings
+from calligrax.data import folders, generate, recordings
 from calligrax.errors import ConfigError
 from calligrax.policy import planner as policy_planner
 from calligrax.policy import strokes
@@ -113,18 +113,8 @@ def reference(engine: world_engine.Engine, char: str, box: glyphs.WritingBox):
     plan = expert.plan(
         glyphs.load_glyph(char), box, start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model)
     )
-    pert = engine.perturbations([0], 0.0, 0.0)
-    pert = dataclasses.replace(pert, tracking_noise_std=np.zeros(1, np.float32))
-    replay = engine.rollout(
-        world_engine.expert_planner, world_engine.expert_state([plan]), pert, plan.num_steps
-    )
-    ref = feedback.Reference(
-        pose_Tx7=jnp.asarray(plan.pose_Tx7, jnp.float32),
-        down_T=jnp.asarray(plan.pen_down_T),
-        tip_Tx3=jnp.asarray(replay.pose_BxTx7[0, :, :3]),
-        press=jnp.float32(plan.style.press_depth),
-        last=jnp.int32(plan.num_steps - 1),
-    )
+    refs = generate.references(engine, [plan], engine.perturbations([0], 0.0, 0.0), plan.num_steps)
+    ref = jax.tree.map(lambda x: x[0], refs)
     return plan, ref
 
 
@@ -155,6 +145,7 @@ def rollout_round(
     bar = tqdm(total=len(chars) * dcfg.episodes, desc=f"dagger round {round_}", unit="episode",
                disable=not progress)  # fmt: skip
     for ci, char in enumerate(chars):
+        glyph = glyphs.load_glyph(char)
         plan, ref = reference(engine, char, box)
         n = dcfg.episodes
         seeds = np.asarray([dagger_seed(round_, ci, j) for j in range(n)], np.int64)
@@ -184,8 +175,7 @@ def rollout_round(
             demo = _recording(result, j, char, int(seeds[j]), plan, dcfg, round_, box, paper_xy,
                               engine, t0)  # fmt: skip
             recordings.write_demo(path, demo)
-            done += metrics.score_canvas(demo.canvas_HxW, glyphs.load_glyph(char),
-                                         box.size)["completion"]  # fmt: skip
+            done += metrics.score_canvas(demo.canvas_HxW, glyph, box.size)["completion"]
             paths.append(path)
             bar.update(1)
         completed[char] = f"{done}/{n}"
@@ -211,9 +201,6 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
         result.canvas_BxHxW[j], box.center_xy, box.size, paper_xy, engine.cfg.ink
     )
 
-    def flags(a):
-        return "".join("1" if d else "0" for d in a)
-
     return data_demo.Demo(
         char=char,
         style_seed=-1,
@@ -231,8 +218,8 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
             "box_center_xy": json.dumps(list(box.center_xy)),
             "box_size_m": repr(box.size),
             "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
-            "expert_pen_down_T": flags(down),
-            "clock_pen_down_T": flags(clock),
+            "expert_pen_down_T": data_demo.flags_text(down),
+            "clock_pen_down_T": data_demo.flags_text(clock),
             "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),
             "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
             "rollout_seconds": f"{time.perf_counter() - t0:.2f}",

@@ -292,18 +292,21 @@ def build_dataset(
     )
 
 
-def load_dataset(
-    cfg: TrainConfig, norm: normalize.Normalization | None = None, progress=True, extra=()
-):
-    """Reads (generating first when missing) the demonstrations of `cfg.data` -> `Dataset`;
-    `extra` (character, index, demo) recordings (DAgger's) join them for training."""
+def read_demos(cfg: TrainConfig, progress=True) -> list[tuple[str, int, data_demo.Demo]]:
+    """Reads (generating first when missing) and checks the demonstrations of `cfg.data`:
+    (character, index, demo) triples."""
     ensure_demos(cfg.data, progress)
     paths = demo_paths(cfg.data)
     bar = tqdm(paths, desc="reading demonstrations", unit="demo", disable=not progress, leave=False)
     demos = [(c, i, folders.read_checked(p)) for c, i, p in bar]
     for (_, _, demo), (_, _, path) in zip(demos, paths):
         check_noise(cfg.data, path, demo)
-    return build_dataset([*demos, *extra], cfg, norm)
+    return demos
+
+
+def load_dataset(cfg: TrainConfig, norm: normalize.Normalization | None = None, progress=True):
+    """The demonstrations of `cfg.data` (`read_demos`) -> `Dataset`."""
+    return build_dataset(read_demos(cfg, progress), cfg, norm)
 
 
 def gather_batch(data: DeviceData, t_B: jax.Array, window: int, ahead: float = 0.0) -> Batch:

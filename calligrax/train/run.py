@@ -57,7 +57,7 @@ from calligrax.train.config import (
     config_to_dict,
     resolve_config,
 )
-from calligrax.train.dataset import Dataset, load_dataset
+from calligrax.train.dataset import Dataset, build_dataset, load_dataset, read_demos
 from calligrax.train.offline import Evaluator, offline_report, report_markdown
 from calligrax.train.step import LOSS_TERMS, TrainState, TrainStep, check_finite, init_state
 from calligrax.viz import plots
@@ -163,6 +163,7 @@ def train_all(
         run_dir = result.run_dir
     else:
         run_dir = checkpoint.resolve(resume).parent
+    demos = None
     for r in range(1, rounds + 1):
         end = base + r * per_round
         if limit <= end - per_round:
@@ -174,11 +175,12 @@ def train_all(
         if not (folder / dagger.COMPLETE).is_file():
             engine = engine or dagger.make_engine()
             dagger.rollout_round(engine, ckpt, cfg, r, folder, progress)
+        demos = demos or read_demos(cfg, progress)  # read once for every round
         extra = [
             rec for k in range(1, r + 1)
             for rec in dagger.round_recordings(run_dir, k, cfg.data.characters)
         ]  # fmt: skip
-        dataset = load_dataset(cfg, ckpt.norm, progress, extra=extra)
+        dataset = build_dataset([*demos, *extra], cfg, ckpt.norm)
         result = run(cfg, resume=run_dir, stop_at=min(end, limit), progress=progress,
                      dataset=dataset)  # fmt: skip
     if result is None:  # every round was done already
