@@ -15,8 +15,10 @@ resumes), unless `--force`.
 With `--noise MM` (and `--holds RATE`) the demonstrations are DART's (docs/decisions.md#dart):
 the expert executes its own label plus a smooth x-y drift of that std and stalls
 (`task.feedback.NoiseConfig`), and what is recorded as the command is its label of the state
-the pen is in (`task.feedback`), not what was executed. A noise-free replay of each plan first
-gives the expert its reference tips. The metadata key "dart_noise" records the noise.
+the pen is in (`task.feedback`), not what was executed. Each execution starts from the arm's
+initial joints perturbed as in evaluation (`--start`, the pose scale; seed = the style seed),
+and a noise-free replay of each plan from home first gives the expert its reference tips. The
+metadata key "dart_noise" records the noise.
 
     python -m calligrax.demos --noise 2 --holds 0.02 --out data/demos_dart
 """
@@ -201,13 +203,18 @@ def references(engine, plans, pert, length: int, progress: bool = False) -> feed
 
 def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progress: bool):
     """DART episodes of `plans`: the rollout and, per plan, (command_Tx7, pen_down_T), the
-    expert's labels aligned as `command_Tx7`'s, cut where it sends the plan's last command."""
+    expert's labels aligned as `command_Tx7`'s, cut where it sends the plan's last command.
+    The execution starts from `pert`'s joints plus the seed's initial-joint offset at
+    `noise.start_scale`; the reference replays from `pert`'s own."""
     t_long = int(np.ceil(DART_LENGTH * max(p.num_steps for p in plans)))
     refs = references(engine, plans, pert, t_long, progress)
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(DART_KEY), s))(jnp.asarray(seeds))
     start = np.stack([p.pose_Tx7[0] for p in plans])
     state = feedback.initial_state(refs, keys, start, noise, engine.cfg.control_hz)
-    result = engine.rollout(feedback.planner, state, pert, t_long, progress=progress)
+    scale = noise.start_scale if noise.any else 0.0
+    joints = engine.perturbations(seeds, 0.0, scale, ("initial_joints",)).qpos0_offset_7
+    executed = dataclasses.replace(pert, qpos0_offset_7=jnp.asarray(pert.qpos0_offset_7) + joints)
+    result = engine.rollout(feedback.planner, state, executed, t_long, progress=progress)
     labels = []
     for b, p in enumerate(plans):
         # Row j holds the label of step j - 1; the plan's last command is sent from phase last - 1.
@@ -262,8 +269,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="DART: per-step chance that the execution stalls for "
         f"{feedback.NoiseConfig.hold_steps} steps",
     )  # fmt: skip
+    parser.add_argument(
+        "--start", type=float, default=feedback.NoiseConfig.start_scale, metavar="SCALE",
+        help="DART: the executions start from initial joints perturbed at this pose scale "
+        "(1: evaluation's spread, 0: home)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
-    noise = feedback.NoiseConfig(drift_m=args.noise * 1e-3, hold_rate=args.holds)
+    noise = feedback.NoiseConfig(
+        drift_m=args.noise * 1e-3, hold_rate=args.holds, start_scale=args.start
+    )
     t0 = time.perf_counter()
     paths = generate(args.characters, args.per_character, args.out, args.force, noise=noise)
     size = sum(p.stat().st_size for p in paths)

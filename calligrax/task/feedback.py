@@ -134,12 +134,16 @@ class NoiseConfig:
       drift_time_s: its correlation time, s.
       hold_rate: per control step, the chance that the executed command freezes (a stall).
       hold_steps: how many steps a stall lasts.
+      start_scale: the execution starts from the arm's initial joints perturbed as in
+        evaluation at this pose scale (`world.perturb`, factor `initial_joints`); the
+        reference replay starts from home. Used only where there is drift or stalls.
     """
 
     drift_m: float = 0.0
     drift_time_s: float = 0.5
     hold_rate: float = 0.0
     hold_steps: int = 4
+    start_scale: float = 1.0
 
     def __post_init__(self):
         if not (isinstance(self.drift_m, int | float) and 0 <= self.drift_m <= 0.01):
@@ -150,6 +154,8 @@ class NoiseConfig:
             raise ConfigError(f"--holds {self.hold_rate!r}: must be in [0, 1) per step")
         if not (isinstance(self.hold_steps, int) and self.hold_steps >= 1):
             raise ConfigError(f"NoiseConfig.hold_steps={self.hold_steps!r}: must be an int >= 1")
+        if not (isinstance(self.start_scale, int | float) and 0 <= self.start_scale <= 10):
+            raise ConfigError(f"--start {self.start_scale!r}: must be in [0, 10] (1: evaluation's)")
 
     @property
     def any(self) -> bool:

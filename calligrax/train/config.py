@@ -45,6 +45,8 @@ class DataConfig:
         --noise --holds`, docs/decisions.md#dart): the x-y drift's std, mm, and the per-step
         chance of a stall; 0 and 0: the expert's own execution. The folder's demonstrations
         must have been made with the same (checked when they are read).
+      dart_start: with DART noise, the pose scale of the perturbed initial joints the
+        executions start from (`calligrax.demos --start`; 1: evaluation's spread).
     """
 
     demos: str = "data/demos"
@@ -55,12 +57,15 @@ class DataConfig:
     target: str = "command"
     dart_noise_mm: float = 0.0
     dart_holds: float = 0.0
+    dart_start: float = 1.0
 
     def __post_init__(self):
         if not 0 <= self.dart_noise_mm <= 10:
             raise ConfigError(f"data.dart_noise_mm={self.dart_noise_mm}: must be in [0, 10] mm")
         if not 0 <= self.dart_holds < 1:
             raise ConfigError(f"data.dart_holds={self.dart_holds}: must be in [0, 1) per step")
+        if not 0 <= self.dart_start <= 10:
+            raise ConfigError(f"data.dart_start={self.dart_start}: must be in [0, 10]")
         if self.target not in TARGETS:
             raise ConfigError(f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}")
         if not self.characters or len(set(self.characters)) != len(self.characters):

@@ -137,7 +137,9 @@ def ensure_demos(data: DataConfig, progress: bool = True) -> None:
 
 def dart_noise(data: DataConfig) -> feedback.NoiseConfig:
     """The DART noise the config's demonstrations are made with."""
-    return feedback.NoiseConfig(drift_m=data.dart_noise_mm * 1e-3, hold_rate=data.dart_holds)
+    return feedback.NoiseConfig(
+        drift_m=data.dart_noise_mm * 1e-3, hold_rate=data.dart_holds, start_scale=data.dart_start
+    )
 
 
 def check_noise(data: DataConfig, path: Path, demo: data_demo.Demo) -> None:
@@ -148,7 +150,8 @@ def check_noise(data: DataConfig, path: Path, demo: data_demo.Demo) -> None:
         raise ConfigError(
             f"{path}: made with DART noise {have or 'none'}, but the config asks for "
             f"{want or 'none'} (data.dart_noise_mm={data.dart_noise_mm:g}, "
-            f"data.dart_holds={data.dart_holds:g}): point data.demos at another folder"
+            f"data.dart_holds={data.dart_holds:g}, data.dart_start={data.dart_start:g}): "
+            "point data.demos at another folder"
         )
 
 
