@@ -384,7 +384,8 @@ def available_configs() -> list[str]:
 
 
 def named_config(name: str) -> dict:
-    """The overrides of a named config (or of a .json file path); "description" is dropped."""
+    """The overrides of a named config (or of a .json file path, a run's config.json too);
+    "description" and "parallel" are dropped."""
     path = Path(name) if name.endswith(".json") else CONFIG_DIR / f"{name}.json"
     if not path.is_file():
         raise ConfigError(
@@ -398,6 +399,7 @@ def named_config(name: str) -> dict:
     if not isinstance(d, dict):
         raise ConfigError(f"config {path}: expected a JSON object of overrides")
     d.pop("description", None)
+    d.pop("parallel", None)  # a run's config.json: the devices it ran on, not a setting
     return d
 
 

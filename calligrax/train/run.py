@@ -31,6 +31,7 @@ demonstrations and, for comparison, on as many training demonstrations.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import sys
@@ -46,7 +47,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import calligrax
-from calligrax import cli, io
+from calligrax import cli, devices, io
 from calligrax.errors import CalligraxError, ConfigError
 from calligrax.train import checkpoint, dagger
 from calligrax.train.config import (
@@ -228,14 +229,15 @@ def run(
         run_dir = Path(run_dir) if run_dir else _default_run_dir(cfg)
         fresh = True
     metrics_path = run_dir / "metrics.jsonl"
-    if fresh:  # every input is checked before the folder is touched
+    main = devices.is_main()  # the other processes of a multi-host run write nothing
+    if fresh and main:  # every input is checked before the folder is touched
         io.check_output_dir(run_dir, "run folder", "run", _hint(run_dir), overwrite)
-        records = []
-    else:
-        records = read_metrics(metrics_path, max_step=ckpt.step)  # drop what came after it
+    records = [] if fresh else read_metrics(metrics_path, max_step=ckpt.step)  # up to it
     if dataset is None:
         dataset = load_dataset(cfg, ckpt.norm if ckpt else None, progress)
-    if fresh:
+    if not main:
+        lock = None
+    elif fresh:
         lock = io.claim_dir(run_dir, "run folder", "run", _hint(run_dir), overwrite)
     else:
         lock = io.FolderLock(run_dir, "run folder").acquire()
@@ -243,17 +245,19 @@ def run(
     try:
         return _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started)
     except BaseException:
-        if fresh and not started:
+        if fresh and main and not started:
             shutil.rmtree(run_dir, ignore_errors=True)  # a run that never started leaves nothing
         raise
     finally:
-        lock.release()
+        if lock is not None:
+            lock.release()
 
 
 def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started):
     """The body of `run`, inside the run folder's lock."""
     k_init, k_train, _ = jax.random.split(jax.random.key(cfg.seed), 3)
-    checkpoint.remove_partial(run_dir)
+    if devices.is_main():
+        checkpoint.remove_partial(run_dir)
     sums: dict[str, float] = {}
     count = 0
     if ckpt is not None:
@@ -266,11 +270,21 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
         key = k_train
         start = 0
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
-    io.write_json(run_dir / "config.json", config_to_dict(cfg), allow_nan=True)
+    mesh = devices.mesh()
+    dataset = dataclasses.replace(dataset, device=devices.replicate(dataset.device, mesh))
+    train_step = TrainStep(cfg, dataset, mesh)
+    state = train_step.place(state)
+    main = devices.is_main()  # process 0 writes the run folder
+    parallel = {
+        "devices": mesh.size, "processes": jax.process_count(),
+        "global_batch": cfg.batch_size, "per_device_batch": train_step.per_device_batch,
+    }  # fmt: skip
     metrics_path = run_dir / "metrics.jsonl"
-    io.write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
+    if main:
+        io.write_json(run_dir / "config.json", {**config_to_dict(cfg), "parallel": parallel},
+                      allow_nan=True)  # fmt: skip
+        io.write_text_atomic(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
 
-    train_step = TrainStep(cfg, dataset)
     traces_before = train_step.trace_count
     evaluator = Evaluator(cfg, dataset)
     val_t = dataset.val_idx_V
@@ -294,8 +308,9 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             rate = (step - start - 1) / (time.perf_counter() - t_first) if t_first else 0.0
             record = {"step": step, "split": "train", **mean, "steps_per_s": rate}
             records.append(record)
-            with metrics_path.open("a") as f:
-                f.write(json.dumps(record) + "\n")
+            if main:
+                with metrics_path.open("a") as f:
+                    f.write(json.dumps(record) + "\n")
             bar.set_postfix({k: f"{mean[k]:.3g}" for k in ("loss", *LOSS_TERMS)}, refresh=False)
             sums, count = {}, 0
 
@@ -304,9 +319,10 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             return
         record = {"step": step, "split": "val", **evaluator.summary(params, val_t)}
         records.append(record)
-        with metrics_path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-        plots.loss_curves(records, run_dir / "loss_curves.png", title=run_dir.name)
+        if main:
+            with metrics_path.open("a") as f:
+                f.write(json.dumps(record) + "\n")
+            plots.loss_curves(records, run_dir / "loss_curves.png", title=run_dir.name)
 
     pending = None
     for i in range(start, end):
@@ -327,17 +343,12 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             pending = None
             if due_eval:
                 validate(step, state.params)
-            if due_ckpt:
+            if due_ckpt and main:
+                params, opt_state = devices.to_host((state.params, state.opt_state))
                 checkpoint.save_checkpoint(
-                    run_dir,
-                    step,
-                    state.params,
-                    state.opt_state,
-                    key,
-                    cfg,
-                    dataset.norm,
+                    run_dir, step, params, opt_state, key, cfg, dataset.norm,
                     log_window={"sums": sums, "count": count},
-                )
+                )  # fmt: skip
                 checkpoint.prune_checkpoints(run_dir, cfg.keep_checkpoints)
     if pending is not None:
         handle(*pending)
@@ -345,7 +356,8 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
     steps_done = end - start
     elapsed = time.perf_counter() - t_first if t_first else 0.0
     steps_per_s = (steps_done - 1) / elapsed if steps_done > 1 and elapsed > 0 else 0.0
-    plots.loss_curves(records, run_dir / "loss_curves.png", title=run_dir.name)
+    if main:
+        plots.loss_curves(records, run_dir / "loss_curves.png", title=run_dir.name)
 
     report = None
     if end == cfg.steps:
@@ -361,11 +373,13 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             "process_cpu_s": time.process_time(),
             "train_step_traces": train_step.trace_count - traces_before,
             "device": str(jax.devices()[0].device_kind),
+            **parallel,
             "calligrax_version": calligrax.__version__,
             "offline": offline_report(evaluator, state.params, dataset),
         }
-        io.write_json(run_dir / "report.json", report, allow_nan=True)
-        io.write_text_atomic(run_dir / "REPORT.md", report_markdown(report, cfg))
+        if main:
+            io.write_json(run_dir / "report.json", report, allow_nan=True)
+            io.write_text_atomic(run_dir / "REPORT.md", report_markdown(report, cfg))
     traces = train_step.trace_count - traces_before
     return RunResult(run_dir, state, end, report, steps_per_s, traces)
 
@@ -404,6 +418,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
     args = parser.parse_args(argv)
+    devices.initialize()
+    if jax.process_count() > 1 and not (args.out or args.resume):
+        raise ConfigError(
+            f"{jax.process_count()} processes: give every one the same --out DIR (or --resume "
+            "DIR) on a filesystem they share"
+        )
 
     sets = [*args.set, *args.overrides]
     if args.steps is not None:

@@ -11,6 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from calligrax import devices
 from calligrax.errors import CalligraxError
 from calligrax.policy import augment, loss, model
 from calligrax.train.config import TrainConfig
@@ -57,7 +58,7 @@ def init_state(key: jax.Array, cfg: TrainConfig) -> TrainState:
 _TRACES: collections.Counter = collections.Counter()
 
 
-@functools.partial(jax.jit, static_argnames=("step_cfg",), donate_argnums=0)
+@functools.partial(jax.jit, static_argnames=("step_cfg", "by_sample"), donate_argnums=0)
 def _train_step(
     state: TrainState,
     key: jax.Array,
@@ -65,14 +66,22 @@ def _train_step(
     train_idx_M: jax.Array,
     *,
     step_cfg: tuple,
+    by_sample: jax.sharding.NamedSharding | None = None,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
-    _TRACES[step_cfg] += 1
+    _TRACES[step_cfg, by_sample] += 1
     model_cfg, loss_cfg, augment_cfg, optim_cfg, steps, batch_size = step_cfg
     k_batch, k_augment, k_latent = jax.random.split(jax.random.fold_in(key, state.step), 3)
     t_B = train_idx_M[jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])]
+    shard = (
+        (lambda x: x)
+        if by_sample is None
+        # noqa: E731
+        else (lambda tree: jax.lax.with_sharding_constraint(tree, by_sample))
+    )
+    t_B = shard(t_B)  # each device gathers, augments and differentiates its share of samples
     batch = gather_batch(data, t_B, model_cfg.window, model_cfg.glimpse_ahead)
     batch = with_pen_inputs(
-        data, augment.augment(k_augment, augment_cfg, batch), t_B, model_cfg.glimpse_ahead
+        data, shard(augment.augment(k_augment, augment_cfg, batch)), t_B, model_cfg.glimpse_ahead
     )
     grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)
@@ -97,21 +106,35 @@ class TrainStep:
     `augment.augment`; `loss.loss_fn` and its gradient; the optax update. The jitted function
     is module level with the config static, so runs of one config in one process (a resume,
     the tests) share its compilation.
+
+    Over several devices (`calligrax.devices.mesh`) the same global batch is drawn; its
+    samples are split over the devices, the data, parameters and optimizer state replicated
+    (`place`), and XLA sums the gradient over the devices (docs/decisions.md#many-devices).
     """
 
-    def __init__(self, cfg: TrainConfig, dataset: Dataset):
+    def __init__(self, cfg: TrainConfig, dataset: Dataset, mesh: jax.sharding.Mesh | None = None):
         self.cfg = cfg
         self.step_cfg = (cfg.model, cfg.loss, cfg.augment, cfg.optim, cfg.steps, cfg.batch_size)
-        self._data = dataset.device
-        self._train_idx = dataset.train_idx_M
+        self.mesh = mesh or devices.mesh()
+        self.per_device_batch = devices.split(cfg.batch_size, "batch_size", self.mesh)
+        self._by_sample = devices.batch_sharding(self.mesh)
+        self._data = devices.replicate(dataset.device, self.mesh)
+        self._train_idx = devices.replicate(dataset.train_idx_M, self.mesh)
 
     @property
     def trace_count(self) -> int:
         """How often the step of this config has been traced in this process."""
-        return _TRACES[self.step_cfg]
+        return _TRACES[self.step_cfg, self._by_sample]
+
+    def place(self, state: TrainState) -> TrainState:
+        """The state replicated over the mesh (as it is on one device)."""
+        return devices.replicate(state, self.mesh)
 
     def __call__(self, state: TrainState, key: jax.Array) -> tuple[TrainState, dict]:
-        return _train_step(state, key, self._data, self._train_idx, step_cfg=self.step_cfg)
+        return _train_step(
+            state, key, self._data, self._train_idx, step_cfg=self.step_cfg,
+            by_sample=self._by_sample,
+        )  # fmt: skip
 
 
 def check_finite(step: int, metrics: dict[str, float], lr: float) -> None:

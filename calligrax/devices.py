@@ -1,0 +1,103 @@
+"""Many devices: the processes of a multi-host run, the mesh of every device, data placement.
+
+One host: nothing to launch; training shards its global batch over every local device and
+evaluation its seeds (docs/decisions.md#many-devices). Several hosts: start the same command
+once per host with
+
+    JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=N JAX_PROCESS_ID=i python -m ...
+
+(or under Slurm or Open MPI, which `jax.distributed.initialize` detects by itself when
+`CALLIGRAX_DISTRIBUTED=1`); process 0 writes the run folder and the report.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from calligrax.errors import ConfigError
+
+AXIS = "devices"
+"""The mesh's one axis: training's batch and evaluation's seeds are split along it."""
+
+ENV = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+
+
+@functools.cache
+def initialize() -> None:
+    """Joins the other processes of a multi-host run, once, when the environment says so
+    (`ENV`, or `CALLIGRAX_DISTRIBUTED=1` for a cluster jax detects); else does nothing."""
+    given = [name for name in ENV if os.environ.get(name)]
+    if given and len(given) < len(ENV):
+        missing = ", ".join(n for n in ENV if n not in given)
+        raise ConfigError(f"{', '.join(given)} set but {missing} not: set all of {', '.join(ENV)}")
+    if given:
+        try:
+            n, i = int(os.environ["JAX_NUM_PROCESSES"]), int(os.environ["JAX_PROCESS_ID"])
+        except ValueError:
+            raise ConfigError("JAX_NUM_PROCESSES and JAX_PROCESS_ID must be integers") from None
+        if not 0 <= i < n:
+            raise ConfigError(f"JAX_PROCESS_ID={i}: must be in [0, JAX_NUM_PROCESSES={n})")
+        jax.distributed.initialize(os.environ["JAX_COORDINATOR_ADDRESS"], n, i)
+    elif os.environ.get("CALLIGRAX_DISTRIBUTED") == "1":
+        jax.distributed.initialize()
+
+
+def is_main() -> bool:
+    """Whether this is process 0, the one that writes files."""
+    return jax.process_index() == 0
+
+
+def mesh() -> Mesh:
+    """A one-axis mesh of every device of every process."""
+    return Mesh(np.asarray(jax.devices()), (AXIS,))
+
+
+def split(total: int, what: str, m: Mesh) -> int:
+    """`total` over the mesh's devices: the per-device share (ConfigError unless it divides)."""
+    if total % m.size:
+        raise ConfigError(
+            f"{what}={total} does not split over {m.size} devices: give a multiple of {m.size}"
+        )
+    return total // m.size
+
+
+def replicate(tree: Any, m: Mesh) -> Any:
+    """Every array leaf of `tree` copied to every device of the mesh (no-op on one device)."""
+    if m.size == 1:
+        return tree
+    sharding = NamedSharding(m, PartitionSpec())
+
+    def put(x):
+        if not isinstance(x, jax.Array | np.ndarray):
+            return x
+        if isinstance(x, jax.Array) and x.sharding == sharding:
+            return x
+        if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return jax.device_put(x, sharding)
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda idx: host[idx])
+
+    return jax.tree.map(put, tree)
+
+
+def batch_sharding(m: Mesh) -> NamedSharding | None:
+    """The sharding of a leading batch axis over the mesh (None on one device)."""
+    return None if m.size == 1 else NamedSharding(m, PartitionSpec(AXIS))
+
+
+def to_host(tree: Any) -> Any:
+    """`tree`'s array leaves as host arrays; a replicated array of several processes from its
+    local copy."""
+
+    def get(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            return np.asarray(x.addressable_data(0))
+        return x
+
+    return jax.device_get(jax.tree.map(get, tree))

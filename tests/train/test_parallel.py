@@ -1,0 +1,94 @@
+"""Data-parallel training: 4 (forced) CPU devices train as one device does."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+from tiny_train import tiny_config
+
+import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import devices
+from calligrax.errors import ConfigError
+from calligrax.train import checkpoint
+from calligrax.train.offline import Evaluator
+from calligrax.train.step import TrainStep
+
+TESTS = Path(__file__).parents[1]
+STEPS = 50
+
+
+def _train(n_devices: int, demos: Path, run_dir: Path) -> list[dict]:
+    env = {
+        **os.environ,
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_devices}",
+        "PYTHONPATH": os.pathsep.join([str(TESTS), str(TESTS.parent)]),
+        "JAX_PLATFORMS": "cpu",
+    }
+    cmd = [sys.executable, str(TESTS / "parallel_worker.py"), str(demos), str(run_dir), str(STEPS)]
+    done = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["split"] == "train"]
+
+
+@pytest.fixture(scope="module")
+def runs(demos_dir, tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    return {n: (root / f"d{n}", _train(n, demos_dir, root / f"d{n}")) for n in (1, 4)}
+
+
+def test_four_devices_train_as_one(runs):
+    (_, one), (run4, four) = runs[1], runs[4]
+    assert [r["step"] for r in one] == [r["step"] for r in four] == list(range(1, STEPS + 1))
+    loss1, loss4 = np.array([r["loss"] for r in one]), np.array([r["loss"] for r in four])
+    assert len(set(loss1.tolist())) > STEPS // 2  # a fresh batch each step: losses move
+    np.testing.assert_allclose(loss4, loss1, rtol=2e-4)
+    parallel = json.loads((run4 / "config.json").read_text())["parallel"]
+    assert parallel == {"devices": 4, "processes": 1, "global_batch": 8, "per_device_batch": 2}
+
+
+def test_a_four_device_checkpoint_loads_on_one(runs, demos_dir, dataset):
+    run4, _ = runs[4]
+    assert len(jax.devices()) == 1
+    ckpt = checkpoint.load_checkpoint(run4)
+    assert ckpt.step == STEPS
+    # On one device, its weights give the validation errors the 4-device run measured.
+    lines = (run4 / "metrics.jsonl").read_text().splitlines()
+    [val] = [r for r in map(json.loads, lines) if r["split"] == "val"]
+    cfg = tiny_config(demos_dir)
+    t_V = dataset.val_idx_V
+    t_V = t_V[np.linspace(0, len(t_V) - 1, cfg.data.val_windows).round().astype(int)]
+    here = Evaluator(cfg, dataset).summary(ckpt.params, t_V)
+    keys = [k for k, v in val.items() if isinstance(v, float)]
+    assert len(keys) > 3
+    np.testing.assert_allclose([here[k] for k in keys], [val[k] for k in keys], rtol=1e-4)
+
+
+def test_a_batch_that_does_not_split_is_refused(demos_dir, dataset):
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices() * 1), ("devices",))
+    assert devices.split(8, "batch_size", mesh) == 8
+    fake = type("FakeMesh", (), {"size": 3})()
+    with pytest.raises(ConfigError, match=r"batch_size=8 does not split over 3 devices"):
+        devices.split(8, "batch_size", fake)
+    assert TrainStep(tiny_config(demos_dir), dataset, mesh).per_device_batch == 4
+
+
+def test_distributed_environment_is_checked(monkeypatch):
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "localhost:1234")
+    monkeypatch.delenv("JAX_NUM_PROCESSES", raising=False)
+    monkeypatch.delenv("JAX_PROCESS_ID", raising=False)
+    with pytest.raises(ConfigError, match=r"JAX_NUM_PROCESSES, JAX_PROCESS_ID not"):
+        devices.initialize()
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "2")
+    monkeypatch.setenv("JAX_PROCESS_ID", "2")
+    with pytest.raises(
+        ConfigError, match=r"JAX_PROCESS_ID=2: must be in \[0, JAX_NUM_PROCESSES=2\)"
+    ):
+        devices.initialize()
