@@ -43,9 +43,16 @@ def initialize() -> None:
             raise ConfigError("JAX_NUM_PROCESSES and JAX_PROCESS_ID must be integers") from None
         if not 0 <= i < n:
             raise ConfigError(f"JAX_PROCESS_ID={i}: must be in [0, JAX_NUM_PROCESSES={n})")
+        _cpu_collectives()
         jax.distributed.initialize(os.environ["JAX_COORDINATOR_ADDRESS"], n, i)
     elif os.environ.get("CALLIGRAX_DISTRIBUTED") == "1":
+        _cpu_collectives()
         jax.distributed.initialize()
+
+
+def _cpu_collectives() -> None:
+    """CPU processes reach each other through Gloo (GPUs use NCCL whatever this says)."""
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
 
 
 def is_main() -> bool:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -24,18 +25,22 @@ TESTS = Path(__file__).parents[1]
 STEPS = 50
 
 
+def _env(**extra) -> dict:
+    path = os.pathsep.join([str(TESTS), str(TESTS.parent)])
+    return {**os.environ, "PYTHONPATH": path, "JAX_PLATFORMS": "cpu", **extra}
+
+
+def _train_records(run_dir: Path) -> list[dict]:
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [r for r in map(json.loads, lines) if r["split"] == "train"]
+
+
 def _train(n_devices: int, demos: Path, run_dir: Path) -> list[dict]:
-    env = {
-        **os.environ,
-        "XLA_FLAGS": f"--xla_force_host_platform_device_count={n_devices}",
-        "PYTHONPATH": os.pathsep.join([str(TESTS), str(TESTS.parent)]),
-        "JAX_PLATFORMS": "cpu",
-    }
+    env = _env(XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}")
     cmd = [sys.executable, str(TESTS / "parallel_worker.py"), str(demos), str(run_dir), str(STEPS)]
     done = subprocess.run(cmd, check=False, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
-    return [r for r in map(json.loads, lines) if r["split"] == "train"]
+    return _train_records(run_dir)
 
 
 @pytest.fixture(scope="module")
@@ -92,3 +97,34 @@ def test_distributed_environment_is_checked(monkeypatch):
         ConfigError, match=r"JAX_PROCESS_ID=2: must be in \[0, JAX_NUM_PROCESSES=2\)"
     ):
         devices.initialize()
+
+
+@pytest.mark.slow
+def test_two_processes_train_as_one_device(runs, demos_dir, tmp_path):
+    # Two processes of one CPU device each, joined by jax.distributed over localhost (Gloo).
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = sock.getsockname()[1]
+    cmd = [sys.executable, str(TESTS / "parallel_worker.py"), str(demos_dir), str(tmp_path / "r")]
+    procs = [
+        subprocess.Popen(
+            [*cmd, str(STEPS)],
+            env=_env(
+                JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
+                JAX_NUM_PROCESSES="2",
+                JAX_PROCESS_ID=str(i),
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    for p in procs:
+        out, _ = p.communicate(timeout=600)
+        assert p.returncode == 0, out[-3000:]
+    two = _train_records(tmp_path / "r")
+    _, one = runs[1]
+    np.testing.assert_allclose([r["loss"] for r in two], [r["loss"] for r in one], rtol=2e-4)
+    parallel = json.loads((tmp_path / "r" / "config.json").read_text())["parallel"]
+    assert parallel["devices"] == 2 and parallel["processes"] == 2
