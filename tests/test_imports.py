@@ -16,7 +16,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "calligrax"
 ROOMS = ("task", "viz", "world", "data", "policy", "train", "eval")
 SHARED = ("calligrax", "calligrax._platform", "calligrax.errors", "calligrax.cli",
-          "calligrax.io", "calligrax.geometry")  # fmt: skip
+          "calligrax.io", "calligrax.geometry", "calligrax.devices")  # fmt: skip
 ENTRIES = ("calligrax.expert", "calligrax.demos")
 
 

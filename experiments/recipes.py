@@ -1,0 +1,139 @@
+"""Plain cloning, DART and DAgger (rounds 1, 2, 3) over training seeds: the recipes' table.
+
+    python experiments/recipes.py [--seeds-train 0 1 2] [--seeds 64] [--jobs 1]
+                                  [--runs runs/recipes] [--recipes default dart dagger]
+
+Each recipe is a named config (`default` is plain cloning, then `dart`, `dagger`) trained per
+training seed with `experiments/train_seeds.py` into `<runs>/<recipe>/seed<S>/` and evaluated
+with `eval --seeds N` (no video). A DAgger run keeps every checkpoint, and the checkpoint at
+the end of each round r (step `steps - (rounds - r) * steps_per_round`) is evaluated too, into
+`<runs>/dagger/seed<S>/eval_round<r>/`; round 3's is the run's own `eval/`. What is complete
+is not redone. `--jobs N` runs N of these processes at once (on one GPU they share it). Writes
+`<runs>/RECIPES.md` and `<runs>/recipes.json`: per recipe (and round), nominal and perturbed
+completion pooled over the training seeds with its 95 % Wilson interval, each seed's count,
+and the planner rules every evaluation ran with.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import calligrax  # noqa: F401, I001  (XLA flags before jax)
+from calligrax import io
+from calligrax.eval.config import CONDITIONS
+from calligrax.task import metrics
+from calligrax.train.config import resolve_config
+
+HERE = Path(__file__).parent
+
+
+def _run(cmd: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as f:
+        done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False)
+    if done.returncode:
+        raise SystemExit(f"error: {' '.join(cmd)} failed; see {log}")
+
+
+def seed_job(recipe: str, seed: int, args) -> None:
+    """Trains and evaluates one recipe and seed (train_seeds), then a DAgger run's rounds."""
+    runs = Path(args.runs) / recipe
+    keep = ["keep_checkpoints=0"] if recipe == "dagger" else []
+    cmd = [sys.executable, str(HERE / "train_seeds.py"), "--config", recipe, "--seeds-train",
+           str(seed), "--seeds", str(args.seeds), "--runs", str(runs), *keep]  # fmt: skip
+    _run(cmd, runs / "logs" / f"seed{seed}.log")
+    for r, step in rounds(recipe)[:-1]:
+        out = runs / f"seed{seed}" / f"eval_round{r}"
+        if (out / "report.json").is_file():
+            continue
+        ckpt = runs / f"seed{seed}" / f"ckpt_{step:08d}"
+        cmd = [sys.executable, "-m", "calligrax.eval", "--checkpoint", str(ckpt), "--seeds",
+               str(args.seeds), "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
+        _run(cmd, runs / "logs" / f"seed{seed}_round{r}.log")
+
+
+def rounds(recipe: str) -> list[tuple[int, int]]:
+    """(round, the step its updates end at) of a recipe's DAgger rounds (none: [])."""
+    cfg = resolve_config([recipe])
+    n, per = cfg.dagger.rounds, cfg.dagger.steps_per_round
+    return [(r, cfg.steps - (n - r) * per) for r in range(1, n + 1)]
+
+
+def rows(args) -> list[tuple[str, list[Path]]]:
+    """(row label, each seed's report.json) in table order."""
+    out = []
+    for recipe in args.recipes:
+        base = Path(args.runs) / recipe
+        rs = rounds(recipe)
+        for r, _ in rs or [(None, None)]:
+            name = "eval" if r is None or r == len(rs) else f"eval_round{r}"
+            label = recipe if r is None else f"{recipe} round {r}"
+            out.append(
+                (label, [base / f"seed{s}" / name / "report.json" for s in args.seeds_train])
+            )
+    return out
+
+
+def table(args) -> tuple[str, dict]:
+    lines = [
+        "# Recipes over training seeds",
+        "",
+        f"`eval --seeds {args.seeds}` per training seed ({', '.join(map(str, args.seeds_train))});"
+        " completed episodes pooled over the seeds, 95 % Wilson interval; each seed's count.",
+        "",
+        "| recipe | nominal | per seed | perturbed | per seed | rules |",
+        "| --- | ---: | --- | ---: | --- | --- |",
+    ]
+    numbers = {}
+    for label, paths in rows(args):
+        reports = [json.loads(p.read_text()) for p in paths if p.is_file()]
+        if len(reports) < len(paths):
+            lines.append(f"| {label} | missing {len(paths) - len(reports)} of {len(paths)} |")
+            continue
+        cells, entry = [], {}
+        for cond in CONDITIONS:
+            ks, ns = [], []
+            for rep in reports:
+                eps = [e for c in rep["characters"]
+                       for e in rep["per_character"][c][cond]["episodes"]]  # fmt: skip
+                ks.append(sum(bool(e["completion"]) for e in eps))
+                ns.append(len(eps))
+            lo, hi = metrics.wilson_interval(sum(ks), sum(ns))
+            entry[cond] = {"per_seed": ks, "n_per_seed": ns, "ci95": [lo, hi]}
+            cells += [f"{sum(ks)}/{sum(ns)} [{lo:.2f}, {hi:.2f}]", "/".join(map(str, ks))]
+        rules = reports[0].get("rules") or {}
+        planner = rules.get("planner", rules)
+        off = [k for k, v in planner.items() if v is None or v is False]
+        entry["rules_off"] = off
+        numbers[label] = entry
+        lines.append(
+            f"| {label} | {' | '.join(cells)} | {'all on' if not off else 'off: ' + ', '.join(off)} |"
+        )
+    return "\n".join(lines) + "\n", numbers
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds-train", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
+    parser.add_argument("--recipes", nargs="+", default=["default", "dart", "dagger"])
+    parser.add_argument("--runs", default="runs/recipes")
+    parser.add_argument("--jobs", type=int, default=1)
+    args = parser.parse_args()
+    jobs = [(r, s) for r in args.recipes for s in args.seeds_train]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(lambda job: seed_job(*job, args), jobs))
+    text, numbers = table(args)
+    io.write_text_atomic(Path(args.runs) / "RECIPES.md", text)
+    io.write_json(Path(args.runs) / "recipes.json", {"seeds": args.seeds, "numbers": numbers})
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
