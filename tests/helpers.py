@@ -1,7 +1,9 @@
-"""Shared test helpers: the tiny model configs and random parameters built without a compile."""
+"""Shared test helpers: the tiny model configs, random parameters built without a compile and
+fake checkpoints of them."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -9,9 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from calligrax.eval import agents
-from calligrax.policy import model
+from calligrax.policy import model, normalize
 from calligrax.policy.config import ModelConfig
 from calligrax.task import expert, glyphs
+from calligrax.train import checkpoint, optim
+from calligrax.train.config import DataConfig, TrainConfig
 from calligrax.world import scene
 
 WHOLE_GLYPH = dict(glimpse=False, stroke_guide=False, glimpse_ahead=0.0)
@@ -62,3 +66,40 @@ def random_params(cfg: ModelConfig, seed: int = 0):
 def reference_plan() -> expert.Plan:
     """The expert's nominal plan of 一 in the default writing box (what evaluation scores against)."""
     return agents.expert_reference(scene.load_model(), glyphs.load_glyph("一"), glyphs.WritingBox())
+
+
+# The tiny policy of the evaluation tests: it sees the 16x16 camera of their small engines.
+EVAL_MODEL = ModelConfig(
+    image_size=16, channels=(4, 8), fpn_channels=4, glyph_size=16, glyph_channels=(4,),
+    glyph_dim=4, encoder_hidden=8, latent_dim=4, lstm_hidden=8, decoder_hidden=8, window=3,
+    **WHOLE_GLYPH,
+)  # fmt: skip
+NORM = normalize.Normalization(
+    pose_mean_3=jnp.array([0.42, 0.0, 0.01], jnp.float32),
+    pose_std_3=jnp.array([0.03, 0.03, 0.01], jnp.float32),
+)
+
+
+def tiny_policy_config(characters: str = "一人", **model_overrides) -> TrainConfig:
+    """A training config of `EVAL_MODEL` (with overrides) trained on `characters`."""
+    return TrainConfig(
+        data=DataConfig(characters=characters),
+        model=dataclasses.replace(EVAL_MODEL, **model_overrides),
+        steps=10,
+        name="tiny",
+    )
+
+
+def save_fake_checkpoint(run_dir, cfg: TrainConfig, step: int = 10):
+    """A checkpoint of random parameters with the config's shapes (`random_params`: built from
+    shapes, no compile)."""
+    params = random_params(cfg.model)
+    params_spec = jax.eval_shape(lambda: params)
+    layout = optim.ParamLayout.of(params_spec)
+    optimizer = optim.make_optimizer(cfg.optim, cfg.steps, layout)
+    opt_spec = jax.eval_shape(optimizer.init, jax.ShapeDtypeStruct((layout.size,), jnp.float32))
+    opt_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), opt_spec)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return checkpoint.save_checkpoint(
+        run_dir, step, params, opt_state, jax.random.key(1), cfg, NORM
+    )

@@ -105,21 +105,22 @@ def generate(
     if not todo:
         return paths
     engine = engine or world_engine.Engine(model)
+    plan_of = {
+        (c, i): expert.plan(
+            glyph_of[c], box, expert.sample_style(style_seed(c, i)), start_tip_3=start_tip,
+            paper_z=paper_z,
+        )
+        for c, i, _ in todo
+    }  # fmt: skip
+    # Every character's plans padded to the longest of all: one state shape, one compilation
+    # (a compilation per character would cost about a minute each on the 2-core CPU).
+    length = max(p.num_steps for p in plan_of.values())
     bar = tqdm(total=len(todo), desc="demonstrations", unit="demo", disable=not progress)
     for c in chars:
         batch = [(i, p) for (cc, i, p) in todo if cc == c]
         if not batch:
             continue
-        plans = [
-            expert.plan(
-                glyph_of[c],
-                box,
-                expert.sample_style(style_seed(c, i)),
-                start_tip_3=start_tip,
-                paper_z=paper_z,
-            )
-            for i, _ in batch
-        ]
+        plans = [plan_of[c, i] for i, _ in batch]
         seeds = np.asarray([style_seed(c, i) for i, _ in batch], np.int32)
         pert = engine.perturbations(seeds, 0.0, 0.0)
         t0 = time.perf_counter()
@@ -127,8 +128,8 @@ def generate(
             result, labels = dart_rollout(engine, plans, seeds, pert, noise, progress)
         else:
             result = engine.rollout(
-                world_engine.expert_planner, world_engine.expert_state(plans), pert,
-                max(p.num_steps for p in plans), progress=progress,
+                world_engine.expert_planner, world_engine.expert_state(plans, length=length),
+                pert, max(p.num_steps for p in plans), progress=progress,
             )  # fmt: skip
             labels = [(command_Tx7(result, b, p), p.pen_down_T) for b, p in enumerate(plans)]
         for b, ((i, path), plan) in enumerate(zip(batch, plans)):

@@ -13,8 +13,8 @@ import numpy as np
 from calligrax.eval.config import CONDITIONS, EvalConfig
 from calligrax.task import expert, glyphs, metrics
 from calligrax.viz import figures
+from calligrax.world import cell, ink, perturb
 from calligrax.world import engine as world_engine
-from calligrax.world import ink, perturb
 
 # Per-episode fields of report.json that are not scores (left out of the aggregates).
 EPISODE_INFO = ("seed", "canvas", "paper_offset_mm")
@@ -92,6 +92,37 @@ def score_episode(
     return scores
 
 
+def episode_steps(reference: expert.Plan, cfg: EvalConfig) -> int:
+    """Control steps of an episode: the expert's nominal plan length x `cfg.episode_factor`,
+    capped at `cfg.max_steps`."""
+    n_steps = math.ceil(cfg.episode_factor * reference.num_steps)
+    return n_steps if cfg.max_steps is None else min(n_steps, cfg.max_steps)
+
+
+def paper_places(
+    engine: world_engine.Engine, pert: perturb.Perturbation
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each episode's sheet is: (paper_offset_Bx3, paper_xy_Bx2, paper_z_B), world m
+    (the offset from the nominal sheet, its centre, its surface's height)."""
+    nominal_xyz = np.asarray(engine.model.body_pos[engine.ids.paper_body], np.float64)
+    offset_Bx3 = np.asarray(pert.paper_offset_3, np.float64)
+    return (
+        offset_Bx3,
+        nominal_xyz[:2] + offset_Bx3[:, :2],
+        cell.paper_z(engine.model) + offset_Bx3[:, 2],
+    )
+
+
+def writing_box(
+    canvas_HxW: np.ndarray, paper_xy: tuple[float, float], ink_cfg: ink.InkConfig, cfg: EvalConfig
+) -> np.ndarray:
+    """The final writing box of an episode: (N, N) uint8, 255 paper, 0 ink, row 0 the
+    character's top (`ink.box_image`, as `calligrax.expert` saves it); a diverged canvas's
+    non-finite texels count as paper (NaN, -inf) or full ink (+inf)."""
+    canvas = np.nan_to_num(canvas_HxW, nan=0.0, posinf=1.0, neginf=0.0)
+    return ink.box_image(canvas, cfg.box.center_xy, cfg.box.size, tuple(paper_xy), ink_cfg)
+
+
 def distinct(canvases_BxHxW: np.ndarray) -> int:
     """How many different canvases there are among B (bit for bit)."""
     return len({np.ascontiguousarray(c).tobytes() for c in canvases_BxHxW})
@@ -147,10 +178,7 @@ def score_character(
         episodes = []
         for k, seed in enumerate(seeds):
             b = ci * n + k
-            canvas = np.nan_to_num(canvas_BxHxW[b], nan=0.0, posinf=1.0, neginf=0.0)
-            box_img = ink.box_image(
-                canvas, cfg.box.center_xy, cfg.box.size, tuple(paper_xy_Bx2[b]), ink_cfg
-            )
+            box_img = writing_box(canvas_BxHxW[b], paper_xy_Bx2[b], ink_cfg, cfg)
             boxes[b] = box_img
             rel = f"canvases/{cp}/{cond}/{seed}.png"
             figures.save_png(out / rel, box_img)

@@ -138,22 +138,36 @@ def report_markdown(report: dict, offline: dict | None = None) -> str:
         f"left the expert's by > {report['config']['score']['leave_tol_mm']:g} mm (x-y, same "
         "step, from the expert's first pen-down step on).",
         "",
-        "| character | condition | completed | rate | 95% Wilson CI | strokes covered | "
-        "Chamfer [mm] | IoU | stray | DTW [mm] | departed | median first departure [step] |",
-        "| --- | --- | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    # A policy's report marks each character trained or unseen (`evaluate`'s `trained`).
+    groups = report.get("summary_by_training")
+    marked = groups is not None
+    if marked:
+        lines += [
+            "Training: whether the policy was trained on the character (`trained`) or never "
+            "saw it (`unseen`).",
+            "",
+        ]
+    lines += [
+        "| character | " + ("training | " if marked else "") + "condition | completed | rate | "
+        "95% Wilson CI | strokes covered | Chamfer [mm] | IoU | stray | DTW [mm] | departed | "
+        "median first departure [step] |",
+        "| --- | " + ("--- | " if marked else "") + "--- | ---: | ---: | --- | ---: | ---: | "
+        "---: | ---: | ---: | ---: | ---: |",
     ]
 
     def f(value, fmt):
         return "n/a" if value is None else format(value, fmt)
 
     for c, entry in report["per_character"].items():
+        mark = f"{entry['training']} | " if marked else ""
         for cond in CONDITIONS:
             s = entry[cond]["summary"]
             k = sum(e["completion"] for e in entry[cond]["episodes"])
             lo, hi = s["completion_ci95"]
             note = f" ({entry[cond]['distinct_canvases']} distinct canvases)"
             lines.append(
-                f"| {c} (U+{ord(c):04X}) | {cond}{note} | {k}/{s['n']} | "
+                f"| {c} (U+{ord(c):04X}) | {mark}{cond}{note} | {k}/{s['n']} | "
                 f"{s['completion_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | "
                 f"{f(s.get('strokes_covered_mean'), '.2f')}/{entry['strokes']} | "
                 f"{f(s.get('chamfer_mm_mean'), '.2f')} | {f(s.get('iou_mean'), '.3f')} | "
@@ -161,16 +175,21 @@ def report_markdown(report: dict, offline: dict | None = None) -> str:
                 f"{f(s.get('departed_rate'), '.2f')} | "
                 f"{f(s.get('first_departure_step_median'), '.0f')} |"
             )
-    for cond in CONDITIONS:
-        s = report["summary"][cond]
-        lo, hi = s["completion_ci95"]
-        lines.append(
-            f"| all | {cond} | {round(s['completion_rate'] * s['n'])}/{s['n']} | "
-            f"{s['completion_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | | "
-            f"{f(s.get('chamfer_mm_mean'), '.2f')} | {f(s.get('iou_mean'), '.3f')} | "
-            f"{f(s.get('stray_fraction_mean'), '.3f')} | {f(s.get('dtw_mm_mean'), '.2f')} | "
-            f"{f(s.get('departed_rate'), '.2f')} | |"
-        )
+    totals = [("all", "/".join(groups) if marked else None, report["summary"])]
+    if marked and len(groups) > 1:
+        totals += [(f"all {g}", g, groups[g]) for g in groups]
+    for name, group, summary in totals:
+        mark = "" if group is None else f"{group} | "
+        for cond in CONDITIONS:
+            s = summary[cond]
+            lo, hi = s["completion_ci95"]
+            lines.append(
+                f"| {name} | {mark}{cond} | {round(s['completion_rate'] * s['n'])}/{s['n']} | "
+                f"{s['completion_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | | "
+                f"{f(s.get('chamfer_mm_mean'), '.2f')} | {f(s.get('iou_mean'), '.3f')} | "
+                f"{f(s.get('stray_fraction_mean'), '.3f')} | {f(s.get('dtw_mm_mean'), '.2f')} | "
+                f"{f(s.get('departed_rate'), '.2f')} | |"
+            )
     lines += [
         "",
         "## Distribution shift: offline vs closed loop",

@@ -57,8 +57,11 @@ The report, in `--out` (default `<run_dir>/eval-<timestamp>/`; an existing non-e
 is refused):
 
 - `report.json`: every per-episode number and the aggregates (`metrics.aggregate`: means,
-  medians, rates with 95% Wilson intervals). Deterministic: the same checkpoint, options and
-  seeds give the same bytes; no timestamps or wall times inside (those go to `timing.json`).
+  medians, rates with 95% Wilson intervals). For a policy, each character's entry says
+  whether it was among the training characters (`"training": "trained"` or `"unseen"`:
+  `--characters` takes any KanjiVG character), and `summary_by_training` aggregates each
+  group. Deterministic: the same checkpoint, options and seeds give the same bytes; no
+  timestamps or wall times inside (those go to `timing.json`).
   NaN (e.g. the DTW of an episode that never put the pen down) is written as null.
 - `REPORT.md`: completion rates with 95% Wilson intervals per character and condition, the
   other scores, and the distribution-shift table.
@@ -84,7 +87,6 @@ is refused):
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 from collections.abc import Sequence
@@ -102,7 +104,9 @@ from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS, EvalConfig
 from calligrax.eval.episodes import (
     EPISODE_INFO,
     episode_perturbations,
+    episode_steps,
     nan_to_none,
+    paper_places,
     rollout_groups,
     score_character,
 )
@@ -119,9 +123,9 @@ from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.viz import figures
-from calligrax.world import cell, perturb, render, scene
 from calligrax.world import engine as world_engine
 from calligrax.world import ik as world_ik
+from calligrax.world import perturb, render, scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,6 +166,11 @@ def check_compatible(
 ) -> str:
     """Checks a checkpoint's training config against the evaluation; returns the characters.
 
+    Any character KanjiVG covers may be asked for, trained on or not: the policy is
+    conditioned on the reference glyph, rendered from KanjiVG (a whole-glyph image, or a stroke
+    guide and the glimpse ahead), and none of its weights belongs to one character, so nothing
+    stops it from being shown one it never saw.
+
     Args:
       config: the checkpoint's `train.TrainConfig`.
       render_cfg: the engine's camera settings (`RolloutConfig.render`).
@@ -169,8 +178,8 @@ def check_compatible(
       where: the checkpoint path, for messages.
 
     Raises:
-      CheckpointError: the policy sees images of another size than the engine renders, or a
-        requested character is not one it was trained on.
+      CheckpointError: the policy sees images of another size than the engine renders.
+      UnknownCharacterError: a requested character that KanjiVG does not cover.
     """
     model_cfg = getattr(config, "model", None)
     trained = getattr(getattr(config, "data", None), "characters", None)
@@ -190,13 +199,41 @@ def check_compatible(
         return trained
     if not characters:
         raise ConfigError("--characters is empty: give one or more characters, e.g. 一人")
-    unknown = [c for c in dict.fromkeys(characters) if c not in trained]
-    if unknown:
-        raise CheckpointError(
-            f"checkpoint {where} was trained on {trained!r}, not on {''.join(unknown)!r}: "
-            f"choose --characters among {trained!r}"
-        )
-    return "".join(dict.fromkeys(characters))
+    chars = "".join(dict.fromkeys(characters))
+    for c in chars:
+        glyphs.load_glyph(c)  # UnknownCharacterError naming it
+    return chars
+
+
+def load_policy(
+    path: str | Path,
+    characters: str | None,
+    engine: world_engine.Engine | None = None,
+    ik: str = "graph",
+) -> tuple[checkpoint.Checkpoint, str, world_engine.RolloutConfig]:
+    """Loads a checkpoint and checks it against the engine and the characters (`check_compatible`).
+
+    Args:
+      path: a run folder (its newest checkpoint), `<run>/latest` or a ckpt_* folder.
+      characters: the characters to write (None: all the checkpoint was trained on).
+      engine: the engine it will run in (None: the default one, not built here).
+      ik: the default engine's IK backend (`RolloutConfig.ik_backend`).
+
+    Returns:
+      (the checkpoint, the characters, the engine's `RolloutConfig`).
+
+    Raises:
+      CheckpointError: a missing, corrupt or mismatched checkpoint.
+      UnknownCharacterError: a character KanjiVG lacks.
+    """
+    ckpt = checkpoint.load_checkpoint(path)
+    rollout_cfg = (
+        engine.cfg
+        if engine is not None
+        else world_engine.RolloutConfig(record_images=False, ik_backend=ik)
+    )
+    chars = check_compatible(ckpt.config, rollout_cfg.render, characters, ckpt.path)
+    return ckpt, chars, rollout_cfg
 
 
 OUT_HINT = "choose a new folder (reports are never overwritten)"
@@ -257,6 +294,38 @@ def rollout_character(
     return tip_BxTx3, canvas_BxHxW, qpos_video
 
 
+def training_mark(char: str, trained: str) -> str:
+    """Whether `char` is among the `trained` characters: "trained" or "unseen"."""
+    return "trained" if char in trained else "unseen"
+
+
+def summarize(per_char: dict, chars: Sequence[str]) -> dict:
+    """Per condition, `metrics.aggregate` over every episode of `chars`."""
+    return {
+        cond: metrics.aggregate(
+            [
+                {k: v for k, v in e.items() if k not in EPISODE_INFO}
+                for c in chars
+                for e in per_char[c][cond]["episodes"]
+            ]
+        )
+        for cond in CONDITIONS
+    }
+
+
+def training_summaries(per_char: dict, chars: Sequence[str], trained: str | None) -> dict:
+    """{"summary_by_training": {"trained" | "unseen": `summarize` of those characters}} for
+    the groups that have characters; {} without `trained`."""
+    if trained is None:
+        return {}
+    groups = {}
+    for mark in ("trained", "unseen"):
+        members = [c for c in chars if training_mark(c, trained) == mark]
+        if members:
+            groups[mark] = {"characters": "".join(members), **summarize(per_char, members)}
+    return {"summary_by_training": groups}
+
+
 def evaluate(
     engine: world_engine.Engine,
     agent: Agent,
@@ -266,6 +335,7 @@ def evaluate(
     source: dict | None = None,
     offline: dict | None = None,
     progress: bool = True,
+    trained: str | None = None,
 ) -> EvalResult:
     """Runs and scores every character x seed x condition and writes the report folder.
 
@@ -278,6 +348,9 @@ def evaluate(
       source: what is evaluated (checkpoint path, step, ...), copied into report.json.
       offline: the run's offline errors (`read_offline`), for the distribution-shift table.
       progress: show progress bars.
+      trained: the characters the agent was trained on (None: none, e.g. the expert); each
+        character's entry is then marked "training": "trained" or "unseen", and the report
+        summarizes each group (`summary_by_training`).
 
     Returns:
       The `EvalResult` (report.json's content, timing.json's content, the folder).
@@ -294,15 +367,10 @@ def evaluate(
     lock = io.claim_dir(out, "--out", "eval", OUT_HINT)  # written before any rollout
     try:
         mj_model = engine.model
-        ids = engine.ids
-        nominal_paper_xyz = np.asarray(mj_model.body_pos[ids.paper_body], np.float64)
-        paper_z0 = cell.paper_z(mj_model)
         n = cfg.seeds
         seeds = list(range(cfg.first_seed, cfg.first_seed + n))
         pert_all = episode_perturbations(engine, cfg)
-        paper_offset_Bx3 = np.asarray(pert_all.paper_offset_3, np.float64)
-        paper_xy_Bx2 = nominal_paper_xyz[:2] + paper_offset_Bx3[:, :2]
-        paper_z_B = paper_z0 + paper_offset_Bx3[:, 2]
+        paper_offset_Bx3, paper_xy_Bx2, paper_z_B = paper_places(engine, pert_all)
         groups = rollout_groups(2 * n, cfg.batch)
         video_idx = [0, *range(n, n + min(cfg.video_seeds, n))]
         video_labels = ["nominal", *(f"perturbed seed {s}" for s in seeds[: len(video_idx) - 1])]
@@ -317,9 +385,7 @@ def evaluate(
         for char in chars:
             glyph = glyph_of[char]
             reference = expert_reference(mj_model, glyph, cfg.box)
-            n_steps = math.ceil(cfg.episode_factor * reference.num_steps)
-            if cfg.max_steps is not None:
-                n_steps = min(n_steps, cfg.max_steps)
+            n_steps = episode_steps(reference, cfg)
             if progress:
                 print(
                     f"{char} (U+{ord(char):04X}): {2 * n} episodes of {n_steps} control steps in "
@@ -335,6 +401,8 @@ def evaluate(
                 out, glyph, reference, n_steps, tip_BxTx3, canvas_BxHxW,
                 (paper_offset_Bx3, paper_xy_Bx2, paper_z_B), engine.cfg.ink, cfg,
             )  # fmt: skip
+            if trained is not None:
+                entry = {"training": training_mark(char, trained), **entry}
             per_char[char] = entry
             t_score += time.perf_counter() - t0
 
@@ -393,16 +461,8 @@ def evaluate(
                     "ik": engine.cfg.ik_backend,
                     "batch": len(groups[0]),
                 },
-                "summary": {
-                    cond: metrics.aggregate(
-                        [
-                            {k: v for k, v in e.items() if k not in EPISODE_INFO}
-                            for c in chars
-                            for e in per_char[c][cond]["episodes"]
-                        ]
-                    )
-                    for cond in CONDITIONS
-                },
+                "summary": summarize(per_char, chars),
+                **training_summaries(per_char, chars, trained),
                 "distribution_shift": shift_table(chars, per_char, offline),
                 "per_character": per_char,
             }
@@ -431,7 +491,8 @@ def evaluate_checkpoint(
     Args:
       path: a run folder (its newest checkpoint), `<run>/latest` or a ckpt_* folder.
       cfg: the evaluation config.
-      characters: a subset of the checkpoint's characters (None: all of them).
+      characters: the characters, any KanjiVG covers (None: all it was trained on); the
+        report marks each as trained or unseen.
       out: the report folder (default `<run_dir>/eval-<timestamp>`).
       engine: a prebuilt engine (default: the scene with `RolloutConfig(record_images=False)`,
         i.e. the demonstrations' 64x64 camera).
@@ -441,14 +502,9 @@ def evaluate_checkpoint(
 
     Raises:
       CheckpointError: a missing, corrupt or mismatched checkpoint.
+      UnknownCharacterError: a character KanjiVG lacks.
     """
-    ckpt = checkpoint.load_checkpoint(path)
-    rollout_cfg = (
-        engine.cfg
-        if engine is not None
-        else world_engine.RolloutConfig(record_images=False, ik_backend=ik)
-    )
-    chars = check_compatible(ckpt.config, rollout_cfg.render, characters, ckpt.path)
+    ckpt, chars, rollout_cfg = load_policy(path, characters, engine, ik)
     run_dir = ckpt.path.parent
     out = Path(out) if out is not None else run_dir / f"eval-{io.timestamp()}"
     prepare_out_dir(out)  # refuse before the engine is built
@@ -464,7 +520,8 @@ def evaluate_checkpoint(
         "trained_characters": ckpt.config.data.characters,
     }
     offline = read_offline(run_dir)
-    return evaluate(engine, agent, chars, cfg, out, source, offline, progress)
+    trained = ckpt.config.data.characters
+    return evaluate(engine, agent, chars, cfg, out, source, offline, progress, trained)
 
 
 # --------------------------------------------------------------------------------------------
@@ -480,7 +537,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--expert", action="store_true", help="evaluate the scripted expert's open-loop replay"
     )
-    parser.add_argument("--characters", help="a subset of the checkpoint's characters")
+    parser.add_argument(
+        "--characters",
+        help="characters to evaluate, any KanjiVG covers (default: the checkpoint's own; the "
+        "report marks each trained or unseen)",
+    )
     parser.add_argument("--seeds", type=int, default=EvalConfig.seeds, help="seeds per character")
     parser.add_argument("--first-seed", type=int, default=EvalConfig.first_seed)
     parser.add_argument("--lighting-scale", type=float, default=EvalConfig.lighting_scale)
@@ -549,13 +610,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = evaluate_checkpoint(
             path, cfg, args.characters, args.out, progress=progress, rules=rules, ik=args.ik
         )
-    for cond in CONDITIONS:
-        s = result.report["summary"][cond]
-        lo, hi = s["completion_ci95"]
-        dtw = s.get("dtw_mm_mean")
-        print(
-            f"{cond}: completion {s['completion_rate']:.2f} [{lo:.2f}, {hi:.2f}] over {s['n']} "
-            f"episodes, DTW {'n/a' if dtw is None else f'{dtw:.2f} mm'}"
-        )
+    groups = result.report.get("summary_by_training", {})
+    shown = [("", result.report["summary"])]
+    if len(groups) > 1:
+        shown += [(f"{mark} {g['characters']}, ", g) for mark, g in groups.items()]
+    for label, summary in shown:
+        for cond in CONDITIONS:
+            s = summary[cond]
+            lo, hi = s["completion_ci95"]
+            dtw = s.get("dtw_mm_mean")
+            print(
+                f"{label}{cond}: completion {s['completion_rate']:.2f} [{lo:.2f}, {hi:.2f}] over "
+                f"{s['n']} episodes, DTW {'n/a' if dtw is None else f'{dtw:.2f} mm'}"
+            )
     print(f"report: {result.out_dir / 'REPORT.md'} ({result.timing['total_s']:.0f} s)")
     return 0

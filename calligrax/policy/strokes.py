@@ -97,6 +97,23 @@ def clock_steps(clock: StrokeClock, step):
     return step - clock.start_step
 
 
+PAD_STEPS = 128
+"""`count_strokes` and `track_progress` pad an episode to a multiple of this many steps before
+their jitted scans, so that demonstrations of many lengths share a few compilations; the scans
+are causal, so the padding changes no step before it."""
+
+
+def _pad_T(x: np.ndarray, value=None) -> np.ndarray:
+    """x padded along its first axis to a multiple of `PAD_STEPS`: with `value`, else its last row."""
+    pad = -len(x) % PAD_STEPS
+    if not pad or not len(x):
+        return x
+    widths = [(0, pad)] + [(0, 0)] * (x.ndim - 1)
+    if value is None:
+        return np.pad(x, widths, mode="edge")
+    return np.pad(x, widths, constant_values=value)
+
+
 @jax.jit
 def _count(pen_down_T: jax.Array) -> StrokeClock:
     def body(clock, xs):
@@ -119,7 +136,8 @@ def count_strokes(pen_down_T) -> StrokeClock:
         raise ConfigError(f"pen_down_T has shape {flags.shape}: expected (T,)")
     if flags.size == 0:
         return jax.tree.map(lambda _: np.zeros(0, np.int32), init_clock())
-    return jax.tree.map(np.asarray, _count(jnp.asarray(flags)))
+    clock = _count(jnp.asarray(_pad_T(flags, False)))
+    return jax.tree.map(lambda x: np.asarray(x)[: flags.size], clock)
 
 
 def guide_slots(chars, stroke_guide: bool) -> int:
@@ -259,16 +277,15 @@ def track_progress(tip_uv_Tx2, pressed_T, clock_T: StrokeClock, paths_SxMx2, len
       clock_T: `count_strokes(pressed_T)`.
       paths_SxMx2, lengths_S: the character's strokes (`stroke_paths`).
     """
-    clock = jax.tree.map(jnp.asarray, clock_T)
-    return np.asarray(
-        _track(
-            jnp.asarray(tip_uv_Tx2, jnp.float32),
-            jnp.asarray(pressed_T, bool),
-            clock,
-            jnp.asarray(paths_SxMx2),
-            jnp.asarray(lengths_S),
-        )
+    tip_uv_Tx2 = np.asarray(tip_uv_Tx2, np.float32)
+    progress_T = _track(
+        jnp.asarray(_pad_T(tip_uv_Tx2)),
+        jnp.asarray(_pad_T(np.asarray(pressed_T, bool), False)),
+        jax.tree.map(lambda x: jnp.asarray(_pad_T(np.asarray(x))), clock_T),
+        jnp.asarray(paths_SxMx2),
+        jnp.asarray(lengths_S),
     )
+    return np.asarray(progress_T)[: len(tip_uv_Tx2)]
 
 
 def ahead_window(guide_GxG, along_GxG, progress, ahead: float):

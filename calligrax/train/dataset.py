@@ -263,16 +263,19 @@ def build_dataset(
     size = cfg.model.glyph_size
     along_CxSxGxG = np.zeros_like(guides_CxSxGxG)
     progress = [np.zeros(r.steps, np.float32) for r in refs]
+    pose_Nx7 = normalize.pose_in(norm, jnp.asarray(np.concatenate(poses)))
     if cfg.model.glimpse_ahead > 0:
         along_CxSxGxG = np.stack([strokes.along_images(c, size, slots) for c in chars])
         paths = {c: strokes.stroke_paths(c, slots) for c in chars}
+        # The progress as the planner will track it, from the same measured tips; all frames
+        # at once (per demonstration, every new length would compile the ops anew).
+        tip_uv_Nx2 = np.asarray(normalize.glyph_uv(norm, pose_Nx7))
         for k, r in enumerate(refs):
-            # The progress as the planner will track it, from the same measured tips.
-            tip_uv_Tx2 = normalize.glyph_uv(norm, normalize.pose_in(norm, jnp.asarray(poses[k])))
+            tip_uv_Tx2 = tip_uv_Nx2[r.start : r.start + r.steps]
             progress[k] = strokes.track_progress(tip_uv_Tx2, pens[k], clocks[k], *paths[r.char])
     device = DeviceData(
         frames_NxHxWx3=jnp.asarray(np.concatenate(frames)),
-        pose_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(poses))),
+        pose_Nx7=pose_Nx7,
         target_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(targets))),
         pen_down_N=jnp.asarray(np.concatenate(pens), jnp.float32),
         time_N=normalize.time_in(norm, np.concatenate(times)),

@@ -175,13 +175,16 @@ def expert_planner(state: dict, obs: Observation) -> tuple[jax.Array, dict]:
     return plan[k].at[2].set(z), state
 
 
-def expert_state(plans: list, batch: int | None = None) -> dict:
-    """The batched `expert_planner` state of `task.expert.Plan`s (padded to the longest; the
-    first plan repeated to `batch` rows when given)."""
+def expert_state(plans: list, batch: int | None = None, length: int | None = None) -> dict:
+    """The batched `expert_planner` state of `task.expert.Plan`s (padded to the longest, or to
+    `length` steps where that is more: one state shape, so one compilation, for plans of any
+    length; the first plan repeated to `batch` rows when given)."""
     plans = list(plans) * (batch if batch is not None else 1)
     return {
-        "plan_Tx7": jnp.asarray(pad_plans([p.pose_Tx7 for p in plans])),
-        "down_T": jnp.asarray(pad_plans([p.pen_down_T[:, None] for p in plans])[..., 0] > 0),
+        "plan_Tx7": jnp.asarray(pad_plans([p.pose_Tx7 for p in plans], length)),
+        "down_T": jnp.asarray(
+            pad_plans([p.pen_down_T[:, None] for p in plans], length)[..., 0] > 0
+        ),
         "press": jnp.asarray([p.style.press_depth for p in plans], jnp.float32),
     }
 

@@ -75,3 +75,27 @@ def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
     assert np.abs(demo.qpos_Tx7[0] - home).max() > 0.02
     # The same folder asked for plain demonstrations regenerates the file, not keeps it.
     assert not generate._valid(path, feedback.NoiseConfig())
+
+
+@pytest.mark.slow
+def test_demonstrations_of_several_characters_compile_once(small_engine, tmp_path):
+    """Every character's plans are padded to the longest of all (a compilation each would cost
+    about a minute on the 2-core CPU); each demonstration keeps its own plan's length."""
+
+    def compilations() -> int:
+        fns = small_engine._compiled.get(world_engine.expert_planner)
+        return fns[1]._cache_size() if fns else 0  # the jitted chunk's
+
+    before = compilations()
+    paths = generate.generate("一人", 1, tmp_path, progress=False, engine=small_engine)
+    assert compilations() - before <= 1  # one per character before: 2
+    model = small_engine.model
+    for path, char in zip(paths, "一人", strict=True):
+        demo = recordings.read_demo(path)
+        plan = expert.plan(
+            glyphs.load_glyph(char), glyphs.WritingBox(),
+            expert.sample_style(generate.style_seed(char, 0)),
+            start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model),
+        )  # fmt: skip
+        assert demo.char == char and demo.steps == plan.num_steps
+        np.testing.assert_array_equal(data_demo.expert_pen_down(demo), plan.pen_down_T)

@@ -9,30 +9,25 @@ own plan for the trajectory scores.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import subprocess
 import sys
 
 import cv2
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import WHOLE_GLYPH, random_params, reference_plan
+from helpers import reference_plan, save_fake_checkpoint, tiny_policy_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import cli, io
-from calligrax.errors import CheckpointError, ConfigError
+from calligrax.errors import CheckpointError, ConfigError, UnknownCharacterError
 from calligrax.eval import agents
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import EvalConfig
-from calligrax.policy import normalize
-from calligrax.policy.config import ModelConfig
+from calligrax.eval.report import report_markdown, shift_table
 from calligrax.task import glyphs, metrics
-from calligrax.train import checkpoint, optim
-from calligrax.train.config import DataConfig, TrainConfig
+from calligrax.train import checkpoint
 from calligrax.world import engine as world_engine
 from calligrax.world import perturb, render, scene
 
@@ -66,49 +61,17 @@ def test_the_out_folder_is_claimed_before_any_rollout(tmp_path):
 # --------------------------------------------------------------------------------------------
 # Checkpoints (tiny fake ones; nothing compiles).
 
-TINY_MODEL = ModelConfig(
-    image_size=16, channels=(4, 8), fpn_channels=4, glyph_size=16, glyph_channels=(4,),
-    glyph_dim=4, encoder_hidden=8, latent_dim=4, lstm_hidden=8, decoder_hidden=8, window=3,
-    **WHOLE_GLYPH,
-)  # fmt: skip
-NORM = normalize.Normalization(
-    pose_mean_3=jnp.array([0.42, 0.0, 0.01], jnp.float32),
-    pose_std_3=jnp.array([0.03, 0.03, 0.01], jnp.float32),
-)
 
-
-def tiny_config(characters: str = "一人", **model_overrides) -> TrainConfig:
-    return TrainConfig(
-        data=DataConfig(characters=characters),
-        model=dataclasses.replace(TINY_MODEL, **model_overrides),
-        steps=10,
-        name="tiny",
-    )
-
-
-def save_fake_checkpoint(run_dir, cfg: TrainConfig, step: int = 10):
-    """A checkpoint of random parameters with the config's shapes (`helpers.random_params`:
-    built from shapes, no compile)."""
-    params = random_params(cfg.model)
-    params_spec = jax.eval_shape(lambda: params)
-    layout = optim.ParamLayout.of(params_spec)
-    optimizer = optim.make_optimizer(cfg.optim, cfg.steps, layout)
-    opt_spec = jax.eval_shape(optimizer.init, jax.ShapeDtypeStruct((layout.size,), jnp.float32))
-    opt_state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), opt_spec)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return checkpoint.save_checkpoint(
-        run_dir, step, params, opt_state, jax.random.key(1), cfg, NORM
-    )
-
-
-def test_mismatched_checkpoints_are_refused(tmp_path):
-    cfg = tiny_config()
+def test_mismatched_checkpoints_are_refused_and_any_kanjivg_character_accepted(tmp_path):
+    cfg = tiny_policy_config()
     path = save_fake_checkpoint(tmp_path / "run", cfg)
     ckpt = checkpoint.load_checkpoint(path)
     assert eval_run.check_compatible(ckpt.config, TINY_RENDER, None, path) == "一人"
     assert eval_run.check_compatible(ckpt.config, TINY_RENDER, "人人", path) == "人"
-    with pytest.raises(CheckpointError, match=r"trained on '一人', not on '永'"):
-        eval_run.check_compatible(ckpt.config, TINY_RENDER, "一永", path)
+    # A glyph-conditioned policy may be shown characters it never saw, not ones KanjiVG lacks.
+    assert eval_run.check_compatible(ckpt.config, TINY_RENDER, "一永花", path) == "一永花"
+    with pytest.raises(UnknownCharacterError, match=r"'Ω' \(U\+03A9\) is not in KanjiVG"):
+        eval_run.check_compatible(ckpt.config, TINY_RENDER, "一Ω", path)
     with pytest.raises(
         CheckpointError, match=r"sees 16x16 camera images .* renders 24x24 \(the demonstrations"
     ):
@@ -120,13 +83,13 @@ def test_mismatched_checkpoints_are_refused(tmp_path):
 
 
 def test_cli_refuses_in_one_line(tmp_path, capsys):
-    save_fake_checkpoint(tmp_path / "run", tiny_config(image_size=64))
-    argv = ["--checkpoint", str(tmp_path / "run"), "--characters", "永", "--no-progress"]
+    save_fake_checkpoint(tmp_path / "run", tiny_policy_config(image_size=64))
+    argv = ["--checkpoint", str(tmp_path / "run"), "--characters", "永Ω", "--no-progress"]
     with pytest.raises(SystemExit) as exit_info:
         cli.run_main(eval_run.main, argv)
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("error: checkpoint") and "'永'" in err
+    assert err.count("\n") == 1 and err.startswith("error: character 'Ω'") and "KanjiVG" in err
     with pytest.raises(SystemExit) as exit_info:
         cli.run_main(eval_run.main, ["--seeds", "0"])
     assert exit_info.value.code == 1
@@ -136,7 +99,7 @@ def test_cli_refuses_in_one_line(tmp_path, capsys):
 def test_latest_run(tmp_path):
     with pytest.raises(CheckpointError, match="run `make train` first"):
         eval_run.latest_run(tmp_path / "runs")
-    cfg = tiny_config()
+    cfg = tiny_policy_config()
     old = save_fake_checkpoint(tmp_path / "runs" / "b-old", cfg)
     new = save_fake_checkpoint(tmp_path / "runs" / "a-new", cfg)
     (tmp_path / "runs" / "eval-expert-x").mkdir()  # no checkpoint: not a run
@@ -165,6 +128,45 @@ def expert_runs(engine, tmp_path_factory):
     first = eval_run.evaluate(engine, agent, "一", CFG, base / "a", progress=False)
     again = eval_run.evaluate(engine, agent, "一", CFG, base / "b", progress=False)
     return first, again
+
+
+@pytest.fixture(scope="module")
+def marked_run(engine, expert_runs, tmp_path_factory):
+    """The same evaluation told that the agent was trained on 人 (the marks come from
+    `trained`, whatever the agent): 一 is unseen. Reuses the compiled rollout."""
+    agent = agents.expert_agent(engine.model, BOX)
+    out = tmp_path_factory.mktemp("eval") / "marked"
+    return eval_run.evaluate(engine, agent, "一", CFG, out, progress=False, trained="人")
+
+
+def test_report_marks_trained_and_unseen_characters(expert_runs, marked_run):
+    plain, _ = expert_runs
+    assert "training" not in plain.report["per_character"]["一"]
+    assert "summary_by_training" not in plain.report
+    report = marked_run.report
+    entry = report["per_character"]["一"]
+    assert entry["training"] == "unseen"
+    groups = report["summary_by_training"]
+    assert list(groups) == ["unseen"] and groups["unseen"]["characters"] == "一"
+    assert groups["unseen"]["nominal"] == report["summary"]["nominal"]
+    md = (marked_run.out_dir / "REPORT.md").read_text()
+    assert "| character | training | condition | completed |" in md
+    assert "| 一 (U+4E00) | unseen | nominal (2 distinct canvases) | 2/2 | 1.00 |" in md
+    assert "| all | unseen | nominal | 2/2 |" in md
+    # Both groups: one row per group beside "all". 人 is 一's entry marked trained.
+    per_char = {"一": entry, "人": {**entry, "training": "trained", "strokes": 2}}
+    both = {
+        **report,
+        "per_character": per_char,
+        "summary": eval_run.summarize(per_char, "一人"),
+        **eval_run.training_summaries(per_char, "一人", "人"),
+        "distribution_shift": shift_table(list("一人"), per_char, None),
+    }
+    md = report_markdown(both)
+    assert "| 人 (U+4EBA) | trained | perturbed" in md
+    assert "| all | trained/unseen | nominal | 4/4 |" in md
+    assert "| all trained | trained | nominal | 2/2 |" in md
+    assert "| all unseen | unseen | perturbed |" in md
 
 
 def test_report_layout(expert_runs):
@@ -256,16 +258,19 @@ def test_the_expert_completes_nominal(expert_runs):
 def test_policy_checkpoint_end_to_end(engine, tmp_path):
     """A random tiny policy through the engine (a second compile: ~1-2 min on the CPU)."""
     run = tmp_path / "run"
-    path = save_fake_checkpoint(run, tiny_config())
+    path = save_fake_checkpoint(run, tiny_policy_config())
     offline = {"val": {"一": {"trans_rmse_mm": 1.5, "hold_rmse_mm": 3.0}}}
     (run / "report.json").write_text(json.dumps({"step": 10, "offline": offline}))
     cfg = EvalConfig(seeds=1, max_steps=12, video=False, plot_seeds=1, grid_seeds=1)
     result = eval_run.evaluate_checkpoint(
-        run, cfg, characters="一", out=tmp_path / "out", engine=engine, progress=False
+        run, cfg, characters="一永", out=tmp_path / "out", engine=engine, progress=False
     )
     report = result.report
     assert report["agent"] == "policy" and report["source"]["path"] == str(path)
     assert report["source"]["step"] == 10
+    # Trained on 一人: 一 is trained, 永 unseen.
+    assert [report["per_character"][c]["training"] for c in "一永"] == ["trained", "unseen"]
+    assert report["summary_by_training"]["unseen"]["characters"] == "永"
     entry = report["per_character"]["一"]
     assert entry["episode_steps"] == 12 and len(entry["perturbed"]["episodes"]) == 1
     shift = report["distribution_shift"]["一"]

@@ -6,6 +6,7 @@ flag sequences counted by hand, and the reference rendering of the whole glyph.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -34,6 +35,31 @@ def test_the_count_of_the_experts_flags_is_its_stroke_order(char):
             first = np.flatnonzero(index_T == k)[0]
             assert first == last_down + INPUT_RULES.up_steps
             assert np.all(start_T[index_T == k] == first)
+
+
+def test_padding_to_shared_lengths_changes_nothing_and_compiles_once():
+    # Episodes of 260 and 299 steps run padded to the same 384 (strokes.PAD_STEPS): one
+    # compilation; each result equals the unpadded scan's, step for step.
+    plan = expert.plan(glyphs.load_glyph("永"))
+    paths, lengths = strokes.stroke_paths("永", 6)
+    tips = glyphs.WritingBox().from_world(plan.pose_Tx7[:, :2]) / glyphs.KANJIVG_SIZE
+    compiled = []
+    for t in (260, 299):
+        flags = plan.pen_down_T[:t]
+        before = strokes._count._cache_size()
+        clock = strokes.count_strokes(flags)
+        compiled.append(strokes._count._cache_size() - before)
+        exact = strokes._count(jnp.asarray(flags))
+        for got, want in zip(jax.tree.leaves(clock), jax.tree.leaves(exact), strict=True):
+            np.testing.assert_array_equal(got, want)
+        progress = strokes.track_progress(tips[:t], flags, clock, paths, lengths)
+        want = strokes._track(
+            jnp.asarray(tips[:t], jnp.float32), jnp.asarray(flags), jax.tree.map(jnp.asarray, clock),
+            jnp.asarray(paths), jnp.asarray(lengths),
+        )  # fmt: skip
+        assert progress.shape == (t,) and progress.max() > 0
+        np.testing.assert_array_equal(progress, np.asarray(want))
+    assert compiled[1] == 0  # the second length reused the first one's compilation
 
 
 def test_flickers_neither_count_nor_skip_a_stroke():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
@@ -112,3 +113,16 @@ def test_removed_fields_load_at_their_off_value_and_are_refused_otherwise():
     on = {**saved, "model": {**saved["model"], "time_skip": True}}
     with pytest.raises(ConfigError, match=r"model.time_skip=True was removed .*removed-time-skip"):
         config_from_dict(on)
+
+
+def test_the_wide_configs_train_on_the_wide_list():
+    lists = Path(__file__).resolve().parents[2] / "experiments" / "characters"
+    wide = (lists / "wide.txt").read_text(encoding="utf-8").strip()
+    cfg = resolve_config(["wide"])
+    assert cfg.name == "wide" and cfg.data.characters == wide
+    assert cfg.data.demos == "data/demos_wide" and cfg.data.per_character == 3
+    assert cfg.data.val_per_character == 1  # two training demonstrations a character
+    assert cfg.model == ModelConfig() and cfg.steps == 2 * TrainConfig().steps
+    gpu = resolve_config(["full", "wide_gpu"])
+    assert gpu.data.characters == wide and gpu.data.demos == cfg.data.demos
+    assert gpu.model == resolve_config(["full"]).model and gpu.data.per_character == 10

@@ -137,3 +137,21 @@ def test_in_graph_ik_writes_sho_as_mink_does():
         plan.num_steps,
     )  # fmt: skip
     _assert_same_writing(glyph, graph, _mink_rollout(model, plan, [([0], 0.0, 0.0)]), [0])
+
+
+def test_expert_state_pads_plans_to_a_given_length():
+    short = expert.plan(glyphs.load_glyph("一"))
+    long = expert.plan(glyphs.load_glyph("人"))
+    state = world_engine.expert_state([short, long], length=400)
+    assert state["plan_Tx7"].shape == (2, 400, 7) and state["down_T"].shape == (2, 400)
+    # Each plan, then its last row held: the planner reads the same poses at every step.
+    f32 = short.pose_Tx7.astype(np.float32)
+    np.testing.assert_array_equal(state["plan_Tx7"][0, : short.num_steps], f32)
+    np.testing.assert_array_equal(
+        state["plan_Tx7"][0, short.num_steps :], f32[-1:].repeat(400 - short.num_steps, 0)
+    )
+    np.testing.assert_array_equal(state["down_T"][1, : long.num_steps], long.pen_down_T)
+    assert not state["down_T"][1, long.num_steps :].any()
+    # Without a length, the longest plan sets it; a shorter length never cuts a plan.
+    assert world_engine.expert_state([short, long])["plan_Tx7"].shape[1] == long.num_steps
+    assert world_engine.expert_state([long], length=10)["plan_Tx7"].shape[1] == long.num_steps

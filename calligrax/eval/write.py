@@ -1,0 +1,178 @@
+"""The learned policy writes one character once: `python -m calligrax.write CHAR --out written.png`.
+
+    python -m calligrax.write 花 --out written.png [--checkpoint RUN] [--video written.mp4]
+
+The policy of a checkpoint (default: the latest run under runs/, as `calligrax.eval`) writes
+CHAR, any character KanjiVG covers, trained on or not, in the batched engine: one episode of
+evaluation's nominal condition (perturbation seed 0 at scales 0, evaluation's nominal seed 0),
+as long as evaluation's (`episodes.episode_steps`), run and scored by evaluation's machinery.
+The writing box is saved as `calligrax.expert` saves it: 200x200 grey, ink dark on white, row 0
+the character's top, column 0 its left. `--video` re-renders the episode beside its writing
+box, as evaluation's rollouts.mp4. It prints whether the writing completes
+(`calligrax.task.metrics`) and its Chamfer distance to KanjiVG's strokes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from calligrax import cli, io
+from calligrax.eval.agents import Agent, expert_reference, policy_agent
+from calligrax.eval.config import EvalConfig
+from calligrax.eval.episodes import episode_steps, paper_places, score_episode, writing_box
+from calligrax.eval.run import latest_run, load_policy, rollout_character, training_mark
+from calligrax.eval.video import write_video
+from calligrax.policy.rules import PlannerRules
+from calligrax.task import glyphs
+from calligrax.viz import figures
+from calligrax.world import engine as world_engine
+from calligrax.world import scene
+
+NOMINAL_SEED = 0
+"""The perturbation seed of the episode (at scales 0: evaluation's first nominal episode)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Written:
+    """One character written once (`write_character`).
+
+    Attributes:
+      char: the character.
+      training: "trained" or "unseen" (None: not known, e.g. the expert).
+      box_HxW: the final writing box, uint8, 255 paper, 0 ink (`episodes.writing_box`).
+      scores: `episodes.score_episode`'s scores (completion, chamfer_mm, ...).
+      steps: the episode's control steps.
+    """
+
+    char: str
+    training: str | None
+    box_HxW: np.ndarray
+    scores: dict
+    steps: int
+
+
+def write_character(
+    engine: world_engine.Engine,
+    agent: Agent,
+    char: str,
+    cfg: EvalConfig = EvalConfig(),
+    video: str | Path | None = None,
+    trained: str | None = None,
+    progress: bool = True,
+) -> Written:
+    """`agent` writes `char` once, in the nominal condition, and scores it.
+
+    Args:
+      engine: the batched engine (its render size must fit the agent's planner).
+      agent: what writes (`policy_agent`; `expert_agent` works too).
+      char: one character KanjiVG covers.
+      cfg: evaluation's episode length, writing box, score thresholds and video settings (its
+        seeds and conditions are not used).
+      video: an .mp4 to write the episode to (None: none).
+      trained: the characters the agent was trained on (None: not known).
+      progress: show a progress bar.
+
+    Raises:
+      UnknownCharacterError: a character KanjiVG lacks.
+    """
+    glyph = glyphs.load_glyph(char)
+    reference = expert_reference(engine.model, glyph, cfg.box)
+    n_steps = episode_steps(reference, cfg)
+    pert = engine.perturbations(np.array([NOMINAL_SEED]), 0.0, 0.0)
+    video_idx = [0] if video is not None else []
+    tip_BxTx3, canvas_BxHxW, qpos_video = rollout_character(
+        engine, agent, char, n_steps, pert, [np.zeros(1, int)], video_idx, {"rollouts": []},
+        progress,
+    )  # fmt: skip
+    _, paper_xy_Bx2, paper_z_B = paper_places(engine, pert)
+    box_HxW = writing_box(canvas_BxHxW[0], paper_xy_Bx2[0], engine.cfg.ink, cfg)
+    scores = score_episode(tip_BxTx3[0], box_HxW, glyph, reference, float(paper_z_B[0]), cfg)
+    if video is not None:
+        part = (char, pert, qpos_video[0][None], canvas_BxHxW, paper_xy_Bx2)
+        write_video(Path(video), engine, cfg, [part], ["nominal"])
+    mark = None if trained is None else training_mark(char, trained)
+    return Written(char, mark, box_HxW, scores, n_steps)
+
+
+def write_checkpoint(
+    path: str | Path | None,
+    char: str,
+    out: str | Path,
+    video: str | Path | None = None,
+    cfg: EvalConfig = EvalConfig(),
+    engine: world_engine.Engine | None = None,
+    rules: PlannerRules = PlannerRules(),
+    progress: bool = True,
+) -> Written:
+    """A checkpoint's policy writes `char` once (`write_character`); saves the writing box.
+
+    Every input is checked before the engine is built, in this order: the character, the
+    output files, the checkpoint. The PNG and the video are each written whole or not at all.
+
+    Args:
+      path: a run folder (its newest checkpoint), `<run>/latest` or a ckpt_* folder (None:
+        the latest run under runs/, `latest_run`).
+      char: one character KanjiVG covers.
+      out: the PNG of the writing box.
+      video: an .mp4 of the episode (None: none).
+      cfg: evaluation's episode settings.
+      engine: a prebuilt engine (default: evaluation's, the demonstrations' 64x64 camera).
+      rules: the planner's hand rules.
+      progress: show a progress bar.
+
+    Raises:
+      UnknownCharacterError: a character KanjiVG lacks.
+      ConfigError: `out` or `video` cannot be written.
+      CheckpointError: no checkpoint, or a corrupt or mismatched one.
+    """
+    glyphs.load_glyph(char)
+    out = io.check_output_file(out, "--out", ".png")
+    if video is not None:
+        video = io.check_output_file(video, "--video", ".mp4")
+    ckpt, _, rollout_cfg = load_policy(path or latest_run(io.RUNS_DIR), char, engine)
+    engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
+    agent = policy_agent(
+        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, char, rules
+    )
+    trained = ckpt.config.data.characters
+    written = write_character(engine, agent, char, cfg, video, trained, progress)
+    figures.save_png(out, written.box_HxW)
+    return written
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m calligrax.write CHAR --out written.png`: the learned policy writes one character."""
+    parser = cli.ArgumentParser(prog="python -m calligrax.write", description=main.__doc__)
+    parser.add_argument("char", help="one character KanjiVG covers, trained on or not, e.g. 花")
+    parser.add_argument("--out", default="written.png", help="PNG of the written writing box")
+    parser.add_argument(
+        "--checkpoint", help="run folder, <run>/latest or ckpt_* (default: latest run in runs/)"
+    )
+    parser.add_argument("--video", help="optional MP4 of the episode beside its writing box")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    cfg = EvalConfig()
+    written = write_checkpoint(
+        args.checkpoint, args.char, args.out, args.video, cfg, progress=not args.no_progress
+    )
+    s = written.scores
+    chamfer = f"{s['chamfer_mm']:.2f} mm" + (" (no ink)" if s["ink_fraction"] == 0 else "")
+    print(
+        f"{args.char} (U+{ord(args.char):04X}, {written.training}): {s['num_strokes']} strokes, "
+        f"{written.steps} control steps"
+    )
+    print(
+        f"complete: {'yes' if s['completion'] else 'no'} ({s['strokes_covered']}/"
+        f"{s['num_strokes']} strokes covered, stray ink {s['stray_fraction']:.3f}); "
+        f"Chamfer {chamfer}"
+    )
+    image = written.box_HxW
+    print(
+        f"wrote {args.out} ({image.shape[1]}x{image.shape[0]} px, the "
+        f"{cfg.box.size * 1e3:.0f} mm writing box)" + (f" and {args.video}" if args.video else "")
+    )
+    return 0

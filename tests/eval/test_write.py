@@ -1,0 +1,117 @@
+"""`python -m calligrax.write`: one character written once by a checkpoint's policy.
+
+The refusals need no engine. The writing itself runs a tiny random policy (16x16 camera) and
+the expert's replay in a small engine: one compilation each (~1 min apiece on the 2-core CPU),
+so those tests are slow. References: the KanjiVG rendering of 一 for the PNG's orientation,
+`calligrax.expert`'s PNG conventions (200x200 grey, 255 paper), the video's frame count.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from helpers import save_fake_checkpoint, tiny_policy_config
+
+import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import cli
+from calligrax.eval import agents, write
+from calligrax.eval.config import EvalConfig
+from calligrax.task import glyphs
+from calligrax.world import engine as world_engine
+from calligrax.world import render, scene
+
+
+def refusal(argv, capsys) -> str:
+    """The one line `python -m calligrax.write ARGV` prints on stderr when it exits 1."""
+    with pytest.raises(SystemExit) as exit_info:
+        cli.run_main(write.main, argv)
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: "), err
+    return err
+
+
+def test_mistakes_are_refused_in_one_line_before_anything_is_written(tmp_path, capsys, monkeypatch):
+    run = tmp_path / "run"
+    save_fake_checkpoint(run, tiny_policy_config())
+    out = tmp_path / "w.png"
+    err = refusal(["Ω", "--out", str(out), "--checkpoint", str(run)], capsys)
+    assert "'Ω' (U+03A9) is not in KanjiVG" in err
+    err = refusal(["永人", "--out", str(out), "--checkpoint", str(run)], capsys)
+    assert "exactly one character" in err and "'永人'" in err
+    err = refusal(["永", "--out", str(tmp_path / "w.jpg"), "--checkpoint", str(run)], capsys)
+    assert "expected a .png file name" in err
+    (tmp_path / "file").write_text("x")
+    err = refusal(["永", "--out", str(tmp_path / "file" / "w.png")], capsys)
+    assert "--out" in err and "file" in err
+    err = refusal(["永", "--out", str(out), "--video", str(tmp_path / "v.gif")], capsys)
+    assert "--video" in err and ".mp4" in err
+    err = refusal(["永", "--out", str(out), "--checkpoint", str(tmp_path / "nope")], capsys)
+    assert "nope" in err
+    monkeypatch.chdir(tmp_path)  # no runs/ here: the default checkpoint is missing
+    err = refusal(["永", "--out", str(out)], capsys)
+    assert "no checkpoint under runs/" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "run"]
+
+
+# --------------------------------------------------------------------------------------------
+# The writing (slow: a compilation per agent).
+
+CFG = EvalConfig(max_steps=12, video_size=32)
+
+
+@pytest.fixture(scope="module")
+def engine():
+    rollout = world_engine.RolloutConfig(
+        record_images=False, render=render.RenderConfig(16, 16, shadows=False)
+    )
+    return world_engine.Engine(scene.load_model(), rollout)
+
+
+@pytest.fixture(scope="module")
+def policy_writes(engine, tmp_path_factory):
+    base = tmp_path_factory.mktemp("write")
+    save_fake_checkpoint(base / "run", tiny_policy_config())  # trained on 一人
+    out, video = base / "out" / "written.png", base / "out" / "written.mp4"
+    written = write.write_checkpoint(
+        base / "run", "永", out, video, CFG, engine=engine, progress=False
+    )
+    return written, out, video
+
+
+@pytest.mark.slow
+def test_the_policy_writes_a_png_and_a_video(policy_writes):
+    written, out, video = policy_writes
+    assert written.char == "永" and written.training == "unseen" and written.steps == 12
+    assert {"completion", "chamfer_mm", "strokes_covered"} <= set(written.scores)
+    assert written.scores["num_strokes"] == 5
+    image = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    # calligrax.expert's convention: the 0.1 m box at 0.5 mm/px, grey, 255 paper.
+    assert image.shape == (200, 200) and image.dtype == np.uint8
+    np.testing.assert_array_equal(image, written.box_HxW)
+    assert np.median(image) == 255
+    cap = cv2.VideoCapture(str(video))
+    # One frame per control step, then one second (20 frames) of the final canvas; the
+    # scene beside its writing box.
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 12 + 20
+    assert (cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == (64, 32)
+    assert sorted(p.name for p in out.parent.iterdir()) == ["written.mp4", "written.png"]
+
+
+@pytest.mark.slow
+def test_the_writing_box_reads_as_the_character(engine):
+    """Written by the expert's replay (the policy is random): the ink of 一 lies where KanjiVG
+    puts it, row 0 its top, column 0 its left, as `calligrax.expert` draws it."""
+    agent = agents.expert_agent(engine.model)
+    written = write.write_character(engine, agent, "一", EvalConfig(), progress=False)
+    assert written.training is None and written.scores["completion"]
+    ref = glyphs.render_reference(glyphs.load_glyph("一"), 200) < 128
+    ink = written.box_HxW < 128
+    rows = np.arange(200)[:, None]
+    cols = np.nonzero(ref.any(axis=0))[0][5:-5]
+    ref_centre = (rows * ref).sum(0)[cols] / ref.sum(0)[cols]
+    ink_centre = (rows * ink).sum(0)[cols] / np.maximum(ink.sum(0)[cols], 1)
+    assert ref_centre[0] - ref_centre[-1] > 5  # 一 rises to the right by > 5 px
+    assert np.abs(ink_centre - ref_centre).max() < 2.0
+    assert (ink & ref).sum() / ref.sum() > 0.9
