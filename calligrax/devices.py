@@ -7,20 +7,25 @@ once per host with
     JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=N JAX_PROCESS_ID=i python -m ...
 
 (or under Slurm or Open MPI, which `jax.distributed.initialize` detects by itself when
-`CALLIGRAX_DISTRIBUTED=1`); process 0 writes the run folder and the report.
+`CALLIGRAX_DISTRIBUTED=1`). Process 0 writes the run folder; evaluation splits its episodes
+over the processes, which pass them to process 0 through files beside the report folder (a
+filesystem they share), and process 0 writes the report.
 """
 
 from __future__ import annotations
 
 import functools
 import os
+import time
+from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from calligrax.errors import ConfigError
+from calligrax import io
+from calligrax.errors import CalligraxError, ConfigError
 
 AXIS = "devices"
 """The mesh's one axis: training's batch and evaluation's seeds are split along it."""
@@ -108,3 +113,44 @@ def to_host(tree: Any) -> Any:
         return x
 
     return jax.device_get(jax.tree.map(get, tree))
+
+
+def share(rows: np.ndarray) -> np.ndarray:
+    """This process's share of `rows` (every `process_count()`-th from its index)."""
+    return np.asarray(rows)[jax.process_index() :: jax.process_count()]
+
+
+def gather_shares(tree: dict[str, Any], n: int, folder: Path, tag: str,
+                  timeout_s: float = 3600.0) -> dict[str, np.ndarray] | None:  # fmt: skip
+    """Every process's `share` of n rows back together on process 0, in the rows' order,
+    through files: each other process writes its arrays (leading axis: its share) to
+    `folder/<tag>.<process>.npz` (a filesystem they share) and gets None; process 0 reads them
+    as they appear. One process: `tree` as host arrays. Raises `CalligraxError` when a share
+    has not come after `timeout_s`."""
+    count, me = jax.process_count(), jax.process_index()
+    local = {k: np.asarray(v) for k, v in jax.device_get(tree).items()}
+    if count == 1:
+        return local
+    if me != 0:
+        io.write_atomic(folder / f"{tag}.{me}.npz", lambda f: np.savez(f, **local))
+        return None
+    out = {k: np.empty((n, *v.shape[1:]), v.dtype) for k, v in local.items()}
+    for k, rows in out.items():
+        rows[0::count] = local[k]
+    for p in range(1, count):
+        path = folder / f"{tag}.{p}.npz"
+        wait_for(path, f"process {p}'s episodes", timeout_s)
+        with np.load(path) as share:
+            for k, rows in out.items():
+                rows[p::count] = share[k]
+    return out
+
+
+def wait_for(path: Path, what: str, timeout_s: float = 3600.0) -> None:
+    """Waits until `path` exists (written by another process); `CalligraxError` after
+    `timeout_s`."""
+    start = time.monotonic()
+    while not path.exists():
+        if time.monotonic() - start > timeout_s:
+            raise CalligraxError(f"{what} ({path}) did not come in {timeout_s:g} s")
+        time.sleep(0.5)

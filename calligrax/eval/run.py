@@ -87,6 +87,7 @@ is refused):
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -97,7 +98,7 @@ import jax
 import numpy as np
 
 import calligrax
-from calligrax import cli, io
+from calligrax import cli, devices, io
 from calligrax.errors import CheckpointError, ConfigError
 from calligrax.eval.agents import Agent, expert_agent, expert_reference, policy_agent
 from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS, EvalConfig
@@ -258,8 +259,12 @@ def rollout_character(
     video_idx: list[int],
     timing: dict,
     progress: bool,
+    shares: Path | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
-    """Every episode of one character, in batched rollouts of the same shape.
+    """Every episode of one character, in batched rollouts of the same shape; with several
+    processes each rolls out its share of every rollout, and process 0 gathers them through
+    `shares`, a folder they share (`devices.share`, `devices.gather_shares`); the others'
+    arrays stay unfilled.
 
     Returns:
       (tip_BxTx3, canvas_BxHxW, the video episodes' arm joints and compression (T x 8) by
@@ -269,17 +274,22 @@ def rollout_character(
     tip_BxTx3 = np.empty((n, n_steps, 3), np.float32)
     canvas_BxHxW = np.empty((n, engine.cfg.ink.size, engine.cfg.ink.size), np.float32)
     qpos_video = {}
-    for idx in groups:
+    for group in groups:
+        idx = devices.share(group)
         pert = jax.tree.map(lambda x, idx=idx: x[idx], pert_all)
         state = agent.initial_state(char, len(idx))
         result = engine.rollout(agent.planner, state, pert, n_steps, progress=progress)
-        tip_BxTx3[idx] = result.pose_BxTx7[:, :, :3]
-        canvas_BxHxW[idx] = result.canvas_BxHxW
-        for j, b in enumerate(idx):
+        joints_BxTx8 = np.concatenate([result.qpos_BxTx7, result.compression_BxT[..., None]], -1)
+        mine = {"tip": result.pose_BxTx7[:, :, :3], "canvas": result.canvas_BxHxW,
+                "joints": joints_BxTx8}  # fmt: skip
+        every = devices.gather_shares(mine, len(group), shares, f"U{ord(char):04X}.{group[0]}")
+        if every is None:  # another process's share: process 0 has it now
+            continue
+        tip_BxTx3[group] = every["tip"]
+        canvas_BxHxW[group] = every["canvas"]
+        for j, b in enumerate(group):
             if b in video_idx:
-                qpos_video[int(b)] = np.concatenate(
-                    [result.qpos_BxTx7[j], result.compression_BxT[j][:, None]], axis=1
-                )
+                qpos_video[int(b)] = every["joints"][j]
         timing["rollouts"].append(
             {
                 "character": char,
@@ -364,7 +374,14 @@ def evaluate(
         raise ConfigError("no characters to evaluate: give one or more, e.g. 一人")
     glyph_of = {c: glyphs.load_glyph(c) for c in chars}  # fails early on an unknown character
     out = Path(out_dir)
-    lock = io.claim_dir(out, "--out", "eval", OUT_HINT)  # written before any rollout
+    main = devices.is_main()  # with several processes, process 0 scores and writes
+    shares = out.parent / f".{out.name}.shares"  # the processes' episodes, for process 0
+    if main:
+        shutil.rmtree(shares, ignore_errors=True)  # before the claim the others wait for
+        lock = io.claim_dir(out, "--out", "eval", OUT_HINT)  # before any rollout
+    else:
+        lock = None
+        devices.wait_for(out, "process 0's report folder")
     try:
         mj_model = engine.model
         n = cfg.seeds
@@ -393,8 +410,11 @@ def evaluate(
                     file=sys.stderr,
                 )
             tip_BxTx3, canvas_BxHxW, qpos_video = rollout_character(
-                engine, agent, char, n_steps, pert_all, groups, video_idx, timing, progress
-            )
+                engine, agent, char, n_steps, pert_all, groups, video_idx, timing, progress,
+                shares,
+            )  # fmt: skip
+            if not main:
+                continue
 
             t0 = time.perf_counter()
             entry, boxes = score_character(
@@ -425,6 +445,10 @@ def evaluate(
                     )
                 )
 
+        if not main:  # stays until process 0 has written (jax.distributed's shutdown waits)
+            devices.wait_for(out / "report.json", "process 0's report")
+            return EvalResult(report={}, timing=timing, out_dir=out)
+        shutil.rmtree(shares, ignore_errors=True)
         t0 = time.perf_counter()
         figures.save_png(
             out / "figures" / "xy.png",
@@ -473,7 +497,8 @@ def evaluate(
         io.write_json(out / "timing.json", timing)
         return EvalResult(report=report, timing=timing, out_dir=out)
     finally:
-        lock.release()
+        if lock is not None:
+            lock.release()
 
 
 def evaluate_checkpoint(
@@ -507,7 +532,8 @@ def evaluate_checkpoint(
     ckpt, chars, rollout_cfg = load_policy(path, characters, engine, ik)
     run_dir = ckpt.path.parent
     out = Path(out) if out is not None else run_dir / f"eval-{io.timestamp()}"
-    prepare_out_dir(out)  # refuse before the engine is built
+    if devices.is_main():
+        prepare_out_dir(out)  # refuse before the engine is built
     engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
     agent = policy_agent(
         ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars, rules
@@ -576,6 +602,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-video", action="store_true", help="skip rollouts.mp4")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
+    devices.initialize()
+    if jax.process_count() > 1 and not args.out:
+        raise ConfigError(
+            f"{jax.process_count()} processes: give every one the same --out DIR on a "
+            "filesystem they share"
+        )
 
     cfg = EvalConfig(
         seeds=args.seeds,
@@ -596,7 +628,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ConfigError(
                 "--rules are the learned policy's planner rules: drop them with --expert"
             )
-        out = prepare_out_dir(args.out or io.RUNS_DIR / f"eval-expert-{io.timestamp()}")
+        out = Path(args.out or io.RUNS_DIR / f"eval-expert-{io.timestamp()}")
+        if devices.is_main():
+            prepare_out_dir(out)
         engine = world_engine.Engine(
             scene.load_model(),
             world_engine.RolloutConfig(record_images=False, ik_backend=args.ik),
@@ -610,6 +644,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = evaluate_checkpoint(
             path, cfg, args.characters, args.out, progress=progress, rules=rules, ik=args.ik
         )
+    if not devices.is_main():
+        return 0  # process 0 reports
     groups = result.report.get("summary_by_training", {})
     shown = [("", result.report["summary"])]
     if len(groups) > 1:

@@ -217,7 +217,7 @@ class Engine:
         self.cfg = cfg
         self.model = model
         self.ids = scene.scene_ids(model)
-        self.mjx_model = mjx.put_model(model)
+        self.mjx_model = mjx.put_model(model, device=jax.local_devices()[0])  # (not devices()[0])
         self.ik_solver = world_ik.IKSolver(model, cfg.ik)
         self.lag_7 = jnp.asarray(servo.lag_seconds(model), jnp.float32)
         self.nominal_lighting = world_render.nominal_lighting(model)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 
@@ -298,6 +299,11 @@ run.evaluate(eng, agent, "一", cfg, sys.argv[1], progress=False)
 """
 
 
+TWO_PROCESSES = SHARDED.replace(
+    "import jax\n", "import jax\nfrom calligrax import devices\ndevices.initialize()\n"
+).replace("assert len(jax.local_devices()) == 3", "assert jax.process_count() == 2")
+
+
 def _assert_same_report(a, b, where="report"):
     """Equal JSON, floats to 1e-3 mm-scale round-off (XLA's CPU arithmetic varies with shapes)."""
     assert type(a) is type(b), where
@@ -331,3 +337,33 @@ def test_seeds_sharded_over_devices_give_the_same_report(expert_runs, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     sharded = json.loads((tmp_path / "sharded" / "report.json").read_text())
     _assert_same_report(json.loads((one_device.out_dir / "report.json").read_text()), sharded)
+
+
+@pytest.mark.slow
+def test_two_processes_give_the_same_report(expert_runs, tmp_path):
+    # Two jax.distributed processes over localhost: each rolls out every other episode, and
+    # process 0 alone writes the report, which must agree with one process's.
+    one_device, _ = expert_runs
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = sock.getsockname()[1]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", TWO_PROCESSES, str(tmp_path / "two")],
+            env=dict(
+                os.environ,
+                JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
+                JAX_NUM_PROCESSES="2",
+                JAX_PROCESS_ID=str(i),
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    for p in procs:
+        out, _ = p.communicate(timeout=900)
+        assert p.returncode == 0, out[-2000:]
+    two = json.loads((tmp_path / "two" / "report.json").read_text())
+    _assert_same_report(json.loads((one_device.out_dir / "report.json").read_text()), two)
