@@ -172,7 +172,8 @@ def rollout_round(
         done = 0
         for j in range(n):
             path = data_demo.demo_path(out, char, round_ * INDEX_BASE + j)
-            demo = _recording(result, j, char, int(seeds[j]), plan, dcfg, round_, box, paper_xy,
+            sheet_xy = tuple(np.add(paper_xy, np.asarray(pert.paper_offset_3[j, :2])).tolist())
+            demo = _recording(result, j, char, int(seeds[j]), plan, dcfg, round_, box, sheet_xy,
                               engine, t0)  # fmt: skip
             recordings.write_demo(path, demo)
             done += metrics.score_canvas(demo.canvas_HxW, glyph, box.size)["completion"]
@@ -194,6 +195,7 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
     """One labeled episode as a `data_demo.Demo` (row k's targets: the label of step k - 1)."""
     command = result.trace.label.pose_7[j].astype(np.float64)
     command[0] = plan.pose_Tx7[0]
+    command = bound_step(command, result.pose_BxTx7[j], dcfg.label_step)
     down = result.trace.label.down[j].copy()
     clock = result.trace.clock_down[j].copy()
     down[0] = clock[0] = False
@@ -220,11 +222,25 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
             "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
             "expert_pen_down_T": data_demo.flags_text(down),
             "clock_pen_down_T": data_demo.flags_text(clock),
-            "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),
+            "dagger": json.dumps(
+                {"round": round_, "beta": dcfg.beta, "seed": seed, "label_step": dcfg.label_step}
+            ),  # fmt: skip
             "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
             "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
         },
     )
+
+
+def bound_step(command_Tx7: np.ndarray, pose_Tx7: np.ndarray, max_step: float) -> np.ndarray:
+    """The labels with row k's x-y at most `max_step` from the measured tip of row k - 1 (the
+    pose it is the next command of), in the same direction; row 0 as it is."""
+    out = np.array(command_Tx7, np.float64)
+    step_Tx2 = out[1:, :2] - pose_Tx7[:-1, :2]
+    norm_T = np.linalg.norm(step_Tx2, axis=1, keepdims=True)
+    out[1:, :2] = pose_Tx7[:-1, :2] + step_Tx2 * np.minimum(
+        1.0, max_step / np.maximum(norm_T, 1e-12)
+    )
+    return out
 
 
 def make_engine() -> world_engine.Engine:

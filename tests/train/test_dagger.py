@@ -126,3 +126,15 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
     a = checkpoint.load_checkpoint(straight.run_dir).params
     b = checkpoint.load_checkpoint(done.run_dir).params
     jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a, b)
+
+
+def test_labels_move_the_tip_at_most_label_step():
+    pose = np.zeros((3, 7))
+    pose[:, 3] = 1.0
+    command = pose.copy()
+    command[1, :3] = [0.030, 0.040, 0.005]  # 50 mm off in x-y: cut to 12 mm, same direction
+    command[2, :2] = [0.003, 0.0]  # 3 mm: kept
+    out = dagger.bound_step(command, pose, 0.012)
+    np.testing.assert_allclose(out[1, :3], [0.0072, 0.0096, 0.005])
+    np.testing.assert_allclose(out[2], command[2])
+    np.testing.assert_allclose(out[0], command[0])
