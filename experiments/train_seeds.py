@@ -52,13 +52,13 @@ def run_seed(seed: int, args) -> dict:
     ).report
 
 
-def seeds_markdown(reports: dict[int, dict]) -> tuple[str, dict]:
+def seeds_markdown(reports: dict[int, dict], config: str = "default") -> tuple[str, dict]:
     """SEEDS.md and its numbers: per character and condition, each seed's and the pooled rate."""
     chars = next(iter(reports.values()))["characters"]
     numbers: dict = {}
     head = " | ".join(f"seed {s}" for s in reports)
     lines = [
-        "# The make-train recipe over training seeds",
+        f"# `--config {config}` over training seeds",
         "",
         f"Completed episodes per training seed and pooled over {len(reports)} seeds (95 % "
         "Wilson interval over the pooled episodes).",
@@ -97,7 +97,7 @@ def main() -> int:
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    text, numbers = seeds_markdown(reports)
+    text, numbers = seeds_markdown(reports, args.config)
     io.write_text_atomic(Path(args.runs) / "SEEDS.md", text)
     summary = {"config": args.config, "overrides": args.overrides, "seeds": args.seeds,
                "numbers": numbers}  # fmt: skip
