@@ -200,7 +200,8 @@ def _camera_frame(
       origin_3 [m], w_HxWx3 (unnormalized world directions), step_row_3 and step_col_3 (change
       of w from one pixel row / column to the next).
     """
-    if np.any(np.asarray(mjx_model.cam_sensorsize)[cam_id] != 0):
+    sensorsize = mjx_model.cam_sensorsize  # a jax array since mujoco-mjx 4.2: checked when concrete
+    if not isinstance(sensorsize, jax.core.Tracer) and np.any(np.asarray(sensorsize)[cam_id] != 0):
         raise ConfigError(
             f"camera {cam_id} sets sensorsize/intrinsics; only fovy pinhole cameras are supported"
         )

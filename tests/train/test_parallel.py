@@ -86,6 +86,7 @@ def test_a_batch_that_does_not_split_is_refused(demos_dir, dataset):
 
 
 def test_distributed_environment_is_checked(monkeypatch):
+    devices.initialize.cache_clear()  # a CLI test of this process may have called it
     monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "localhost:1234")
     monkeypatch.delenv("JAX_NUM_PROCESSES", raising=False)
     monkeypatch.delenv("JAX_PROCESS_ID", raising=False)
