@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
+import socket
+import subprocess
 
 import jax
 import jax.numpy as jnp
@@ -74,9 +77,9 @@ EVAL_MODEL = ModelConfig(
     glyph_dim=4, encoder_hidden=8, latent_dim=4, lstm_hidden=8, decoder_hidden=8, window=3,
     **WHOLE_GLYPH,
 )  # fmt: skip
-NORM = normalize.Normalization(
-    pose_mean_3=jnp.array([0.42, 0.0, 0.01], jnp.float32),
-    pose_std_3=jnp.array([0.03, 0.03, 0.01], jnp.float32),
+NORM = normalize.Normalization(  # host arrays: importing this starts no JAX backend
+    pose_mean_3=np.array([0.42, 0.0, 0.01], np.float32),
+    pose_std_3=np.array([0.03, 0.03, 0.01], np.float32),
 )
 
 
@@ -103,3 +106,32 @@ def save_fake_checkpoint(run_dir, cfg: TrainConfig, step: int = 10):
     return checkpoint.save_checkpoint(
         run_dir, step, params, opt_state, jax.random.key(1), cfg, NORM
     )
+
+
+def run_processes(
+    cmd: list[str], n: int = 2, env: dict | None = None, timeout: float = 900
+) -> None:
+    """Runs `cmd` as n jax.distributed processes over localhost (JAX_* variables of
+    `calligrax.devices`) and asserts that each exits 0."""
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        port = sock.getsockname()[1]
+    base = {**os.environ, **(env or {})}
+    procs = [
+        subprocess.Popen(
+            cmd,
+            env={
+                **base,
+                "JAX_COORDINATOR_ADDRESS": f"localhost:{port}",
+                "JAX_NUM_PROCESSES": str(n),
+                "JAX_PROCESS_ID": str(i),
+            },
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )  # fmt: skip
+        for i in range(n)
+    ]
+    for p in procs:
+        out, _ = p.communicate(timeout=timeout)
+        assert p.returncode == 0, out[-3000:]

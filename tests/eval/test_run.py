@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 
 import cv2
 import numpy as np
 import pytest
-from helpers import reference_plan, save_fake_checkpoint, tiny_policy_config
+from helpers import reference_plan, run_processes, save_fake_checkpoint, tiny_policy_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import cli, io
@@ -344,26 +343,6 @@ def test_two_processes_give_the_same_report(expert_runs, tmp_path):
     # Two jax.distributed processes over localhost: each rolls out every other episode, and
     # process 0 alone writes the report, which must agree with one process's.
     one_device, _ = expert_runs
-    with socket.socket() as sock:
-        sock.bind(("localhost", 0))
-        port = sock.getsockname()[1]
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", TWO_PROCESSES, str(tmp_path / "two")],
-            env=dict(
-                os.environ,
-                JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
-                JAX_NUM_PROCESSES="2",
-                JAX_PROCESS_ID=str(i),
-            ),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )  # fmt: skip
-        for i in range(2)
-    ]
-    for p in procs:
-        out, _ = p.communicate(timeout=900)
-        assert p.returncode == 0, out[-2000:]
+    run_processes([sys.executable, "-c", TWO_PROCESSES, str(tmp_path / "two")])
     two = json.loads((tmp_path / "two" / "report.json").read_text())
     _assert_same_report(json.loads((one_device.out_dir / "report.json").read_text()), two)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +11,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from helpers import run_processes
 from tiny_train import tiny_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
@@ -103,27 +103,8 @@ def test_distributed_environment_is_checked(monkeypatch):
 @pytest.mark.slow
 def test_two_processes_train_as_one_device(runs, demos_dir, tmp_path):
     # Two processes of one CPU device each, joined by jax.distributed over localhost (Gloo).
-    with socket.socket() as sock:
-        sock.bind(("localhost", 0))
-        port = sock.getsockname()[1]
     cmd = [sys.executable, str(TESTS / "parallel_worker.py"), str(demos_dir), str(tmp_path / "r")]
-    procs = [
-        subprocess.Popen(
-            [*cmd, str(STEPS)],
-            env=_env(
-                JAX_COORDINATOR_ADDRESS=f"localhost:{port}",
-                JAX_NUM_PROCESSES="2",
-                JAX_PROCESS_ID=str(i),
-            ),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )  # fmt: skip
-        for i in range(2)
-    ]
-    for p in procs:
-        out, _ = p.communicate(timeout=600)
-        assert p.returncode == 0, out[-3000:]
+    run_processes([*cmd, str(STEPS)], env=_env())
     two = _train_records(tmp_path / "r")
     _, one = runs[1]
     np.testing.assert_allclose([r["loss"] for r in two], [r["loss"] for r in one], rtol=2e-4)
