@@ -60,6 +60,16 @@ def _cpu_collectives() -> None:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
 
 
+def check_shared_folder(given: bool, flag: str) -> None:
+    """Refuses a multi-process run without `flag`: its processes must name one folder (their
+    default folders' timestamps would differ)."""
+    if jax.process_count() > 1 and not given:
+        raise ConfigError(
+            f"{jax.process_count()} processes: give every one the same {flag} on a filesystem "
+            "they share"
+        )
+
+
 def is_main() -> bool:
     """Whether this is process 0, the one that writes files."""
     return jax.process_index() == 0
@@ -68,6 +78,11 @@ def is_main() -> bool:
 def mesh() -> Mesh:
     """A one-axis mesh of every device of every process."""
     return Mesh(np.asarray(jax.devices()), (AXIS,))
+
+
+def local_mesh() -> Mesh:
+    """A one-axis mesh of this process's devices."""
+    return Mesh(np.asarray(jax.local_devices()), (AXIS,))
 
 
 def split(total: int, what: str, m: Mesh) -> int:

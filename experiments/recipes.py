@@ -23,10 +23,11 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from train_seeds import pooled
+
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import io
 from calligrax.eval.config import CONDITIONS
-from calligrax.task import metrics
 from calligrax.train.config import resolve_config
 
 HERE = Path(__file__).parent
@@ -97,14 +98,12 @@ def table(args) -> tuple[str, dict]:
             continue
         cells, entry = [], {}
         for cond in CONDITIONS:
-            ks, ns = [], []
-            for rep in reports:
-                eps = [e for c in rep["characters"]
-                       for e in rep["per_character"][c][cond]["episodes"]]  # fmt: skip
-                ks.append(sum(bool(e["completion"]) for e in eps))
-                ns.append(len(eps))
-            lo, hi = metrics.wilson_interval(sum(ks), sum(ns))
-            entry[cond] = {"per_seed": ks, "n_per_seed": ns, "ci95": [lo, hi]}
+            entry[cond] = pooled(reports, reports[0]["characters"], cond)
+            ks, ns, (lo, hi) = (
+                entry[cond]["per_seed"],
+                entry[cond]["n_per_seed"],
+                entry[cond]["ci95"],
+            )
             cells += [f"{sum(ks)}/{sum(ns)} [{lo:.2f}, {hi:.2f}]", "/".join(map(str, ks))]
         rules = reports[0].get("rules") or {}
         planner = rules.get("planner", rules)

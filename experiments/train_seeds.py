@@ -52,6 +52,21 @@ def run_seed(seed: int, args) -> dict:
     ).report
 
 
+def pooled(reports, chars: str, cond: str) -> dict:
+    """Completed episodes of `chars` under `cond` in each report (one per training seed), and
+    the 95 % Wilson interval of them pooled: {"per_seed", "n_per_seed", "ci95"}."""
+    ks, ns = [], []
+    for rep in reports:
+        eps = [e for c in chars for e in rep["per_character"][c][cond]["episodes"]]
+        ks.append(sum(bool(e["completion"]) for e in eps))
+        ns.append(len(eps))
+    return {
+        "per_seed": ks,
+        "n_per_seed": ns,
+        "ci95": list(metrics.wilson_interval(sum(ks), sum(ns))),
+    }
+
+
 def seeds_markdown(reports: dict[int, dict], config: str = "default") -> tuple[str, dict]:
     """SEEDS.md and its numbers: per character and condition, each seed's and the pooled rate."""
     chars = next(iter(reports.values()))["characters"]
@@ -68,14 +83,9 @@ def seeds_markdown(reports: dict[int, dict], config: str = "default") -> tuple[s
     ]
     for c in [*chars, "all"]:
         for cond in CONDITIONS:
-            ks, ns = [], []
-            for rep in reports.values():
-                per = rep["per_character"]
-                eps = [e for cc in (chars if c == "all" else c) for e in per[cc][cond]["episodes"]]
-                ks.append(sum(bool(e["completion"]) for e in eps))
-                ns.append(len(eps))
-            lo, hi = metrics.wilson_interval(sum(ks), sum(ns))
-            numbers.setdefault(c, {})[cond] = {"per_seed": ks, "n_per_seed": ns, "ci95": [lo, hi]}
+            entry = pooled(reports.values(), chars if c == "all" else c, cond)
+            numbers.setdefault(c, {})[cond] = entry
+            ks, ns, (lo, hi) = entry["per_seed"], entry["n_per_seed"], entry["ci95"]
             cells = " | ".join(f"{k}/{n}" for k, n in zip(ks, ns, strict=True))
             lines.append(
                 f"| {c} | {cond} | {cells} | {sum(ks)}/{sum(ns)} "

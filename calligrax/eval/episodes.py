@@ -13,8 +13,8 @@ import numpy as np
 from calligrax.eval.config import CONDITIONS, EvalConfig
 from calligrax.task import expert, glyphs, metrics
 from calligrax.viz import figures
-from calligrax.world import cell, ink, perturb
 from calligrax.world import engine as world_engine
+from calligrax.world import ink, perturb
 
 # Per-episode fields of report.json that are not scores (left out of the aggregates).
 EPISODE_INFO = ("seed", "canvas", "paper_offset_mm")
@@ -97,20 +97,6 @@ def episode_steps(reference: expert.Plan, cfg: EvalConfig) -> int:
     capped at `cfg.max_steps`."""
     n_steps = math.ceil(cfg.episode_factor * reference.num_steps)
     return n_steps if cfg.max_steps is None else min(n_steps, cfg.max_steps)
-
-
-def paper_places(
-    engine: world_engine.Engine, pert: perturb.Perturbation
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where each episode's sheet is: (paper_offset_Bx3, paper_xy_Bx2, paper_z_B), world m
-    (the offset from the nominal sheet, its centre, its surface's height)."""
-    nominal_xyz = np.asarray(engine.model.body_pos[engine.ids.paper_body], np.float64)
-    offset_Bx3 = np.asarray(pert.paper_offset_3, np.float64)
-    return (
-        offset_Bx3,
-        nominal_xyz[:2] + offset_Bx3[:, :2],
-        cell.paper_z(engine.model) + offset_Bx3[:, 2],
-    )
 
 
 def writing_box(

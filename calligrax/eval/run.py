@@ -107,7 +107,6 @@ from calligrax.eval.episodes import (
     episode_perturbations,
     episode_steps,
     nan_to_none,
-    paper_places,
     rollout_groups,
     score_character,
 )
@@ -387,7 +386,7 @@ def evaluate(
         n = cfg.seeds
         seeds = list(range(cfg.first_seed, cfg.first_seed + n))
         pert_all = episode_perturbations(engine, cfg)
-        paper_offset_Bx3, paper_xy_Bx2, paper_z_B = paper_places(engine, pert_all)
+        paper_offset_Bx3, paper_xy_Bx2, paper_z_B = engine.paper_places(pert_all)
         groups = rollout_groups(2 * n, cfg.batch)
         video_idx = [0, *range(n, n + min(cfg.video_seeds, n))]
         video_labels = ["nominal", *(f"perturbed seed {s}" for s in seeds[: len(video_idx) - 1])]
@@ -603,11 +602,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = parser.parse_args(argv)
     devices.initialize()
-    if jax.process_count() > 1 and not args.out:
-        raise ConfigError(
-            f"{jax.process_count()} processes: give every one the same --out DIR on a "
-            "filesystem they share"
-        )
+    devices.check_shared_folder(bool(args.out), "--out DIR")
 
     cfg = EvalConfig(
         seeds=args.seeds,

@@ -23,7 +23,7 @@ import numpy as np
 from calligrax import cli, io
 from calligrax.eval.agents import Agent, expert_reference, policy_agent
 from calligrax.eval.config import EvalConfig
-from calligrax.eval.episodes import episode_steps, paper_places, score_episode, writing_box
+from calligrax.eval.episodes import episode_steps, score_episode, writing_box
 from calligrax.eval.run import latest_run, load_policy, rollout_character, training_mark
 from calligrax.eval.video import write_video
 from calligrax.policy.rules import PlannerRules
@@ -88,7 +88,7 @@ def write_character(
         engine, agent, char, n_steps, pert, [np.zeros(1, int)], video_idx, {"rollouts": []},
         progress,
     )  # fmt: skip
-    _, paper_xy_Bx2, paper_z_B = paper_places(engine, pert)
+    _, paper_xy_Bx2, paper_z_B = engine.paper_places(pert)
     box_HxW = writing_box(canvas_BxHxW[0], paper_xy_Bx2[0], engine.cfg.ink, cfg)
     scores = score_episode(tip_BxTx3[0], box_HxW, glyph, reference, float(paper_z_B[0]), cfg)
     if video is not None:

@@ -133,9 +133,6 @@ def rollout_round(
     model_cfg = ckpt.config.model
     chars = cfg.data.characters
     box = glyphs.WritingBox()
-    paper_xy = tuple(
-        float(v) for v in engine.model.body_pos[scene.scene_ids(engine.model).paper_body][:2]
-    )
     policy = policy_planner.make_planner(ckpt.params, model_cfg, ckpt.norm, engine.cfg.control_hz)
     planner = labeled_planner(policy)
     slots = strokes.guide_slots(chars, model_cfg.stroke_guide)
@@ -150,6 +147,7 @@ def rollout_round(
         n = dcfg.episodes
         seeds = np.asarray([dagger_seed(round_, ci, j) for j in range(n)], np.int64)
         pert = engine.perturbations(seeds, dcfg.lighting_scale, dcfg.pose_scale)
+        _, paper_xy_Bx2, _ = engine.paper_places(pert)  # each episode's moved sheet
         stacks = policy_planner.guide_stack(model_cfg, char, slots)
         ps = policy_planner.initial_state(
             model_cfg, *(np.broadcast_to(a, (n, *a.shape)) for a in stacks)
@@ -172,9 +170,8 @@ def rollout_round(
         done = 0
         for j in range(n):
             path = data_demo.demo_path(out, char, round_ * INDEX_BASE + j)
-            sheet_xy = tuple(np.add(paper_xy, np.asarray(pert.paper_offset_3[j, :2])).tolist())
-            demo = _recording(result, j, char, int(seeds[j]), plan, dcfg, round_, box, sheet_xy,
-                              engine, t0)  # fmt: skip
+            demo = _recording(result, j, char, int(seeds[j]), plan, dcfg, round_, box,
+                              tuple(paper_xy_Bx2[j]), engine, t0)  # fmt: skip
             recordings.write_demo(path, demo)
             done += metrics.score_canvas(demo.canvas_HxW, glyph, box.size)["completion"]
             paths.append(path)

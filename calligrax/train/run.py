@@ -256,7 +256,8 @@ def run(
 def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started):
     """The body of `run`, inside the run folder's lock."""
     k_init, k_train, _ = jax.random.split(jax.random.key(cfg.seed), 3)
-    if devices.is_main():
+    main = devices.is_main()  # process 0 writes the run folder
+    if main:
         checkpoint.remove_partial(run_dir)
     sums: dict[str, float] = {}
     count = 0
@@ -274,7 +275,6 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
     dataset = dataclasses.replace(dataset, device=devices.replicate(dataset.device, mesh))
     train_step = TrainStep(cfg, dataset, mesh)
     state = train_step.place(state)
-    main = devices.is_main()  # process 0 writes the run folder
     parallel = {
         "devices": mesh.size, "processes": jax.process_count(),
         "global_batch": cfg.batch_size, "per_device_batch": train_step.per_device_batch,
@@ -419,11 +419,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
     args = parser.parse_args(argv)
     devices.initialize()
-    if jax.process_count() > 1 and not (args.out or args.resume):
-        raise ConfigError(
-            f"{jax.process_count()} processes: give every one the same --out DIR (or --resume "
-            "DIR) on a filesystem they share"
-        )
+    devices.check_shared_folder(bool(args.out or args.resume), "--out DIR (or --resume DIR)")
 
     sets = [*args.set, *args.overrides]
     if args.steps is not None:

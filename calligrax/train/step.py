@@ -58,6 +58,11 @@ def init_state(key: jax.Array, cfg: TrainConfig) -> TrainState:
 _TRACES: collections.Counter = collections.Counter()
 
 
+def _split(tree: Any, by_sample: jax.sharding.NamedSharding | None) -> Any:
+    """`tree` (leading axis: samples) constrained to be split over the devices (None: as is)."""
+    return tree if by_sample is None else jax.lax.with_sharding_constraint(tree, by_sample)
+
+
 @functools.partial(jax.jit, static_argnames=("step_cfg", "by_sample"), donate_argnums=0)
 def _train_step(
     state: TrainState,
@@ -72,17 +77,10 @@ def _train_step(
     model_cfg, loss_cfg, augment_cfg, optim_cfg, steps, batch_size = step_cfg
     k_batch, k_augment, k_latent = jax.random.split(jax.random.fold_in(key, state.step), 3)
     t_B = train_idx_M[jax.random.randint(k_batch, (batch_size,), 0, train_idx_M.shape[0])]
-    shard = (
-        (lambda x: x)
-        if by_sample is None
-        # noqa: E731
-        else (lambda tree: jax.lax.with_sharding_constraint(tree, by_sample))
-    )
-    t_B = shard(t_B)  # each device gathers, augments and differentiates its share of samples
+    t_B = _split(t_B, by_sample)  # each device gathers, augments and differentiates its share
     batch = gather_batch(data, t_B, model_cfg.window, model_cfg.glimpse_ahead)
-    batch = with_pen_inputs(
-        data, shard(augment.augment(k_augment, augment_cfg, batch)), t_B, model_cfg.glimpse_ahead
-    )
+    batch = _split(augment.augment(k_augment, augment_cfg, batch), by_sample)
+    batch = with_pen_inputs(data, batch, t_B, model_cfg.glimpse_ahead)
     grad_fn = jax.value_and_grad(loss.loss_fn, has_aux=True)
     (_, metrics), grads = grad_fn(state.params, model_cfg, loss_cfg, batch, k_latent)
     layout = ParamLayout.of(state.params)

@@ -52,9 +52,10 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from calligrax import geometry
+from calligrax import devices, geometry
 from calligrax.errors import ConfigError
 from calligrax.task import press as task_press
+from calligrax.world import cell as world_cell
 from calligrax.world import ik as world_ik
 from calligrax.world import ink as world_ink
 from calligrax.world import perturb, scene, servo
@@ -237,14 +238,23 @@ class Engine:
             np.asarray(seeds), lighting_scale, pose_scale, self.nominal_lighting, tuple(factors)
         )
 
+    def paper_places(self, pert: perturb.Perturbation) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Where each episode's sheet is: (paper_offset_Bx3, paper_xy_Bx2, paper_z_B), world m
+        (the offset from the nominal sheet, its centre, its surface's height)."""
+        nominal_xyz = np.asarray(self.model.body_pos[self.ids.paper_body], np.float64)
+        offset_Bx3 = np.asarray(pert.paper_offset_3, np.float64)
+        return (
+            offset_Bx3,
+            nominal_xyz[:2] + offset_Bx3[:, :2],
+            world_cell.paper_z(self.model) + offset_Bx3[:, 2],
+        )
+
     def _place(self, tree: Any, batch: int) -> Any:
         """`tree` (leading axis `batch`) padded and sharded by seed over the local devices."""
-        devices = jax.local_devices()
-        if len(devices) == 1:
+        by_seed = devices.batch_sharding(devices.local_mesh())
+        if by_seed is None:
             return tree
-        padded = -(-batch // len(devices)) * len(devices)
-        mesh = jax.sharding.Mesh(np.asarray(devices), ("seeds",))
-        by_seed = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+        padded = -(-batch // by_seed.mesh.size) * by_seed.mesh.size
 
         def place(x):
             x = jnp.asarray(x)  # (typed PRNG keys stay jax arrays)
