@@ -244,14 +244,15 @@ def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
 
 
 def _valid(path: Path, noise: feedback.NoiseConfig) -> bool:
-    """An existing demonstration that reads and was made with the same noise."""
+    """An existing demonstration that reads and was made with the same noise and expert."""
     if not path.exists():
         return False
     try:
         demo = recordings.read_demo(path)
     except RecordingError:
         return False
-    return demo.extra.get("dart_noise") == noise_meta(noise).get("dart_noise")
+    want = noise_meta(noise)
+    return all(demo.extra.get(k) == want.get(k) for k in ("dart_noise", "feedback"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -15,10 +15,13 @@ learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-ex
   one clearly ahead, never goes backwards, and does not skip through a pause (a press, a
   hold) where the reference tips lie together. Skipping costs more than waiting, so a pen
   pushed ahead by noise is brought back rather than followed.
-- **x-y**: the plan's next command plus `gain` times the pen's offset from the reference,
-  at most `max_correction` a step.
+- **x-y**: from where the pen is, the plan's own step (its next command less its reference
+  tip: the motion and servo lead the replay had there) plus `gain` times the pen's offset
+  from the reference, that return at most `max_return` long: a pen far off its path is
+  brought back at about the plan's writing speed, not sent in one jump.
 - **pen**: down where the plan is down, once the pen touches or is within `press_tol` of the
-  reference (a press does not start off the path; until the pen is back it holds its height).
+  reference (a press does not start off the path; until the pen is back it holds its height,
+  and the phase waits at the press's start: `planner`).
 - **height** by feel (`task.press.press_height`, as the replay); orientation the plan's.
 
 On the expert's own noise-free states the offset is zero and the phase is the step, so the
@@ -45,20 +48,22 @@ class FeedbackConfig:
       wait_cost: the phase staying where it was costs this much distance, m.
       skip_cost: each step the phase moves beyond the next costs this much distance, m.
       max_skip: the phase moves at most this many steps in one control step.
-      gain: the share of the pen's offset from the reference corrected in one command.
-      max_correction: the correction added to the plan's command is at most this long, m.
+      gain: the command moves the pen back by this multiple of its offset from the
+        reference (beyond the plan's own step; > 1 makes up for the servo's lag).
+      max_return: that return is at most this long, m (the plan writes 2 mm a step,
+        median, at most 4.7 mm).
       press_tol: a press that is due starts only within this of the reference (x-y), m.
     """
 
     wait_cost: float = 0.0005
     skip_cost: float = 0.002
     max_skip: int = 4
-    gain: float = 1.0
-    max_correction: float = 0.003
+    gain: float = 2.0
+    max_return: float = 0.003
     press_tol: float = 0.002
 
     def __post_init__(self):
-        for name in ("wait_cost", "skip_cost", "gain", "max_correction", "press_tol"):
+        for name in ("wait_cost", "skip_cost", "gain", "max_return", "press_tol"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value > 0):
                 raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be a number > 0")
@@ -99,7 +104,8 @@ def next_phase(ref: Reference, phase, tip_xy, cfg: FeedbackConfig = FeedbackConf
 
 
 def command(
-    ref: Reference, phase, pose_7, compression, cfg: FeedbackConfig = FeedbackConfig(),
+    ref: Reference, phase, pose_7, compression, wait=False,
+    cfg: FeedbackConfig = FeedbackConfig(),
     press_cfg: task_press.PressConfig = task_press.PressConfig(),
 ):  # fmt: skip
     """The expert's command for a pen at plan step `phase`: (target_7, pen_down bool).
@@ -109,19 +115,23 @@ def command(
       phase: the pen's plan step (`next_phase`), int32.
       pose_7: the measured pen pose (tip xyz m + quaternion wxyz).
       compression: the measured compression, m.
+      wait: bool, the phase is waiting for the pen (`planner`): the command only brings it
+        back to the reference tip, without the plan's step on, and the pen stays up.
     """
     k = jnp.minimum(phase + 1, ref.last)
     offset_xy = ref.tip_Tx3[phase, :2] - pose_7[:2]
-    corr = cfg.gain * offset_xy
-    norm = jnp.linalg.norm(corr)
-    corr = corr * jnp.minimum(1.0, cfg.max_correction / jnp.maximum(norm, 1e-12))
+    back = cfg.gain * offset_xy
+    back = back * jnp.minimum(1.0, cfg.max_return / jnp.maximum(jnp.linalg.norm(back), 1e-12))
     touching = compression > press_cfg.touch
     near = jnp.linalg.norm(offset_xy) <= cfg.press_tol
-    down = ref.down_T[k] & (touching | near)
+    down = ref.down_T[k] & (touching | near) & ~jnp.asarray(wait)
     z_plan = jnp.where(ref.down_T[k] & ~down, jnp.maximum(ref.pose_Tx7[k, 2], pose_7[2]),
                        ref.pose_Tx7[k, 2])  # fmt: skip
     z = task_press.press_height(z_plan, down, pose_7, compression, ref.press, press_cfg)
-    target = ref.pose_Tx7[k].at[:2].add(corr).at[2].set(z)
+    # pen + (plan's next - reference tip) + back, written so that no offset gives the plan's
+    # command bit for bit.
+    base_xy = jnp.where(wait, ref.tip_Tx3[phase, :2], ref.pose_Tx7[k, :2])
+    target = ref.pose_Tx7[k].at[:2].set(base_xy + back - offset_xy).at[2].set(z)
     return target, down
 
 
@@ -233,8 +243,19 @@ def initial_state(refs: Reference, keys, start_7, noise: NoiseConfig, control_hz
 def planner(state: PlannerState, obs):
     """The engine planner (`world.engine`): the expert's label of the measured state, executed
     with the state's DART noise (a drift in x-y and stalls); the label is the trace."""
-    phase = next_phase(state.ref, state.phase, obs.pose_7[:2])
-    target, down = command(state.ref, phase, obs.pose_7, obs.compression)
+    ref = state.ref
+    phase = next_phase(ref, state.phase, obs.pose_7[:2])
+    target, down = command(ref, phase, obs.pose_7, obs.compression)
+    # A press that is due waits for the pen: the phase does not move on into it while the pen
+    # is still on its way back (a stroke is not skipped because its start came too soon).
+    held = jnp.maximum(state.phase, 0)
+    wait = ref.down_T[jnp.minimum(phase + 1, ref.last)] & ~down
+    phase = jnp.where(wait, held, phase)
+    target, down = jax.tree.map(
+        lambda a, b: jnp.where(wait, a, b),
+        command(ref, phase, obs.pose_7, obs.compression, wait=True),
+        (target, down),
+    )
     k_drift, k_hold = jax.random.split(jax.random.fold_in(state.key, obs.step))
     a = state.decay
     drift = a * state.drift_xy + jnp.sqrt(1 - a * a) * state.drift_std * jax.random.normal(

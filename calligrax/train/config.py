@@ -135,8 +135,6 @@ class DaggerConfig:
       beta: per control step, the chance that the expert's command is executed instead of the
         policy's (beta-mixing); 0: the policy alone.
       lighting_scale, pose_scale: the rollouts' perturbation, as evaluation's.
-      label_step: the recorded label moves the tip at most this far in x-y from where it is,
-        m (the expert's own commands: at most 11.6 mm; docs/decisions.md#dagger).
     """
 
     rounds: int = 0
@@ -145,7 +143,6 @@ class DaggerConfig:
     beta: float = 0.0
     lighting_scale: float = 1.0
     pose_scale: float = 1.0
-    label_step: float = 0.012
 
     def __post_init__(self):
         if self.rounds < 0:
@@ -163,8 +160,6 @@ class DaggerConfig:
         for name in ("lighting_scale", "pose_scale"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 0")
-        if not self.label_step > 0:
-            raise ConfigError(f"dagger.label_step={self.label_step}: must be > 0 (m)")
 
 
 @dataclass(frozen=True)

@@ -192,7 +192,6 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
     """One labeled episode as a `data_demo.Demo` (row k's targets: the label of step k - 1)."""
     command = result.trace.label.pose_7[j].astype(np.float64)
     command[0] = plan.pose_Tx7[0]
-    command = bound_step(command, result.pose_BxTx7[j], dcfg.label_step)
     down = result.trace.label.down[j].copy()
     clock = result.trace.clock_down[j].copy()
     down[0] = clock[0] = False
@@ -219,25 +218,11 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
             "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
             "expert_pen_down_T": data_demo.flags_text(down),
             "clock_pen_down_T": data_demo.flags_text(clock),
-            "dagger": json.dumps(
-                {"round": round_, "beta": dcfg.beta, "seed": seed, "label_step": dcfg.label_step}
-            ),  # fmt: skip
+            "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),  # fmt: skip
             "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
             "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
         },
     )
-
-
-def bound_step(command_Tx7: np.ndarray, pose_Tx7: np.ndarray, max_step: float) -> np.ndarray:
-    """The labels with row k's x-y at most `max_step` from the measured tip of row k - 1 (the
-    pose it is the next command of), in the same direction; row 0 as it is."""
-    out = np.array(command_Tx7, np.float64)
-    step_Tx2 = out[1:, :2] - pose_Tx7[:-1, :2]
-    norm_T = np.linalg.norm(step_Tx2, axis=1, keepdims=True)
-    out[1:, :2] = pose_Tx7[:-1, :2] + step_Tx2 * np.minimum(
-        1.0, max_step / np.maximum(norm_T, 1e-12)
-    )
-    return out
 
 
 def make_engine() -> world_engine.Engine:

@@ -143,15 +143,22 @@ def dart_noise(data: DataConfig) -> feedback.NoiseConfig:
 
 
 def check_noise(data: DataConfig, path: Path, demo: data_demo.Demo) -> None:
-    """Refuses a demonstration made with other DART noise than the config asks for."""
-    want = generate.noise_meta(dart_noise(data)).get("dart_noise")
-    have = demo.extra.get("dart_noise")
+    """Refuses a demonstration made with other DART noise than the config asks for, or by
+    another version of the feedback expert."""
+    meta = generate.noise_meta(dart_noise(data))
+    want, have = meta.get("dart_noise"), demo.extra.get("dart_noise")
     if have != want:
         raise ConfigError(
             f"{path}: made with DART noise {have or 'none'}, but the config asks for "
             f"{want or 'none'} (data.dart_noise_mm={data.dart_noise_mm:g}, "
             f"data.dart_holds={data.dart_holds:g}, data.dart_start={data.dart_start:g}): "
             "point data.demos at another folder"
+        )
+    if have is not None and demo.extra.get("feedback") != meta["feedback"]:
+        raise ConfigError(
+            f"{path}: its labels come from the feedback expert {demo.extra.get('feedback')}, "
+            f"not today's {meta['feedback']}: regenerate the folder with python -m "
+            "calligrax.demos --force (and the config's --noise, --holds, --start)"
         )
 
 

@@ -64,7 +64,7 @@ def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
     label = data_demo.expert_command(demo)
     assert 0.95 * T <= demo.steps <= int(np.ceil(generate.DART_LENGTH * T))
     # The pen went where the noisy execution sent it, off the path by about the drift; the
-    # label is the expert's correction from there, within max_correction of the plan's next.
+    # label is the expert's correction from there.
     off = np.linalg.norm(demo.pose_Tx7[1:, :2] - label[1:, :2], axis=1)
     assert 0.001 < np.median(off) < 0.01
     assert data_demo.expert_pen_down(demo).sum() >= plan.pen_down_T.sum() - 2

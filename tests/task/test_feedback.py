@@ -4,6 +4,7 @@ pen, a stalled one, and DART's noise."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -43,10 +44,10 @@ def _plan(T: int = 80):
     )  # fmt: skip
 
 
-@jax.jit
-def _kinematic_rollout(ref, start_tip_3, kick_step, kick_xy, noise_state):
-    """Runs `feedback.planner` on the lagged pen for the plan's length; at `kick_step` the pen
-    is pushed by `kick_xy`. Returns (tips_Tx3, labels, sent_Tx7)."""
+@functools.partial(jax.jit, static_argnames="extra")
+def _kinematic_rollout(ref, start_tip_3, kick_step, kick_xy, noise_state, extra=0):
+    """Runs `feedback.planner` on the lagged pen for the plan's length (plus `extra` steps); at
+    `kick_step` the pen is pushed by `kick_xy`. Returns (tips_Tx3, labels, sent_Tx7)."""
     T = ref.pose_Tx7.shape[0]
 
     def step(carry, k):
@@ -57,7 +58,9 @@ def _kinematic_rollout(ref, start_tip_3, kick_step, kick_xy, noise_state):
         new_tip = tip + LAG * (sent[:3] - tip)
         return (new_tip, state), (tip, state.trace, sent)
 
-    _, (tips, labels, sent) = jax.lax.scan(step, (start_tip_3, noise_state), jnp.arange(T - 1))
+    _, (tips, labels, sent) = jax.lax.scan(
+        step, (start_tip_3, noise_state), jnp.arange(T - 1 + extra)
+    )
     return tips, labels, sent
 
 
@@ -88,21 +91,34 @@ def test_on_its_own_states_the_expert_commands_its_plan():
 def test_a_displaced_pen_returns_to_the_path_within_eight_steps(kick_mm):
     ref = _plan()
     kick = jnp.asarray(kick_mm, jnp.float32) * 1e-3
-    tips, labels, _ = _kinematic_rollout(ref, ref.tip_Tx3[0], 40, kick, _state(ref))
+    tips, labels, _ = _kinematic_rollout(ref, ref.tip_Tx3[0], 40, kick, _state(ref), extra=10)
     tips, phase = np.asarray(tips), np.asarray(labels.phase)
     off = np.linalg.norm(tips[:, :2] - np.asarray(ref.tip_Tx3)[phase, :2], axis=1)
     assert off[40] > 0.006
     back = 40 + int(np.flatnonzero(off[40:] < 0.0005)[0])
     assert back - 40 <= 8, f"back on the path after {back - 40} steps"
-    # It goes on along the stroke, never backwards, and finishes the plan.
+    # The phase waits for it (the kinematic pen feels no paper: pushed, it is lifted, and the
+    # press waits until it is back), then goes on along the stroke, never backwards, and
+    # finishes the plan.
+    assert phase[back] <= 41
     assert np.all(np.diff(phase) >= 0) and phase[-1] >= 75
-    # Corrections are bounded: the label is never more than max_correction off the plan's next.
+    # The return is bounded: from the pen, the label is the plan's own step plus at most
+    # max_return, so a pen 10 mm off is brought back over several steps, not in one jump.
     cfg = feedback.FeedbackConfig()
-    dev = np.linalg.norm(
-        np.asarray(labels.pose_7[:, :2]) - np.asarray(ref.pose_Tx7)[np.minimum(phase + 1, 79), :2],
-        axis=1,
-    )
-    assert dev.max() <= cfg.max_correction + 1e-6
+    back = _return_xy(ref, tips, labels)
+    assert np.linalg.norm(back, axis=1).max() <= cfg.max_return + 1e-6
+    assert np.linalg.norm(back[40]) > cfg.max_return - 1e-6  # capped at the push
+
+
+def _return_xy(ref, tips, labels):
+    """Per step, the label's x-y less the pen's plus the plan's own step from its phase (none
+    while the phase waits for the pen at a press that is due)."""
+    phase = np.asarray(labels.phase)
+    k = np.minimum(phase + 1, int(ref.last))
+    lead = np.asarray(ref.pose_Tx7)[k, :2] - np.asarray(ref.tip_Tx3)[phase, :2]
+    waits = np.asarray(ref.down_T)[k] & ~np.asarray(labels.down)
+    lead[waits] = 0.0
+    return np.asarray(labels.pose_7)[:, :2] - np.asarray(tips)[:, :2] - lead
 
 
 def test_a_pen_pushed_ahead_along_its_stroke_moves_the_phase_ahead():
@@ -128,7 +144,7 @@ def test_the_phase_waits_for_a_stalled_pen_and_then_goes_on():
     assert held.sum() >= 4  # some stalls fell on the moving part
     assert phase[-1] < 78  # the stalls cost time: the phase is behind the clock
     assert np.all(np.diff(phase) >= 0)
-    # A label never stalls: it is the plan's next command plus a bounded correction.
+    # A label never stalls: it is the plan's next step from the pen plus a bounded return.
     assert not np.any(
         np.all(np.asarray(labels.pose_7)[1:] == np.asarray(labels.pose_7)[:-1], axis=1) & held
     )
@@ -142,15 +158,15 @@ def test_dart_drift_has_the_asked_size_and_the_label_corrects_it():
     )
     executed_minus_label = np.asarray(sent)[:, :2] - np.asarray(labels.pose_7)[:, :2]
     assert 0.0012 < executed_minus_label.std() < 0.0028
-    # The pen is off the path by the drift, and the label points back: it is on the other side.
+    # The pen is off the path by the drift, and the label brings it back: its return from the
+    # pen points towards the reference tip.
     phase = np.asarray(labels.phase)
-    off = np.asarray(tips)[:, :2] - np.asarray(ref.tip_Tx3)[phase, :2]
-    corr = (
-        np.asarray(labels.pose_7)[:, :2] - np.asarray(ref.pose_Tx7)[np.minimum(phase + 1, 399), :2]
-    )
+    off = np.asarray(ref.tip_Tx3)[phase, :2] - np.asarray(tips)[:, :2]
+    back = _return_xy(ref, tips, labels)
     big = np.linalg.norm(off, axis=1) > 0.001
     assert big.sum() > 50
-    assert np.all(np.sum(off[big] * corr[big], axis=1) < 0)
+    cos = np.sum(off[big] * back[big], axis=1) / np.linalg.norm(off[big], axis=1)
+    np.testing.assert_allclose(cos, np.linalg.norm(back[big], axis=1), rtol=1e-3, atol=1e-6)
 
 
 def test_bad_settings_are_refused_in_one_line():

@@ -49,8 +49,9 @@ class _Obs:
         self.pose_7, self.compression, self.step = pose_7, jnp.float32(0.0), step
 
 
-def _labeled(beta):
-    """One step of the labeled planner around a policy that always sends the same pose."""
+def _labeled(beta, pen_xy=(0.0, 0.0)):
+    """One step of the labeled planner around a policy that always sends the same pose, the
+    pen `pen_xy` (m) off the plan's first pose."""
     T = 10
     pose = np.tile(np.array([0.4, 0.0, 0.02, 1, 0, 0, 0], np.float32), (T, 1))
     pose[:, 0] += 0.001 * np.arange(T)
@@ -75,7 +76,7 @@ def _labeled(beta):
         beta=jnp.float32(beta), trace=dagger.Trace(es.trace, jnp.bool_(False)),
     )  # fmt: skip
     planner = dagger.labeled_planner(policy)
-    obs = _Obs(jnp.asarray(pose[0]), jnp.int32(0))
+    obs = _Obs(jnp.asarray(pose[0]).at[:2].add(jnp.asarray(pen_xy, jnp.float32)), jnp.int32(0))
     sent, new = jax.jit(lambda st, p, k: planner(st, _Obs(p, k)))(state, obs.pose_7, obs.step)
     return np.asarray(sent), new, np.asarray(policy_target), pose
 
@@ -128,13 +129,15 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
     jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a, b)
 
 
-def test_labels_move_the_tip_at_most_label_step():
-    pose = np.zeros((3, 7))
-    pose[:, 3] = 1.0
-    command = pose.copy()
-    command[1, :3] = [0.030, 0.040, 0.005]  # 50 mm off in x-y: cut to 12 mm, same direction
-    command[2, :2] = [0.003, 0.0]  # 3 mm: kept
-    out = dagger.bound_step(command, pose, 0.012)
-    np.testing.assert_allclose(out[1, :3], [0.0072, 0.0096, 0.005])
-    np.testing.assert_allclose(out[2], command[2])
-    np.testing.assert_allclose(out[0], command[0])
+def test_a_policy_far_off_its_path_is_labelled_back_at_the_plans_speed():
+    """The label of a pen 50 mm off the plan moves it from where it is by the plan's own step
+    plus at most `max_return`, towards the path (a jump would ask for 50 mm)."""
+    _, new, _, pose = _labeled(0.0, pen_xy=(0.03, 0.04))
+    label = np.asarray(new.trace.label.pose_7)
+    pen = pose[0, :2] + np.array([0.03, 0.04])
+    lead = pose[1, :2] - pose[0, :2]  # the plan's own step (its tips are its poses here)
+    back = label[:2] - pen - lead
+    np.testing.assert_allclose(
+        np.linalg.norm(back), feedback.FeedbackConfig().max_return, rtol=1e-5
+    )
+    np.testing.assert_allclose(back / np.linalg.norm(back), [-0.6, -0.8], atol=1e-5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +13,7 @@ from tiny_train import CHARS, SIZE, T, fake_demo, tiny_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.data import demo as data_demo
+from calligrax.data import generate, recordings
 from calligrax.errors import ConfigError, RecordingError, UnknownCharacterError
 from calligrax.policy import normalize
 from calligrax.task import glyphs
@@ -185,3 +187,26 @@ def test_demonstrations_of_other_dart_noise_are_refused_in_one_line(demos_dir):
         train_dataset.load_dataset(cfg, progress=False)
     with pytest.raises(ConfigError, match=r"data.dart_holds=1.5: must be in \[0, 1\) per step"):
         DataConfig(dart_holds=1.5)
+
+
+def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path):
+    """DART labels made by an older feedback expert (other `FeedbackConfig`) are not mixed in."""
+    cfg = tiny_config(tmp_path)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, dart_noise_mm=2.0))
+    meta = generate.noise_meta(train_dataset.dart_noise(cfg.data))
+    old = {**json.loads(meta["feedback"]), "max_return": 1.0}
+    for c in CHARS:
+        for i in range(3):
+            demo = fake_demo(c, i)
+            extra = {**demo.extra, "dart_noise": meta["dart_noise"], "feedback": json.dumps(old)}
+            demo = dataclasses.replace(demo, extra=extra)
+            recordings.write_demo(data_demo.demo_path(tmp_path, c, i), demo)
+    with pytest.raises(
+        ConfigError,
+        match=r"04e00_000.mcap: its labels come from the feedback "
+        r"expert .*regenerate the folder with python -m calligrax.demos --force",
+    ):
+        train_dataset.load_dataset(cfg, progress=False)
+    assert not generate._valid(
+        data_demo.demo_path(tmp_path, CHARS[0], 0), train_dataset.dart_noise(cfg.data)
+    )
