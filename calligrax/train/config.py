@@ -299,6 +299,7 @@ REMOVED_FIELDS = {
     "model.stroke_time": ("turn", "removed-stroke-time-phase"),
     "model.time_skip": (False, "removed-time-skip"),
     "augment.pose_drift_along": (1.0, "removed-pose-drift-along"),
+    "dagger.label_step": (0.012, "dagger"),  # its default: the feedback expert bounds its labels
 }
 """Fields measured no better and removed: (off value, decision anchor). A saved config (an
 older checkpoint's) that holds one at its off value loads without it."""

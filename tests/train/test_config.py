@@ -108,7 +108,8 @@ def test_removed_fields_load_at_their_off_value_and_are_refused_otherwise():
     saved = config_to_dict(TrainConfig())
     old = {**saved, "model": {**saved["model"], "stroke_start": False, "stroke_time": "turn",
                               "time_skip": False},
-           "augment": {**saved["augment"], "pose_drift_along": 1.0}}  # fmt: skip
+           "augment": {**saved["augment"], "pose_drift_along": 1.0},
+           "dagger": {**saved["dagger"], "label_step": 0.012}}  # fmt: skip
     assert config_from_dict(old) == TrainConfig()
     on = {**saved, "model": {**saved["model"], "time_skip": True}}
     with pytest.raises(ConfigError, match=r"model.time_skip=True was removed .*removed-time-skip"):
