@@ -9,20 +9,22 @@ learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-ex
   servo lags its commands, so a pen that is on the plan is at the reference tip, not at the
   commanded pose.
 - **phase** (`next_phase`): the plan step the pen is at. Of the steps phase .. phase +
-  `max_skip`, the one whose reference tip is nearest in x-y, where waiting costs
+  `max_skip`, the one whose reference tip is nearest (in x-y where the plan presses),
+  where waiting costs
   `wait_cost` and each step beyond the next `skip_cost`: it advances one step while the pen
   is near its path (the plan's own timing), waits for a slow or stalled pen, catches up with
   one clearly ahead, never goes backwards, and does not skip through a pause (a press, a
   hold) where the reference tips lie together. Skipping costs more than waiting, so a pen
   pushed ahead by noise is brought back rather than followed.
-- **x-y**: from where the pen is, the plan's own step (its next command less its reference
-  tip: the motion and servo lead the replay had there) plus `gain` times the pen's offset
-  from the reference, that return at most `max_return` long: a pen far off its path is
-  brought back at about the plan's writing speed, not sent in one jump.
+- **position**: from where the pen is, the plan's own step (its next command less its
+  reference tip: the motion and servo lead the replay had there) plus `gain` times the pen's
+  offset from the reference, that return at most `max_return` long: a pen far off its path
+  is brought back at about the plan's writing speed, not sent in one jump. Where the plan
+  presses, the return is in x-y and the height is by feel (`task.press.press_height`).
 - **pen**: down where the plan is down, once the pen touches or is within `press_tol` of the
   reference (a press does not start off the path; until the pen is back it holds its height,
   and the phase waits at the press's start: `planner`).
-- **height** by feel (`task.press.press_height`, as the replay); orientation the plan's.
+- **orientation** the plan's.
 
 On the expert's own noise-free states the offset is zero and the phase is the step, so the
 command is the plan's.
@@ -92,13 +94,16 @@ class Reference:
     last: jax.Array
 
 
-def next_phase(ref: Reference, phase, tip_xy, cfg: FeedbackConfig = FeedbackConfig()):
-    """The plan step the pen at `tip_xy` is at, given the phase of the step before (int32):
-    of steps phase .. phase + max_skip the nearest reference tip, waiting costing `wait_cost`
-    and each step beyond the next `skip_cost`."""
+def next_phase(ref: Reference, phase, tip_3, cfg: FeedbackConfig = FeedbackConfig()):
+    """The plan step the pen at `tip_3` is at, given the phase of the step before (int32):
+    of steps phase .. phase + max_skip the nearest reference tip (in x-y where the plan
+    presses, where the height is the paper's), waiting costing `wait_cost` and each step
+    beyond the next `skip_cost`."""
     offsets = jnp.arange(cfg.max_skip + 1)
     ahead = jnp.clip(phase + offsets, 0, ref.last)
-    dist = jnp.linalg.norm(ref.tip_Tx3[ahead, :2] - tip_xy, axis=-1)
+    diff = ref.tip_Tx3[ahead] - tip_3
+    diff = diff.at[:, 2].multiply(jnp.where(ref.down_T[ahead], 0.0, 1.0))  # pressed: x-y only
+    dist = jnp.linalg.norm(diff, axis=-1)
     cost = jnp.where(offsets == 0, cfg.wait_cost, cfg.skip_cost * jnp.maximum(offsets - 1, 0))
     return ahead[jnp.argmin(dist + cost)].astype(jnp.int32)
 
@@ -119,20 +124,21 @@ def command(
         back to the reference tip, without the plan's step on, and the pen stays up.
     """
     k = jnp.minimum(phase + 1, ref.last)
-    offset_xy = ref.tip_Tx3[phase, :2] - pose_7[:2]
-    back = cfg.gain * offset_xy
+    pressing = ref.down_T[k]  # the plan presses: its height is by feel, the return in x-y
+    offset_3 = ref.tip_Tx3[phase] - pose_7[:3]
+    offset_3 = offset_3.at[2].multiply(jnp.where(pressing, 0.0, 1.0))
+    back = cfg.gain * offset_3
     back = back * jnp.minimum(1.0, cfg.max_return / jnp.maximum(jnp.linalg.norm(back), 1e-12))
-    touching = compression > press_cfg.touch
-    near = jnp.linalg.norm(offset_xy) <= cfg.press_tol
-    down = ref.down_T[k] & (touching | near) & ~jnp.asarray(wait)
-    z_plan = jnp.where(ref.down_T[k] & ~down, jnp.maximum(ref.pose_Tx7[k, 2], pose_7[2]),
-                       ref.pose_Tx7[k, 2])  # fmt: skip
-    z = task_press.press_height(z_plan, down, pose_7, compression, ref.press, press_cfg)
     # pen + (plan's next - reference tip) + back, written so that no offset gives the plan's
     # command bit for bit.
-    base_xy = jnp.where(wait, ref.tip_Tx3[phase, :2], ref.pose_Tx7[k, :2])
-    target = ref.pose_Tx7[k].at[:2].set(base_xy + back - offset_xy).at[2].set(z)
-    return target, down
+    base_3 = jnp.where(wait, ref.tip_Tx3[phase], ref.pose_Tx7[k, :3])
+    target_3 = base_3 + back - offset_3
+    touching = compression > press_cfg.touch
+    near = jnp.linalg.norm(offset_3[:2]) <= cfg.press_tol
+    down = pressing & (touching | near) & ~jnp.asarray(wait)
+    z_plan = jnp.where(pressing & ~down, jnp.maximum(target_3[2], pose_7[2]), target_3[2])
+    z = task_press.press_height(z_plan, down, pose_7, compression, ref.press, press_cfg)
+    return ref.pose_Tx7[k].at[:2].set(target_3[:2]).at[2].set(z), down
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,7 +250,7 @@ def planner(state: PlannerState, obs):
     """The engine planner (`world.engine`): the expert's label of the measured state, executed
     with the state's DART noise (a drift in x-y and stalls); the label is the trace."""
     ref = state.ref
-    phase = next_phase(ref, state.phase, obs.pose_7[:2])
+    phase = next_phase(ref, state.phase, obs.pose_7[:3])
     target, down = command(ref, phase, obs.pose_7, obs.compression)
     # A press that is due waits for the pen: the phase does not move on into it while the pen
     # is still on its way back (a stroke is not skipped because its start came too soon).

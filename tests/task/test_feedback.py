@@ -56,6 +56,7 @@ def _kinematic_rollout(ref, start_tip_3, kick_step, kick_xy, noise_state, extra=
         obs = Obs(jnp.concatenate([tip, ref.pose_Tx7[0, 3:]]), jnp.float32(0.0), k)
         sent, state = feedback.planner(state, obs)
         new_tip = tip + LAG * (sent[:3] - tip)
+        new_tip = new_tip.at[2].max(0.0)  # the paper, at the plan's pressed height
         return (new_tip, state), (tip, state.trace, sent)
 
     _, (tips, labels, sent) = jax.lax.scan(
@@ -76,7 +77,7 @@ def test_on_its_own_states_the_expert_commands_its_plan():
     ref = _plan()
     tips, labels, sent = _kinematic_rollout(ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref))
     np.testing.assert_array_equal(np.asarray(labels.phase), np.arange(79))
-    # (x-y: the kinematic pen feels no paper, so a press searches down rather than lagging.)
+    # (x-y: the kinematic pen feels no touch, so a press searches down to the paper.)
     np.testing.assert_allclose(np.asarray(tips)[:, :2], ref.tip_Tx3[:79, :2], atol=1e-6)
     np.testing.assert_allclose(np.asarray(labels.pose_7[:, :2]), ref.pose_Tx7[1:, :2], atol=1e-6)
     np.testing.assert_allclose(np.asarray(labels.pose_7[:, 3:]), ref.pose_Tx7[1:, 3:], atol=1e-6)
@@ -97,7 +98,7 @@ def test_a_displaced_pen_returns_to_the_path_within_eight_steps(kick_mm):
     assert off[40] > 0.006
     back = 40 + int(np.flatnonzero(off[40:] < 0.0005)[0])
     assert back - 40 <= 8, f"back on the path after {back - 40} steps"
-    # The phase waits for it (the kinematic pen feels no paper: pushed, it is lifted, and the
+    # The phase waits for it (the kinematic pen feels no touch: pushed, it is no longer near, the
     # press waits until it is back), then goes on along the stroke, never backwards, and
     # finishes the plan.
     assert phase[back] <= 41
