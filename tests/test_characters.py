@@ -47,8 +47,8 @@ def test_the_lists_are_disjoint_sized_and_in_kanjivg():
     assert all(7 <= per_count[k] <= 8 for k in range(2, 13)), per_count
 
 
-def load_chooser():
-    spec = importlib.util.spec_from_file_location("choose", HERE / "choose.py")
+def load_chooser(name: str = "choose"):
+    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -61,3 +61,36 @@ def test_the_lists_are_what_choose_py_draws():
     # Every stroke type of the pool's kanji is in the wide set.
     pool = set().union(*(choose.stroke_types(c) for c in choose.pools()["kanji"]))
     assert pool == set().union(*(choose.stroke_types(c) for c in read_list("wide.txt")))
+
+
+def _report(counts: dict[str, tuple[int, int]], n: int = 4) -> dict:
+    """A report.json with these (nominal, perturbed) completions of n episodes a character."""
+
+    def summary(k: int, total: int) -> dict:
+        return {"n": total, "completion_rate": k / total, "completion_ci95": [0.0, 1.0]}
+
+    per = {
+        c: {"strokes": 1, "nominal": {"summary": summary(a, n)},
+            "perturbed": {"summary": summary(b, n)}}
+        for c, (a, b) in counts.items()
+    }  # fmt: skip
+    total = n * len(counts)
+    return {
+        "per_character": per,
+        "summary": {
+            "nominal": summary(sum(a for a, _ in counts.values()), total),
+            "perturbed": summary(sum(b for _, b in counts.values()), total),
+        },
+    }
+
+
+def test_compare_puts_the_reports_side_by_side():
+    compare = load_chooser("compare")
+    text = compare.table(
+        [("wide", _report({"の": (3, 1), "花": (0, 0)})), ("five", _report({"の": (1, 0)}))]
+    )
+    lines = text.splitlines()
+    assert lines[2] == "| の | 1 | 3/4 | 1/4 | 1/4 | 0/4 |"
+    assert lines[3] == "| 花 | 1 | 0/4 | 0/4 |  |  |"  # not in the second report
+    assert lines[4].startswith("| all | | 3/8 0.38 [0.00, 1.00] | 1/8 0.12")
+    assert lines[5] == "| characters completed on most nominal seeds | | 1/2 |  | 0/1 |  |"
