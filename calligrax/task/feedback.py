@@ -23,7 +23,8 @@ learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-ex
   presses, the return is in x-y and the height is by feel (`task.press.press_height`).
 - **pen**: down where the plan is down, once the pen touches or is within `press_tol` of the
   reference (a press does not start off the path; until the pen is back it holds its height,
-  and the phase waits at the press's start: `planner`).
+  and the phase waits at the press's start: `planner`). A pen that keeps touching where the
+  phase says lifted, on a stroke ahead, brings the phase there (`resync`).
 - **orientation** the plan's.
 
 On the expert's own noise-free states the offset is zero and the phase is the step, so the
@@ -55,11 +56,17 @@ class FeedbackConfig:
       max_return: that return is at most this long, m (the plan writes 2 mm a step,
         median, at most 4.7 mm).
       press_tol: a press that is due starts only within this of the reference (x-y), m.
+      resync_steps, resync_after: a pen that has touched the paper for `resync_after` steps
+        while the plan at the phase is lifted is on a stroke the phase has not reached: the
+        phase moves to the first pressed step within `resync_steps` ahead whose reference
+        is within `press_tol` of the pen (a policy that travels faster than the plan).
     """
 
     wait_cost: float = 0.0005
     skip_cost: float = 0.002
     max_skip: int = 4
+    resync_steps: int = 40
+    resync_after: int = 3
     gain: float = 2.0
     max_return: float = 0.003
     press_tol: float = 0.002
@@ -69,8 +76,10 @@ class FeedbackConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value > 0):
                 raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be a number > 0")
-        if not (isinstance(self.max_skip, int) and self.max_skip >= 1):
-            raise ConfigError(f"FeedbackConfig.max_skip={self.max_skip!r}: must be an int >= 1")
+        for name in ("max_skip", "resync_steps", "resync_after"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be an int >= 1")
 
 
 @jax.tree_util.register_dataclass
@@ -207,6 +216,7 @@ class PlannerState:
       drift_xy: the current drift, m.
       hold_left: steps the current stall still lasts.
       sent_7: the last executed command (what a stall holds).
+      lost: int32, steps the pen has touched while the plan at the phase was lifted.
       decay, drift_std, hold_rate, hold_steps: the `NoiseConfig` as numbers (0 std and rate:
         the expert's own execution, label = command).
     """
@@ -218,6 +228,7 @@ class PlannerState:
     drift_xy: jax.Array
     hold_left: jax.Array
     sent_7: jax.Array
+    lost: jax.Array
     decay: jax.Array
     drift_std: jax.Array
     hold_rate: jax.Array
@@ -239,6 +250,7 @@ def initial_state(refs: Reference, keys, start_7, noise: NoiseConfig, control_hz
         drift_xy=jnp.zeros((B, 2), f32),
         hold_left=full(0, jnp.int32),
         sent_7=start_7,
+        lost=full(0, jnp.int32),
         decay=full(math.exp(-1.0 / (noise.drift_time_s * control_hz))),
         drift_std=full(noise.drift_m),
         hold_rate=full(noise.hold_rate),
@@ -246,11 +258,30 @@ def initial_state(refs: Reference, keys, start_7, noise: NoiseConfig, control_hz
     )
 
 
+def resync(
+    ref: Reference, phase, lost, tip_xy, compression, cfg: FeedbackConfig = FeedbackConfig(),
+    press_cfg: task_press.PressConfig = task_press.PressConfig(),
+):  # fmt: skip
+    """(phase, lost): a pen that has touched for `resync_after` steps while the plan at
+    `phase` is lifted moves the phase to the first pressed step ahead (within `resync_steps`)
+    whose reference tip is within `press_tol` of it; `lost` counts those steps."""
+    k = jnp.minimum(phase + 1, ref.last)
+    off_plan = (compression > press_cfg.touch) & ~ref.down_T[k]
+    lost = jnp.where(off_plan, lost + 1, 0)
+    ahead = jnp.clip(phase + 1 + jnp.arange(cfg.resync_steps), 0, ref.last)
+    near = jnp.linalg.norm(ref.tip_Tx3[ahead, :2] - tip_xy, axis=-1) <= cfg.press_tol
+    found = ref.down_T[ahead] & near
+    jump = (lost >= cfg.resync_after) & jnp.any(found)
+    phase = jnp.where(jump, ahead[jnp.argmax(found)], phase).astype(jnp.int32)
+    return phase, jnp.where(jump, 0, lost)
+
+
 def planner(state: PlannerState, obs):
     """The engine planner (`world.engine`): the expert's label of the measured state, executed
     with the state's DART noise (a drift in x-y and stalls); the label is the trace."""
     ref = state.ref
     phase = next_phase(ref, state.phase, obs.pose_7[:3])
+    phase, lost = resync(ref, phase, state.lost, obs.pose_7[:2], obs.compression)
     target, down = command(ref, phase, obs.pose_7, obs.compression)
     # A press that is due waits for the pen: the phase does not move on into it while the pen
     # is still on its way back (a stroke is not skipped because its start came too soon).
@@ -273,6 +304,6 @@ def planner(state: PlannerState, obs):
     sent = jnp.where(holding, state.sent_7, target.at[:2].add(drift))
     new = dataclasses.replace(
         state, phase=phase, trace=Label(target, down, phase), drift_xy=drift,
-        hold_left=hold_left, sent_7=sent,
+        hold_left=hold_left, sent_7=sent, lost=lost,
     )  # fmt: skip
     return sent, new

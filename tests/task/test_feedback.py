@@ -178,3 +178,25 @@ def test_bad_settings_are_refused_in_one_line():
     with pytest.raises(ConfigError, match=r"FeedbackConfig.max_skip=0"):
         feedback.FeedbackConfig(max_skip=0)
     assert dataclasses.asdict(feedback.NoiseConfig())["drift_m"] == 0.0
+
+
+def test_a_pen_writing_a_stroke_the_phase_has_not_reached_brings_the_phase_there():
+    """A policy that travels faster than the plan presses on the stroke while the phase is
+    still in the air: after `resync_after` touching steps the phase jumps to that stroke."""
+    ref = _plan()  # pressed from step 30, 3 mm a step
+    cfg = feedback.FeedbackConfig()
+    pen = ref.tip_Tx3[34, :2]
+    touch = jnp.float32(0.0015)
+    phase, lost = feedback.resync(ref, jnp.int32(20), jnp.int32(0), pen, touch)
+    assert (int(phase), int(lost)) == (20, 1)  # one touching step is a lag, not a new stroke
+    phase, lost = feedback.resync(ref, jnp.int32(20), jnp.int32(cfg.resync_after - 1), pen, touch)
+    assert (int(phase), int(lost)) == (34, 0)
+    # Not touching, or touching far from any stroke ahead: the phase stays.
+    phase, lost = feedback.resync(ref, jnp.int32(20), jnp.int32(5), pen, jnp.float32(0.0))
+    assert (int(phase), int(lost)) == (20, 0)
+    far = pen + jnp.asarray([0.0, 0.01])
+    phase, _ = feedback.resync(ref, jnp.int32(20), jnp.int32(5), far, touch)
+    assert int(phase) == 20
+    # Where the plan presses, touching is on the plan: nothing to count.
+    phase, lost = feedback.resync(ref, jnp.int32(34), jnp.int32(5), pen, touch)
+    assert (int(phase), int(lost)) == (34, 0)
