@@ -158,7 +158,9 @@ def check_noise(data: DataConfig, path: Path, demo: data_demo.Demo) -> None:
         raise ConfigError(
             f"{path}: its labels come from the feedback expert {demo.extra.get('feedback')}, "
             f"not today's {meta['feedback']}: regenerate the folder with python -m "
-            "calligrax.demos --force (and the config's --noise, --holds, --start)"
+            f"calligrax.demos --characters {data.characters} --per-character "
+            f"{data.per_character} --noise {data.dart_noise_mm:g} --holds {data.dart_holds:g} "
+            f"--start {data.dart_start:g} --out {data.demos}"
         )
 
 

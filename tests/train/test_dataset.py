@@ -204,7 +204,8 @@ def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path):
     with pytest.raises(
         ConfigError,
         match=r"04e00_000.mcap: its labels come from the feedback "
-        r"expert .*regenerate the folder with python -m calligrax.demos --force",
+        r"expert .*regenerate the folder with python -m calligrax.demos --characters "
+        r".* --noise 2 --holds 0 --start 1 --out ",
     ):
         train_dataset.load_dataset(cfg, progress=False)
     assert not generate._valid(
