@@ -218,7 +218,7 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
             "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
             "expert_pen_down_T": data_demo.flags_text(down),
             "clock_pen_down_T": data_demo.flags_text(clock),
-            "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),  # fmt: skip
+            "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),
             "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
             "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
         },

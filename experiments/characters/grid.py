@@ -18,12 +18,14 @@ import cv2
 import numpy as np
 
 import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax.eval.config import EvalConfig
 from calligrax.task import glyphs
 from calligrax.viz import figures
 
 TILE_PX = 96
-REFERENCE_UNITS = 4.5 / 100 * glyphs.KANJIVG_SIZE
-"""The reference's stroke width in KanjiVG units: 4.5 mm in the 0.1 m box, as the scores'."""
+_EVAL = EvalConfig()
+REFERENCE_UNITS = _EVAL.score.reference_width_mm / (1e3 * _EVAL.box.size) * glyphs.KANJIVG_SIZE
+"""The reference's stroke width in KanjiVG units, as evaluation's own canvases draw it."""
 
 
 def build(folder: Path, seeds: int, cols: int):
