@@ -9,9 +9,9 @@ learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-ex
   servo lags its commands, so a pen that is on the plan is at the reference tip, not at the
   commanded pose.
 - **phase** (`next_phase`): the plan step the pen is at. Of the steps phase .. phase +
-  `max_skip`, the one whose reference tip is nearest (in x-y where the plan presses),
-  where waiting costs
-  `wait_cost` and each step beyond the next `skip_cost`: it advances one step while the pen
+  `max_skip`, the one whose reference tip is nearest (where the plan presses, in x-y and in
+  the height more than `press_tol` above it), where waiting costs `wait_cost` and each step
+  beyond the next `skip_cost`: it advances one step while the pen
   is near its path (the plan's own timing), waits for a slow or stalled pen, catches up with
   one clearly ahead, never goes backwards, and does not skip through a pause (a press, a
   hold) where the reference tips lie together. Skipping costs more than waiting, so a pen
@@ -105,13 +105,17 @@ class Reference:
 
 def next_phase(ref: Reference, phase, tip_3, cfg: FeedbackConfig = FeedbackConfig()):
     """The plan step the pen at `tip_3` is at, given the phase of the step before (int32):
-    of steps phase .. phase + max_skip the nearest reference tip (in x-y where the plan
-    presses, where the height is the paper's), waiting costing `wait_cost` and each step
-    beyond the next `skip_cost`."""
+    of steps phase .. phase + max_skip the nearest reference tip (where the plan presses, in
+    x-y and the height more than `press_tol` above it), waiting costing `wait_cost` and each
+    step beyond the next `skip_cost`."""
     offsets = jnp.arange(cfg.max_skip + 1)
     ahead = jnp.clip(phase + offsets, 0, ref.last)
     diff = ref.tip_Tx3[ahead] - tip_3
-    diff = diff.at[:, 2].multiply(jnp.where(ref.down_T[ahead], 0.0, 1.0))  # pressed: x-y only
+    # Pressed, the height is by feel: only a pen more than press_tol above the reference is off
+    # (measured in x-y alone, a lifted pen off in x-y stayed at a stroke's last pressed step,
+    # while the lift's lead raised it step after step: docs/decisions.md#feedback-expert).
+    above = jnp.maximum(-diff[:, 2] - cfg.press_tol, 0.0)
+    diff = diff.at[:, 2].set(jnp.where(ref.down_T[ahead], above, diff[:, 2]))
     dist = jnp.linalg.norm(diff, axis=-1)
     cost = jnp.where(offsets == 0, cfg.wait_cost, cfg.skip_cost * jnp.maximum(offsets - 1, 0))
     return ahead[jnp.argmin(dist + cost)].astype(jnp.int32)
@@ -276,16 +280,26 @@ def resync(
     return phase, jnp.where(jump, 0, lost)
 
 
-def planner(state: PlannerState, obs):
+def planner(state: PlannerState, obs, window=None):
     """The engine planner (`world.engine`): the expert's label of the measured state, executed
-    with the state's DART noise (a drift in x-y and stalls); the label is the trace."""
+    with the state's DART noise (a drift in x-y and stalls); the label is the trace.
+
+    window: None, or (lo, hi) int32: the phase stays within plan steps lo .. hi (DAgger: the
+    steps of the stroke the learner's guide shows; a phase before lo starts at lo).
+    """
     ref = state.ref
-    phase = next_phase(ref, state.phase, obs.pose_7[:3])
+    prev = state.phase
+    if window is not None:
+        lo, hi = window
+        prev = jnp.where(prev < lo, lo - 1, jnp.minimum(prev, hi))
+    phase = next_phase(ref, prev, obs.pose_7[:3])
     phase, lost = resync(ref, phase, state.lost, obs.pose_7[:2], obs.compression)
+    held = jnp.maximum(prev, 0)
+    if window is not None:
+        phase, held = jnp.clip(phase, lo, hi), jnp.clip(held, lo, hi)
     target, down = command(ref, phase, obs.pose_7, obs.compression)
     # A press that is due waits for the pen: the phase does not move on into it while the pen
     # is still on its way back (a stroke is not skipped because its start came too soon).
-    held = jnp.maximum(state.phase, 0)
     wait = ref.down_T[jnp.minimum(phase + 1, ref.last)] & ~down
     phase = jnp.where(wait, held, phase)
     target, down = jax.tree.map(

@@ -79,23 +79,77 @@ class Trace:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class StrokeSpans:
+    """The plan's steps per turn of its own stroke clock (`strokes.count_strokes` of its pen
+    flags; S + 1 turns, the last after the final stroke), int32 (S + 1,) each.
+
+    Attributes:
+      lo_S, hi_S: the first and last plan step of the turn.
+      press_S: the turn's first pressed step (hi + 1 where it has none).
+      end_S: the turn's last pressed step (hi where it has none).
+    """
+
+    lo_S: jax.Array
+    hi_S: jax.Array
+    press_S: jax.Array
+    end_S: jax.Array
+
+
+def stroke_spans(pen_down_T) -> StrokeSpans:
+    """`StrokeSpans` of a plan's pen flags (what the stroke clock counts on its own run)."""
+    down = np.asarray(pen_down_T, bool)
+    index_T = strokes.count_strokes(down).index
+    lo, hi, first, end = [], [], [], []
+    for s in range(int(index_T[-1]) + 1):
+        steps = np.flatnonzero(index_T == s)
+        pressed = steps[down[steps]]
+        lo.append(steps[0])
+        hi.append(steps[-1])
+        first.append(pressed[0] if pressed.size else steps[-1] + 1)
+        end.append(pressed[-1] if pressed.size else steps[-1])
+    return StrokeSpans(*(jnp.asarray(np.asarray(a), jnp.int32) for a in (lo, hi, first, end)))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class LabeledState:
-    """`labeled_planner`'s state (one seed): the policy's, the expert's, the beta draw."""
+    """`labeled_planner`'s state (one seed): the policy's, the expert's, the beta draw.
+
+    spans: None, or the plan's `StrokeSpans`: the expert labels within the stroke the
+    policy's stroke clock shows it (a stroke-guided policy; docs/decisions.md#dagger).
+    """
 
     policy: policy_planner.PlannerState
     expert: feedback.PlannerState
     key: jax.Array
     beta: jax.Array
     trace: Trace
+    spans: StrokeSpans | None = None
+
+
+def guide_window(spans: StrokeSpans, clock: strokes.StrokeClock, phase):
+    """(lo, hi, phase): the plan steps of the clock's stroke, and the expert's last phase
+    with a stroke the clock has not seen written sent back to its start: the phase is past the
+    turn's last press while the clock saw no press of `INPUT_RULES.min_down_steps` steps and
+    the pen is up (the learner skipped or cut short the stroke its guide shows)."""
+    s = jnp.minimum(clock.index, spans.lo_S.shape[0] - 1)
+    redo = (clock.wrote == 0) & (clock.down_steps == 0) & (phase > spans.end_S[s])
+    return spans.lo_S[s], spans.hi_S[s], jnp.where(redo, spans.press_S[s] - 1, phase)
 
 
 def labeled_planner(policy):
     """An engine planner that executes the policy's command (or, with probability beta per
-    step, the expert's) and traces the expert's label of every state."""
+    step, the expert's) and traces the expert's label of every state (within the stroke the
+    policy's clock shows, where the state has `spans`)."""
 
     def planner(state: LabeledState, obs):
         target, ps = policy(state.policy, obs)
-        _, es = feedback.planner(state.expert, obs)
+        if state.spans is None:
+            _, es = feedback.planner(state.expert, obs)
+        else:
+            lo, hi, phase = guide_window(state.spans, ps.clock, state.expert.phase)
+            expert_in = dataclasses.replace(state.expert, phase=phase)
+            _, es = feedback.planner(expert_in, obs, window=(lo, hi))
         label = es.trace
         expert_drives = jax.random.uniform(jax.random.fold_in(state.key, obs.step)) < state.beta
         sent = jnp.where(expert_drives, label.pose_7, target)
@@ -159,10 +213,15 @@ def rollout_round(
             engine.cfg.control_hz,
         )  # fmt: skip
         beta_key = jax.random.fold_in(jax.random.key(cfg.seed), round_ * 1000 + ci)
+        spans = None
+        if model_cfg.stroke_guide:
+            spans = jax.tree.map(
+                lambda x: jnp.broadcast_to(x, (n, *x.shape)), stroke_spans(plan.pen_down_T)
+            )
         state = LabeledState(
             policy=ps, expert=es, key=jax.random.split(beta_key, n),
             beta=jnp.full(n, dcfg.beta, jnp.float32),
-            trace=Trace(es.trace, jnp.zeros(n, bool)),
+            trace=Trace(es.trace, jnp.zeros(n, bool)), spans=spans,
         )  # fmt: skip
         T = int(np.ceil(EPISODE_FACTOR * plan.num_steps))
         t0 = time.perf_counter()

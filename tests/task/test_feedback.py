@@ -13,6 +13,7 @@ import pytest
 
 from calligrax.errors import ConfigError
 from calligrax.task import feedback
+from calligrax.task import press as task_press
 
 LAG = 0.6
 """The kinematic pen moves this share of the way to its command each step (a servo's lag)."""
@@ -36,12 +37,32 @@ def _plan(T: int = 80):
     down = (np.arange(T) >= 30) & (np.arange(T) < T - 10)
     tip = np.zeros((T, 3), np.float32)
     tip[0] = pose[0, :3]
-    for k in range(1, T):
-        tip[k] = tip[k - 1] + LAG * (pose[k, :3] - tip[k - 1])
+    cfg = task_press.PressConfig()
+    for k in range(1, T):  # the plan replayed in this world, its height pressed by feel
+        z = task_press.press_height(
+            pose[k, 2], down[k], np.concatenate([tip[k - 1], pose[k, 3:]]),
+            _compression(tip[k - 1]), PRESS, cfg,
+        )  # fmt: skip
+        cmd = np.array([pose[k, 0], pose[k, 1], z], np.float32)
+        tip[k] = _move(tip[k - 1], cmd)
     return feedback.Reference(
         pose_Tx7=jnp.asarray(pose), down_T=jnp.asarray(down), tip_Tx3=jnp.asarray(tip),
-        press=jnp.float32(0.0015), last=jnp.int32(T - 1),
+        press=jnp.float32(PRESS), last=jnp.int32(T - 1),
     )  # fmt: skip
+
+
+PRESS = 0.0015
+"""The compression the kinematic pen reads while it is on the paper (z = 0), m."""
+
+
+def _compression(tip_3):
+    return jnp.where(tip_3[2] <= 1e-9, jnp.float32(PRESS), jnp.float32(0.0))
+
+
+def _move(tip_3, command_3):
+    """The lagged pen one step on towards its command, stopped by the paper at z = 0."""
+    new = tip_3 + LAG * (command_3 - tip_3)
+    return new.at[2].max(0.0) if isinstance(new, jax.Array) else np.r_[new[:2], max(new[2], 0.0)]
 
 
 @functools.partial(jax.jit, static_argnames="extra")
@@ -53,11 +74,9 @@ def _kinematic_rollout(ref, start_tip_3, kick_step, kick_xy, noise_state, extra=
     def step(carry, k):
         tip, state = carry
         tip = tip.at[:2].add(jnp.where(k == kick_step, kick_xy, 0.0))
-        obs = Obs(jnp.concatenate([tip, ref.pose_Tx7[0, 3:]]), jnp.float32(0.0), k)
+        obs = Obs(jnp.concatenate([tip, ref.pose_Tx7[0, 3:]]), _compression(tip), k)
         sent, state = feedback.planner(state, obs)
-        new_tip = tip + LAG * (sent[:3] - tip)
-        new_tip = new_tip.at[2].max(0.0)  # the paper, at the plan's pressed height
-        return (new_tip, state), (tip, state.trace, sent)
+        return (_move(tip, sent[:3]), state), (tip, state.trace, sent)
 
     _, (tips, labels, sent) = jax.lax.scan(
         step, (start_tip_3, noise_state), jnp.arange(T - 1 + extra)
@@ -200,3 +219,42 @@ def test_a_pen_writing_a_stroke_the_phase_has_not_reached_brings_the_phase_there
     # Where the plan presses, touching is on the plan: nothing to count.
     phase, lost = feedback.resync(ref, jnp.int32(34), jnp.int32(5), pen, touch)
     assert (int(phase), int(lost)) == (34, 0)
+
+
+def test_a_window_keeps_the_phase_within_its_steps():
+    """`planner(window=(lo, hi))`: a phase behind lo starts at lo, one that would pass hi stays
+    at hi, and inside the window it is the unwindowed phase."""
+    ref = _plan()
+    state = _state(ref)
+
+    def phase(prev, tip_step, window):
+        st = dataclasses.replace(state, phase=jnp.int32(prev))
+        obs = Obs(jnp.concatenate([ref.tip_Tx3[tip_step], ref.pose_Tx7[0, 3:]]), 0.0, 1)
+        return int(feedback.planner(st, obs, window=window)[1].phase)
+
+    assert phase(50, 51, None) == 51
+    assert phase(50, 51, (40, 60)) == 51  # inside: unchanged
+    assert phase(10, 10, (40, 60)) >= 40  # behind: moved on to the window
+    assert phase(71, 75, None) > 71  # (lifted: no press to wait for)
+    assert phase(71, 75, (40, 71)) == 71  # ahead: held at its end
+
+
+def test_a_pen_lifted_off_its_stroke_goes_on_and_does_not_climb():
+    """A pen that lifts at its stroke's end 3 mm behind in x and 4 mm up: the phase leaves the
+    last pressed step (the pen is above it), and the pen rises to the plan's height, not
+    beyond (in x-y alone the last pressed step stayed nearest, and the lift's lead raised the
+    pen step after step)."""
+    ref = _plan()  # the last press is step 69, then 10 mm up
+    pen = ref.tip_Tx3[69] + jnp.asarray([-0.003, 0.0, 0.004])
+    state = dataclasses.replace(_state(ref), phase=jnp.int32(69))
+    step = jax.jit(lambda st, p, k: feedback.planner(st, Obs(p, _compression(p[:3]), k)))
+    heights = []
+    for k in range(70, 110):
+        sent, state = step(state, jnp.concatenate([pen, ref.pose_Tx7[0, 3:]]), k)
+        pen = _move(pen, sent[:3])
+        heights.append(float(pen[2]))
+    assert int(state.phase) == 79
+    assert max(heights) <= float(ref.pose_Tx7[-1, 2]) + 0.002
+    # Pressed, the height counts only above press_tol: on the paper, x-y alone decides.
+    pen = ref.tip_Tx3[50].at[2].add(0.001)
+    assert int(feedback.next_phase(ref, jnp.int32(49), pen)) == 50

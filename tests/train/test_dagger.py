@@ -141,3 +141,62 @@ def test_a_policy_far_off_its_path_is_labelled_back_at_the_plans_speed():
         np.linalg.norm(back), feedback.FeedbackConfig().max_return, rtol=1e-5
     )
     np.testing.assert_allclose(back / np.linalg.norm(back), [-0.6, -0.8], atol=1e-5)
+
+
+def _one_plan():
+    from calligrax.task import expert, glyphs
+    from calligrax.world import cell
+
+    model = scene.load_model()
+    return expert.plan(
+        glyphs.load_glyph("あ"), glyphs.WritingBox(), start_tip_3=cell.home_tip(model),
+        paper_z=cell.paper_z(model),
+    )  # fmt: skip
+
+
+def test_stroke_spans_tile_the_plan_by_its_strokes():
+    plan = _one_plan()
+    spans = jax.tree.map(np.asarray, dagger.stroke_spans(plan.pen_down_T))
+    S = int(plan.stroke_T.max()) + 1
+    assert spans.lo_S.shape == (S + 1,) and spans.lo_S[0] == 0
+    assert spans.hi_S[-1] == plan.num_steps - 1
+    np.testing.assert_array_equal(spans.lo_S[1:], spans.hi_S[:-1] + 1)
+    for s in range(S):  # each turn holds its whole stroke
+        pressed = np.flatnonzero(plan.pen_down_T & (plan.stroke_T == s))
+        assert (spans.press_S[s], spans.end_S[s]) == (pressed[0], pressed[-1])
+    assert not plan.pen_down_T[spans.lo_S[S]:].any()
+
+
+def test_the_guide_window_is_a_no_op_on_the_experts_own_states():
+    """On the expert's own clock the phase (the step) is inside its turn and never sent back."""
+    from calligrax.policy import strokes
+
+    plan = _one_plan()
+    spans = dagger.stroke_spans(plan.pen_down_T)
+    clock = strokes.init_clock()
+    window = jax.jit(dagger.guide_window)
+    for t in range(plan.num_steps):
+        clock = strokes.advance(clock, plan.pen_down_T[t], t)
+        lo, hi, phase = window(spans, clock, jnp.int32(t))
+        assert int(lo) <= t <= int(hi) and int(phase) == t
+
+
+def test_the_guide_window_follows_the_learners_clock():
+    """A clock a stroke ahead of the phase moves the window there; a stroke the clock has not
+    seen written (the pen up, the phase past its last press) sends the phase back to it."""
+    from calligrax.policy import strokes
+
+    plan = _one_plan()
+    spans = dagger.stroke_spans(plan.pen_down_T)
+    zero = jnp.int32(0)
+    ahead = strokes.StrokeClock(jnp.int32(2), zero, zero, jnp.int32(5), zero)
+    lo, hi, phase = dagger.guide_window(spans, ahead, jnp.int32(120))
+    assert (int(lo), int(hi), int(phase)) == (int(spans.lo_S[2]), int(spans.hi_S[2]), 120)
+    skipped = strokes.StrokeClock(jnp.int32(1), zero, zero, jnp.int32(5), zero)
+    past = int(spans.end_S[1]) + 1
+    _, _, phase = dagger.guide_window(spans, skipped, jnp.int32(past))
+    assert int(phase) == int(spans.press_S[1]) - 1
+    wrote = dataclasses.replace(skipped, wrote=jnp.int32(1))  # written: it goes on
+    assert int(dagger.guide_window(spans, wrote, jnp.int32(past))[2]) == past
+    beyond = strokes.StrokeClock(jnp.int32(9), zero, zero, zero, zero)  # extra presses
+    assert int(dagger.guide_window(spans, beyond, jnp.int32(300))[1]) == plan.num_steps - 1
