@@ -239,7 +239,7 @@ def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
         return {}
     return {
         "dart_noise": json.dumps(dataclasses.asdict(noise)),
-        "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
+        "feedback": feedback.meta(),
     }
 
 

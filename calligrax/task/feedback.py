@@ -34,6 +34,7 @@ command is the plan's.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import jax
@@ -80,6 +81,16 @@ class FeedbackConfig:
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be an int >= 1")
+
+
+REVISION = 2
+"""The revision of what the expert commands, recorded with its labels (`meta`): a recording
+of another revision is stale. Bump it with any change to the expert's behaviour."""
+
+
+def meta() -> str:
+    """What a recording's "feedback" metadata holds: the revision and the `FeedbackConfig`."""
+    return json.dumps({"revision": REVISION, **dataclasses.asdict(FeedbackConfig())})
 
 
 @jax.tree_util.register_dataclass

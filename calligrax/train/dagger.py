@@ -278,7 +278,7 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
             "expert_pen_down_T": data_demo.flags_text(down),
             "clock_pen_down_T": data_demo.flags_text(clock),
             "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),
-            "feedback": json.dumps(dataclasses.asdict(feedback.FeedbackConfig())),
+            "feedback": feedback.meta(),
             "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
         },
     )

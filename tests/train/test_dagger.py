@@ -14,12 +14,13 @@ from tiny_train import tiny_config
 from calligrax.data import demo as data_demo
 from calligrax.errors import ConfigError
 from calligrax.eval.config import EvalConfig
-from calligrax.task import feedback
+from calligrax.policy import strokes
+from calligrax.task import expert, feedback, glyphs
 from calligrax.train import checkpoint, dagger
 from calligrax.train import run as train_run
 from calligrax.train.config import DaggerConfig, apply_overrides
+from calligrax.world import cell, perturb, render, scene
 from calligrax.world import engine as world_engine
-from calligrax.world import perturb, render, scene
 
 
 def test_training_rollouts_never_use_an_evaluation_seed():
@@ -144,9 +145,6 @@ def test_a_policy_far_off_its_path_is_labelled_back_at_the_plans_speed():
 
 
 def _one_plan():
-    from calligrax.task import expert, glyphs
-    from calligrax.world import cell
-
     model = scene.load_model()
     return expert.plan(
         glyphs.load_glyph("あ"), glyphs.WritingBox(), start_tip_3=cell.home_tip(model),
@@ -164,13 +162,11 @@ def test_stroke_spans_tile_the_plan_by_its_strokes():
     for s in range(S):  # each turn holds its whole stroke
         pressed = np.flatnonzero(plan.pen_down_T & (plan.stroke_T == s))
         assert (spans.press_S[s], spans.end_S[s]) == (pressed[0], pressed[-1])
-    assert not plan.pen_down_T[spans.lo_S[S]:].any()
+    assert not plan.pen_down_T[spans.lo_S[S] :].any()
 
 
 def test_the_guide_window_is_a_no_op_on_the_experts_own_states():
     """On the expert's own clock the phase (the step) is inside its turn and never sent back."""
-    from calligrax.policy import strokes
-
     plan = _one_plan()
     spans = dagger.stroke_spans(plan.pen_down_T)
     clock = strokes.init_clock()
@@ -184,8 +180,6 @@ def test_the_guide_window_is_a_no_op_on_the_experts_own_states():
 def test_the_guide_window_follows_the_learners_clock():
     """A clock a stroke ahead of the phase moves the window there; a stroke the clock has not
     seen written (the pen up, the phase past its last press) sends the phase back to it."""
-    from calligrax.policy import strokes
-
     plan = _one_plan()
     spans = dagger.stroke_spans(plan.pen_down_T)
     zero = jnp.int32(0)
