@@ -56,7 +56,8 @@ class FeedbackConfig:
         reference (beyond the plan's own step; > 1 makes up for the servo's lag).
       max_return: that return is at most this long, m (the plan writes 2 mm a step,
         median, at most 4.7 mm).
-      press_tol: a press that is due starts only within this of the reference (x-y), m.
+      press_tol: a press that is due starts only within this of the reference (x-y), and a
+        pen more than this above a pressed reference tip is off it (`next_phase`), m.
       resync_steps, resync_after: a pen that has touched the paper for `resync_after` steps
         while the plan at the phase is lifted is on a stroke the phase has not reached: the
         phase moves to the first pressed step within `resync_steps` ahead whose reference
