@@ -189,12 +189,14 @@ def test_demonstrations_of_other_dart_noise_are_refused_in_one_line(demos_dir):
         DataConfig(dart_holds=1.5)
 
 
-def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path):
-    """DART labels made by an older feedback expert (other `FeedbackConfig`) are not mixed in."""
+@pytest.mark.parametrize("field", ["max_return", "revision"])
+def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path, field):
+    """DART labels made by an older feedback expert (another `FeedbackConfig`, or another
+    `feedback.REVISION`) are not mixed in."""
     cfg = tiny_config(tmp_path)
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, dart_noise_mm=2.0))
     meta = generate.noise_meta(train_dataset.dart_noise(cfg.data))
-    old = {**json.loads(meta["feedback"]), "max_return": 1.0}
+    old = {**json.loads(meta["feedback"]), field: 1}
     for c in CHARS:
         for i in range(3):
             demo = fake_demo(c, i)
