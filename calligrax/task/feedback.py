@@ -62,6 +62,9 @@ class FeedbackConfig:
         while the plan at the phase is lifted is on a stroke the phase has not reached: the
         phase moves to the first pressed step within `resync_steps` ahead whose reference
         is within `press_tol` of the pen (a policy that travels faster than the plan).
+      max_wait: after the phase has waited this many steps in a row for a pen that does not
+        come on, it moves on one step a control step (the plan's pace), leading the pen on;
+        a press that is due still waits for the pen (`planner`).
     """
 
     wait_cost: float = 0.0005
@@ -69,6 +72,7 @@ class FeedbackConfig:
     max_skip: int = 4
     resync_steps: int = 40
     resync_after: int = 3
+    max_wait: int = 10
     gain: float = 2.0
     max_return: float = 0.003
     press_tol: float = 0.002
@@ -78,13 +82,13 @@ class FeedbackConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value > 0):
                 raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be a number > 0")
-        for name in ("max_skip", "resync_steps", "resync_after"):
+        for name in ("max_skip", "resync_steps", "resync_after", "max_wait"):
             value = getattr(self, name)
             if not (isinstance(value, int) and value >= 1):
                 raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be an int >= 1")
 
 
-REVISION = 2
+REVISION = 3
 """The revision of what the expert commands, recorded with its labels (`meta`): a recording
 of another revision is stale. Bump it with any change to the expert's behaviour."""
 
@@ -233,6 +237,7 @@ class PlannerState:
       hold_left: steps the current stall still lasts.
       sent_7: the last executed command (what a stall holds).
       lost: int32, steps the pen has touched while the plan at the phase was lifted.
+      waited: int32, steps in a row the phase has not moved on by itself.
       decay, drift_std, hold_rate, hold_steps: the `NoiseConfig` as numbers (0 std and rate:
         the expert's own execution, label = command).
     """
@@ -245,6 +250,7 @@ class PlannerState:
     hold_left: jax.Array
     sent_7: jax.Array
     lost: jax.Array
+    waited: jax.Array
     decay: jax.Array
     drift_std: jax.Array
     hold_rate: jax.Array
@@ -267,6 +273,7 @@ def initial_state(refs: Reference, keys, start_7, noise: NoiseConfig, control_hz
         hold_left=full(0, jnp.int32),
         sent_7=start_7,
         lost=full(0, jnp.int32),
+        waited=full(0, jnp.int32),
         decay=full(math.exp(-1.0 / (noise.drift_time_s * control_hz))),
         drift_std=full(noise.drift_m),
         hold_rate=full(noise.hold_rate),
@@ -305,6 +312,10 @@ def planner(state: PlannerState, obs, window=None):
         lo, hi = window
         prev = jnp.where(prev < lo, lo - 1, jnp.minimum(prev, hi))
     phase = next_phase(ref, prev, obs.pose_7[:3])
+    # A pen that does not come on (a stalled learner) is led on at the plan's pace.
+    cfg = FeedbackConfig()
+    waited = jnp.where(phase > prev, 0, state.waited + 1)
+    phase = jnp.where(waited > cfg.max_wait, jnp.minimum(prev + 1, ref.last), phase)
     phase, lost = resync(ref, phase, state.lost, obs.pose_7[:2], obs.compression)
     held = jnp.maximum(prev, 0)
     if window is not None:
@@ -330,6 +341,6 @@ def planner(state: PlannerState, obs, window=None):
     sent = jnp.where(holding, state.sent_7, target.at[:2].add(drift))
     new = dataclasses.replace(
         state, phase=phase, trace=Label(target, down, phase), drift_xy=drift,
-        hold_left=hold_left, sent_7=sent, lost=lost,
+        hold_left=hold_left, sent_7=sent, lost=lost, waited=waited,
     )  # fmt: skip
     return sent, new

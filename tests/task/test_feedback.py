@@ -258,3 +258,23 @@ def test_a_pen_lifted_off_its_stroke_goes_on_and_does_not_climb():
     # Pressed, the height counts only above press_tol: on the paper, x-y alone decides.
     pen = ref.tip_Tx3[50].at[2].add(0.001)
     assert int(feedback.next_phase(ref, jnp.int32(49), pen)) == 50
+
+
+def test_a_pen_that_does_not_come_on_is_led_on_at_the_plans_pace():
+    """A pen frozen mid-stroke: the phase waits `max_wait` steps, then moves on one step a
+    control step, and the label asks the pen on along the stroke (its return capped)."""
+    ref = _plan()
+    cfg = feedback.FeedbackConfig()
+    pen = jnp.concatenate([ref.tip_Tx3[50], ref.pose_Tx7[0, 3:]])
+    state = dataclasses.replace(_state(ref), phase=jnp.int32(50))
+    step = jax.jit(lambda st, k: feedback.planner(st, Obs(pen, _compression(pen[:3]), k)))
+    phases, xs = [], []
+    for k in range(cfg.max_wait + 10):
+        _, state = step(state, k)
+        phases.append(int(state.phase))
+        xs.append(float(state.trace.pose_7[0]))
+    assert phases[: cfg.max_wait] == [50] * cfg.max_wait
+    assert phases[cfg.max_wait :] == list(range(51, 61))
+    # The label asks the pen on along the stroke: the plan's step plus the capped return.
+    lead = float(ref.pose_Tx7[61, 0] - ref.tip_Tx3[60, 0])
+    np.testing.assert_allclose(xs[-1] - float(pen[0]), lead + cfg.max_return, atol=1e-6)
