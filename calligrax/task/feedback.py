@@ -11,11 +11,11 @@ learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-ex
 - **phase** (`next_phase`): the plan step the pen is at. Of the steps phase .. phase +
   `max_skip`, the one whose reference tip is nearest (where the plan presses, in x-y and in
   the height more than `press_tol` above it), where waiting costs `wait_cost` and each step
-  beyond the next `skip_cost`: it advances one step while the pen
-  is near its path (the plan's own timing), waits for a slow or stalled pen, catches up with
-  one clearly ahead, never goes backwards, and does not skip through a pause (a press, a
-  hold) where the reference tips lie together. Skipping costs more than waiting, so a pen
-  pushed ahead by noise is brought back rather than followed.
+  beyond the next `skip_cost`: it advances one step while the pen is near its path (the
+  plan's own timing), waits for a slow or stalled pen (for `max_wait` steps, then leads it
+  on), catches up with one clearly ahead, never goes backwards, and does not skip through a
+  pause (a press, a hold) where the reference tips lie together. Skipping costs more than
+  waiting, so a pen pushed ahead by noise is brought back rather than followed.
 - **position**: from where the pen is, the plan's own step (its next command less its
   reference tip: the motion and servo lead the replay had there) plus `gain` times the pen's
   offset from the reference, that return at most `max_return` long: a pen far off its path
