@@ -7,7 +7,8 @@ After the first `TrainConfig.steps`, each of `dagger.rounds` rounds (docs/decisi
    planner rules of evaluation; where `dagger.beta` > 0 the expert's command is executed
    instead of the policy's on that share of the steps;
 2. labels every visited state with the expert (`task.feedback`, on the reference of its
-   nominal plan's noise-free replay) and writes each episode as a recording under
+   nominal plan's noise-free replay, its phase kept within the stroke the policy's stroke
+   clock shows: `guide_window`) and writes each episode as a recording under
    `<run>/dagger/round<r>/` (the expert's command and pen as the targets, the policy's own
    press decisions as the flags the stroke clock counts, as it counted them online);
 3. trains `dagger.steps_per_round` more steps on the demonstrations plus every round's
