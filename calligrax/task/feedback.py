@@ -299,35 +299,35 @@ def resync(
     return phase, jnp.where(jump, 0, lost)
 
 
-def planner(state: PlannerState, obs, window=None):
+def planner(state: PlannerState, obs, window=None, cfg: FeedbackConfig = FeedbackConfig()):
     """The engine planner (`world.engine`): the expert's label of the measured state, executed
     with the state's DART noise (a drift in x-y and stalls); the label is the trace.
 
     window: None, or (lo, hi) int32: the phase stays within plan steps lo .. hi (DAgger: the
     steps of the stroke the learner's guide shows; a phase before lo starts at lo).
+    cfg: the expert's settings, for every part of the label.
     """
     ref = state.ref
     prev = state.phase
     if window is not None:
         lo, hi = window
         prev = jnp.where(prev < lo, lo - 1, jnp.minimum(prev, hi))
-    phase = next_phase(ref, prev, obs.pose_7[:3])
+    phase = next_phase(ref, prev, obs.pose_7[:3], cfg)
     # A pen that does not come on (a stalled learner) is led on at the plan's pace.
-    cfg = FeedbackConfig()
     waited = jnp.where(phase > prev, 0, state.waited + 1)
     phase = jnp.where(waited > cfg.max_wait, jnp.minimum(prev + 1, ref.last), phase)
-    phase, lost = resync(ref, phase, state.lost, obs.pose_7[:2], obs.compression)
+    phase, lost = resync(ref, phase, state.lost, obs.pose_7[:2], obs.compression, cfg)
     held = jnp.maximum(prev, 0)
     if window is not None:
         phase, held = jnp.clip(phase, lo, hi), jnp.clip(held, lo, hi)
-    target, down = command(ref, phase, obs.pose_7, obs.compression)
+    target, down = command(ref, phase, obs.pose_7, obs.compression, cfg=cfg)
     # A press that is due waits for the pen: the phase does not move on into it while the pen
     # is still on its way back (a stroke is not skipped because its start came too soon).
     wait = ref.down_T[jnp.minimum(phase + 1, ref.last)] & ~down
     phase = jnp.where(wait, held, phase)
     target, down = jax.tree.map(
         lambda a, b: jnp.where(wait, a, b),
-        command(ref, phase, obs.pose_7, obs.compression, wait=True),
+        command(ref, phase, obs.pose_7, obs.compression, wait=True, cfg=cfg),
         (target, down),
     )
     k_drift, k_hold = jax.random.split(jax.random.fold_in(state.key, obs.step))

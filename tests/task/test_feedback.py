@@ -61,8 +61,7 @@ def _compression(tip_3):
 
 def _move(tip_3, command_3):
     """The lagged pen one step on towards its command, stopped by the paper at z = 0."""
-    new = tip_3 + LAG * (command_3 - tip_3)
-    return new.at[2].max(0.0) if isinstance(new, jax.Array) else np.r_[new[:2], max(new[2], 0.0)]
+    return jnp.asarray(tip_3 + LAG * (command_3 - tip_3)).at[2].max(0.0)
 
 
 @functools.partial(jax.jit, static_argnames="extra")
