@@ -156,6 +156,11 @@ def train_all(
     rounds, per_round = cfg.dagger.rounds, cfg.dagger.steps_per_round
     if not rounds:
         return run(cfg, run_dir, resume, overwrite, stop_at, progress)
+    if jax.process_count() > 1:
+        raise ConfigError(
+            f"dagger.rounds={rounds}: a round's rollouts run in one process, not "
+            f"{jax.process_count()}; train across hosts with dagger.rounds=0"
+        )
     base = cfg.steps - rounds * per_round
     limit = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     result = None

@@ -17,7 +17,7 @@ variant. Everything below the line `<!-- reading -->` of RESULTS.md (the hand-wr
 reading of the results) is kept when the file is rewritten.
 
 On the 2-core CPU the default (CPU-size model, 16 seeds) takes about 6 x (6 + 15) minutes;
-`--base full` is the GPU size.
+`--base full` is the GPU recipe (the large model, then DAgger's rounds).
 """
 
 from __future__ import annotations

@@ -80,7 +80,12 @@ def test_named_configs_are_the_paper_ablations():
     assert resolve_config(["paper"]).model == dataclasses.replace(
         ModelConfig(), window=8, glimpse=False, stroke_guide=False, glimpse_ahead=0.0
     )
-    full = resolve_config(["full"]).model
+    # The GPU recipe: full's model, 20000 plain updates, then dagger.json's three rounds.
+    full_cfg = resolve_config(["full"])
+    rounds = full_cfg.dagger
+    assert (rounds.rounds, rounds.episodes) == (3, resolve_config(["dagger"]).dagger.episodes)
+    assert full_cfg.steps - rounds.rounds * rounds.steps_per_round == 20000
+    full = full_cfg.model
     assert full.channels == (32, 64, 128, 256) and full.blocks_per_stage == 2
     assert full.glimpse and full.stroke_guide and full.glimpse_ahead == 12.0
     expect = {
@@ -127,3 +132,4 @@ def test_the_wide_configs_train_on_the_wide_list():
     gpu = resolve_config(["full", "wide_gpu"])
     assert gpu.data.characters == wide and gpu.data.demos == cfg.data.demos
     assert gpu.model == resolve_config(["full"]).model and gpu.data.per_character == 10
+    assert gpu.steps == 20000 and gpu.dagger.rounds == 0  # plain: rounds over 120 unmeasured
