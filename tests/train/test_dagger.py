@@ -40,7 +40,9 @@ def test_training_rollouts_never_use_an_evaluation_seed():
 
 
 def test_rounds_across_processes_are_refused_before_anything_is_written(monkeypatch, tmp_path):
-    cfg = apply_overrides(tiny_config("x"), "steps=9", "dagger.rounds=1", "dagger.steps_per_round=3")
+    cfg = apply_overrides(
+        tiny_config("x"), "steps=9", "dagger.rounds=1", "dagger.steps_per_round=3"
+    )
     monkeypatch.setattr(train_run.jax, "process_count", lambda: 2)
     with pytest.raises(ConfigError, match=r"dagger.rounds=1: .* one process, not 2"):
         train_run.train_all(cfg, tmp_path / "run", progress=False)
