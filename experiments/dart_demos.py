@@ -27,9 +27,10 @@ from calligrax.errors import CalligraxError
 from calligrax.task import glyphs, metrics
 
 
-def compare(dart: data_demo.Demo, plain: data_demo.Demo, pressed_m: float) -> dict:
+def compare(
+    dart: data_demo.Demo, plain: data_demo.Demo, glyph: glyphs.Glyph, pressed_m: float
+) -> dict:
     """One pair's numbers: length ratio, pressed fraction, each canvas's completion and stray."""
-    glyph = glyphs.load_glyph(dart.char)
     out = {"char": dart.char, "length_ratio": dart.steps / plain.steps}
     pressed = [int((d.compression_T > pressed_m).sum()) for d in (dart, plain)]
     out["pressed_fraction"] = pressed[0] / max(pressed[1], 1)
@@ -55,10 +56,12 @@ def main() -> int:
             raise CalligraxError(
                 f"{args.plain} lacks {', '.join(missing[:3])}: pair each DART file"
             )
-        rows = [
-            compare(folders.read_checked(p), folders.read_checked(q), args.pressed * 1e-3)
-            for p, q in pairs
-        ]
+        rows, glyph_of = [], {}
+        for p, q in pairs:
+            dart, plain_demo = folders.read_checked(p), folders.read_checked(q)
+            if dart.char not in glyph_of:
+                glyph_of[dart.char] = glyphs.load_glyph(dart.char)
+            rows.append(compare(dart, plain_demo, glyph_of[dart.char], args.pressed * 1e-3))
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -74,8 +77,7 @@ def main() -> int:
         stray = [np.median([r[k]["stray_fraction"] for r in rs]) for k in ("dart", "plain")]
         print(f"| {c} | {len(rs)} | {np.median(lr):.2f} / {lr.max():.2f} | "
               f"{np.median(pf):.2f} / {pf.min():.2f} | {covered[0]} / {covered[1]} | "
-            f"{done[0]} / {done[1]} | "
-              f"{stray[0]:.3f} / {stray[1]:.3f} |")  # fmt: skip
+              f"{done[0]} / {done[1]} | {stray[0]:.3f} / {stray[1]:.3f} |")  # fmt: skip
     if args.out:
         io.write_json(Path(args.out), {"pressed_mm": args.pressed, "pairs": rows})
     return 0
