@@ -197,6 +197,11 @@ def references(engine, plans, pert, length: int, progress: bool = False) -> feed
                 [replay.pose_BxTx7[b, : p.num_steps, :3] for b, p in enumerate(plans)], length
             )
         ),
+        quat_Tx4=jnp.asarray(
+            world_engine.pad_plans(
+                [replay.pose_BxTx7[b, : p.num_steps, 3:] for b, p in enumerate(plans)], length
+            )
+        ),
         press=jnp.asarray([p.style.press_depth for p in plans], jnp.float32),
         last=jnp.asarray([p.num_steps - 1 for p in plans], jnp.int32),
     )

@@ -13,9 +13,10 @@ learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-ex
   the height more than `press_tol` above it), where waiting costs `wait_cost` and each step
   beyond the next `skip_cost`: it advances one step while the pen is near its path (the
   plan's own timing), waits for a slow or stalled pen (for `max_wait` steps, then leads it
-  on), catches up with one clearly ahead, never goes backwards, and does not skip through a
-  pause (a press, a hold) where the reference tips lie together. Skipping costs more than
-  waiting, so a pen pushed ahead by noise is brought back rather than followed.
+  on), catches up with one clearly ahead (more than `skip_after` from the next step's
+  reference), never goes backwards, and does not skip through a pause (a press, a hold) where
+  the reference tips lie together. A pen a few mm ahead (noise) is brought back rather than
+  followed: followed, it is commanded on from where it is, and the drift becomes speed.
 - **position**: from where the pen is, the plan's own step (its next command less its
   reference tip: the motion and servo lead the replay had there) plus `gain` times the pen's
   offset from the reference, that return at most `max_return` long: a pen far off its path
@@ -25,9 +26,12 @@ learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-ex
   reference (a press does not start off the path; until the pen is back it holds its height,
   and the phase waits at the press's start: `planner`). A pen that keeps touching where the
   phase says lifted, on a stroke ahead, brings the phase there (`resync`).
-- **orientation** the plan's.
+- **orientation** likewise: from the pen's orientation, the plan's own turn at that phase
+  (its next command's orientation relative to the reference's, `quat_Tx4`) and a return
+  towards the reference orientation of at most `turn_return_deg` a step, so a pen that fell
+  behind in orientation (a stall) is not turned in one jump.
 
-On the expert's own noise-free states the offset is zero and the phase is the step, so the
+On the expert's own noise-free states the offsets are zero and the phase is the step, so the
 command is the plan's.
 """
 
@@ -40,6 +44,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from calligrax import geometry
 from calligrax.errors import ConfigError
 from calligrax.task import press as task_press
 
@@ -52,10 +57,14 @@ class FeedbackConfig:
       wait_cost: the phase staying where it was costs this much distance, m.
       skip_cost: each step the phase moves beyond the next costs this much distance, m.
       max_skip: the phase moves at most this many steps in one control step.
+      skip_after: the phase moves more than one step only for a pen more than this from the
+        next step's reference, m (DART's drift is 2 mm; the plan writes up to 4.7 mm a step).
       gain: the command moves the pen back by this multiple of its offset from the
         reference (beyond the plan's own step; > 1 makes up for the servo's lag).
       max_return: that return is at most this long, m (the plan writes 2 mm a step,
         median, at most 4.7 mm).
+      turn_return_deg: the orientation's return towards the reference is `gain` times its
+        offset, at most this many degrees a step.
       press_tol: a press that is due starts only within this of the reference (x-y), and a
         pen more than this above a pressed reference tip is off it (`next_phase`), m.
       resync_steps, resync_after: a pen that has touched the paper for `resync_after` steps
@@ -70,15 +79,20 @@ class FeedbackConfig:
     wait_cost: float = 0.0005
     skip_cost: float = 0.002
     max_skip: int = 4
+    skip_after: float = 0.005
     resync_steps: int = 40
     resync_after: int = 3
     max_wait: int = 10
     gain: float = 2.0
     max_return: float = 0.003
+    turn_return_deg: float = 1.5
     press_tol: float = 0.002
 
     def __post_init__(self):
-        for name in ("wait_cost", "skip_cost", "gain", "max_return", "press_tol"):
+        for name in (
+            "wait_cost", "skip_cost", "skip_after", "gain", "max_return", "turn_return_deg",
+            "press_tol",
+        ):  # fmt: skip
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value > 0):
                 raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be a number > 0")
@@ -88,7 +102,7 @@ class FeedbackConfig:
                 raise ConfigError(f"FeedbackConfig.{name}={value!r}: must be an int >= 1")
 
 
-REVISION = 3
+REVISION = 4
 """The revision of what the expert commands, recorded with its labels (`meta`): a recording
 of another revision is stale. Bump it with any change to the expert's behaviour."""
 
@@ -108,6 +122,7 @@ class Reference:
       down_T: bool, the plan presses at that step.
       tip_Tx3: the measured tip of the plan's noise-free replay at each control step, m (the
         engine's `pose_BxTx7[b, :, :3]`: row k is where the pen is when command k + 1 is sent).
+      quat_Tx4: that replay's measured pen orientation (unit wxyz), aligned as `tip_Tx3`.
       press: the compression the expert presses with, m.
       last: int32, the plan's last step (rows after it repeat it).
     """
@@ -115,6 +130,7 @@ class Reference:
     pose_Tx7: jax.Array
     down_T: jax.Array
     tip_Tx3: jax.Array
+    quat_Tx4: jax.Array
     press: jax.Array
     last: jax.Array
 
@@ -134,6 +150,8 @@ def next_phase(ref: Reference, phase, tip_3, cfg: FeedbackConfig = FeedbackConfi
     diff = diff.at[:, 2].set(jnp.where(ref.down_T[ahead], above, diff[:, 2]))
     dist = jnp.linalg.norm(diff, axis=-1)
     cost = jnp.where(offsets == 0, cfg.wait_cost, cfg.skip_cost * jnp.maximum(offsets - 1, 0))
+    # Only a pen clearly ahead is followed: one a drift ahead is brought back (#feedback-expert).
+    cost = jnp.where((offsets >= 2) & (dist[1] <= cfg.skip_after), jnp.inf, cost)
     return ahead[jnp.argmin(dist + cost)].astype(jnp.int32)
 
 
@@ -167,7 +185,33 @@ def command(
     down = pressing & (touching | near) & ~jnp.asarray(wait)
     z_plan = jnp.where(pressing & ~down, jnp.maximum(target_3[2], pose_7[2]), target_3[2])
     z = task_press.press_height(z_plan, down, pose_7, compression, ref.press, press_cfg)
-    return ref.pose_Tx7[k].at[:2].set(target_3[:2]).at[2].set(z), down
+    quat_4 = _orientation(ref, phase, k, pose_7[3:], wait, cfg)
+    return ref.pose_Tx7[k].at[:2].set(target_3[:2]).at[2].set(z).at[3:].set(quat_4), down
+
+
+def _conj(q_4):
+    return q_4 * jnp.asarray([1.0, -1.0, -1.0, -1.0], q_4.dtype)
+
+
+def _orientation(ref: Reference, phase, k, quat_4, wait, cfg: FeedbackConfig):
+    """The command's orientation (unit wxyz): the pen's, turned by the plan's own turn at
+    `phase` (none while waiting) and `gain` times its offset from the reference orientation,
+    that return at most `turn_return_deg`; the plan's own where the pen is on its reference."""
+    q_ref = ref.quat_Tx4[phase]
+    off = geometry.quat_mul(q_ref, _conj(quat_4))  # the pen's rotation onto its reference
+    off = jnp.where(off[0] < 0, -off, off)
+    sin = jnp.linalg.norm(off[1:])
+    rot_3 = 2.0 * jnp.arctan2(sin, off[0]) * off[1:] / jnp.maximum(sin, 1e-12)
+    back_3 = cfg.gain * rot_3
+    limit = math.radians(cfg.turn_return_deg)
+    back_3 = back_3 * jnp.minimum(1.0, limit / jnp.maximum(jnp.linalg.norm(back_3), 1e-12))
+    lead = geometry.quat_mul(ref.pose_Tx7[k, 3:], _conj(q_ref))  # the plan's own turn
+    lead = jnp.where(jnp.asarray(wait), jnp.asarray([1.0, 0.0, 0.0, 0.0], lead.dtype), lead)
+    q = geometry.quat_mul(lead, geometry.quat_mul(geometry.axis_angle_quat(back_3), quat_4))
+    q = q / jnp.linalg.norm(q)
+    q = jnp.where(q[0] < 0, -q, q)
+    # On the reference (no offset) the plan's command bit for bit, as for the position.
+    return jnp.where(jnp.all(quat_4 == q_ref) & ~jnp.asarray(wait), ref.pose_Tx7[k, 3:], q)
 
 
 @dataclasses.dataclass(frozen=True)

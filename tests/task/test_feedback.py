@@ -47,7 +47,7 @@ def _plan(T: int = 80):
         tip[k] = _move(tip[k - 1], cmd)
     return feedback.Reference(
         pose_Tx7=jnp.asarray(pose), down_T=jnp.asarray(down), tip_Tx3=jnp.asarray(tip),
-        press=jnp.float32(PRESS), last=jnp.int32(T - 1),
+        quat_Tx4=jnp.asarray(pose[:, 3:]), press=jnp.float32(PRESS), last=jnp.int32(T - 1),
     )  # fmt: skip
 
 
@@ -277,3 +277,82 @@ def test_a_pen_that_does_not_come_on_is_led_on_at_the_plans_pace():
     # The label asks the pen on along the stroke: the plan's step plus the capped return.
     lead = float(ref.pose_Tx7[61, 0] - ref.tip_Tx3[60, 0])
     np.testing.assert_allclose(xs[-1] - float(pen[0]), lead + cfg.max_return, atol=1e-6)
+
+
+def test_a_pen_a_drift_ahead_is_brought_back_not_followed():
+    """Pushed 3 mm ahead along its stroke (under `skip_after`), the pen is not followed: the
+    phase goes on one step at a time and the pen comes back onto the reference. Followed, the
+    label is the plan's step from where the pen is, and a drift ahead becomes speed."""
+    ref = _plan()  # 3 mm a step while pressed
+    cfg = feedback.FeedbackConfig()
+    kick = jnp.asarray([0.003, 0.0], jnp.float32)
+    tips, labels, _ = _kinematic_rollout(ref, ref.tip_Tx3[0], 50, kick, _state(ref))
+    tips, phase = np.asarray(tips), np.asarray(labels.phase)
+    assert cfg.skip_after > 0.003
+    assert np.all(np.diff(phase[45:65]) == 1)  # (pressed from step 42 on)
+    off = np.linalg.norm(tips[:, :2] - np.asarray(ref.tip_Tx3)[phase, :2], axis=1)
+    assert off[50] > 0.0025 and off[55] < 0.0005
+    # With the skip allowed at any distance, the same push moves the phase two steps at once.
+    eager = dataclasses.replace(cfg, skip_after=1e-6)
+    pen = ref.tip_Tx3[50].at[0].add(0.003)
+    assert int(feedback.next_phase(ref, jnp.int32(49), pen, eager)) == 51
+    assert int(feedback.next_phase(ref, jnp.int32(49), pen, cfg)) == 50
+
+
+def _turning_plan(deg_per_step: float = 2.0):
+    """`_plan()` whose pen turns about z by `deg_per_step` a step while it presses; the
+    reference orientations are the lagged pen's."""
+    ref = _plan()
+    T = ref.pose_Tx7.shape[0]
+    down = np.asarray(ref.down_T)
+    angle = np.radians(deg_per_step) * np.cumsum(down)
+    quat = np.stack([np.cos(angle / 2), 0 * angle, 0 * angle, np.sin(angle / 2)], 1)
+    rq = np.zeros((T, 4), np.float32)
+    rq[0] = quat[0]
+    for k in range(1, T):
+        rq[k] = _turn(rq[k - 1], quat[k])
+    pose = np.asarray(ref.pose_Tx7).copy()
+    pose[:, 3:] = quat
+    return dataclasses.replace(ref, pose_Tx7=jnp.asarray(pose), quat_Tx4=jnp.asarray(rq))
+
+
+def _turn(q_4, command_4):
+    """The lagged pen's orientation one step on towards its command (normalized lerp)."""
+    q = np.asarray(q_4) + LAG * (np.asarray(command_4) - np.asarray(q_4))
+    return (q / np.linalg.norm(q)).astype(np.float32)
+
+
+def _angle_deg(q_4, r_4):
+    return float(np.degrees(2 * np.arccos(min(1.0, abs(float(np.dot(q_4, r_4)))))))
+
+
+def test_the_label_turns_the_pen_back_at_a_bounded_rate():
+    """A turning stroke: on its own states the label's orientation is the plan's; a pen whose
+    orientation stood still for 6 steps (a stall) is turned back by the plan's own turn plus at
+    most `turn_return_deg` a step, not by the whole offset at once."""
+    ref = _turning_plan()
+    cfg = feedback.FeedbackConfig()
+    state = _state(ref)
+    step = jax.jit(lambda st, p, k: feedback.planner(st, Obs(p, _compression(p[:3]), k)))
+    pen = jnp.concatenate([ref.tip_Tx3[0], ref.quat_Tx4[0]])
+    for k in range(45):  # its own states: the label is the plan's next command
+        sent, state = step(state, pen, k)
+        np.testing.assert_allclose(
+            np.asarray(sent[3:]), np.asarray(ref.pose_Tx7[k + 1, 3:]), atol=1e-6
+        )
+        pen = jnp.concatenate([_move(pen[:3], sent[:3]), jnp.asarray(_turn(pen[3:], sent[3:]))])
+    # The orientation stands still for 6 steps while the pen goes on along its path.
+    frozen = pen[3:]
+    for k in range(45, 51):
+        sent, state = step(state, pen, k)
+        pen = jnp.concatenate([_move(pen[:3], sent[:3]), frozen])
+    phase = int(state.phase)
+    behind = _angle_deg(np.asarray(frozen), np.asarray(ref.quat_Tx4[phase]))
+    assert behind > 8.0  # the plan turned on, 2 degrees a step
+    sent, state = step(state, pen, 51)
+    k = int(state.phase) + 1
+    lead = _angle_deg(np.asarray(ref.pose_Tx7[k, 3:]), np.asarray(ref.quat_Tx4[k - 1]))
+    turn = _angle_deg(np.asarray(sent[3:]), np.asarray(frozen))
+    assert turn <= lead + cfg.turn_return_deg + 1e-3
+    assert turn >= lead + cfg.turn_return_deg - 0.5  # it does turn back (capped), not only on
+    assert _angle_deg(np.asarray(ref.pose_Tx7[k, 3:]), np.asarray(frozen)) > turn + 5.0

@@ -67,8 +67,8 @@ def _labeled(beta, pen_xy=(0.0, 0.0)):
     pose = np.tile(np.array([0.4, 0.0, 0.02, 1, 0, 0, 0], np.float32), (T, 1))
     pose[:, 0] += 0.001 * np.arange(T)
     ref = feedback.Reference(
-        jnp.asarray(pose), jnp.zeros(T, bool), jnp.asarray(pose[:, :3]), jnp.float32(0.0015),
-        jnp.int32(T - 1),
+        jnp.asarray(pose), jnp.zeros(T, bool), jnp.asarray(pose[:, :3]), jnp.asarray(pose[:, 3:]),
+        jnp.float32(0.0015), jnp.int32(T - 1),
     )  # fmt: skip
     refs = jax.tree.map(lambda x: x[None], ref)
     es = jax.tree.map(
