@@ -47,6 +47,21 @@ def quat_mul(q_4: jax.Array, r_4: jax.Array) -> jax.Array:
     return jnp.concatenate([(w1 * w2 - v1 @ v2)[None], w1 * v2 + w2 * v1 + jnp.cross(v1, v2)])
 
 
+def quat_conj(q_4: jax.Array) -> jax.Array:
+    """Conjugate of a wxyz quaternion (the inverse rotation of a unit one)."""
+    return q_4 * jnp.array([1.0, -1.0, -1.0, -1.0])
+
+
+def so3_log(quat_4: jax.Array) -> jax.Array:
+    """Rotation vector (3,) of a unit quaternion wxyz (mink's `SO3.log`)."""
+    q = quat_4 * jnp.where(quat_4[0] < 0, -1.0, 1.0)
+    v_3 = q[1:]
+    n2 = v_3 @ v_3
+    tiny = n2 < 1e-20
+    n = jnp.sqrt(jnp.where(tiny, 1.0, n2))
+    return jnp.where(tiny, 2.0 * v_3, 2 * jnp.arctan2(n, q[0]) * v_3 / n)
+
+
 def axis_angle_quat(rot_3: jax.Array) -> jax.Array:
     """wxyz quaternion of the rotation vector rot [rad]; exactly (1, 0, 0, 0) for rot = 0."""
     angle = jnp.linalg.norm(rot_3)

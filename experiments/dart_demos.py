@@ -33,13 +33,13 @@ from calligrax.task import glyphs, metrics
 def compare(
     dart: data_demo.Demo, plain: data_demo.Demo, glyph: glyphs.Glyph, pressed_m: float
 ) -> dict:
-    """One pair's numbers: length ratio, pressed fraction, each canvas's completion and stray."""
+    """One pair's numbers: length ratio, pressed fraction, and for each demonstration its
+    canvas's completion and stray ink and its execution's largest pressed step and turn."""
     out = {"char": dart.char, "length_ratio": dart.steps / plain.steps}
     pressed = [int((d.compression_T > pressed_m).sum()) for d in (dart, plain)]
     out["pressed_fraction"] = pressed[0] / max(pressed[1], 1)
     for name, d in (("dart", dart), ("plain", plain)):
         out[f"{name}_jump_mm"], out[f"{name}_turn_deg"] = execution(d, pressed_m)
-    for name, d in (("dart", dart), ("plain", plain)):
         _, size = data_demo.writing_box(d)
         score = metrics.score_canvas(d.canvas_HxW, glyph, size)
         out[name] = {k: score[k] for k in ("completion", "strokes_covered", "stray_fraction")}

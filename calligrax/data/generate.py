@@ -187,21 +187,16 @@ def references(engine, plans, pert, length: int, progress: bool = False) -> feed
         world_engine.expert_planner, world_engine.expert_state(plans), quiet, t_max,
         progress=progress,
     )  # fmt: skip
+    measured_BxTx7 = world_engine.pad_plans(
+        [replay.pose_BxTx7[b, : p.num_steps] for b, p in enumerate(plans)], length
+    )
     return feedback.Reference(
         pose_Tx7=jnp.asarray(world_engine.pad_plans([p.pose_Tx7 for p in plans], length)),
         down_T=jnp.asarray(
             world_engine.pad_plans([p.pen_down_T[:, None] for p in plans], length)[..., 0] > 0
         ),
-        tip_Tx3=jnp.asarray(
-            world_engine.pad_plans(
-                [replay.pose_BxTx7[b, : p.num_steps, :3] for b, p in enumerate(plans)], length
-            )
-        ),
-        quat_Tx4=jnp.asarray(
-            world_engine.pad_plans(
-                [replay.pose_BxTx7[b, : p.num_steps, 3:] for b, p in enumerate(plans)], length
-            )
-        ),
+        tip_Tx3=jnp.asarray(measured_BxTx7[..., :3]),
+        quat_Tx4=jnp.asarray(measured_BxTx7[..., 3:]),
         press=jnp.asarray([p.style.press_depth for p in plans], jnp.float32),
         last=jnp.asarray([p.num_steps - 1 for p in plans], jnp.int32),
     )

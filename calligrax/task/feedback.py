@@ -189,23 +189,16 @@ def command(
     return ref.pose_Tx7[k].at[:2].set(target_3[:2]).at[2].set(z).at[3:].set(quat_4), down
 
 
-def _conj(q_4):
-    return q_4 * jnp.asarray([1.0, -1.0, -1.0, -1.0], q_4.dtype)
-
-
 def _orientation(ref: Reference, phase, k, quat_4, wait, cfg: FeedbackConfig):
     """The command's orientation (unit wxyz): the pen's, turned by the plan's own turn at
     `phase` (none while waiting) and `gain` times its offset from the reference orientation,
     that return at most `turn_return_deg`; the plan's own where the pen is on its reference."""
     q_ref = ref.quat_Tx4[phase]
-    off = geometry.quat_mul(q_ref, _conj(quat_4))  # the pen's rotation onto its reference
-    off = jnp.where(off[0] < 0, -off, off)
-    sin = jnp.linalg.norm(off[1:])
-    rot_3 = 2.0 * jnp.arctan2(sin, off[0]) * off[1:] / jnp.maximum(sin, 1e-12)
-    back_3 = cfg.gain * rot_3
+    # The pen's rotation onto its reference, as a rotation vector.
+    back_3 = cfg.gain * geometry.so3_log(geometry.quat_mul(q_ref, geometry.quat_conj(quat_4)))
     limit = math.radians(cfg.turn_return_deg)
     back_3 = back_3 * jnp.minimum(1.0, limit / jnp.maximum(jnp.linalg.norm(back_3), 1e-12))
-    lead = geometry.quat_mul(ref.pose_Tx7[k, 3:], _conj(q_ref))  # the plan's own turn
+    lead = geometry.quat_mul(ref.pose_Tx7[k, 3:], geometry.quat_conj(q_ref))  # the plan's own turn
     lead = jnp.where(jnp.asarray(wait), jnp.asarray([1.0, 0.0, 0.0, 0.0], lead.dtype), lead)
     q = geometry.quat_mul(lead, geometry.quat_mul(geometry.axis_angle_quat(back_3), quat_4))
     q = q / jnp.linalg.norm(q)

@@ -168,19 +168,9 @@ def _theta_terms(w_3: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     return t2, theta, small
 
 
-def so3_log(quat_4: jax.Array) -> jax.Array:
-    """Rotation vector (3,) of a unit quaternion wxyz (mink's `SO3.log`)."""
-    q = quat_4 * jnp.where(quat_4[0] < 0, -1.0, 1.0)
-    v_3 = q[1:]
-    n2 = v_3 @ v_3
-    tiny = n2 < 1e-20
-    n = jnp.sqrt(jnp.where(tiny, 1.0, n2))
-    return jnp.where(tiny, 2.0 * v_3, 2 * jnp.arctan2(n, q[0]) * v_3 / n)
-
-
 def se3_log(quat_4: jax.Array, trans_3: jax.Array) -> jax.Array:
     """Twist (6,: v, omega) of the transform (quaternion wxyz, translation) (mink's `SE3.log`)."""
-    w_3 = so3_log(quat_4)
+    w_3 = geometry.so3_log(quat_4)
     t2, theta, small = _theta_terms(w_3)
     s = _skew(w_3)
     half = 0.5 * theta
@@ -234,10 +224,6 @@ def se3_ljacinv(xi_6: jax.Array) -> jax.Array:
     top = jnp.concatenate([jinv_3x3, -jinv_3x3 @ Q @ jinv_3x3], axis=1)
     bottom = jnp.concatenate([jnp.zeros((3, 3), xi_6.dtype), jinv_3x3], axis=1)
     return jnp.concatenate([top, bottom], axis=0)
-
-
-def _quat_conj(q_4: jax.Array) -> jax.Array:
-    return q_4 * jnp.array([1.0, -1.0, -1.0, -1.0])
 
 
 def _quat_mul(a_4: jax.Array, b_4: jax.Array) -> jax.Array:
@@ -322,7 +308,7 @@ def qp_problem(
     quat_4 = geometry.mat_to_quat(rot_3x3)
     tq_4 = target_7[3:] / jnp.linalg.norm(target_7[3:])
     # Frame error e = log(T_b^-1 T_t), Jacobian -jlog(T_tb) J_body = -ljacinv(e) J_body.
-    rel_quat_4 = _quat_mul(_quat_conj(quat_4), tq_4)
+    rel_quat_4 = _quat_mul(geometry.quat_conj(quat_4), tq_4)
     err_6 = se3_log(rel_quat_4, rot_3x3.T @ (target_7[:3] - pos_3))
     # Body Jacobian of the site: hinge columns (axis x (p - anchor), axis), in the site frame.
     axis_7x3 = mjx_data.xaxis[:7]

@@ -11,6 +11,7 @@ import qpsolvers
 from mink.lie import SE3, SO3
 from mujoco import mjx
 
+from calligrax import geometry
 from calligrax.world import ik, scene
 
 
@@ -130,7 +131,7 @@ def test_se3_pieces_equal_minks():
             )
             np.testing.assert_allclose(ours_log, T.log(), atol=1e-10)
             np.testing.assert_allclose(
-                np.asarray(ik.so3_log(jnp.asarray(T.wxyz_xyz[:4]))),
+                np.asarray(geometry.so3_log(jnp.asarray(T.wxyz_xyz[:4]))),
                 SO3(T.wxyz_xyz[:4]).log(),
                 atol=1e-12,
             )
