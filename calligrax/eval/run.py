@@ -507,7 +507,7 @@ def evaluate_checkpoint(
     out: str | Path | None = None,
     engine: world_engine.Engine | None = None,
     progress: bool = True,
-    rules: PlannerRules = PlannerRules(),
+    rules: Sequence[str] = (),
     ik: str = "graph",
 ) -> EvalResult:
     """Loads a checkpoint, checks it against the engine, and `evaluate`s its policy.
@@ -521,7 +521,8 @@ def evaluate_checkpoint(
       engine: a prebuilt engine (default: the scene with `RolloutConfig(record_images=False)`,
         i.e. the demonstrations' 64x64 camera).
       progress: show progress bars.
-      rules: the planner's hand rules.
+      rules: `--rules` overrides of the planner's hand rules the checkpoint's config gives
+        (`TrainConfig.rules`; `PlannerRules.with_overrides`).
       ik: the engine's IK backend (`RolloutConfig.ik_backend`) when no engine is given.
 
     Raises:
@@ -535,8 +536,9 @@ def evaluate_checkpoint(
         prepare_out_dir(out)  # refuse before the engine is built
     engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
     agent = policy_agent(
-        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars, rules
-    )
+        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars,
+        ckpt.config.rules.with_overrides(rules),
+    )  # fmt: skip
     source = {
         "path": str(ckpt.path),
         "step": ckpt.step,
@@ -589,8 +591,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="FIELD=VALUE",
-        help="override a planner rule (PlannerRules), e.g. --rules max_turn_deg=5 or "
-        "press_step=none; `--rules none` switches every rule off (the learned policy alone)",
+        help="override a planner rule of the checkpoint's config (its rules section, "
+        "PlannerRules), e.g. --rules max_turn_deg=5 or press_step=none; `--rules none` "
+        "switches every rule off (the learned policy alone), `--rules default` the defaults",
     )
     parser.add_argument(
         "--ik",
@@ -615,7 +618,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         video=not args.no_video,
     )
     progress = not args.no_progress
-    rules = PlannerRules().with_overrides(args.rules)
+    PlannerRules().with_overrides(args.rules)  # a bad --rules fails before any loading
     if args.expert:
         if args.checkpoint:
             raise ConfigError("--expert evaluates the scripted expert: drop --checkpoint")
@@ -637,7 +640,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         path = args.checkpoint or latest_run(io.RUNS_DIR)
         result = evaluate_checkpoint(
-            path, cfg, args.characters, args.out, progress=progress, rules=rules, ik=args.ik
+            path, cfg, args.characters, args.out, progress=progress, rules=args.rules, ik=args.ik
         )
     if not devices.is_main():
         return 0  # process 0 reports

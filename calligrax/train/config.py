@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import types
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,6 +16,7 @@ from calligrax.errors import ConfigError
 from calligrax.policy import augment as policy_augment
 from calligrax.policy import loss as policy_loss
 from calligrax.policy.config import ModelConfig
+from calligrax.policy.rules import PlannerRules
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
 """Where the named configs live (the repository's experiments/configs)."""
@@ -168,6 +170,8 @@ class TrainConfig:
 
     Attributes:
       data, model, loss, augment, optim, dagger: the sections.
+      rules: the planner's hand rules the policy writes with: in the DAgger rounds' rollouts
+        and, unless `eval --rules` overrides them, in evaluation (docs/decisions.md#rules-in-config).
       steps: optimizer updates in all, DAgger rounds included (the cosine schedule spans
         them; the last `dagger.rounds * dagger.steps_per_round` come after rollouts).
       batch_size: windows per update.
@@ -185,6 +189,7 @@ class TrainConfig:
     augment: policy_augment.AugmentConfig = field(default_factory=policy_augment.AugmentConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
+    rules: PlannerRules = field(default_factory=PlannerRules)
     steps: int = 5600  # docs/decisions.md#steps-5600
     batch_size: int = 16
     log_every: int = 25
@@ -237,7 +242,18 @@ def _unknown(where: str, name: str, cls: type) -> ConfigError:
     )
 
 
+def _optional(hint: Any) -> Any:
+    """X of a hint `X | None`, else None."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(hint)) == 2:
+            return args[0]
+    return None
+
+
 def _type_name(hint: Any) -> str:
+    if _optional(hint) is not None:
+        return f"{_type_name(_optional(hint))} or none (off)"
     if typing.get_origin(hint) is tuple:
         return "a list of ints, e.g. 8,16,32"
     return {bool: "true or false", int: "an int", float: "a number", str: "a string"}.get(
@@ -250,6 +266,13 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:  # noqa: PLR0911  (one re
     bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
     if dataclasses.is_dataclass(hint):
         return config_from_dict(value, hint, where)
+    if _optional(hint) is not None:
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "off", "null")):
+            return None
+        try:
+            return _coerce(value, _optional(hint), where)
+        except ConfigError:
+            raise bad from None
     if typing.get_origin(hint) is tuple:
         if isinstance(value, str):
             text = value.strip().strip("[]()")

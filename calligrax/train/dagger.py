@@ -4,7 +4,7 @@ After the first `TrainConfig.steps`, each of `dagger.rounds` rounds (docs/decisi
 
 1. rolls out the newest checkpoint's policy in the batched engine for `dagger.episodes`
    perturbed seeds per character (`dagger_seed`: far above evaluation's seeds), with the
-   planner rules of evaluation; where `dagger.beta` > 0 the expert's command is executed
+   run's planner rules (`TrainConfig.rules`, evaluation's too); where `dagger.beta` > 0 the expert's command is executed
    instead of the policy's on that share of the steps;
 2. labels every visited state with the expert (`task.feedback`, on the reference of its
    nominal plan's noise-free replay, its phase kept within the stroke the policy's stroke
@@ -188,7 +188,9 @@ def rollout_round(
     model_cfg = ckpt.config.model
     chars = cfg.data.characters
     box = glyphs.WritingBox()
-    policy = policy_planner.make_planner(ckpt.params, model_cfg, ckpt.norm, engine.cfg.control_hz)
+    policy = policy_planner.make_planner(
+        ckpt.params, model_cfg, ckpt.norm, engine.cfg.control_hz, rules=cfg.rules
+    )
     planner = labeled_planner(policy)
     slots = strokes.guide_slots(chars, model_cfg.stroke_guide)
     out.mkdir(parents=True, exist_ok=True)

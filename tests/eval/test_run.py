@@ -9,6 +9,7 @@ own plan for the trajectory scores.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -26,6 +27,7 @@ from calligrax.eval import agents
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import EvalConfig
 from calligrax.eval.report import report_markdown, shift_table
+from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.world import engine as world_engine
@@ -258,14 +260,22 @@ def test_the_expert_completes_nominal(expert_runs):
 def test_policy_checkpoint_end_to_end(engine, tmp_path):
     """A random tiny policy through the engine (a second compile: ~1-2 min on the CPU)."""
     run = tmp_path / "run"
-    path = save_fake_checkpoint(run, tiny_policy_config())
+    trained = dataclasses.replace(
+        tiny_policy_config(), rules=PlannerRules(rise_before_press=None, max_turn_deg=5.0)
+    )
+    path = save_fake_checkpoint(run, trained)
     offline = {"val": {"一": {"trans_rmse_mm": 1.5, "hold_rmse_mm": 3.0}}}
     (run / "report.json").write_text(json.dumps({"step": 10, "offline": offline}))
     cfg = EvalConfig(seeds=1, max_steps=12, video=False, plot_seeds=1, grid_seeds=1)
     result = eval_run.evaluate_checkpoint(
-        run, cfg, characters="一永", out=tmp_path / "out", engine=engine, progress=False
-    )
+        run, cfg, characters="一永", out=tmp_path / "out", engine=engine, progress=False,
+        rules=["press_step=none"],
+    )  # fmt: skip
     report = result.report
+    # The run's rules, with --rules on top.
+    planner_rules = report["rules"]["planner"]
+    assert planner_rules["rise_before_press"] is None and planner_rules["max_turn_deg"] == 5.0
+    assert planner_rules["press_step"] is None and planner_rules["press"] is True
     assert report["agent"] == "policy" and report["source"]["path"] == str(path)
     assert report["source"]["step"] == 10
     # Trained on 一人: 一 is trained, 永 unseen.

@@ -11,6 +11,7 @@ import pytest
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.errors import ConfigError
 from calligrax.policy.config import ModelConfig
+from calligrax.policy.rules import PlannerRules
 from calligrax.train.config import (
     TrainConfig,
     apply_overrides,
@@ -47,6 +48,25 @@ def test_overrides_parse_with_the_field_type():
     assert cfg.optim.lr == 2e-4 and cfg.model.bidirectional is False
     assert cfg.data.characters == "永"
     assert TrainConfig().model.latent_dim == ModelConfig().latent_dim  # untouched
+
+
+def test_the_rules_section_switches_rules_off_and_round_trips():
+    cfg = resolve_config(
+        ["dagger"], ["rules.rise_before_press=none", "rules.max_turn_deg=5", "rules.press=false"]
+    )
+    assert cfg.rules == PlannerRules(rise_before_press=None, max_turn_deg=5.0, press=False)
+    d = json.loads(json.dumps(config_to_dict(cfg)))
+    assert d["rules"]["rise_before_press"] is None
+    assert config_from_dict(d) == cfg
+    # An older run's config, without the section, loads with every rule at its default.
+    del d["rules"]
+    assert config_from_dict(d).rules == PlannerRules()
+    with pytest.raises(ConfigError, match=r"rules\.max_turn_deg='abc': expected a number or none"):
+        apply_overrides(TrainConfig(), "rules.max_turn_deg=abc")
+    with pytest.raises(ConfigError, match=r"rules\.press='none': expected true or false"):
+        apply_overrides(TrainConfig(), "rules.press=none")
+    with pytest.raises(ConfigError, match=r"max_turn_deg=-1.0: must be a finite number >= 0"):
+        apply_overrides(TrainConfig(), "rules.max_turn_deg=-1")
 
 
 def test_bad_overrides_name_the_field():
