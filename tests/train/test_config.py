@@ -54,7 +54,14 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
     cfg = resolve_config(
         ["dagger"], ["rules.rise_before_press=none", "rules.max_turn_deg=5", "rules.press=false"]
     )
-    assert cfg.rules == PlannerRules(rise_before_press=None, max_turn_deg=5.0, press=False)
+    assert cfg.rules == PlannerRules(
+        rise_before_press=None, lift_above_press=None, max_turn_deg=5.0, press=False
+    )
+    # The DAgger recipe itself writes without the two lift floors; plain cloning keeps them.
+    assert resolve_config(["dagger"]).rules == PlannerRules(
+        rise_before_press=None, lift_above_press=None
+    )
+    assert TrainConfig().rules == PlannerRules()
     d = json.loads(json.dumps(config_to_dict(cfg)))
     assert d["rules"]["rise_before_press"] is None
     assert config_from_dict(d) == cfg
