@@ -171,7 +171,8 @@ class TrainConfig:
     Attributes:
       data, model, loss, augment, optim, dagger: the sections.
       rules: the planner's hand rules the policy writes with: in the DAgger rounds' rollouts
-        and, unless `eval --rules` overrides them, in evaluation (docs/decisions.md#rules-in-config).
+        and, unless `eval --rules` overrides them, in evaluation
+        (docs/decisions.md#rules-in-config).
       steps: optimizer updates in all, DAgger rounds included (the cosine schedule spans
         them; the last `dagger.rounds * dagger.steps_per_round` come after rollouts).
       batch_size: windows per update.
@@ -252,8 +253,8 @@ def _optional(hint: Any) -> Any:
 
 
 def _type_name(hint: Any) -> str:
-    if _optional(hint) is not None:
-        return f"{_type_name(_optional(hint))} or none (off)"
+    if (inner := _optional(hint)) is not None:
+        return f"{_type_name(inner)} or none (off)"
     if typing.get_origin(hint) is tuple:
         return "a list of ints, e.g. 8,16,32"
     return {bool: "true or false", int: "an int", float: "a number", str: "a string"}.get(
@@ -266,11 +267,11 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:  # noqa: PLR0911  (one re
     bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
     if dataclasses.is_dataclass(hint):
         return config_from_dict(value, hint, where)
-    if _optional(hint) is not None:
+    if (inner := _optional(hint)) is not None:
         if value is None or (isinstance(value, str) and value.lower() in ("none", "off", "null")):
             return None
         try:
-            return _coerce(value, _optional(hint), where)
+            return _coerce(value, inner, where)
         except ConfigError:
             raise bad from None
     if typing.get_origin(hint) is tuple:

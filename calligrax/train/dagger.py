@@ -4,8 +4,8 @@ After the first `TrainConfig.steps`, each of `dagger.rounds` rounds (docs/decisi
 
 1. rolls out the newest checkpoint's policy in the batched engine for `dagger.episodes`
    perturbed seeds per character (`dagger_seed`: far above evaluation's seeds), with the
-   run's planner rules (`TrainConfig.rules`, evaluation's too); where `dagger.beta` > 0 the expert's command is executed
-   instead of the policy's on that share of the steps;
+   run's planner rules (`TrainConfig.rules`, evaluation's too); where `dagger.beta` > 0 the
+   expert's command is executed instead of the policy's on that share of the steps;
 2. labels every visited state with the expert (`task.feedback`, on the reference of its
    nominal plan's noise-free replay, its phase kept within the stroke the policy's stroke
    clock shows: `guide_window`) and writes each episode as a recording under
