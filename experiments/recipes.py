@@ -5,10 +5,11 @@
 
 Each recipe is a named config (`default` is plain cloning, then `dart`, `dagger`) trained per
 training seed with `experiments/train_seeds.py` into `<runs>/<recipe>/seed<S>/` and evaluated
-with `eval --seeds N` (no video). A DAgger run keeps every checkpoint, and the checkpoint at
-the end of each round r (step `steps - (rounds - r) * steps_per_round`) is evaluated too, into
-`<runs>/dagger/seed<S>/eval_round<r>/`; round 3's is the run's own `eval/`. What is complete
-is not redone. `--jobs N` runs N of these processes at once (on one GPU they share it). Writes
+with `eval --seeds N` (no video). A DAgger run keeps every checkpoint; its own `eval/` is of
+the policy the run chose (`train.dagger.choose`), and the checkpoint at the end of each round r
+(step `steps - (rounds - r) * steps_per_round`) is evaluated too, into
+`<runs>/dagger/seed<S>/eval_round<r>/` (a copy of `eval/` where the run chose it). What is
+complete is not redone. `--jobs N` runs N of these processes at once (on one GPU they share it). Writes
 `<runs>/RECIPES.md` and `<runs>/recipes.json`: per recipe (and round), nominal and perturbed
 completion pooled over the training seeds with its 95 % Wilson interval, each seed's count,
 and the planner rules every evaluation ran with.
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -48,11 +50,15 @@ def seed_job(recipe: str, seed: int, args) -> None:
     cmd = [sys.executable, str(HERE / "train_seeds.py"), "--config", recipe, "--seeds-train",
            str(seed), "--seeds", str(args.seeds), "--runs", str(runs), *keep]  # fmt: skip
     _run(cmd, runs / "logs" / f"seed{seed}.log")
-    for r, step in rounds(recipe)[:-1]:
+    chosen = runs / f"seed{seed}" / "eval"
+    for r, step in rounds(recipe):
         out = runs / f"seed{seed}" / f"eval_round{r}"
         if (out / "report.json").is_file():
             continue
         ckpt = runs / f"seed{seed}" / f"ckpt_{step:08d}"
+        if json.loads((chosen / "report.json").read_text())["source"]["path"].endswith(ckpt.name):
+            shutil.copytree(chosen, out)  # the run chose this round's policy: evaluated already
+            continue
         cmd = [sys.executable, "-m", "calligrax.eval", "--checkpoint", str(ckpt), "--seeds",
                str(args.seeds), "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
         _run(cmd, runs / "logs" / f"seed{seed}_round{r}.log")
@@ -71,9 +77,11 @@ def rows(args) -> list[tuple[str, list[Path]]]:
     for recipe in args.recipes:
         base = Path(args.runs) / recipe
         rs = rounds(recipe)
-        for r, _ in rs or [(None, None)]:
-            name = "eval" if r is None or r == len(rs) else f"eval_round{r}"
+        for r, _ in [*rs, (None, None)]:
+            name = "eval" if r is None else f"eval_round{r}"
             label = recipe if r is None else f"{recipe} round {r}"
+            if r is None and rs:
+                label = f"{recipe}, the run's choice"
             out.append(
                 (label, [base / f"seed{s}" / name / "report.json" for s in args.seeds_train])
             )

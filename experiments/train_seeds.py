@@ -28,6 +28,7 @@ from calligrax.errors import CalligraxError
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import CONDITIONS, EvalConfig
 from calligrax.task import metrics
+from calligrax.train import checkpoint
 from calligrax.train import run as train_run
 from calligrax.train.config import resolve_config
 
@@ -42,7 +43,8 @@ def run_seed(seed: int, args) -> dict:
     report_path = eval_dir / "report.json"
     if report_path.is_file():
         report = json.loads(report_path.read_text())
-        if report["seeds"] == list(range(args.seeds)):
+        policy = checkpoint.resolve_policy(run_dir).name  # a DAgger run's chosen one
+        if report["seeds"] == list(range(args.seeds)) and report["source"]["path"].endswith(policy):
             return report
     if eval_dir.exists():
         shutil.rmtree(eval_dir)  # an incomplete or different evaluation

@@ -214,7 +214,8 @@ def load_policy(
     """Loads a checkpoint and checks it against the engine and the characters (`check_compatible`).
 
     Args:
-      path: a run folder (its newest checkpoint), `<run>/latest` or a ckpt_* folder.
+      path: a run folder (its chosen checkpoint, else its newest: `checkpoint.resolve_policy`),
+        `<run>/latest`, `<run>/best` or a ckpt_* folder.
       characters: the characters to write (None: all the checkpoint was trained on).
       engine: the engine it will run in (None: the default one, not built here).
       ik: the default engine's IK backend (`RolloutConfig.ik_backend`).
@@ -226,7 +227,7 @@ def load_policy(
       CheckpointError: a missing, corrupt or mismatched checkpoint.
       UnknownCharacterError: a character KanjiVG lacks.
     """
-    ckpt = checkpoint.load_checkpoint(path)
+    ckpt = checkpoint.load_checkpoint(checkpoint.resolve_policy(path))
     rollout_cfg = (
         engine.cfg
         if engine is not None
@@ -513,7 +514,8 @@ def evaluate_checkpoint(
     """Loads a checkpoint, checks it against the engine, and `evaluate`s its policy.
 
     Args:
-      path: a run folder (its newest checkpoint), `<run>/latest` or a ckpt_* folder.
+      path: a run folder (its chosen checkpoint, else its newest: `checkpoint.resolve_policy`),
+        `<run>/latest`, `<run>/best` or a ckpt_* folder.
       cfg: the evaluation config.
       characters: the characters, any KanjiVG covers (None: all it was trained on); the
         report marks each as trained or unseen.
@@ -559,7 +561,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Closed-loop evaluation of a trained policy across perturbation seeds."""
     parser = cli.ArgumentParser(prog="python -m calligrax.eval", description=main.__doc__)
     parser.add_argument(
-        "--checkpoint", help="run folder, <run>/latest or ckpt_* (default: latest run in runs/)"
+        "--checkpoint",
+        help="run folder (its chosen checkpoint, else its newest), <run>/latest, <run>/best or "
+        "ckpt_* (default: latest run in runs/)",
     )
     parser.add_argument(
         "--expert", action="store_true", help="evaluate the scripted expert's open-loop replay"

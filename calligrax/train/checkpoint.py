@@ -17,6 +17,9 @@ it (`os.replace`), so a crash leaves either the whole checkpoint or none: the ne
 `jax.eval_shape`, so nothing is computed) and fills it leaf by leaf, by key path; a missing,
 extra or reshaped leaf, a checksum mismatch or a model config that differs from the one the
 caller expects is a `CheckpointError` naming it.
+
+A run that chooses its policy among its checkpoints (DAgger, `train.dagger.choose`) writes
+`best.json` beside them; `resolve_policy` and `<run>/best` give that checkpoint.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import re
 import shutil
 import tempfile
 import zipfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +50,8 @@ from calligrax.train.config import config_from_dict, config_to_dict
 FORMAT = 1
 ARRAYS_FILE = "arrays.npz"
 META_FILE = "meta.json"
+BEST_FILE = "best.json"
+"""A run folder's chosen checkpoint: {"step": ..., ...} (`resolve_policy`)."""
 _CKPT_RE = re.compile(r"^ckpt_(\d{8})$")
 
 
@@ -96,12 +102,16 @@ def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
 
 
 def resolve(path: str | os.PathLike) -> Path:
-    """A checkpoint directory from itself, from `<run>/latest`, or from a run folder (its newest).
+    """A checkpoint directory from itself, from `<run>/latest`, from `<run>/best` (the run's
+    chosen one, `resolve_policy`), or from a run folder (its newest).
 
     Raises:
-      CheckpointError: nothing there, or a run folder without a complete checkpoint.
+      CheckpointError: nothing there, a run folder without a complete checkpoint, or a `best`
+        of a run that chose none.
     """
     path = Path(path)
+    if path.name == "best" and not (path / META_FILE).is_file():
+        return _chosen(path.parent, required=True)
     if path.name == "latest":
         path = path.parent
     if (path / META_FILE).is_file():
@@ -117,6 +127,36 @@ def resolve(path: str | os.PathLike) -> Path:
             "of `python -m calligrax.train` or one of its ckpt_* directories"
         )
     return found[-1]
+
+
+def resolve_policy(path: str | os.PathLike) -> Path:
+    """The checkpoint a run offers as its policy: a run folder's chosen one (`best.json`) where
+    it chose one, else as `resolve` (its newest, or the checkpoint named)."""
+    chosen = _chosen(Path(path), required=False)
+    return chosen if chosen is not None else resolve(path)
+
+
+def _chosen(run_dir: Path, required: bool) -> Path | None:
+    """The checkpoint `run_dir/best.json` names (None, or an error if `required`, without one)."""
+    best = run_dir / BEST_FILE
+    if not best.is_file():
+        if required:
+            raise CheckpointError(
+                f"{run_dir} chose no checkpoint (no {BEST_FILE}; DAgger runs choose one when "
+                "their last round is done): pass the run folder, <run>/latest or a ckpt_* dir"
+            )
+        return None
+    try:
+        step = int(json.loads(best.read_text())["step"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"{best} is unreadable ({e}): delete it to use the newest") from e
+    path = checkpoint_dir(run_dir, step)
+    if not (path / META_FILE).is_file():
+        raise CheckpointError(
+            f"{best} chooses {path.name}, which is missing: restore it, or delete {BEST_FILE} "
+            "to use the newest checkpoint"
+        )
+    return path
 
 
 def _flatten(prefix: str, tree: Any) -> dict[str, np.ndarray]:
@@ -193,11 +233,13 @@ def save_checkpoint(
     return final
 
 
-def prune_checkpoints(run_dir: str | os.PathLike, keep: int) -> None:
-    """Deletes all but the newest `keep` checkpoints of a run folder (keep = 0: keep all)."""
+def prune_checkpoints(run_dir: str | os.PathLike, keep: int, protect: Sequence[int] = ()) -> None:
+    """Deletes all but the newest `keep` checkpoints of a run folder (keep = 0: keep all),
+    never those at the steps in `protect`."""
     if keep > 0:
         for path in list_checkpoints(run_dir)[:-keep]:
-            shutil.rmtree(path)
+            if int(_CKPT_RE.match(path.name).group(1)) not in protect:
+                shutil.rmtree(path)
 
 
 def _meta_sha256(meta: dict) -> str:

@@ -16,6 +16,12 @@ After the first `TrainConfig.steps`, each of `dagger.rounds` rounds (docs/decisi
 
 A round whose recordings are complete is not rolled out again, and training resumes from the
 run's newest checkpoint, so an interrupted run continues where it stopped.
+
+Round r's rollouts score the policy that round r - 1 trained (round 1's, the plain one). After
+the last round's updates one more rollout, round `rounds + 1`, scores the final policy, and
+the run chooses the checkpoint whose rollouts completed most (`choose`; ties to the later):
+`<run>/best.json`, the policy `calligrax.eval` and `calligrax.write` take from the run folder
+(docs/decisions.md#dagger-choice). Its recordings are the next round's, were the run extended.
 """
 
 from __future__ import annotations
@@ -242,8 +248,9 @@ def rollout_round(
     bar.close()
     io.write_json(
         out / COMPLETE,
-        {"round": round_, "completed": completed, "recordings": [p.name for p in paths]},
-    )
+        {"round": round_, "step": ckpt.step, "completed": completed,
+         "recordings": [p.name for p in paths]},
+    )  # fmt: skip
     if progress:
         print(f"dagger round {round_}: the policy completed " + ", ".join(
             f"{c} {v}" for c, v in completed.items()))  # fmt: skip
@@ -294,6 +301,45 @@ def make_engine() -> world_engine.Engine:
 
 def round_dir(run_dir: Path, round_: int) -> Path:
     return Path(run_dir) / "dagger" / f"round{round_}"
+
+
+def round_starts(cfg: TrainConfig) -> tuple[int, ...]:
+    """The steps of the policies rounds 1 .. rounds + 1 roll out: the plain run's end, then each
+    round's (the last one the final step). Empty without rounds."""
+    rounds, per_round = cfg.dagger.rounds, cfg.dagger.steps_per_round
+    if not rounds:
+        return ()
+    base = cfg.steps - rounds * per_round
+    return tuple(base + r * per_round for r in range(rounds + 1))
+
+
+def choose_step(scores: dict[int, int]) -> int:
+    """The step whose policy completed most episodes (`scores`: step -> completed); ties go to
+    the later step, the one trained on more of its own states."""
+    if not scores:
+        raise ValueError("no scored checkpoint to choose from")
+    return max(scores, key=lambda step: (scores[step], step))
+
+
+def choose(run_dir: Path, cfg: TrainConfig) -> dict:
+    """Chooses a finished DAgger run's policy from its rounds' rollouts (rounds 1 .. rounds + 1,
+    each complete) and writes it to `<run>/best.json`; returns what it wrote."""
+    scores, completed = {}, {}
+    for r, step in enumerate(round_starts(cfg), start=1):
+        meta = json.loads((round_dir(run_dir, r) / COMPLETE).read_text())
+        counts = [tuple(map(int, v.split("/"))) for v in meta["completed"].values()]
+        scores[step] = sum(k for k, _ in counts)
+        completed[str(step)] = f"{scores[step]}/{sum(n for _, n in counts)}"
+    step = choose_step(scores)
+    best = {
+        "step": step,
+        "checkpoint": checkpoint.checkpoint_dir(run_dir, step).name,
+        "completed": completed,
+        "why": "the checkpoint whose DAgger rollouts (perturbed seeds disjoint from "
+        "evaluation's) completed most episodes; ties to the later",
+    }
+    io.write_json(Path(run_dir) / checkpoint.BEST_FILE, best)
+    return best
 
 
 def round_recordings(run_dir: Path, round_: int, chars: str) -> list[tuple[str, int, object]]:

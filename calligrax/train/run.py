@@ -128,7 +128,8 @@ def train_or_resume(cfg: TrainConfig, run_dir: str | Path, progress: bool = True
     folder with an earlier checkpoint (for studies that resume). Returns whether it trained."""
     run_dir = Path(run_dir)
     try:
-        if checkpoint.load_checkpoint(run_dir).step >= cfg.steps:
+        chosen = not cfg.dagger.rounds or (run_dir / checkpoint.BEST_FILE).is_file()
+        if checkpoint.load_checkpoint(run_dir).step >= cfg.steps and chosen:
             return False
         resume = run_dir
     except CalligraxError:
@@ -150,7 +151,8 @@ def train_all(
     engine=None,
 ) -> RunResult:
     """`run` up to the DAgger rounds, then each round of `cfg.dagger` (`calligrax.train.dagger`):
-    its rollouts unless complete, then its updates on the grown dataset, resuming the run.
+    its rollouts unless complete, then its updates on the grown dataset, resuming the run; at
+    the last step, the final policy's rollouts and the run's choice of policy (`_choose`).
     Arguments as `run`'s, and the rollouts' engine (default `dagger.make_engine()`); without
     rounds it is `run`."""
     rounds, per_round = cfg.dagger.rounds, cfg.dagger.steps_per_round
@@ -189,9 +191,37 @@ def train_all(
         dataset = build_dataset([*demos, *extra], cfg, ckpt.norm)
         result = run(cfg, resume=run_dir, stop_at=min(end, limit), progress=progress,
                      dataset=dataset)  # fmt: skip
+    if limit >= cfg.steps and (
+        result is not None or not (run_dir / checkpoint.BEST_FILE).is_file()
+    ):
+        result = _choose(cfg, run_dir, result, engine, progress)
     if result is None:  # every round was done already
         raise ConfigError(f"{run_dir} is at step {cfg.steps} = steps: nothing left to train")
     return result
+
+
+def _choose(cfg, run_dir: Path, result: RunResult | None, engine, progress: bool) -> RunResult:
+    """Rolls out the final policy (round `rounds + 1`) unless done and chooses the run's policy
+    (`dagger.choose`); the run's result, read back from its checkpoint if nothing trained."""
+    ckpt = checkpoint.load_checkpoint(run_dir)
+    if ckpt.step != cfg.steps:
+        raise ConfigError(f"{ckpt.path} is past steps={cfg.steps}: the rounds do not end there")
+    folder = dagger.round_dir(run_dir, cfg.dagger.rounds + 1)
+    if not (folder / dagger.COMPLETE).is_file():
+        engine = engine or dagger.make_engine()
+        dagger.rollout_round(engine, ckpt, cfg, cfg.dagger.rounds + 1, folder, progress)
+    best = dagger.choose(run_dir, cfg)
+    if progress:
+        scores = ", ".join(f"step {k}: {v}" for k, v in best["completed"].items())
+        print(f"dagger: the run's policy is {best['checkpoint']} (rollouts completed {scores})")
+    if result is not None:
+        return result
+    report = run_dir / "report.json"
+    state = TrainState(ckpt.params, ckpt.opt_state, jnp.asarray(ckpt.step, jnp.int32))
+    return RunResult(
+        run_dir, state, ckpt.step, json.loads(report.read_text()) if report.is_file() else None,
+        0.0, 0,
+    )  # fmt: skip
 
 
 def run(
@@ -354,7 +384,9 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
                     run_dir, step, params, opt_state, key, cfg, dataset.norm,
                     log_window={"sums": sums, "count": count},
                 )  # fmt: skip
-                checkpoint.prune_checkpoints(run_dir, cfg.keep_checkpoints)
+                checkpoint.prune_checkpoints(
+                    run_dir, cfg.keep_checkpoints, protect=dagger.round_starts(cfg)
+                )
     if pending is not None:
         handle(*pending)
     bar.close()

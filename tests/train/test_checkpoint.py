@@ -103,11 +103,34 @@ def test_latest_resolution_and_pruning(saved, tmp_path):
     assert checkpoint.resolve(tmp_path) == tmp_path / "ckpt_00000012"
     assert checkpoint.resolve(tmp_path / "latest") == tmp_path / "ckpt_00000012"
     assert checkpoint.load_checkpoint(tmp_path / "ckpt_00000003").step == 3
-    checkpoint.prune_checkpoints(tmp_path, keep=2)
+    checkpoint.prune_checkpoints(tmp_path, keep=1, protect=(3,))  # a DAgger round's start
     assert [p.name for p in checkpoint.list_checkpoints(tmp_path)] == [
-        "ckpt_00000007",
+        "ckpt_00000003",
         "ckpt_00000012",
     ]
+    checkpoint.prune_checkpoints(tmp_path, keep=1)
+    assert [p.name for p in checkpoint.list_checkpoints(tmp_path)] == ["ckpt_00000012"]
+
+
+def test_a_runs_chosen_checkpoint_is_its_policy_and_best(tmp_path):
+    for step in (6, 9):
+        (tmp_path / f"ckpt_0000000{step}").mkdir()
+        (tmp_path / f"ckpt_0000000{step}" / checkpoint.META_FILE).write_text("{}")
+    assert checkpoint.resolve_policy(tmp_path) == tmp_path / "ckpt_00000009"  # none chosen
+    with pytest.raises(CheckpointError, match=r"chose no checkpoint \(no best.json"):
+        checkpoint.resolve(tmp_path / "best")
+    (tmp_path / checkpoint.BEST_FILE).write_text(json.dumps({"step": 6}))
+    assert checkpoint.resolve_policy(tmp_path) == tmp_path / "ckpt_00000006"
+    assert checkpoint.resolve(tmp_path / "best") == tmp_path / "ckpt_00000006"
+    assert checkpoint.resolve(tmp_path) == tmp_path / "ckpt_00000009"  # resuming: the newest
+    named = tmp_path / "ckpt_00000009"
+    assert checkpoint.resolve_policy(named) == named  # a checkpoint named is that one
+    (tmp_path / checkpoint.BEST_FILE).write_text(json.dumps({"step": 3}))
+    with pytest.raises(CheckpointError, match=r"chooses ckpt_00000003, which is missing"):
+        checkpoint.resolve_policy(tmp_path)
+    (tmp_path / checkpoint.BEST_FILE).write_text("{}")
+    with pytest.raises(CheckpointError, match=r"best.json is unreadable"):
+        checkpoint.resolve_policy(tmp_path)
 
 
 def test_saving_the_same_step_replaces_it(saved, tmp_path):

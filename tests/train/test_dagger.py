@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +38,25 @@ def test_training_rollouts_never_use_an_evaluation_seed():
         DaggerConfig(rounds=100)
     with pytest.raises(ConfigError, match=r"leaves no updates before the DAgger rounds"):
         apply_overrides(tiny_config("x"), "dagger.rounds=2", "dagger.steps_per_round=3")
+
+
+def test_the_run_chooses_the_policy_its_rollouts_completed_most_with(tmp_path):
+    cfg = apply_overrides(
+        tiny_config("x"), "steps=9", "dagger.rounds=2", "dagger.steps_per_round=3"
+    )
+    assert dagger.round_starts(cfg) == (3, 6, 9)
+    assert dagger.round_starts(apply_overrides(cfg, "dagger.rounds=0")) == ()
+    for r, done in enumerate([("1/2", "0/2"), ("2/2", "1/2"), ("2/2", "1/2")], start=1):
+        folder = dagger.round_dir(tmp_path, r)
+        folder.mkdir(parents=True)
+        (folder / dagger.COMPLETE).write_text(json.dumps({"completed": dict(zip("一人", done))}))
+    best = dagger.choose(tmp_path, cfg)
+    assert best["step"] == 9 and best["checkpoint"] == "ckpt_00000009"  # a tie: the later
+    assert best["completed"] == {"3": "1/4", "6": "3/4", "9": "3/4"}
+    assert json.loads((tmp_path / checkpoint.BEST_FILE).read_text()) == best
+    assert dagger.choose_step({3: 1, 6: 4, 9: 3}) == 6
+    with pytest.raises(ValueError, match="no scored checkpoint"):
+        dagger.choose_step({})
 
 
 def test_rounds_across_processes_are_refused_before_anything_is_written(monkeypatch, tmp_path):
@@ -118,6 +138,17 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
     assert meta["recordings"] == ["04e00_1000.mcap", "04e00_1001.mcap", "04eba_1000.mcap",
                                   "04eba_1001.mcap"]  # fmt: skip
     assert set(meta["completed"]) == {"一", "人"} and meta["completed"]["一"].endswith("/2")
+    assert meta["step"] == 6  # round 1 rolls out the plain run's policy
+    # After the last round's updates, round 2's rollouts score the final policy, and the run
+    # chooses between the two by them.
+    final = json.loads((dagger.round_dir(straight.run_dir, 2) / dagger.COMPLETE).read_text())
+    assert final["step"] == 9
+    best = json.loads((straight.run_dir / checkpoint.BEST_FILE).read_text())
+    assert best["step"] == dagger.choose_step(
+        {6: int(meta["completed"]["一"][0]) + int(meta["completed"]["人"][0]),
+         9: int(final["completed"]["一"][0]) + int(final["completed"]["人"][0])}
+    )  # fmt: skip
+    assert checkpoint.resolve_policy(straight.run_dir).name == best["checkpoint"]
     recs = dagger.round_recordings(straight.run_dir, 1, cfg.data.characters)
     demo = recs[0][2]
     assert json.loads(demo.extra["dagger"])["seed"] >= perturb.EVAL_SEED_LIMIT
@@ -135,6 +166,14 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
     done = train_run.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
     assert done.step == 9
     assert (dagger.round_dir(part.run_dir, 1) / dagger.COMPLETE).stat().st_mtime == mtime
+    assert (part.run_dir / checkpoint.BEST_FILE).is_file()
+    with pytest.raises(ConfigError, match="nothing left to train"):
+        train_run.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
+    # A finished run from before the choice: resuming rolls out the final policy and chooses.
+    (part.run_dir / checkpoint.BEST_FILE).unlink()
+    shutil.rmtree(dagger.round_dir(part.run_dir, 2))
+    again = train_run.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
+    assert again.step == 9 and (part.run_dir / checkpoint.BEST_FILE).is_file()
     a = checkpoint.load_checkpoint(straight.run_dir).params
     b = checkpoint.load_checkpoint(done.run_dir).params
     jax.tree.map(lambda x, y: np.testing.assert_array_equal(np.asarray(x), np.asarray(y)), a, b)
