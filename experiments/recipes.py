@@ -9,8 +9,8 @@ with `eval --seeds N` (no video). A DAgger run keeps every checkpoint; its own `
 the policy the run chose (`train.dagger.choose`), and the checkpoint at the end of each round r
 (step `steps - (rounds - r) * steps_per_round`) is evaluated too, into
 `<runs>/dagger/seed<S>/eval_round<r>/` (a copy of `eval/` where the run chose it). What is
-complete is not redone. `--jobs N` runs N of these processes at once (on one GPU they share it). Writes
-`<runs>/RECIPES.md` and `<runs>/recipes.json`: per recipe (and round), nominal and perturbed
+complete is not redone. `--jobs N` runs N of these processes at once (on one GPU they share
+it). Writes `<runs>/RECIPES.md` and `<runs>/recipes.json`: per recipe (and round), nominal and perturbed
 completion pooled over the training seeds with its 95 % Wilson interval, each seed's count,
 and the planner rules every evaluation ran with.
 """
@@ -30,6 +30,7 @@ from train_seeds import pooled
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import io
 from calligrax.eval.config import CONDITIONS
+from calligrax.train import dagger
 from calligrax.train.config import resolve_config
 
 HERE = Path(__file__).parent
@@ -50,13 +51,15 @@ def seed_job(recipe: str, seed: int, args) -> None:
     cmd = [sys.executable, str(HERE / "train_seeds.py"), "--config", recipe, "--seeds-train",
            str(seed), "--seeds", str(args.seeds), "--runs", str(runs), *keep]  # fmt: skip
     _run(cmd, runs / "logs" / f"seed{seed}.log")
+    rs = rounds(recipe)
     chosen = runs / f"seed{seed}" / "eval"
-    for r, step in rounds(recipe):
+    chosen_path = json.loads((chosen / "report.json").read_text())["source"]["path"] if rs else ""
+    for r, step in rs:
         out = runs / f"seed{seed}" / f"eval_round{r}"
         if (out / "report.json").is_file():
             continue
         ckpt = runs / f"seed{seed}" / f"ckpt_{step:08d}"
-        if json.loads((chosen / "report.json").read_text())["source"]["path"].endswith(ckpt.name):
+        if chosen_path.endswith(ckpt.name):
             shutil.copytree(chosen, out)  # the run chose this round's policy: evaluated already
             continue
         cmd = [sys.executable, "-m", "calligrax.eval", "--checkpoint", str(ckpt), "--seeds",
@@ -66,9 +69,7 @@ def seed_job(recipe: str, seed: int, args) -> None:
 
 def rounds(recipe: str) -> list[tuple[int, int]]:
     """(round, the step its updates end at) of a recipe's DAgger rounds (none: [])."""
-    cfg = resolve_config([recipe])
-    n, per = cfg.dagger.rounds, cfg.dagger.steps_per_round
-    return [(r, cfg.steps - (n - r) * per) for r in range(1, n + 1)]
+    return list(enumerate(dagger.round_starts(resolve_config([recipe]))[1:], start=1))
 
 
 def rows(args) -> list[tuple[str, list[Path]]]:

@@ -155,7 +155,7 @@ def train_all(
     the last step, the final policy's rollouts and the run's choice of policy (`_choose`).
     Arguments as `run`'s, and the rollouts' engine (default `dagger.make_engine()`); without
     rounds it is `run`."""
-    rounds, per_round = cfg.dagger.rounds, cfg.dagger.steps_per_round
+    rounds = cfg.dagger.rounds
     if not rounds:
         return run(cfg, run_dir, resume, overwrite, stop_at, progress)
     if jax.process_count() > 1:
@@ -163,7 +163,8 @@ def train_all(
             f"dagger.rounds={rounds}: a round's rollouts run in one process, not "
             f"{jax.process_count()}; train across hosts with dagger.rounds=0"
         )
-    base = cfg.steps - rounds * per_round
+    starts = dagger.round_starts(cfg)  # the steps each round starts from, then the last one
+    base = starts[0]
     limit = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
     result = None
     if resume is None or checkpoint.load_checkpoint(resume).step < base:
@@ -172,9 +173,8 @@ def train_all(
     else:
         run_dir = checkpoint.resolve(resume).parent
     demos = None
-    for r in range(1, rounds + 1):
-        end = base + r * per_round
-        if limit <= end - per_round:
+    for r, end in enumerate(starts[1:], start=1):
+        if limit <= starts[r - 1]:
             break
         ckpt = checkpoint.load_checkpoint(run_dir)
         if ckpt.step >= end:
