@@ -2,12 +2,15 @@
 
 Importing calligrax turns off XLA's CPU fusion emitters (see `calligrax._platform`),
 which makes MJX on the CPU about 100x faster with jax 0.10. It must happen before
-jax creates its CPU backend, so import calligrax before you touch jax arrays.
+jax creates its CPU backend, so import calligrax before you touch jax arrays. It also turns
+on JAX's persistent compilation cache (`~/.cache/calligrax/jax`; `CALLIGRAX_CACHE=DIR` or
+`off`).
 """
 
 from calligrax import _platform
 
 _platform.configure_xla()
+_platform.use_cache(_platform.configure_cache())
 _platform.import_mjx_quietly()
 
 __version__ = "0.1.0"

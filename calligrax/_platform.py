@@ -11,6 +11,9 @@ dim_size (256 vs. 32)"), so `--xla_gpu_enable_triton_gemm=false` is set as well 
 does those matmuls; the flag is known to, and ignored by, the CPU backend).
 
 A user's own choice of either flag in XLA_FLAGS always wins.
+
+Compiled programs are kept in a persistent cache (`configure_cache`), so a second
+evaluation or training of the same shapes does not compile again.
 """
 
 from __future__ import annotations
@@ -65,6 +68,55 @@ def configure_xla(environ: dict[str, str] | None = None) -> str:
         flags = f"{flags} {GPU_SAFE_FLAG}".strip()
     env["XLA_FLAGS"] = flags
     return flags
+
+
+CACHE_ENV = "CALLIGRAX_CACHE"
+"""The folder of the compilation cache (default `~/.cache/calligrax/jax`, under
+XDG_CACHE_HOME where that is set); `off` turns the cache off."""
+
+
+def cache_dir(environ: dict[str, str] | None = None) -> str | None:
+    """The persistent compilation cache's folder, or None: off, or not writable."""
+    env = os.environ if environ is None else environ
+    chosen = env.get(CACHE_ENV)
+    if chosen is not None and chosen.strip().lower() in ("off", "0", "none", ""):
+        return None
+    if chosen is None:
+        root = env.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        chosen = os.path.join(root, "calligrax", "jax")
+    try:
+        os.makedirs(chosen, exist_ok=True)
+    except OSError:
+        return None
+    return chosen if os.access(chosen, os.W_OK | os.X_OK) else None
+
+
+def configure_cache(environ: dict[str, str] | None = None) -> str | None:
+    """Points JAX's persistent compilation cache at `cache_dir()` unless the user set
+    JAX_COMPILATION_CACHE_DIR; returns the folder in use (None: no cache). A folder that
+    cannot be written leaves the cache off: nothing fails for want of it."""
+    env = os.environ if environ is None else environ
+    if env.get("JAX_COMPILATION_CACHE_DIR"):
+        return env["JAX_COMPILATION_CACHE_DIR"]
+    folder = cache_dir(env)
+    if folder is not None:
+        env["JAX_COMPILATION_CACHE_DIR"] = folder
+        # Every program worth keeping: the default skips those under a second to compile.
+        env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+    return folder
+
+
+def use_cache(folder: str | None) -> None:
+    """Tells jax of the cache folder, also where jax was imported before calligrax."""
+    if folder is None:
+        return
+    import jax  # noqa: PLC0415  (after configure_xla: the flags are read when jax starts)
+
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs",
+        float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")),
+    )
 
 
 def import_mjx_quietly() -> None:

@@ -55,6 +55,28 @@ def initialize() -> None:
         jax.distributed.initialize()
 
 
+_COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+_compile_seconds = [0.0]
+
+
+def _count_compile(event: str, duration: float, **_) -> None:
+    if event in _COMPILE_EVENTS:
+        _compile_seconds[0] += duration
+
+
+jax.monitoring.register_event_duration_secs_listener(_count_compile)
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent tracing, lowering and compiling (or reading compiled
+    programs from the persistent cache, `calligrax._platform.configure_cache`) so far."""
+    return _compile_seconds[0]
+
+
 def _cpu_collectives() -> None:
     """CPU processes reach each other through Gloo (GPUs use NCCL whatever this says)."""
     jax.config.update("jax_cpu_collectives_implementation", "gloo")

@@ -79,7 +79,7 @@ def worker(args) -> dict:
     pert = eng.perturbations(np.arange(seeds), 1.0, 1.0)
 
     def rollout_run():
-        state = agent.initial_state("一", seeds)
+        state = agent.initial_state(["一"] * seeds)
         t0 = time.perf_counter()
         result = eng.rollout(agent.planner, state, pert, args.rollout_steps, progress=False)
         jax.block_until_ready(result.pose_BxTx7)

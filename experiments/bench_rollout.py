@@ -85,7 +85,7 @@ def components(engine, agent, char, out, B) -> dict:
         compression=jnp.full(B, 0.0015, jnp.float32),
         step=jnp.full(B, T // 2, jnp.int32),
     )
-    state_B = agent.initial_state(char, B)
+    state_B = agent.initial_state([char] * B)
     tips = jnp.tile(jnp.array([[0.0, 0.0, -0.001], [0.002, 0.001, -0.001]]), (B, 3, 1))
     home = jnp.asarray(scene.HOME_QPOS, jnp.float32)
     parts = {
@@ -137,7 +137,7 @@ def main() -> None:
             cfg = world_engine.RolloutConfig(record_images=False, ik_backend=backend)
             engine = world_engine.Engine(model, cfg)
             pert = engine.perturbations(np.zeros(B, np.int32), 0.0, 0.0)
-            state = agent.initial_state(args.char, B)
+            state = agent.initial_state([args.char] * B)
             t0 = time.perf_counter()
             engine.rollout(agent.planner, state, pert, cfg.chunk + 1)
             compile_s = time.perf_counter() - t0

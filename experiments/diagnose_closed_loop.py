@@ -31,6 +31,7 @@ from calligrax.task import glyphs
 from calligrax.train import checkpoint
 from calligrax.world import cell, scene
 from calligrax.world import engine as world_engine
+from calligrax.world import episodes as world_episodes
 
 
 def nominal_rollout(
@@ -47,14 +48,14 @@ def nominal_rollout(
         ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, [char]
     )
     pert = engine.perturbations(np.zeros(1, np.int32), 0.0, 0.0)
-    result = engine.rollout(agent.planner, agent.initial_state(char, 1), pert, steps)
+    result = engine.rollout(agent.planner, agent.initial_state([char]), pert, steps)
     obs_T = world_engine.Observation(
         image_HxWx3=jnp.asarray(result.image_BxTxHxWx3[0]),
         pose_7=jnp.asarray(result.pose_BxTx7[0], jnp.float32),
         compression=jnp.asarray(result.compression_BxT[0], jnp.float32),
         step=jnp.arange(steps, dtype=jnp.int32),
     )
-    return agent, obs_T, jax.tree.map(lambda x: x[0], agent.initial_state(char, 1))
+    return agent, obs_T, jax.tree.map(lambda x: x[0], agent.initial_state([char]))
 
 
 def main() -> None:
@@ -67,7 +68,7 @@ def main() -> None:
 
     ckpt = checkpoint.load_checkpoint(args.checkpoint)
     engine = world_engine.Engine(scene.load_model(), world_engine.RolloutConfig(record_images=True))
-    plan = agents.expert_reference(
+    plan = world_episodes.reference_plan(
         engine.model, glyphs.load_glyph(args.character), glyphs.WritingBox()
     )
     steps = args.steps or plan.num_steps

@@ -34,6 +34,7 @@ from calligrax.eval.config import DEFAULT_CHARACTERS, EvalConfig
 from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.world import engine as world_engine
+from calligrax.world import episodes as world_episodes
 from calligrax.world import ink, perturb, scene
 
 
@@ -79,12 +80,12 @@ def run_agent(engine, agent, chars, factors, cfg: EvalConfig, progress=True) -> 
     episodes: dict[str, dict[str, list]] = {f: {} for f in names}
     for char in chars:
         glyph = glyphs.load_glyph(char)
-        reference = agents.expert_reference(engine.model, glyph, cfg.box)
+        reference = world_episodes.reference_plan(engine.model, glyph, cfg.box)
         n_steps = math.ceil(cfg.episode_factor * reference.num_steps)
         if cfg.max_steps is not None:
             n_steps = min(n_steps, cfg.max_steps)
         print(f"{agent.name} {char}: {len(names) * n} episodes of {n_steps} steps", file=sys.stderr)
-        state = agent.initial_state(char, len(names) * n)
+        state = agent.initial_state([char] * (len(names) * n))
         result = engine.rollout(agent.planner, state, pert, n_steps, progress=progress)
         for fi, name in enumerate(names):
             rows = []

@@ -13,13 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from calligrax.eval import agents
 from calligrax.policy import model, normalize
 from calligrax.policy.config import ModelConfig
 from calligrax.task import expert, glyphs
 from calligrax.train import checkpoint, optim
 from calligrax.train.config import DataConfig, TrainConfig
-from calligrax.world import scene
+from calligrax.world import episodes, scene
 
 WHOLE_GLYPH = dict(glimpse=False, stroke_guide=False, glimpse_ahead=0.0)
 """The paper's whole-glyph conditioning: the tiny models leave the default's extensions off
@@ -68,7 +67,7 @@ def random_params(cfg: ModelConfig, seed: int = 0):
 @functools.cache
 def reference_plan() -> expert.Plan:
     """The expert's nominal plan of 一 in the default writing box (what evaluation scores against)."""
-    return agents.expert_reference(scene.load_model(), glyphs.load_glyph("一"), glyphs.WritingBox())
+    return episodes.reference_plan(scene.load_model(), glyphs.load_glyph("一"), glyphs.WritingBox())
 
 
 # The tiny policy of the evaluation tests: it sees the 16x16 camera of their small engines.

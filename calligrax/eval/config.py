@@ -6,7 +6,7 @@ import dataclasses
 
 from calligrax.errors import ConfigError
 from calligrax.task import glyphs, metrics
-from calligrax.world import perturb
+from calligrax.world import episodes, perturb
 
 CONDITIONS = ("nominal", "perturbed")
 DEFAULT_CHARACTERS = "一人あ永書"  # for --expert (a checkpoint brings its own)
@@ -23,7 +23,8 @@ class EvalConfig:
       pose_scale: scale of the pose perturbation of the `perturbed` condition.
       factors: the quantities the `perturbed` condition perturbs (`perturb.FACTORS` names;
         default all of them).
-      batch: the most episodes per rollout (None: all 2N of a character at once).
+      batch: the most episodes per rollout, over every character (None: the device's
+        default, `world.episodes.default_batch`).
       episode_factor: episode length / the expert's nominal plan length.
       max_steps: cap on the episode length in control steps (None: none; smoke tests).
       box: the writing box.
@@ -42,7 +43,7 @@ class EvalConfig:
     pose_scale: float = 1.0
     factors: tuple[str, ...] = perturb.FACTORS
     batch: int | None = None
-    episode_factor: float = 1.25
+    episode_factor: float = episodes.EPISODE_FACTOR
     max_steps: int | None = None
     box: glyphs.WritingBox = glyphs.WritingBox()
     score: metrics.ScoreConfig = metrics.ScoreConfig()

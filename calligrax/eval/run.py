@@ -21,12 +21,14 @@ on the host, the reference). Every character x N seeds x two conditions:
   perturbs only the named quantities (`perturb.FACTORS`), the others stay nominal, which is
   how `experiments/factors.py` traces failures to their cause.
 
-All 2N episodes of one character run as one batched rollout (`--batch` caps the rollout
-size; the last rollout is padded with repeats of its last episode so that every rollout has
-the same shape and the engine compiles once). One planner is built per checkpoint and reused,
-since the engine caches its compiled functions per planner object. Episode length: the
-expert's nominal plan length x 1.25 (`EvalConfig.episode_factor`), as the policy may be
-slower than the expert.
+Every character's 2N episodes run together (`calligrax.world.episodes.rollout`): sorted by
+length and cut into rollouts of at most `--batch` episodes (default: every episode at once on
+a GPU, up to 4096; on the CPU at most 128, of one length each: `episodes.length_groups`),
+each padded with repeats so that every rollout has one shape and the engine compiles once;
+an episode that is done stops inking. One
+planner is built per checkpoint and reused, since the engine caches its compiled functions
+per planner object. Episode length: the expert's nominal plan length x 1.25
+(`EvalConfig.episode_factor`), as the policy may be slower than the expert.
 
 Scores per episode (`calligrax.task.metrics`, thresholds `ScoreConfig`):
 
@@ -80,8 +82,9 @@ is refused):
   holds the engine's own final canvas. Why not the 64x64 frames the policy saw: recording
   every frame of 2N seeds (`RolloutConfig.record_images`) costs B x T x 12 KiB of memory
   (about 1 GB for 128 seeds of 書) and a second compilation, and 64 px is too small to watch.
-- `timing.json`: wall times of the rollouts (the first includes compilation), scoring,
-  figures and video.
+- `timing.json`: wall times: `rollout_s` (every rollout), `compile_s` (the part of it XLA
+  spent tracing and compiling, or reading the persistent compilation cache), each
+  rollout's `rollouts` entry, `scoring_s`, `figures_s`, `video_s` and `total_s`.
 """
 
 from __future__ import annotations
@@ -95,19 +98,18 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import calligrax
 from calligrax import cli, devices, io
 from calligrax.errors import CheckpointError, ConfigError
-from calligrax.eval.agents import Agent, expert_agent, expert_reference, policy_agent
+from calligrax.eval.agents import Agent, expert_agent, policy_agent
 from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS, EvalConfig
 from calligrax.eval.episodes import (
     EPISODE_INFO,
     episode_perturbations,
-    episode_steps,
     nan_to_none,
-    rollout_groups,
     score_character,
 )
 from calligrax.eval.report import (
@@ -124,8 +126,8 @@ from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.viz import figures
 from calligrax.world import engine as world_engine
+from calligrax.world import episodes, perturb, render, scene
 from calligrax.world import ik as world_ik
-from calligrax.world import perturb, render, scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -249,61 +251,6 @@ def prepare_out_dir(out: str | Path) -> Path:
 # The evaluation.
 
 
-def rollout_character(
-    engine: world_engine.Engine,
-    agent: Agent,
-    char: str,
-    n_steps: int,
-    pert_all,
-    groups: list[np.ndarray],
-    video_idx: list[int],
-    timing: dict,
-    progress: bool,
-    shares: Path | None = None,
-) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
-    """Every episode of one character, in batched rollouts of the same shape; with several
-    processes each rolls out its share of every rollout, and process 0 gathers them through
-    `shares`, a folder they share (`devices.share`, `devices.gather_shares`); the others'
-    arrays stay unfilled.
-
-    Returns:
-      (tip_BxTx3, canvas_BxHxW, the video episodes' arm joints and compression (T x 8) by
-      index); each rollout's timing is appended to timing["rollouts"].
-    """
-    n = len(pert_all.paper_offset_3)
-    tip_BxTx3 = np.empty((n, n_steps, 3), np.float32)
-    canvas_BxHxW = np.empty((n, engine.cfg.ink.size, engine.cfg.ink.size), np.float32)
-    qpos_video = {}
-    for group in groups:
-        idx = devices.share(group)
-        pert = jax.tree.map(lambda x, idx=idx: x[idx], pert_all)
-        state = agent.initial_state(char, len(idx))
-        result = engine.rollout(agent.planner, state, pert, n_steps, progress=progress)
-        joints_BxTx8 = np.concatenate([result.qpos_BxTx7, result.compression_BxT[..., None]], -1)
-        mine = {"tip": result.pose_BxTx7[:, :, :3], "canvas": result.canvas_BxHxW,
-                "joints": joints_BxTx8}  # fmt: skip
-        every = devices.gather_shares(mine, len(group), shares, f"U{ord(char):04X}.{group[0]}")
-        if every is None:  # another process's share: process 0 has it now
-            continue
-        tip_BxTx3[group] = every["tip"]
-        canvas_BxHxW[group] = every["canvas"]
-        for j, b in enumerate(group):
-            if b in video_idx:
-                qpos_video[int(b)] = every["joints"][j]
-        timing["rollouts"].append(
-            {
-                "character": char,
-                "episodes": len(idx),
-                "steps": n_steps,
-                "seconds": result.seconds,
-                "ik_seconds": result.ik_seconds,
-                "env_steps_per_s": len(idx) * (n_steps - 1) / result.seconds,
-            }
-        )
-
-    return tip_BxTx3, canvas_BxHxW, qpos_video
-
-
 def training_mark(char: str, trained: str) -> str:
     """Whether `char` is among the `trained` characters: "trained" or "unseen"."""
     return "trained" if char in trained else "unseen"
@@ -386,35 +333,50 @@ def evaluate(
         mj_model = engine.model
         n = cfg.seeds
         seeds = list(range(cfg.first_seed, cfg.first_seed + n))
-        pert_all = episode_perturbations(engine, cfg)
-        paper_offset_Bx3, paper_xy_Bx2, paper_z_B = engine.paper_places(pert_all)
-        groups = rollout_groups(2 * n, cfg.batch)
+        pert_2N = episode_perturbations(engine, cfg)
+        paper_offset_Bx3, paper_xy_Bx2, paper_z_B = engine.paper_places(pert_2N)
         video_idx = [0, *range(n, n + min(cfg.video_seeds, n))]
         video_labels = ["nominal", *(f"perturbed seed {s}" for s in seeds[: len(video_idx) - 1])]
+        reference_of = {c: episodes.reference_plan(mj_model, glyph_of[c], cfg.box) for c in chars}
+        steps_of = {
+            c: episodes.episode_steps(reference_of[c], cfg.episode_factor, cfg.max_steps)
+            for c in chars
+        }
 
-        timing: dict[str, Any] = {"rollouts": [], "device": str(jax.devices()[0].device_kind)}
+        # Every character's 2N episodes in one batch, character by character (docs/decisions.md#one-rollout).
+        chars_B = [c for c in chars for _ in range(2 * n)]
+        steps_B = [steps_of[c] for c in chars_B]
+        pert_B = jax.tree.map(lambda x: jnp.concatenate([x] * len(chars)), pert_2N)
+        batch = cfg.batch or episodes.default_batch()
+        groups = episodes.length_groups(steps_B, batch, mix_lengths=not episodes.on_cpu())
+        if progress:
+            print(
+                f"{len(chars_B)} episodes of {len(chars)} character(s), {min(steps_B)}-"
+                f"{max(steps_B)} control steps, in {len(groups)} rollout(s) of {len(groups[0])}",
+                file=sys.stderr,
+            )
+        timing: dict[str, Any] = {"device": str(jax.devices()[0].device_kind)}
+        compiled0 = devices.compile_seconds()
+        t0 = time.perf_counter()
+        done = episodes.rollout(
+            engine, agent.planner, agent.initial_state(chars_B), pert_B, steps_B, batch,
+            progress, shares,
+        )  # fmt: skip
+        timing["rollout_s"] = time.perf_counter() - t0
+        timing["compile_s"] = devices.compile_seconds() - compiled0
+        if done is not None:
+            timing["rollouts"] = done.timing
         per_char: dict[str, dict] = {}
         plots: dict[str, list[np.ndarray]] = {c: [] for c in CONDITIONS}
         grid_rows: list[np.ndarray] = []
         video_parts = []
         t_score = t_fig = 0.0
 
-        for char in chars:
-            glyph = glyph_of[char]
-            reference = expert_reference(mj_model, glyph, cfg.box)
-            n_steps = episode_steps(reference, cfg)
-            if progress:
-                print(
-                    f"{char} (U+{ord(char):04X}): {2 * n} episodes of {n_steps} control steps in "
-                    f"{len(groups)} rollout(s) of {len(groups[0])}",
-                    file=sys.stderr,
-                )
-            tip_BxTx3, canvas_BxHxW, qpos_video = rollout_character(
-                engine, agent, char, n_steps, pert_all, groups, video_idx, timing, progress,
-                shares,
-            )  # fmt: skip
-            if not main:
-                continue
+        for ci, char in enumerate(chars if main else ()):
+            glyph, reference, n_steps = glyph_of[char], reference_of[char], steps_of[char]
+            rows = slice(ci * 2 * n, (ci + 1) * 2 * n)
+            tip_BxTx3 = done.rollout.pose_BxTx7[rows, :n_steps, :3]
+            canvas_BxHxW = done.rollout.canvas_BxHxW[rows]
 
             t0 = time.perf_counter()
             entry, boxes = score_character(
@@ -430,16 +392,20 @@ def evaluate(
             plot_row, grid_row = character_figures(
                 out, char, glyph, reference, entry, tip_BxTx3, paper_z_B, boxes, cfg, n
             )
-            for ci, cond in enumerate(CONDITIONS):
-                plots[cond].append(plot_row[ci])
+            for ci_, cond in enumerate(CONDITIONS):
+                plots[cond].append(plot_row[ci_])
             grid_rows.append(grid_row)
             t_fig += time.perf_counter() - t0
             if cfg.video:
+                joints_BxTx8 = np.concatenate(
+                    [done.rollout.qpos_BxTx7[rows, :n_steps],
+                     done.rollout.compression_BxT[rows, :n_steps, None]], -1,
+                )  # fmt: skip
                 video_parts.append(
                     (
                         char,
-                        jax.tree.map(lambda x: x[np.asarray(video_idx)], pert_all),
-                        np.stack([qpos_video[b] for b in video_idx]),
+                        jax.tree.map(lambda x: x[np.asarray(video_idx)], pert_2N),
+                        joints_BxTx8[video_idx],
                         canvas_BxHxW[video_idx],
                         paper_xy_Bx2[video_idx],
                     )
@@ -484,6 +450,7 @@ def evaluate(
                     "image_size": [engine.cfg.render.height, engine.cfg.render.width],
                     "ik": engine.cfg.ik_backend,
                     "batch": len(groups[0]),
+                    "rollouts": len(groups),
                 },
                 "summary": summarize(per_char, chars),
                 **training_summaries(per_char, chars, trained),
@@ -639,7 +606,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         chars = args.characters or DEFAULT_CHARACTERS
         result = evaluate(
-            engine, expert_agent(engine.model, cfg.box), chars, cfg, out, {}, None, progress
+            engine, expert_agent(engine.model, cfg.box, chars), chars, cfg, out, {}, None, progress
         )
     else:
         path = args.checkpoint or latest_run(io.RUNS_DIR)

@@ -5,7 +5,7 @@
 The policy of a checkpoint (default: the latest run under runs/, as `calligrax.eval`) writes
 CHAR, any character KanjiVG covers, trained on or not, in the batched engine: one episode of
 evaluation's nominal condition (perturbation seed 0 at scales 0, evaluation's nominal seed 0),
-as long as evaluation's (`episodes.episode_steps`), run and scored by evaluation's machinery.
+as long as evaluation's, run and scored as evaluation's are (`calligrax.world.episodes`).
 The writing box is saved as `calligrax.expert` saves it: 200x200 grey, ink dark on white, row 0
 the character's top, column 0 its left. `--video` re-renders the episode beside its writing
 box, as evaluation's rollouts.mp4. It prints whether the writing completes
@@ -21,16 +21,15 @@ from pathlib import Path
 import numpy as np
 
 from calligrax import cli, io
-from calligrax.eval.agents import Agent, expert_reference, policy_agent
+from calligrax.eval.agents import Agent, policy_agent
 from calligrax.eval.config import EvalConfig
-from calligrax.eval.episodes import episode_steps, score_episode, writing_box
-from calligrax.eval.run import latest_run, load_policy, rollout_character, training_mark
+from calligrax.eval.run import latest_run, load_policy, training_mark
 from calligrax.eval.video import write_video
 from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs
 from calligrax.viz import figures
 from calligrax.world import engine as world_engine
-from calligrax.world import scene
+from calligrax.world import episodes, scene
 
 NOMINAL_SEED = 0
 """The perturbation seed of the episode (at scales 0: evaluation's first nominal episode)."""
@@ -80,19 +79,21 @@ def write_character(
       UnknownCharacterError: a character KanjiVG lacks.
     """
     glyph = glyphs.load_glyph(char)
-    reference = expert_reference(engine.model, glyph, cfg.box)
-    n_steps = episode_steps(reference, cfg)
+    reference = episodes.reference_plan(engine.model, glyph, cfg.box)
+    n_steps = episodes.episode_steps(reference, cfg.episode_factor, cfg.max_steps)
     pert = engine.perturbations(np.array([NOMINAL_SEED]), 0.0, 0.0)
-    video_idx = [0] if video is not None else []
-    tip_BxTx3, canvas_BxHxW, qpos_video = rollout_character(
-        engine, agent, char, n_steps, pert, [np.zeros(1, int)], video_idx, {"rollouts": []},
-        progress,
-    )  # fmt: skip
+    done = episodes.rollout(
+        engine, agent.planner, agent.initial_state([char]), pert, [n_steps], 1, progress
+    ).rollout
     _, paper_xy_Bx2, paper_z_B = engine.paper_places(pert)
-    box_HxW = writing_box(canvas_BxHxW[0], paper_xy_Bx2[0], engine.cfg.ink, cfg)
-    scores = score_episode(tip_BxTx3[0], box_HxW, glyph, reference, float(paper_z_B[0]), cfg)
+    box_HxW = episodes.writing_box(done.canvas_BxHxW[0], cfg.box, paper_xy_Bx2[0], engine.cfg.ink)
+    scores = episodes.score_episode(
+        done.pose_BxTx7[0, :, :3], box_HxW, glyph, reference, float(paper_z_B[0]), cfg.box,
+        cfg.score,
+    )  # fmt: skip
     if video is not None:
-        part = (char, pert, qpos_video[0][None], canvas_BxHxW, paper_xy_Bx2)
+        joints_1xTx8 = np.concatenate([done.qpos_BxTx7, done.compression_BxT[..., None]], -1)
+        part = (char, pert, joints_1xTx8, done.canvas_BxHxW, paper_xy_Bx2)
         write_video(Path(video), engine, cfg, [part], ["nominal"])
     mark = None if trained is None else training_mark(char, trained)
     return Written(char, mark, box_HxW, scores, n_steps)

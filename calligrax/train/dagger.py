@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -46,15 +47,13 @@ from calligrax.policy import strokes
 from calligrax.task import expert, feedback, glyphs, metrics
 from calligrax.train import checkpoint
 from calligrax.train.config import TrainConfig
-from calligrax.world import cell, ink, perturb, scene
 from calligrax.world import engine as world_engine
+from calligrax.world import episodes, perturb, scene
 
 SEED_BASE = perturb.EVAL_SEED_LIMIT
 """DAgger's perturbation seeds start where evaluation's end (`dagger_seed`)."""
 INDEX_BASE = 1000
 """Recording index of round r, episode j: r * INDEX_BASE + j (above any demonstration's)."""
-EPISODE_FACTOR = 1.25
-"""An episode runs this many times the expert's nominal plan, as evaluation's."""
 COMPLETE = "complete.json"
 
 
@@ -168,15 +167,26 @@ def labeled_planner(policy):
     return planner
 
 
-def reference(engine: world_engine.Engine, char: str, box: glyphs.WritingBox):
-    """The expert's nominal plan of `char` and its noise-free replay (`feedback.Reference`)."""
+def references(engine: world_engine.Engine, chars: str, box: glyphs.WritingBox):
+    """The expert's nominal plans of `chars` and their noise-free replays (`feedback.Reference`,
+    leading axis: the characters, padded to the longest plan)."""
     model = engine.model
-    plan = expert.plan(
-        glyphs.load_glyph(char), box, start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model)
-    )
-    refs = generate.references(engine, [plan], engine.perturbations([0], 0.0, 0.0), plan.num_steps)
-    ref = jax.tree.map(lambda x: x[0], refs)
-    return plan, ref
+    plans = [episodes.reference_plan(model, glyphs.load_glyph(c), box) for c in chars]
+    pert = engine.perturbations(np.zeros(len(plans), np.int64), 0.0, 0.0)
+    length = max(p.num_steps for p in plans)
+    return plans, generate.references(engine, plans, pert, length)
+
+
+def _spans(plans: list[expert.Plan]) -> StrokeSpans:
+    """The plans' `StrokeSpans`, stacked (leading axis: the plans), each padded to the most
+    turns with its last (the clock's index is clamped to it: `guide_window`)."""
+    spans = [stroke_spans(p.pen_down_T) for p in plans]
+    turns = max(len(sp.lo_S) for sp in spans)
+
+    def pad(x):
+        return jnp.concatenate([x, jnp.repeat(x[-1:], turns - len(x))])
+
+    return jax.tree.map(lambda *xs: jnp.stack([pad(x) for x in xs]), *spans)
 
 
 def rollout_round(
@@ -187,9 +197,10 @@ def rollout_round(
     out: Path,
     progress: bool = True,
 ) -> list[Path]:
-    """Rolls out `ckpt`'s policy for one round, labels it, and writes the recordings to `out`
+    """Rolls out `ckpt`'s policy for one round, every character's episodes together
+    (`world.episodes.rollout`), labels it, and writes the recordings to `out`
     (`<codepoint>_<index>.mcap`, then `complete.json` with the policy's completion per
-    character, `task.metrics`). Returns their paths."""
+    character, as evaluation scores it). Returns their paths."""
     dcfg = cfg.dagger
     model_cfg = ckpt.config.model
     chars = cfg.data.characters
@@ -200,52 +211,56 @@ def rollout_round(
     planner = labeled_planner(policy)
     slots = strokes.guide_slots(chars, model_cfg.stroke_guide)
     out.mkdir(parents=True, exist_ok=True)
+    n = dcfg.episodes
+    plans, refs_C = references(engine, chars, box)
+    char_B = np.repeat(np.arange(len(chars)), n)  # character-major: character c's n episodes
+    episode_B = np.tile(np.arange(n), len(chars))
+    seeds = np.asarray(
+        [dagger_seed(round_, int(c), int(j)) for c, j in zip(char_B, episode_B, strict=True)],
+        np.int64,
+    )
+    pert = engine.perturbations(seeds, dcfg.lighting_scale, dcfg.pose_scale)
+    _, paper_xy_Bx2, _ = engine.paper_places(pert)  # each episode's moved sheet
+    stacks = [policy_planner.guide_stack(model_cfg, c, slots) for c in chars]
+    ps = policy_planner.initial_state(
+        model_cfg, *(np.stack([stacks[c][k] for c in char_B]) for k in range(4))
+    )
+    refs = jax.tree.map(lambda x: x[char_B], refs_C)
+    start = np.stack([plans[c].pose_Tx7[0] for c in char_B])
+    keys = jnp.concatenate([jax.random.split(jax.random.key(0), n)] * len(chars))
+    es = feedback.initial_state(refs, keys, start, feedback.NoiseConfig(), engine.cfg.control_hz)
+    beta_keys = jnp.concatenate([
+        jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), round_ * 1000 + ci), n)
+        for ci in range(len(chars))
+    ])  # fmt: skip
+    spans = None
+    if model_cfg.stroke_guide:
+        spans = jax.tree.map(lambda x: x[char_B], _spans(plans))
+    state = LabeledState(
+        policy=ps, expert=es, key=beta_keys, beta=jnp.full(len(seeds), dcfg.beta, jnp.float32),
+        trace=Trace(es.trace, jnp.zeros(len(seeds), bool)), spans=spans,
+    )  # fmt: skip
+    steps_B = np.asarray([episodes.episode_steps(plans[c]) for c in char_B])
+    t0 = time.perf_counter()
+    if progress:
+        print(f"dagger round {round_}: {len(seeds)} episodes", file=sys.stderr)
+    result = episodes.rollout(engine, planner, state, pert, steps_B, progress=progress).rollout
     paths = []
-    completed: dict[str, str] = {}
-    bar = tqdm(total=len(chars) * dcfg.episodes, desc=f"dagger round {round_}", unit="episode",
+    done = dict.fromkeys(chars, 0)
+    bar = tqdm(total=len(seeds), desc=f"dagger round {round_}: recording", unit="episode",
                disable=not progress)  # fmt: skip
-    for ci, char in enumerate(chars):
-        glyph = glyphs.load_glyph(char)
-        plan, ref = reference(engine, char, box)
-        n = dcfg.episodes
-        seeds = np.asarray([dagger_seed(round_, ci, j) for j in range(n)], np.int64)
-        pert = engine.perturbations(seeds, dcfg.lighting_scale, dcfg.pose_scale)
-        _, paper_xy_Bx2, _ = engine.paper_places(pert)  # each episode's moved sheet
-        stacks = policy_planner.guide_stack(model_cfg, char, slots)
-        ps = policy_planner.initial_state(
-            model_cfg, *(np.broadcast_to(a, (n, *a.shape)) for a in stacks)
-        )
-        refs = jax.tree.map(lambda x: jnp.broadcast_to(x, (n, *jnp.shape(x))), ref)
-        start = np.broadcast_to(plan.pose_Tx7[0], (n, 7))
-        es = feedback.initial_state(
-            refs, jax.random.split(jax.random.key(0), n), start, feedback.NoiseConfig(),
-            engine.cfg.control_hz,
-        )  # fmt: skip
-        beta_key = jax.random.fold_in(jax.random.key(cfg.seed), round_ * 1000 + ci)
-        spans = None
-        if model_cfg.stroke_guide:
-            spans = jax.tree.map(
-                lambda x: jnp.broadcast_to(x, (n, *x.shape)), stroke_spans(plan.pen_down_T)
-            )
-        state = LabeledState(
-            policy=ps, expert=es, key=jax.random.split(beta_key, n),
-            beta=jnp.full(n, dcfg.beta, jnp.float32),
-            trace=Trace(es.trace, jnp.zeros(n, bool)), spans=spans,
-        )  # fmt: skip
-        T = int(np.ceil(EPISODE_FACTOR * plan.num_steps))
-        t0 = time.perf_counter()
-        result = engine.rollout(planner, state, pert, T)
-        done = 0
-        for j in range(n):
-            path = data_demo.demo_path(out, char, round_ * INDEX_BASE + j)
-            demo = _recording(result, j, char, int(seeds[j]), plan, dcfg, round_, box,
-                              tuple(paper_xy_Bx2[j]), engine, t0)  # fmt: skip
-            recordings.write_demo(path, demo)
-            done += metrics.score_canvas(demo.canvas_HxW, glyph, box.size)["completion"]
-            paths.append(path)
-            bar.update(1)
-        completed[char] = f"{done}/{n}"
+    for b, (c, j) in enumerate(zip(char_B, episode_B, strict=True)):
+        char = chars[c]
+        path = data_demo.demo_path(out, char, round_ * INDEX_BASE + int(j))
+        canvas = episodes.writing_box(result.canvas_BxHxW[b], box, paper_xy_Bx2[b], engine.cfg.ink)
+        demo = _recording(result, b, int(steps_B[b]), char, int(seeds[b]), plans[c], dcfg,
+                          round_, box, canvas, engine, t0)  # fmt: skip
+        recordings.write_demo(path, demo)
+        done[char] += metrics.score_canvas(canvas, glyphs.load_glyph(char), box.size)["completion"]
+        paths.append(path)
+        bar.update(1)
     bar.close()
+    completed = {c: f"{k}/{n}" for c, k in done.items()}
     io.write_json(
         out / COMPLETE,
         {"round": round_, "step": ckpt.step, "completed": completed,
@@ -257,16 +272,14 @@ def rollout_round(
     return paths
 
 
-def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine, t0):
-    """One labeled episode as a `data_demo.Demo` (row k's targets: the label of step k - 1)."""
-    command = result.trace.label.pose_7[j].astype(np.float64)
+def _recording(result, j, T, char, seed, plan, dcfg, round_, box, canvas, engine, t0):
+    """Episode j's first T steps as a `data_demo.Demo` (row k's targets: the label of step
+    k - 1), its final writing box `canvas`."""
+    command = result.trace.label.pose_7[j, :T].astype(np.float64)
     command[0] = plan.pose_Tx7[0]
-    down = result.trace.label.down[j].copy()
-    clock = result.trace.clock_down[j].copy()
+    down = result.trace.label.down[j, :T].copy()
+    clock = result.trace.clock_down[j, :T].copy()
     down[0] = clock[0] = False
-    canvas = ink.box_image(
-        result.canvas_BxHxW[j], box.center_xy, box.size, paper_xy, engine.cfg.ink
-    )
 
     return data_demo.Demo(
         char=char,
@@ -275,10 +288,10 @@ def _recording(result, j, char, seed, plan, dcfg, round_, box, paper_xy, engine,
         lighting_scale=dcfg.lighting_scale,
         pose_scale=dcfg.pose_scale,
         control_hz=engine.cfg.control_hz,
-        pose_Tx7=result.pose_BxTx7[j].astype(np.float32),
-        image_TxHxWx3=result.image_BxTxHxWx3[j],
-        qpos_Tx7=result.qpos_BxTx7[j].astype(np.float32),
-        compression_T=result.compression_BxT[j].astype(np.float32),
+        pose_Tx7=result.pose_BxTx7[j, :T].astype(np.float32),
+        image_TxHxWx3=result.image_BxTxHxWx3[j, :T],
+        qpos_Tx7=result.qpos_BxTx7[j, :T].astype(np.float32),
+        compression_T=result.compression_BxT[j, :T].astype(np.float32),
         canvas_HxW=canvas,
         version=calligrax.__version__,
         extra={

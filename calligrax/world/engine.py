@@ -351,7 +351,7 @@ class Engine:
                 first["trace"] = planner_state.trace
             return carry, first
 
-        def chunk(carry, pert: perturb.Perturbation, k0):
+        def chunk(carry, pert: perturb.Perturbation, k0, steps_B):
             m_B = models(pert)
 
             def control_step(carry, k):
@@ -381,7 +381,10 @@ class Engine:
                     )
 
                 with jax.named_scope("ink"):
-                    canvas_B = jax.vmap(inks)(canvas_B, prev_nib_Bx4, nibs_BxNx4, d_B)
+                    inked_B = jax.vmap(inks)(canvas_B, prev_nib_Bx4, nibs_BxNx4, d_B)
+                    # An episode's canvas is final once its own steps are done.
+                    live_B = k < steps_B - 1
+                    canvas_B = jnp.where(live_B[:, None, None], inked_B, canvas_B)
                 with jax.named_scope("render"):
                     obs_B = jax.vmap(observe, in_axes=(m_axes, 0, 0, 0, 0, 0))(
                         m_B, d_B, canvas_B, pert.lighting, static_B, obs_B.step + 1
@@ -407,11 +410,16 @@ class Engine:
         pert: perturb.Perturbation,
         num_steps: int,
         progress: bool = False,
+        steps_B=None,
+        desc: str = "rollout",
     ) -> Rollout:
         """Runs `num_steps` control steps (including the initial state) for every seed.
 
         The control steps run in jitted chunks of `cfg.chunk` steps (each a `lax.scan`),
-        so one compilation serves every rollout length and a progress bar can follow.
+        so one compilation serves every rollout length and a progress bar can follow. An
+        episode shorter than the rollout (`steps_B`) stops inking after its own steps; its
+        rows after them are the arm's further motion, for the caller to cut
+        (`calligrax.world.episodes.rollout`).
 
         Args:
           planner: the per-seed planner (see the module docstring).
@@ -419,6 +427,9 @@ class Engine:
           pert: batched perturbations (leading axis B), e.g. from `perturbations`.
           num_steps: T, the number of control steps recorded (T - 1 are executed).
           progress: show a tqdm progress bar over control steps.
+          steps_B: each episode's control steps, int (B,), each <= num_steps (None: all
+            num_steps).
+          desc: the progress bar's label.
 
         Returns:
           A `Rollout` of NumPy arrays.
@@ -431,13 +442,18 @@ class Engine:
         self._ik_seconds = 0.0
         t0 = time.perf_counter()
         batch = len(pert.noise_key)
-        pert, planner_state = self._place((pert, planner_state), batch)
+        steps_B = np.full(batch, num_steps) if steps_B is None else np.asarray(steps_B)
+        if steps_B.shape != (batch,) or steps_B.min() < 1 or steps_B.max() > num_steps:
+            raise ValueError(f"steps_B {steps_B}: one length in 1..{num_steps} per episode")
+        pert, planner_state, steps_B = self._place(
+            (pert, planner_state, steps_B.astype(np.int32)), batch
+        )
         carry, first = init(pert, planner_state)
         parts = [jax.tree.map(lambda x: np.asarray(x)[None], first)]
         n_chunks = -(-(num_steps - 1) // self.cfg.chunk)
-        bar = tqdm(total=num_steps - 1, desc="rollout", unit="step", disable=not progress)
+        bar = tqdm(total=num_steps - 1, desc=desc, unit="step", disable=not progress)
         for c in range(n_chunks):
-            carry, outs = chunk(carry, pert, jnp.int32(c * self.cfg.chunk))
+            carry, outs = chunk(carry, pert, jnp.int32(c * self.cfg.chunk), steps_B)
             parts.append(jax.tree.map(np.asarray, outs))
             bar.update(min(self.cfg.chunk, num_steps - 1 - c * self.cfg.chunk))
         bar.close()

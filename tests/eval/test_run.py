@@ -203,6 +203,7 @@ def test_report_layout(expert_runs):
     assert "seconds" not in (out / "report.json").read_text()
     timing = json.loads((out / "timing.json").read_text())
     assert timing["rollouts"][0]["episodes"] == 2 * SEEDS and timing["total_s"] > 0
+    assert 0 <= timing["compile_s"] <= timing["rollout_s"]
     # The video: one frame per control step plus one second of the final canvas, 2 rows.
     cap = cv2.VideoCapture(str(out / "rollouts.mp4"))
     count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))

@@ -153,7 +153,7 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
     demo = recs[0][2]
     assert json.loads(demo.extra["dagger"])["seed"] >= perturb.EVAL_SEED_LIMIT
     assert demo.steps == int(
-        np.ceil(1.25 * dagger.reference(engine, "一", dagger.glyphs.WritingBox())[0].num_steps)
+        np.ceil(1.25 * dagger.references(engine, "一", dagger.glyphs.WritingBox())[0][0].num_steps)
     )
     label, flags = data_demo.expert_command(demo), data_demo.clock_pen_down(demo)
     assert label.shape == (demo.steps, 7) and flags.shape == (demo.steps,)
