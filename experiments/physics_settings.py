@@ -46,7 +46,6 @@ import json
 import math
 import platform
 import re
-import statistics
 import sys
 import time
 
@@ -55,13 +54,15 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from bench_rollout import _median_ms
 from mujoco import mjx
 from tqdm.auto import tqdm
 
 import calligrax  # noqa: F401  (CPU XLA flag before jax starts)
-from calligrax.task import expert, glyphs, metrics
-from calligrax.world import cell, ink, scene, servo
+from calligrax.eval.episodes import nan_to_none
+from calligrax.task import glyphs, metrics
 from calligrax.world import engine as world_engine
+from calligrax.world import episodes, scene, servo
 
 BASELINE = "dt2_it10_ls10"
 DEFAULT_SETTINGS = (
@@ -176,36 +177,6 @@ def make_engine(setting: Setting) -> world_engine.Engine:
     return world_engine.Engine(model, cfg)
 
 
-def reference_plan(model: mujoco.MjModel, glyph: glyphs.Glyph, box: glyphs.WritingBox):
-    """The expert's nominal plan of `glyph` from the home pose onto the nominal sheet (as the
-    evaluation's reference)."""
-    return expert.plan(glyph, box, start_tip_3=cell.home_tip(model), paper_z=cell.paper_z(model))
-
-
-def writing_box(
-    canvas_HxW: np.ndarray, box: glyphs.WritingBox, paper_xy_2, ink_cfg: ink.InkConfig
-) -> np.ndarray:
-    """An episode's final writing box, (N, N) uint8, 255 paper, 0 ink (as the evaluation cuts
-    it: non-finite texels count as paper, +inf as ink)."""
-    canvas = np.nan_to_num(canvas_HxW, nan=0.0, posinf=1.0, neginf=0.0)
-    return ink.box_image(canvas, box.center_xy, box.size, tuple(paper_xy_2), ink_cfg)
-
-
-def jsonable(obj):
-    """JSON-ready: NaN -> None, tuples -> lists, NumPy scalars -> Python."""
-    if isinstance(obj, dict):
-        return {k: jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        return None if math.isnan(obj) else float(obj)
-    return obj
-
-
 def chamfer_mm(box_a_NxN: np.ndarray, box_b_NxN: np.ndarray, box_size: float) -> float:
     """Symmetric Chamfer distance, mm, between the ink pixels of two writing boxes (0 when
     neither has ink, the box diagonal when one has none)."""
@@ -226,18 +197,6 @@ def chamfer_mm(box_a_NxN: np.ndarray, box_b_NxN: np.ndarray, box_size: float) ->
     return px_mm * 0.5 * (a_to_b + b_to_a)
 
 
-def median_ms(fn, *args, repeats: int = 5) -> float:
-    """Median wall ms of `fn(*args)` over `repeats` calls after two warm-ups."""
-    jax.block_until_ready(fn(*args))
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
-
-
 def physics_ms(engine: world_engine.Engine, qpos_8: np.ndarray, batch: int) -> float:
     """ms of one control step's physics (`substeps` mjx.step in a `lax.scan`) vmapped over
     `batch` copies of the state `qpos_8` (arm joints + compression), the servo moving on."""
@@ -253,7 +212,7 @@ def physics_ms(engine: world_engine.Engine, qpos_8: np.ndarray, batch: int) -> f
         )
         return jax.lax.scan(lambda d, c: (mjx.step(m, d.replace(ctrl=c)), None), d, ctrl_Sx7)[0]
 
-    return median_ms(jax.jit(jax.vmap(physics)), d_B, q_Bx7)
+    return _median_ms(jax.jit(jax.vmap(physics)), d_B, q_Bx7)
 
 
 def pressing_state(result: world_engine.Rollout, down_T: np.ndarray) -> np.ndarray:
@@ -316,7 +275,7 @@ def run_character(
     _, paper_xy_Bx2, _ = engine.paper_places(pert)
     boxes_BxNxN = np.stack(
         [
-            writing_box(result.canvas_BxHxW[b], box, paper_xy_Bx2[b], engine.cfg.ink)
+            episodes.writing_box(result.canvas_BxHxW[b], box, paper_xy_Bx2[b], engine.cfg.ink)
             for b in range(n_nom + args.seeds)
         ]
     )
@@ -487,7 +446,7 @@ def main() -> int:
     chars = list(dict.fromkeys(args.characters))
     model = scene.load_model()
     box = glyphs.WritingBox()
-    plans = {c: reference_plan(model, glyphs.load_glyph(c), box) for c in chars}
+    plans = {c: episodes.reference_plan(model, glyphs.load_glyph(c), box) for c in chars}
 
     rows: list[dict] = []
     bar = tqdm(total=len(settings) * len(chars), desc="settings x characters", unit="char")
@@ -510,7 +469,7 @@ def main() -> int:
     if args.json:
         for r in rows:
             r.pop("_boxes")
-        result = jsonable(
+        result = nan_to_none(
             {
                 "platform": device.platform,
                 "device_kind": str(device.device_kind),

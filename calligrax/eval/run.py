@@ -347,8 +347,7 @@ def evaluate(
         chars_B = [c for c in chars for _ in range(2 * n)]
         steps_B = [steps_of[c] for c in chars_B]
         pert_B = jax.tree.map(lambda x: jnp.concatenate([x] * len(chars)), pert_2N)
-        batch = cfg.batch or episodes.default_batch()
-        groups = episodes.length_groups(steps_B, batch, mix_lengths=not episodes.on_cpu())
+        groups = episodes.rollout_groups(steps_B, cfg.batch)
         if progress:
             print(
                 f"{len(chars_B)} episodes of {len(chars)} character(s), {min(steps_B)}-"
@@ -359,7 +358,7 @@ def evaluate(
         compiled0 = devices.compile_seconds()
         t0 = time.perf_counter()
         done = episodes.rollout(
-            engine, agent.planner, agent.initial_state(chars_B), pert_B, steps_B, batch,
+            engine, agent.planner, agent.initial_state(chars_B), pert_B, steps_B, cfg.batch,
             progress, shares,
         )  # fmt: skip
         timing["rollout_s"] = time.perf_counter() - t0
@@ -552,7 +551,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="perturb only this quantity in the perturbed condition (repeatable; default all): "
         + ", ".join(perturb.FACTORS),
     )
-    parser.add_argument("--batch", type=int, help="most episodes per rollout (default: 2 x seeds)")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        help="most episodes per rollout (default: all on a GPU, up to 4096; 128 on the CPU)",
+    )
     parser.add_argument(
         "--max-steps", type=int, help="cap on the episode length in control steps (smoke runs)"
     )

@@ -141,18 +141,6 @@ def score_episode(
     return scores
 
 
-def completed(
-    canvas_HxW: np.ndarray,
-    glyph: glyphs.Glyph,
-    box: glyphs.WritingBox,
-    paper_xy: tuple[float, float],
-    ink_cfg: ink.InkConfig,
-) -> bool:
-    """Whether an episode's final canvas completes `glyph` (`metrics.score_canvas`)."""
-    image = writing_box(canvas_HxW, box, paper_xy, ink_cfg)
-    return bool(metrics.score_canvas(image, glyph, box.size)["completion"])
-
-
 # --------------------------------------------------------------------------------------------
 # Rollouts of many episodes.
 
@@ -176,6 +164,12 @@ def length_groups(
     chunks = [c[i : i + size] for c in classes for i in range(0, len(c), size)]
     size = max(len(c) for c in chunks)
     return [np.concatenate([c, np.full(size - len(c), c[-1])]) for c in chunks]
+
+
+def rollout_groups(steps_B: Sequence[int], batch: int | None = None) -> list[np.ndarray]:
+    """The rollouts `rollout` makes of episodes of `steps_B` on this machine: `length_groups`
+    of at most `batch` (None: `default_batch()`), lengths mixed except on the CPU."""
+    return length_groups(steps_B, batch or default_batch(), mix_lengths=not on_cpu())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,7 +220,7 @@ def rollout(
     """
     steps_B = np.asarray(steps_B, int)
     n = len(steps_B)
-    groups = length_groups(steps_B, batch or default_batch(), mix_lengths=not on_cpu())
+    groups = rollout_groups(steps_B, batch)
     t_max = int(steps_B.max())
     paths: dict[str, Any] | None = None
     canvas_BxHxW = None
