@@ -44,6 +44,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import platform
 import re
 import sys
@@ -425,6 +426,47 @@ def table(rows: list[dict], physics_batch: int) -> list[str]:
     return lines
 
 
+def cheapest_passing(rows: list[dict]) -> str | None:
+    """The name of the setting of least physics ms that meets every requirement (None if none)."""
+    passing = [r for r in rows if r["passes"]]
+    return min(passing, key=lambda r: r["physics_ms_per_control_step"])["setting"] if passing else None
+
+
+def write_json(path: str, rows: list[dict], chars: list[str], args, total_s: float) -> None:
+    """Every measured setting's row (less the writing boxes) and the run's context, to `path`."""
+    device = jax.devices()[0]
+    result = nan_to_none(
+        {
+            "platform": device.platform,
+            "device_kind": str(device.device_kind),
+            "devices": len(jax.local_devices()),
+            "host": platform.platform(),
+            "jax": jax.__version__,
+            "mujoco": mujoco.__version__,
+            "characters": "".join(chars),
+            "seeds": args.seeds,
+            "nan_seeds": args.nan_seeds,
+            "max_steps": args.max_steps,
+            "physics_batch": args.physics_batch,
+            "requirements": {
+                "min_perturbed_completion": MIN_PERTURBED_COMPLETION,
+                "compression_ratio_tol": COMPRESSION_TOL,
+                "max_chamfer_mean_mm": MAX_CHAMFER_MM,
+                "nan_episodes": 0,
+            },
+            "baseline": BASELINE,
+            "cheapest_passing": cheapest_passing(rows),
+            "total_s": total_s,
+            "table": table(rows, args.physics_batch),
+            "settings": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
+        }
+    )
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(result, f, ensure_ascii=False, indent=1)
+    os.replace(tmp, path)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--settings", nargs="+", type=settings_arg, default=None,
@@ -452,51 +494,22 @@ def main() -> int:
     bar = tqdm(total=len(settings) * len(chars), desc="settings x characters", unit="char")
     for setting in settings:
         rows.append(run_setting(setting, chars, plans, args, rows[0] if rows else None, bar))
+        bar.write("\n".join(table(rows[-1:], args.physics_batch)[2:]))
+        if args.json:  # after every setting: a cut-off run keeps what it measured
+            write_json(args.json, rows, chars, args, time.perf_counter() - t_start)
     bar.close()
 
     lines = table(rows, args.physics_batch)
-    passing = [r for r in rows if r["passes"]]
-    cheapest = min(passing, key=lambda r: r["physics_ms_per_control_step"]) if passing else None
+    cheapest = cheapest_passing(rows)
     device = jax.devices()[0]
     print(f"\n{device.platform} ({device.device_kind}), {len(chars)} character(s) {''.join(chars)}, "
           f"{args.seeds} seeds, {args.nan_seeds} NaN seeds\n")  # fmt: skip
     print("\n".join(lines))
-    print(
-        f"\ncheapest setting meeting every requirement: {cheapest['setting'] if cheapest else 'none'}"
-    )
+    print(f"\ncheapest setting meeting every requirement: {cheapest or 'none'}")
     total_s = time.perf_counter() - t_start
     print(f"total {total_s:.1f} s")
     if args.json:
-        for r in rows:
-            r.pop("_boxes")
-        result = nan_to_none(
-            {
-                "platform": device.platform,
-                "device_kind": str(device.device_kind),
-                "devices": len(jax.local_devices()),
-                "host": platform.platform(),
-                "jax": jax.__version__,
-                "mujoco": mujoco.__version__,
-                "characters": "".join(chars),
-                "seeds": args.seeds,
-                "nan_seeds": args.nan_seeds,
-                "max_steps": args.max_steps,
-                "physics_batch": args.physics_batch,
-                "requirements": {
-                    "min_perturbed_completion": MIN_PERTURBED_COMPLETION,
-                    "compression_ratio_tol": COMPRESSION_TOL,
-                    "max_chamfer_mean_mm": MAX_CHAMFER_MM,
-                    "nan_episodes": 0,
-                },
-                "baseline": BASELINE,
-                "cheapest_passing": cheapest["setting"] if cheapest else None,
-                "total_s": total_s,
-                "table": lines,
-                "settings": rows,
-            }
-        )
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(result, f, ensure_ascii=False, indent=1)
+        write_json(args.json, rows, chars, args, total_s)
     return 0
 
 
