@@ -7,10 +7,11 @@ A setting is named `dt<ms>_it<iterations>_ls<line-search iterations>`, with `_eu
 integrator instead of implicitfast) and `_noeulerdamp` (`mjDSBL_EULERDAMP`) as options, e.g.
 `dt5_it5_ls8_euler`. It edits the compiled scene's `MjModel.opt`; the control step stays at
 20 Hz, so substeps = 50 ms / timestep, and the ink is sampled 5 times per control step where the
-substeps allow (`ink_every` = substeps / 5). `dt2_it10_ls10` is today's setting
-(assets/xarm7/xarm7.xml, `RolloutConfig(substeps=25, ink_every=5)`): the baseline, always run
-first. MuJoCo's refsafe raises a contact solref timeconst below 2 x timestep to 2 x timestep, so
-a longer step softens the paper contact (4 ms in scene.xml); the effective value is printed.
+substeps allow (`ink_every` = substeps / 5). The paper contact's solref timeconst is set to
+the firmest MuJoCo's refsafe allows, max(4 ms, 2 x timestep) (refsafe would raise a smaller one
+to 2 x timestep anyway). `dt2_it10_ls10` (4 ms contact) is the reference the requirements are
+measured against, always run first: the scene's setting before `dt5_it5_ls8` (10 ms contact),
+the one assets/xarm7/ now holds (docs/decisions.md#physics-step).
 
 Per setting and character, the scripted expert replays its nominal plan open loop, pressing by
 feel (`engine.expert_planner`), in one batched rollout of `--seeds` nominal episodes and
@@ -76,7 +77,8 @@ DEFAULT_SETTINGS = (
     "dt10_it5_ls8",
 )
 CONTROL_S = 0.05  # 20 Hz
-INK_SAMPLES = 5  # ink samples per control step, as today (25 substeps, ink_every 5)
+INK_SAMPLES = 5  # ink samples per control step (10 substeps, ink_every 2)
+FIRMEST_TIMECONST = 0.004  # s: the paper contact's solref timeconst at a 2 ms step
 EPISODE_FACTOR = 1.25
 MIN_PERTURBED_COMPLETION = 0.95
 COMPRESSION_TOL = 0.10
@@ -148,8 +150,11 @@ def settings_arg(name: str) -> Setting:
 
 
 def apply_setting(model: mujoco.MjModel, setting: Setting) -> mujoco.MjModel:
-    """`model` with the setting's timestep, solver iterations and integrator (edited in place)."""
+    """`model` with the setting's timestep, solver iterations, integrator and the firmest paper
+    contact its timestep allows (edited in place)."""
     model.opt.timestep = setting.timestep
+    geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, scene.PAPER_CONTACT_GEOM)
+    model.geom_solref[geom, 0] = max(FIRMEST_TIMECONST, 2.0 * setting.timestep)
     model.opt.iterations = setting.iterations
     model.opt.ls_iterations = setting.ls_iterations
     if setting.euler:
@@ -429,7 +434,9 @@ def table(rows: list[dict], physics_batch: int) -> list[str]:
 def cheapest_passing(rows: list[dict]) -> str | None:
     """The name of the setting of least physics ms that meets every requirement (None if none)."""
     passing = [r for r in rows if r["passes"]]
-    return min(passing, key=lambda r: r["physics_ms_per_control_step"])["setting"] if passing else None
+    return (
+        min(passing, key=lambda r: r["physics_ms_per_control_step"])["setting"] if passing else None
+    )
 
 
 def write_json(path: str, rows: list[dict], chars: list[str], args, total_s: float) -> None:

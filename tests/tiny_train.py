@@ -16,8 +16,11 @@ from calligrax.train.config import (
     TrainConfig,
     apply_overrides,
 )
+from calligrax.world import engine as world_engine
+from calligrax.world import scene
 
 CHARS = "一人"
+PHYSICS = world_engine.physics_meta(scene.load_model())
 T = 12
 SIZE = 16
 
@@ -59,5 +62,6 @@ def fake_demo(char: str, index: int) -> data_demo.Demo:
         extra={
             "expert_pose_Tx7": json.dumps(command.tolist()),
             "expert_pen_down_T": "".join("1" if 3 <= k < 8 else "0" for k in range(T)),
+            "physics": PHYSICS,
         },
     )  # fmt: skip

@@ -94,13 +94,16 @@ def generate(
     start_tip = cell.home_tip(model)
     paper_z = cell.paper_z(model)
     paper_xy = tuple(float(v) for v in model.body_pos[scene.scene_ids(model).paper_body][:2])
+    physics = world_engine.physics_meta(
+        model, engine.cfg if engine else world_engine.RolloutConfig()
+    )
     paths = []
     todo: list[tuple[str, int, Path]] = []
     for c in chars:
         for i in range(per_character):
             path = data_demo.demo_path(out, c, i)
             paths.append(path)
-            if force or not _valid(path, noise):
+            if force or not _valid(path, noise, physics):
                 todo.append((c, i, path))
     if not todo:
         return paths
@@ -158,6 +161,7 @@ def generate(
                     "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
                     "expert_pen_down_T": data_demo.flags_text(pen_down),
                     "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
+                    "physics": physics,
                     **noise_meta(noise),
                 },
             )
@@ -243,16 +247,17 @@ def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
     }
 
 
-def _valid(path: Path, noise: feedback.NoiseConfig) -> bool:
-    """An existing demonstration that reads and was made with the same noise and expert."""
+def _valid(path: Path, noise: feedback.NoiseConfig, physics: str) -> bool:
+    """An existing demonstration that reads and was made with the same noise, expert and
+    physics."""
     if not path.exists():
         return False
     try:
         demo = recordings.read_demo(path)
     except RecordingError:
         return False
-    want = noise_meta(noise)
-    return all(demo.extra.get(k) == want.get(k) for k in ("dart_noise", "feedback"))
+    want = {**noise_meta(noise), "physics": physics}
+    return all(demo.extra.get(k) == want.get(k) for k in ("dart_noise", "feedback", "physics"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

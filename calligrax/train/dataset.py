@@ -19,6 +19,8 @@ from calligrax.policy import normalize, strokes
 from calligrax.policy.inputs import Batch
 from calligrax.task import feedback, glyphs
 from calligrax.train.config import DataConfig, TrainConfig
+from calligrax.world import engine as world_engine
+from calligrax.world import scene
 
 # --------------------------------------------------------------------------------------------
 # Data.
@@ -157,10 +159,33 @@ def check_noise(data: DataConfig, path: Path, demo: data_demo.Demo) -> None:
     if have is not None and demo.extra.get("feedback") != meta["feedback"]:
         raise ConfigError(
             f"{path}: its labels come from the feedback expert {demo.extra.get('feedback')}, "
-            f"not today's {meta['feedback']}: regenerate the folder with python -m "
-            f"calligrax.demos --characters {data.characters} --per-character "
-            f"{data.per_character} --noise {data.dart_noise_mm:g} --holds {data.dart_holds:g} "
-            f"--start {data.dart_start:g} --out {data.demos}"
+            f"not today's {meta['feedback']}: regenerate the folder with "
+            f"{regenerate_command(data)}"
+        )
+
+
+def regenerate_command(data: DataConfig) -> str:
+    """The command that remakes the config's demonstrations in place."""
+    noise = dart_noise(data)
+    dart = (
+        f" --noise {data.dart_noise_mm:g} --holds {data.dart_holds:g} --start {data.dart_start:g}"
+        if noise.any
+        else ""
+    )
+    return (
+        f"python -m calligrax.demos --force --characters {data.characters} "
+        f"--per-character {data.per_character}{dart} --out {data.demos}"
+    )
+
+
+def check_physics(data: DataConfig, path: Path, demo: data_demo.Demo, physics: str) -> None:
+    """Refuses a demonstration recorded under other physics than the scene's (`physics`:
+    `world.engine.physics_meta`)."""
+    have = demo.extra.get("physics")
+    if have != physics:
+        raise ConfigError(
+            f"{path}: recorded under the physics {have or '(unrecorded, older)'}, not the "
+            f"scene's {physics}: regenerate the folder with {regenerate_command(data)}"
         )
 
 
@@ -314,8 +339,10 @@ def read_demos(cfg: TrainConfig, progress=True) -> list[tuple[str, int, data_dem
     paths = demo_paths(cfg.data)
     bar = tqdm(paths, desc="reading demonstrations", unit="demo", disable=not progress, leave=False)
     demos = [(c, i, folders.read_checked(p)) for c, i, p in bar]
+    physics = world_engine.physics_meta(scene.load_model())
     for (_, _, demo), (_, _, path) in zip(demos, paths):
         check_noise(cfg.data, path, demo)
+        check_physics(cfg.data, path, demo, physics)
     return demos
 
 

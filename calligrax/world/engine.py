@@ -42,6 +42,7 @@ as the expert's label of a state it did not command (`calligrax.task.feedback`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable
 from typing import Any
@@ -81,8 +82,8 @@ class RolloutConfig:
     """
 
     control_hz: float = 20.0
-    substeps: int = 25
-    ink_every: int = 5
+    substeps: int = 10
+    ink_every: int = 2
     chunk: int = 50
     record_images: bool = True
     ink: world_ink.InkConfig = world_ink.InkConfig()
@@ -145,6 +146,22 @@ class Rollout:
     seconds: float
     ik_seconds: float
     trace: Any = None
+
+
+def physics_meta(model: mujoco.MjModel, cfg: RolloutConfig = RolloutConfig()) -> str:
+    """What a recording's "physics" metadata holds: the scene's MuJoCo step and solver and the
+    substeps of a control step (a recording of other physics is stale)."""
+    return json.dumps(
+        {
+            "timestep": float(model.opt.timestep),
+            "integrator": mujoco.mjtIntegrator(model.opt.integrator).name,
+            "iterations": int(model.opt.iterations),
+            "ls_iterations": int(model.opt.ls_iterations),
+            "control_hz": cfg.control_hz,
+            "substeps": cfg.substeps,
+            "ink_every": cfg.ink_every,
+        }
+    )
 
 
 def brush_sample(data: mjx.Data, ids: scene.SceneIds) -> jax.Array:

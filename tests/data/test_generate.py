@@ -67,15 +67,19 @@ def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
     # label is the expert's correction from there.
     off = np.linalg.norm(demo.pose_Tx7[1:, :2] - label[1:, :2], axis=1)
     assert 0.001 < np.median(off) < 0.01
-    # (35 of the plan's 38 pressed steps: the drift pushes the pen ahead near the stroke's end.)
-    assert data_demo.expert_pen_down(demo).sum() >= plan.pen_down_T.sum() - 4
+    # (33 of the plan's 38 pressed steps: the drift pushes the pen ahead near the stroke's end.)
+    assert data_demo.expert_pen_down(demo).sum() >= plan.pen_down_T.sum() - 6
     # The execution starts from the seed's evaluation-spread initial joints, not from home.
     offset = small_engine.perturbations(seeds, 0.0, 1.0, ("initial_joints",)).qpos0_offset_7
     home = np.asarray(result.qpos_BxTx7[0, 0])  # the noise-free run above starts at home
     np.testing.assert_allclose(demo.qpos_Tx7[0] - home, np.asarray(offset[0]), atol=0.02)
     assert np.abs(demo.qpos_Tx7[0] - home).max() > 0.02
     # The same folder asked for plain demonstrations regenerates the file, not keeps it.
-    assert not generate._valid(path, feedback.NoiseConfig())
+    physics = world_engine.physics_meta(small_engine.model, small_engine.cfg)
+    assert generate._valid(path, noise, physics)
+    assert not generate._valid(path, feedback.NoiseConfig(), physics)
+    # ... and so does a scene of other physics.
+    assert not generate._valid(path, noise, physics.replace('"iterations": ', '"iterations": 1'))
 
 
 @pytest.mark.slow

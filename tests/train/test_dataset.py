@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tiny_train import CHARS, SIZE, T, fake_demo, tiny_config
+from tiny_train import CHARS, PHYSICS, SIZE, T, fake_demo, tiny_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.data import demo as data_demo
@@ -206,10 +206,29 @@ def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path, fi
     with pytest.raises(
         ConfigError,
         match=r"04e00_000.mcap: its labels come from the feedback "
-        r"expert .*regenerate the folder with python -m calligrax.demos --characters "
+        r"expert .*regenerate the folder with python -m calligrax.demos --force --characters "
         r".* --noise 2 --holds 0 --start 1 --out ",
     ):
         train_dataset.load_dataset(cfg, progress=False)
     assert not generate._valid(
-        data_demo.demo_path(tmp_path, CHARS[0], 0), train_dataset.dart_noise(cfg.data)
+        data_demo.demo_path(tmp_path, CHARS[0], 0), train_dataset.dart_noise(cfg.data), PHYSICS
     )
+
+
+def test_demonstrations_of_other_physics_are_refused_in_one_line(tmp_path):
+    """A recording made under another physics step (or before physics was recorded) is stale."""
+    cfg = tiny_config(tmp_path)
+    for c in CHARS:
+        for i in range(3):
+            demo = fake_demo(c, i)
+            extra = {k: v for k, v in demo.extra.items() if k != "physics" or (c, i) != ("人", 2)}
+            recordings.write_demo(
+                data_demo.demo_path(tmp_path, c, i), dataclasses.replace(demo, extra=extra)
+            )
+    with pytest.raises(
+        ConfigError,
+        match=r"04eba_002.mcap: recorded under the physics \(unrecorded, older\), not the scene's "
+        r'\{"timestep": 0.005.*regenerate the folder with python -m calligrax.demos --force '
+        r"--characters 一人 --per-character 3 --out ",
+    ):
+        train_dataset.load_dataset(cfg, progress=False)
