@@ -81,19 +81,24 @@ def score_character(
     cp = f"{ord(glyph.char):05x}"
     entry: dict[str, Any] = {"codepoint": cp, "strokes": glyph.num_strokes,
                              "episode_steps": n_steps, "expert_steps": reference.num_steps}  # fmt: skip
+    boxes_BxNxN = np.stack(
+        [
+            world_episodes.writing_box(canvas_BxHxW[b], cfg.box, paper_xy_Bx2[b], ink_cfg)
+            for b in range(len(CONDITIONS) * n)
+        ]
+    )
+    scores_B = world_episodes.score_episodes(
+        tip_BxTx3[:, :n_steps], boxes_BxNxN, glyph, reference, paper_z_B, cfg.box, cfg.score
+    )
     boxes = {}
     for ci, cond in enumerate(CONDITIONS):
         episodes = []
         for k, seed in enumerate(seeds):
             b = ci * n + k
-            box_img = world_episodes.writing_box(canvas_BxHxW[b], cfg.box, paper_xy_Bx2[b], ink_cfg)
-            boxes[b] = box_img
+            boxes[b] = boxes_BxNxN[b]
             rel = f"canvases/{cp}/{cond}/{seed}.png"
-            figures.save_png(out / rel, box_img)
-            scores = world_episodes.score_episode(
-                tip_BxTx3[b, :n_steps], box_img, glyph, reference, float(paper_z_B[b]), cfg.box,
-                cfg.score,
-            )  # fmt: skip
+            figures.save_png(out / rel, boxes_BxNxN[b])
+            scores = scores_B[b]
             episodes.append(
                 {
                     "seed": seed,

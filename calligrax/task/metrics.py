@@ -286,11 +286,64 @@ def _check_image(box_image_NxN: np.ndarray) -> np.ndarray:
     return image
 
 
+@dataclass(frozen=True)
+class GlyphReference:
+    """What a canvas is scored against, for one glyph, image size, box and config (built once
+    for all of a character's episodes: docs/decisions.md#one-rollout).
+
+    Attributes:
+      char: the character.
+      size_px: the writing-box image side N.
+      box_size_m: the box side, m.
+      cfg: the thresholds it was built with.
+      samples_Mx2: the strokes' centreline samples (column, row), continuous px.
+      bounds_S1: sample index where each stroke starts, and M.
+      to_reference_NxN: each pixel centre's distance to the nearest sample, mm.
+      reference_NxN: bool, the reference glyph drawn `cfg.reference_width_mm` wide.
+    """
+
+    char: str
+    size_px: int
+    box_size_m: float
+    cfg: ScoreConfig
+    samples_Mx2: np.ndarray
+    bounds_S1: np.ndarray
+    to_reference_NxN: np.ndarray
+    reference_NxN: np.ndarray
+
+
+def glyph_reference(
+    glyph: glyphs.Glyph, size_px: int, box_size_m: float = 0.1, cfg: ScoreConfig = ScoreConfig()
+) -> GlyphReference:
+    """The glyph-only part of `score_canvas` for N x N writing-box images."""
+    if not _is_number(box_size_m) or not box_size_m > 0:
+        raise ConfigError(
+            f"box_size_m must be a positive finite length in metres, got {box_size_m!r}"
+        )
+    if glyph.num_strokes == 0:
+        raise ConfigError(f"glyph {glyph.char!r} has no strokes to score against")
+    mm_per_px = 1000.0 * box_size_m / size_px
+    strokes = _centrelines_px(glyph, size_px)
+    samples = np.concatenate(strokes)
+    width_units = cfg.reference_width_mm / (1000.0 * box_size_m) * glyphs.KANJIVG_SIZE
+    return GlyphReference(
+        char=glyph.char,
+        size_px=size_px,
+        box_size_m=float(box_size_m),
+        cfg=cfg,
+        samples_Mx2=samples,
+        bounds_S1=np.cumsum([0] + [len(s) for s in strokes]),
+        to_reference_NxN=_distance_to_points(samples, size_px) * mm_per_px,
+        reference_NxN=glyphs.render_reference(glyph, size_px, width_units) < cfg.ink_threshold,
+    )
+
+
 def score_canvas(
     box_image_NxN: np.ndarray,
     glyph: glyphs.Glyph,
     box_size_m: float = 0.1,
     cfg: ScoreConfig = ScoreConfig(),
+    reference: GlyphReference | None = None,
 ) -> dict:
     """Scores the ink in the writing box against the KanjiVG reference.
 
@@ -300,6 +353,7 @@ def score_canvas(
         glyph: the character that should have been written.
         box_size_m: side of the writing box, metres (sets the mm per pixel).
         cfg: thresholds.
+        reference: `glyph_reference(glyph, N, box_size_m, cfg)`, when already built.
 
     Returns:
         A dict (definitions in the module docstring): `stroke_coverage` (list of S floats),
@@ -311,30 +365,32 @@ def score_canvas(
             glyph has no strokes.
     """
     image = _check_image(box_image_NxN)
-    if not _is_number(box_size_m) or not box_size_m > 0:
-        raise ConfigError(
-            f"box_size_m must be a positive finite length in metres, got {box_size_m!r}"
-        )
-    if glyph.num_strokes == 0:
-        raise ConfigError(f"glyph {glyph.char!r} has no strokes to score against")
     size_px = image.shape[0]
+    if reference is None:
+        reference = glyph_reference(glyph, size_px, box_size_m, cfg)
+    elif (reference.char, reference.size_px, reference.box_size_m, reference.cfg) != (
+        glyph.char, size_px, float(box_size_m), cfg,
+    ):  # fmt: skip
+        raise ConfigError(
+            f"the reference of {reference.char!r} ({reference.size_px} px, "
+            f"{reference.box_size_m} m, {reference.cfg}) does not fit {glyph.char!r} "
+            f"({size_px} px, {box_size_m} m, {cfg})"
+        )
     mm_per_px = 1000.0 * box_size_m / size_px
 
     ink = image < cfg.ink_threshold
     num_ink = int(ink.sum())
-    strokes = _centrelines_px(glyph, size_px)
-    samples = np.concatenate(strokes)
+    samples, bounds = reference.samples_Mx2, reference.bounds_S1
 
     if num_ink:
         to_ink = _sample_bilinear(_distance_to_mask(ink), samples) * mm_per_px
     else:
         to_ink = np.full(len(samples), np.inf)
-    bounds = np.cumsum([0] + [len(s) for s in strokes])
     covered = to_ink <= cfg.cover_radius_mm
     coverage = [float(covered[a:b].mean()) for a, b in zip(bounds[:-1], bounds[1:])]
     strokes_covered = sum(c >= cfg.stroke_coverage for c in coverage)
 
-    to_reference = _distance_to_points(samples, size_px) * mm_per_px
+    to_reference = reference.to_reference_NxN
     stray = float((to_reference[ink] > cfg.stray_radius_mm).mean()) if num_ink else 0.0
 
     if num_ink:
@@ -346,10 +402,8 @@ def score_canvas(
     else:
         chamfer = math.sqrt(2.0) * 1000.0 * box_size_m
 
-    width_units = cfg.reference_width_mm / (1000.0 * box_size_m) * glyphs.KANJIVG_SIZE
-    reference = glyphs.render_reference(glyph, size_px, width_units) < cfg.ink_threshold
-    union = int((reference | ink).sum())
-    iou = float((reference & ink).sum()) / union if union else 0.0
+    union = int((reference.reference_NxN | ink).sum())
+    iou = float((reference.reference_NxN & ink).sum()) / union if union else 0.0
 
     return {
         "stroke_coverage": coverage,

@@ -16,8 +16,10 @@ length only: `length_groups`); an episode that is done stops inking (`Engine.rol
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -37,6 +39,8 @@ CPU_BATCH = 128
 """The most episodes per rollout on the CPU where none is asked for."""
 ACCELERATOR_BATCH = 4096
 """The same on a GPU (docs/decisions.md#one-rollout)."""
+SCORING_THREADS = min(16, os.cpu_count() or 1)
+"""Threads that score episodes."""
 
 
 def on_cpu() -> bool:
@@ -93,6 +97,7 @@ def score_episode(
     paper_z: float,
     box: glyphs.WritingBox = glyphs.WritingBox(),
     score_cfg: metrics.ScoreConfig = metrics.ScoreConfig(),
+    glyph_reference: metrics.GlyphReference | None = None,
 ) -> dict:
     """The canvas and trajectory scores of one episode (`calligrax.eval.run`'s docstring).
 
@@ -105,12 +110,13 @@ def score_episode(
       paper_z: world height of this episode's paper surface, m.
       box: the writing box.
       score_cfg: score thresholds.
+      glyph_reference: `metrics.glyph_reference` of the glyph, when already built.
 
     Returns:
       `metrics.score_canvas`'s fields, `dtw_mm`, `first_departure_step`, `departed`,
       `finite` (the whole tip path is finite) and `pen_down_steps`.
     """
-    scores = metrics.score_canvas(box_image_NxN, glyph, box.size, score_cfg)
+    scores = metrics.score_canvas(box_image_NxN, glyph, box.size, score_cfg, glyph_reference)
     tip = np.asarray(tip_Tx3, np.float64)
     bad = np.nonzero(~np.isfinite(tip).all(axis=1))[0]
     n_ok = int(bad[0]) if len(bad) else len(tip)
@@ -139,6 +145,29 @@ def score_episode(
         pen_down_steps=int(down.sum()),
     )
     return scores
+
+
+def score_episodes(
+    tip_BxTx3: np.ndarray,
+    box_images_BxNxN: np.ndarray,
+    glyph: glyphs.Glyph,
+    reference: expert.Plan,
+    paper_z_B: np.ndarray,
+    box: glyphs.WritingBox = glyphs.WritingBox(),
+    score_cfg: metrics.ScoreConfig = metrics.ScoreConfig(),
+) -> list[dict]:
+    """`score_episode` of B episodes of one character: the glyph's reference built once, the
+    episodes scored on a thread each of the host's cores (OpenCV and NumPy release the GIL)."""
+    glyph_ref = metrics.glyph_reference(glyph, box_images_BxNxN.shape[-1], box.size, score_cfg)
+
+    def one(b: int) -> dict:
+        return score_episode(
+            tip_BxTx3[b], box_images_BxNxN[b], glyph, reference, float(paper_z_B[b]), box,
+            score_cfg, glyph_ref,
+        )  # fmt: skip
+
+    with concurrent.futures.ThreadPoolExecutor(SCORING_THREADS) as pool:
+        return list(pool.map(one, range(len(box_images_BxNxN))))
 
 
 # --------------------------------------------------------------------------------------------

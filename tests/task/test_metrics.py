@@ -169,6 +169,22 @@ def test_stray_ink_raises_stray_fraction_and_breaks_completion():
     assert score["completion"] is True
 
 
+def test_a_prebuilt_glyph_reference_scores_as_a_fresh_one():
+    glyph = glyphs.load_glyph("永")
+    shifted = _shift(_reference(glyph), 1.0, -0.5)
+    ref = metrics.glyph_reference(glyph, N, BOX)
+    for image in (_reference(glyph), shifted, np.full((N, N), 255, np.uint8)):
+        assert metrics.score_canvas(image, glyph, BOX, reference=ref) == metrics.score_canvas(
+            image, glyph, BOX
+        )
+    with pytest.raises(ConfigError, match="the reference of '永' .* does not fit '一'"):
+        metrics.score_canvas(shifted, glyphs.load_glyph("一"), BOX, reference=ref)
+    with pytest.raises(ConfigError, match="does not fit"):
+        metrics.score_canvas(shifted[:100, :100], glyph, BOX, reference=ref)
+    with pytest.raises(ConfigError, match="does not fit"):
+        metrics.score_canvas(shifted, glyph, BOX, metrics.ScoreConfig(stray_radius_mm=2.0), ref)
+
+
 def test_skeleton_of_a_bar_is_one_pixel_wide():
     bar = np.zeros((30, 60), dtype=bool)
     bar[10:19, 5:55] = True

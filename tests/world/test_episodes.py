@@ -68,6 +68,26 @@ def test_score_episode_against_the_expert_itself():
     assert np.isnan(s["dtw_mm"]) and not s["completion"] and s["pen_down_steps"] == 0
 
 
+def test_many_episodes_score_as_each_alone():
+    """`score_episodes` (the glyph's reference built once, threads) equals a loop of
+    `score_episode`."""
+    glyph = glyphs.load_glyph("人")
+    plan = episodes.reference_plan(scene.load_model(), glyph, BOX)
+    width = EvalConfig().score.reference_width_mm / 100.0 * glyphs.KANJIVG_SIZE
+    perfect = glyphs.render_reference(glyph, 200, width)
+    rng = np.random.default_rng(0)
+    boxes_BxNxN = np.stack([perfect, np.roll(perfect, 9, axis=1), perfect[::-1], 255 + 0 * perfect])
+    tip_BxTx3 = plan.pose_Tx7[None, :, :3] + rng.normal(0, 0.002, (4, plan.num_steps, 3))
+    paper_z_B = float(scene.PAPER_CENTER[2]) + np.array([0.0, 0.001, -0.001, 0.0])
+    alone = [
+        episodes.score_episode(tip_BxTx3[b], boxes_BxNxN[b], glyph, plan, paper_z_B[b])
+        for b in range(4)
+    ]
+    together = episodes.score_episodes(tip_BxTx3, boxes_BxNxN, glyph, plan, paper_z_B)
+    assert together == alone
+    assert [s["completion"] for s in together] == [True, False, False, False]
+
+
 def test_groups_sort_by_length_and_pad_to_one_shape():
     def groups(*args, **kw):
         return [g.tolist() for g in episodes.length_groups(*args, **kw)]
