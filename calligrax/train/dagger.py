@@ -247,6 +247,7 @@ def rollout_round(
     result = episodes.rollout(engine, planner, state, pert, steps_B, progress=progress).rollout
     paths = []
     done = dict.fromkeys(chars, 0)
+    glyph_refs: dict[str, metrics.GlyphReference] = {}
     bar = tqdm(total=len(seeds), desc=f"dagger round {round_}: recording", unit="episode",
                disable=not progress)  # fmt: skip
     for b, (c, j) in enumerate(zip(char_B, episode_B, strict=True)):
@@ -256,7 +257,12 @@ def rollout_round(
         demo = _recording(result, b, int(steps_B[b]), char, int(seeds[b]), plans[c], dcfg,
                           round_, box, canvas, engine, t0)  # fmt: skip
         recordings.write_demo(path, demo)
-        done[char] += metrics.score_canvas(canvas, glyphs.load_glyph(char), box.size)["completion"]
+        glyph = glyphs.load_glyph(char)
+        if char not in glyph_refs:
+            glyph_refs[char] = metrics.glyph_reference(glyph, canvas.shape[0], box.size)
+        done[char] += metrics.score_canvas(canvas, glyph, box.size, reference=glyph_refs[char])[
+            "completion"
+        ]
         paths.append(path)
         bar.update(1)
     bar.close()
@@ -297,6 +303,7 @@ def _recording(result, j, T, char, seed, plan, dcfg, round_, box, canvas, engine
         extra={
             "box_center_xy": json.dumps(list(box.center_xy)),
             "box_size_m": repr(box.size),
+            "physics": world_engine.physics_meta(engine.model, engine.cfg),
             "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
             "expert_pen_down_T": data_demo.flags_text(down),
             "clock_pen_down_T": data_demo.flags_text(clock),
