@@ -242,9 +242,14 @@ def _zhang_suen_lut(first: bool) -> np.ndarray:
 
 
 _ZS_LUTS = (_zhang_suen_lut(True), _zhang_suen_lut(False))
+_ZS_LUTS_U8 = tuple(lut.astype(np.uint8) for lut in _ZS_LUTS)
 
 # (row offset, column offset) of P2 ... P9.
 _ZS_NEIGHBOURS = ((-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1))
+# filter2D's correlation with it gives each pixel's 8-neighbour code (bit k: neighbour k).
+_ZS_CODE_KERNEL = np.zeros((3, 3), np.float32)
+for _bit, (_dr, _dc) in enumerate(_ZS_NEIGHBOURS):
+    _ZS_CODE_KERNEL[1 + _dr, 1 + _dc] = 1 << _bit
 
 
 def skeletonize(mask_HxW: np.ndarray) -> np.ndarray:
@@ -256,21 +261,19 @@ def skeletonize(mask_HxW: np.ndarray) -> np.ndarray:
     Returns:
         (H, W) bool skeleton, a subset of the mask. Blobs of 2x2 pixels or less vanish.
     """
-    image = np.asarray(mask_HxW, dtype=bool).copy()
-    height, width = image.shape
+    # OpenCV throughout (the neighbour code by filter2D, the rule by LUT): 4x NumPy's shifts,
+    # and it releases the GIL for the scoring threads.
+    image = np.ascontiguousarray(mask_HxW, dtype=bool).astype(np.uint8)
     while True:
         changed = False
-        for lut in _ZS_LUTS:
-            padded = np.pad(image, 1).astype(np.uint8)
-            code = np.zeros((height, width), dtype=np.uint8)
-            for bit, (dr, dc) in enumerate(_ZS_NEIGHBOURS):
-                code |= padded[1 + dr : 1 + dr + height, 1 + dc : 1 + dc + width] << bit
-            delete = image & lut[code]
-            if delete.any():
-                image[delete] = False
+        for lut in _ZS_LUTS_U8:
+            code = cv2.filter2D(image, cv2.CV_8U, _ZS_CODE_KERNEL, borderType=cv2.BORDER_CONSTANT)
+            delete = cv2.bitwise_and(cv2.LUT(code, lut), image)
+            if cv2.countNonZero(delete):
+                image = cv2.subtract(image, delete)
                 changed = True
         if not changed:
-            return image
+            return image.astype(bool)
 
 
 def _check_image(box_image_NxN: np.ndarray) -> np.ndarray:

@@ -185,6 +185,37 @@ def test_a_prebuilt_glyph_reference_scores_as_a_fresh_one():
         metrics.score_canvas(shifted, glyph, BOX, metrics.ScoreConfig(stray_radius_mm=2.0), ref)
 
 
+def _skeletonize_reference(mask_HxW: np.ndarray) -> np.ndarray:
+    """Zhang & Suen by NumPy shifts, sub-iteration by sub-iteration, as the paper writes it."""
+    image = mask_HxW.copy()
+    height, width = image.shape
+    while True:
+        changed = False
+        for lut in metrics._ZS_LUTS:
+            padded = np.pad(image, 1).astype(np.uint8)
+            code = np.zeros((height, width), dtype=np.uint8)
+            for bit, (dr, dc) in enumerate(metrics._ZS_NEIGHBOURS):
+                code |= padded[1 + dr : 1 + dr + height, 1 + dc : 1 + dc + width] << bit
+            delete = image & lut[code]
+            if delete.any():
+                image[delete] = False
+                changed = True
+        if not changed:
+            return image
+
+
+def test_skeleton_matches_the_shift_by_shift_reference():
+    rng = np.random.default_rng(0)
+    glyph = glyphs.load_glyph("書")
+    masks = [glyphs.render_reference(glyph, N, w) < 128 for w in (3, 5, 8)]
+    masks += [rng.random((N, N)) < p for p in (0.1, 0.5, 0.9)]
+    edges = np.zeros((N, N), bool)
+    edges[:5], edges[:, -5:] = True, True  # ink on the border
+    masks += [edges, rng.random((37, 61)) < 0.5]  # not square
+    for mask in masks:
+        np.testing.assert_array_equal(metrics.skeletonize(mask), _skeletonize_reference(mask))
+
+
 def test_skeleton_of_a_bar_is_one_pixel_wide():
     bar = np.zeros((30, 60), dtype=bool)
     bar[10:19, 5:55] = True
