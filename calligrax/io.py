@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import glob
 import json
 import os
 import shutil
@@ -15,8 +16,9 @@ from typing import Any
 import calligrax
 from calligrax.errors import ConfigError
 
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+UMASK = os.umask(0)
+os.umask(UMASK)
+"""The process's umask (files made private by mkstemp get the user's usual mode back)."""
 
 
 def write_atomic(path: str | os.PathLike, write, fsync: bool = False) -> Path:
@@ -34,7 +36,7 @@ def write_atomic(path: str | os.PathLike, write, fsync: bool = False) -> Path:
             if fsync:
                 f.flush()
                 os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private
+        os.chmod(tmp, 0o666 & ~UMASK)  # mkstemp makes it private
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
@@ -118,25 +120,34 @@ def claim_dir(
 ) -> FolderLock:
     """Makes `path` this process's `kind` output folder and returns its held `FolderLock`.
 
-    `check_output_dir` first; then the folder is created and locked, and only under the lock
-    is it emptied (with `overwrite`) and marked. Release the lock (`with` or `release`) when
-    the writing is done.
+    `check_output_dir` first; then the folder is created and locked, and marked. With
+    `overwrite`, a folder that holds something is first locked, then moved aside whole to the
+    hidden sibling `.<name>.old-<pid>` (`FolderLock.replaced`): `FolderLock.discard_replaced`
+    deletes it once the new output is worth keeping, and `release` before that puts it back
+    as it was. Release the lock (`with` or `release`) when the writing is done.
 
     Raises:
       ConfigError: as `check_output_dir`, another process holds the folder, or it cannot be
         written.
     """
     path = check_output_dir(path, label, kind, hint, overwrite)
+    _note_replaced(path, label)
+    aside = None
+    if overwrite and _has_content(path):
+        aside = _move_aside(path, label, kind, hint)
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
+        _put_back(aside, path, label)
         raise ConfigError(f"{label} {path} cannot be created: {err.strerror or err}") from None
-    lock = FolderLock(path, label).acquire()
     try:
-        check_output_dir(path, label, kind, hint, overwrite)  # again, now that it is ours
-        for child in path.iterdir():
-            if child.name != LOCK:
-                shutil.rmtree(child) if child.is_dir() else child.unlink()
+        lock = FolderLock(path, label).acquire()
+    except BaseException:
+        _put_back(aside, path, label)
+        raise
+    lock.replaced = aside
+    try:
+        check_output_dir(path, label, kind, hint)  # again, now that it is ours: still empty
         marker = {"kind": kind, "calligrax_version": calligrax.__version__}
         write_text_atomic(path / MARKER, json.dumps(marker) + "\n")
     except OSError as err:
@@ -146,6 +157,61 @@ def claim_dir(
         lock.release()
         raise
     return lock
+
+
+_ASIDE = ".{name}.old-{pid}"
+"""The sibling a replaced output folder waits in until its replacement is worth keeping."""
+
+
+def _move_aside(path: Path, label: str, kind: str, hint: str) -> Path:
+    """Locks the folder `path` (no other writer), checks it again and renames it to a free
+    `_ASIDE` sibling, without the lock; returns that sibling."""
+    old = FolderLock(path, label).acquire()
+    try:
+        check_output_dir(path, label, kind, hint, overwrite=True)
+        aside = path.parent / _ASIDE.format(name=path.name, pid=os.getpid())
+        n = 1
+        while aside.exists():
+            aside = path.parent / (_ASIDE.format(name=path.name, pid=os.getpid()) + f".{n}")
+            n += 1
+        os.rename(path, aside)
+    except OSError as err:
+        old.release()
+        raise ConfigError(f"{label} {path} cannot be moved aside: {err.strerror or err}") from None
+    except BaseException:
+        old.release()
+        raise
+    (aside / LOCK).unlink(missing_ok=True)  # our own lock, moved with the folder
+    old.held = False
+    return aside
+
+
+def _put_back(aside: Path | None, path: Path, label: str) -> None:
+    """Renames the folder moved aside back to `path` (which must be gone or empty)."""
+    if aside is None:
+        return
+    try:
+        if path.exists():
+            path.rmdir()
+        os.rename(aside, path)
+    except OSError as err:
+        print(
+            f"{label} {path}: could not put the replaced folder back ({err.strerror or err}); "
+            f"it is kept in {aside}",
+            file=sys.stderr,
+        )
+
+
+def _note_replaced(path: Path, label: str) -> None:
+    """Says where a folder moved aside by a process that is gone (killed) still waits."""
+    for aside in path.parent.glob(_ASIDE.format(name=glob.escape(path.name), pid="*")):
+        pid = aside.name.rsplit("-", 1)[-1].split(".")[0]
+        if aside.is_dir() and pid.isdigit() and not _alive(int(pid)):
+            print(
+                f"{label} {path}: {aside} holds the folder that process {pid} replaced "
+                "before it was stopped: move it back, or delete it",
+                file=sys.stderr,
+            )
 
 
 def _alive(pid: int) -> bool:
@@ -169,6 +235,8 @@ class FolderLock:
         self.file = Path(path) / LOCK
         self.label = label
         self.held = False
+        self.replaced: Path | None = None
+        """The folder `claim_dir --overwrite` moved aside, until discarded or put back."""
 
     def __enter__(self) -> FolderLock:
         return self.acquire()
@@ -184,7 +252,16 @@ class FolderLock:
                 fd = os.open(self.file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 holder = self._holder()
-                if holder.get("host") == me["host"] and not _alive(int(holder.get("pid", -1))):
+                if not self.file.exists():  # its holder released it meanwhile
+                    continue
+                pid = holder.get("pid")
+                if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+                    raise ConfigError(
+                        f"{self.label} {self.file.parent}: its lock {self.file} names no process "
+                        f"(pid {pid!r}; the file is damaged, or was cut while being written): if "
+                        "no calligrax process writes this folder, delete the lock and try again"
+                    ) from None
+                if holder.get("host") == me["host"] and not _alive(pid):
                     print(
                         f"{self.label} {self.file.parent}: removing the stale lock of process "
                         f"{holder.get('pid')} (started {holder.get('since')}, no longer running)",
@@ -214,8 +291,28 @@ class FolderLock:
         except (OSError, ValueError):
             return {}
 
+    def discard_replaced(self) -> None:
+        """Deletes the folder moved aside (`replaced`): its replacement is worth keeping."""
+        if self.replaced is not None:
+            shutil.rmtree(self.replaced)
+            self.replaced = None
+
     def release(self) -> None:
-        """Gives the lock back (idempotent)."""
+        """Gives the lock back (idempotent); a folder still moved aside (`replaced`) is put
+        back in place of what was written since, as it was."""
+        if self.replaced is not None:
+            folder = self.file.parent
+            for child in folder.iterdir() if folder.is_dir() else ():
+                if child.name == LOCK:
+                    continue
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child)
+                else:
+                    child.unlink()
+            self.file.unlink(missing_ok=True)
+            self.held = False
+            _put_back(self.replaced, folder, self.label)
+            self.replaced = None
         if self.held:
             self.file.unlink(missing_ok=True)
             self.held = False

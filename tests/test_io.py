@@ -38,8 +38,30 @@ def test_overwrite_replaces_only_a_marked_folder_of_the_same_kind(tmp_path):
     lock = io.claim_dir(run, "run folder", "run", "hint", overwrite=True)
     assert sorted(p.name for p in run.iterdir()) == sorted([io.LOCK, io.MARKER])
     assert json.loads((run / io.MARKER).read_text())["kind"] == "run"
+    assert lock.replaced == tmp_path / f".run.old-{os.getpid()}"
+    (run / "new.txt").write_text("new")
+    lock.release()  # before anything was worth keeping: the old folder comes back
+    assert sorted(p.name for p in run.iterdir()) == sorted([io.MARKER, "config.json"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "victim"]
+    lock = io.claim_dir(run, "run folder", "run", "hint", overwrite=True)
+    lock.discard_replaced()
     lock.release()
-    assert not (run / io.LOCK).exists()
+    assert sorted(p.name for p in run.iterdir()) == [io.MARKER]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "victim"]
+
+
+def test_a_folder_left_aside_by_a_killed_process_is_reported(tmp_path, capsys):
+    run = tmp_path / "run"
+    io.claim_dir(run, "run folder", "run", "hint").release()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    aside = tmp_path / f".run.old-{int(dead.stdout)}"
+    aside.mkdir()
+    io.claim_dir(run, "run folder", "run", "hint", overwrite=True).release()
+    assert f"{aside} holds the folder that process {int(dead.stdout)} replaced" in (
+        capsys.readouterr().err
+    )
+    assert aside.is_dir()  # never deleted by calligrax
 
 
 def test_the_working_directory_is_never_replaced(tmp_path, monkeypatch):
@@ -76,6 +98,14 @@ def test_one_writer_at_a_time_and_stale_locks_are_taken_over(tmp_path, capsys):
     with io.FolderLock(folder, "run folder"):
         assert json.loads((folder / io.LOCK).read_text())["pid"] == os.getpid()
     assert f"removing the stale lock of process {holder['pid']}" in capsys.readouterr().err
+    # A lock that names no process is refused in one line, never taken over.
+    for pid in ('"abc"', "null", "-3", "true"):
+        (folder / io.LOCK).write_text(f'{{"pid": {pid}, "host": "h", "since": "then"}}')
+        with pytest.raises(ConfigError, match=r"names no process \(pid .*delete the lock"):
+            io.FolderLock(folder, "run folder").acquire()
+    (folder / io.LOCK).write_text("")  # cut between its creation and its write
+    with pytest.raises(ConfigError, match=r"names no process \(pid None"):
+        io.FolderLock(folder, "run folder").acquire()
     # A live holder on another host is never taken over.
     (folder / io.LOCK).write_text(json.dumps({**holder, "host": "elsewhere"}))
     with pytest.raises(ConfigError, match="on elsewhere since then"):
@@ -108,4 +138,4 @@ def test_unwritable_places_are_refused(tmp_path):
 
 def test_atomic_files_follow_the_umask(tmp_path):
     path = io.write_text_atomic(tmp_path / "a.json", "{}")
-    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~io._UMASK
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~io.UMASK

@@ -88,6 +88,11 @@ def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
     return Path(run_dir) / f"ckpt_{int(step):08d}"
 
 
+def step_of(path: str | os.PathLike) -> int:
+    """The step a `ckpt_<step>` directory's name says."""
+    return int(_CKPT_RE.match(Path(path).name).group(1))
+
+
 def list_checkpoints(run_dir: str | os.PathLike) -> list[Path]:
     """The complete checkpoints of a run folder (those with a meta.json), oldest first."""
     run_dir = Path(run_dir)
@@ -255,6 +260,43 @@ def remove_partial(run_dir: str | os.PathLike) -> None:
             shutil.rmtree(path, ignore_errors=True)
 
 
+_META_FIELDS = ("format", "step", "config", "normalization", "key_impl", "arrays_sha256", "leaves")
+
+
+def _count(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+def _log_window(x: Any) -> bool:
+    return (
+        isinstance(x, dict)
+        and isinstance(x.get("sums"), dict)
+        and all(isinstance(v, int | float) and not isinstance(v, bool) for v in x["sums"].values())
+        and _count(x.get("count"))
+        and ("records" not in x or _count(x["records"]))
+    )
+
+
+_META_CHECKS = (
+    ("step", _count, "an integer >= 0"),
+    ("config", lambda x: isinstance(x, dict), "a JSON object"),
+    ("normalization", lambda x: isinstance(x, dict), "a JSON object"),
+    ("key_impl", lambda x: isinstance(x, str), "a string"),
+    ("arrays_sha256", lambda x: isinstance(x, str) and re.fullmatch("[0-9a-f]{64}", x) is not None,
+     "64 hex digits"),
+    ("leaves", lambda x: isinstance(x, dict), "a JSON object"),
+    ("log_window", _log_window, '{"sums": {term: number}, "count": int >= 0, "records": int >= 0}'),
+    ("calligrax_version", lambda x: isinstance(x, str), "a string"),
+    ("meta_sha256", lambda x: isinstance(x, str), "a string"),
+)  # fmt: skip
+"""meta.json's fields as read back: (name, valid(value), what is valid)."""
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
 def read_meta(path: str | os.PathLike) -> dict:
     """The meta.json of a checkpoint (or of the newest one of a run folder)."""
     path = resolve(path)
@@ -262,19 +304,11 @@ def read_meta(path: str | os.PathLike) -> dict:
         meta = json.loads((path / META_FILE).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{path / META_FILE} is unreadable or not JSON: {err}") from None
-    missing = [
-        k
-        for k in (
-            "format",
-            "step",
-            "config",
-            "normalization",
-            "key_impl",
-            "arrays_sha256",
-            "leaves",
+    if not isinstance(meta, dict):
+        raise CheckpointError(
+            f"{path / META_FILE} holds no JSON object: not a calligrax checkpoint"
         )
-        if k not in meta
-    ]
+    missing = [k for k in _META_FIELDS if k not in meta]
     if missing:
         raise CheckpointError(
             f"{path / META_FILE} lacks {', '.join(missing)}: not a calligrax checkpoint"
@@ -283,6 +317,12 @@ def read_meta(path: str | os.PathLike) -> dict:
         raise CheckpointError(
             f"{path / META_FILE} has format {meta['format']!r}; this calligrax reads format {FORMAT}"
         )
+    for name, valid, expected in _META_CHECKS:
+        if name in meta and not valid(meta[name]):
+            raise CheckpointError(
+                f"{path / META_FILE}: {name} is {_short(meta[name])}, expected {expected}: the "
+                "file was changed or damaged; load an older ckpt_*"
+            )
     # Checkpoints written before the metadata had a checksum have none to check.
     if "meta_sha256" in meta and meta["meta_sha256"] != _meta_sha256(meta):
         raise CheckpointError(

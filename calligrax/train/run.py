@@ -75,30 +75,90 @@ def _hint(run_dir: Path) -> str:
     return f"pass --overwrite to replace it, or --resume {run_dir} to continue it"
 
 
+REPORT = "report.json"
+"""The run's offline report, written once its last step is done."""
+
+
+def _metrics_error(path: Path, n: int, what: str) -> ConfigError:
+    return ConfigError(
+        f"{path} line {n} {what}: the run folder is damaged; restore the file, or continue in "
+        "a new folder with --resume <its ckpt_*> --out NEW"
+    )
+
+
 def read_metrics(path: Path, max_step: int | None = None) -> list[dict]:
     """The records of a run's metrics.jsonl up to `max_step`; a torn last line (a run killed
-    while writing it) is dropped with a note, any other bad line refused by name."""
+    while writing it) is dropped with a note, any other bad line refused by name and line:
+    not UTF-8, not JSON, or without an integer `step` >= 0 and a `split` of train or val."""
     if not path.is_file():
         return []
-    lines = path.read_text().splitlines()
+    try:
+        lines = path.read_bytes().splitlines()
+    except OSError as err:
+        raise ConfigError(f"{path} cannot be read: {err.strerror or err}") from None
     records = []
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
+    for n, raw in enumerate(lines, 1):
+        if not raw.strip():
             continue
         try:
-            record = json.loads(line)
-            step = record["step"]
-        except (ValueError, KeyError, TypeError):
+            record = json.loads(raw.decode("utf-8"))
+            valid = isinstance(record, dict) and "step" in record
+        except UnicodeDecodeError:
+            raise _metrics_error(path, n, "is not UTF-8 text") from None
+        except ValueError:
+            valid = False
+        if not valid:
             if n == len(lines):
                 print(f"{path}: dropping its torn last line {n}", file=sys.stderr)
                 continue
-            raise ConfigError(
-                f"{path} line {n} is not a metrics record: the run folder is damaged; "
-                "train into a new --out"
-            ) from None
+            raise _metrics_error(path, n, "is not a metrics record") from None
+        step = record["step"]
+        if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+            raise _metrics_error(path, n, f"has step {step!r}: expected an integer >= 0")
+        if record.get("split") not in ("train", "val"):
+            raise _metrics_error(
+                path, n, f"has split {record.get('split')!r}: expected train or val"
+            )
         if max_step is None or step <= max_step:
             records.append(record)
     return records
+
+
+def _check_records(records: list[dict], path: Path, ckpt: checkpoint.Checkpoint) -> None:
+    """Refuses metrics.jsonl when it lacks records the checkpoint says were written before it
+    (an emptied or cut file), or holds more (records from elsewhere)."""
+    expected = ckpt.log_window.get("records")
+    if expected is not None and len(records) != expected:
+        raise ConfigError(
+            f"{path} holds {len(records)} records up to step {ckpt.step}, but {expected} were "
+            f"written before {ckpt.path.name}: the file was emptied, cut or mixed; restore it, "
+            f"or continue in a new folder with --resume {ckpt.path} --out NEW"
+        )
+
+
+def _report_step(run_dir: Path) -> int | None:
+    """The step of a run folder's report.json (None: none, or unreadable)."""
+    try:
+        step = json.loads((run_dir / REPORT).read_text()).get("step")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return step if isinstance(step, int) and not isinstance(step, bool) else None
+
+
+def _check_newest(ckpt: checkpoint.Checkpoint, run_dir: Path) -> None:
+    """Refuses to continue a run folder from a checkpoint older than what the folder holds:
+    its metrics and report past that step would be cut, newer checkpoints left behind."""
+    newer = [p.name for p in checkpoint.list_checkpoints(run_dir)
+             if checkpoint.step_of(p) > ckpt.step]  # fmt: skip
+    report = _report_step(run_dir)
+    if report is not None and report > ckpt.step:
+        newer.append(f"{REPORT} (step {report})")
+    if newer:
+        raise ConfigError(
+            f"{run_dir} holds {', '.join(newer)}, newer than {ckpt.path.name}: continuing from "
+            f"it would cut them; pass --resume {run_dir} for the newest, or --resume "
+            f"{ckpt.path} --out NEW to continue from it in a new folder"
+        )
 
 
 @dataclass(frozen=True)
@@ -129,7 +189,8 @@ def train_or_resume(cfg: TrainConfig, run_dir: str | Path, progress: bool = True
     run_dir = Path(run_dir)
     try:
         chosen = not cfg.dagger.rounds or (run_dir / checkpoint.BEST_FILE).is_file()
-        if checkpoint.load_checkpoint(run_dir).step >= cfg.steps and chosen:
+        done = chosen and (run_dir / REPORT).is_file()
+        if checkpoint.load_checkpoint(run_dir).step >= cfg.steps and done:
             return False
         resume = run_dir
     except CalligraxError:
@@ -177,7 +238,7 @@ def train_all(
         if limit <= starts[r - 1]:
             break
         ckpt = checkpoint.load_checkpoint(run_dir)
-        if ckpt.step >= end:
+        if ckpt.step >= end and (end < cfg.steps or (run_dir / REPORT).is_file()):
             continue
         folder = dagger.round_dir(run_dir, r)
         if not (folder / dagger.COMPLETE).is_file():
@@ -216,7 +277,7 @@ def _choose(cfg, run_dir: Path, result: RunResult | None, engine, progress: bool
         print(f"dagger: the run's policy is {best['checkpoint']} (rollouts completed {scores})")
     if result is not None:
         return result
-    report = run_dir / "report.json"
+    report = run_dir / REPORT
     state = TrainState(ckpt.params, ckpt.opt_state, jnp.asarray(ckpt.step, jnp.int32))
     return RunResult(
         run_dir, state, ckpt.step, json.loads(report.read_text()) if report.is_file() else None,
@@ -240,7 +301,9 @@ def run(
       run_dir: the folder; default `runs/<name>-<timestamp>` (a resume: the resumed folder).
       resume: a run folder or checkpoint to continue from (its model must equal cfg.model).
       overwrite: replace an existing calligrax run folder `run_dir` instead of refusing it
-        (after every input was checked; never a folder that is not a run's).
+        (after every input was checked; never a folder that is not a run's). The old run is
+        moved aside and deleted only once the new one has written its first checkpoint;
+        a failure or an interrupt before that puts it back as it was.
       stop_at: stop (with a checkpoint, without the report) after this many updates, as an
         interrupted run would; `cfg.steps` still sets the schedule.
       progress: show progress bars.
@@ -253,13 +316,18 @@ def run(
     ckpt = None
     if resume is not None:
         ckpt = checkpoint.load_checkpoint(resume, expect_config=cfg)
-        if ckpt.step >= cfg.steps:
+        run_dir = Path(run_dir) if run_dir is not None else ckpt.path.parent
+        fresh = run_dir.resolve() != ckpt.path.parent.resolve()
+        # A run whose steps are done but whose report is missing (stopped between its last
+        # checkpoint and its report) resumes to write the report.
+        unreported = not fresh and ckpt.step == cfg.steps and not (run_dir / REPORT).is_file()
+        if ckpt.step >= cfg.steps and not unreported:
             raise ConfigError(
                 f"{ckpt.path} is at step {ckpt.step} >= steps={cfg.steps}: pass --steps N with "
                 f"N > {ckpt.step} to train further"
             )
-        run_dir = Path(run_dir) if run_dir is not None else ckpt.path.parent
-        fresh = run_dir.resolve() != ckpt.path.parent.resolve()
+        if not fresh:
+            _check_newest(ckpt, run_dir)
     else:
         run_dir = Path(run_dir) if run_dir else _default_run_dir(cfg)
         fresh = True
@@ -268,6 +336,8 @@ def run(
     if fresh and main:  # every input is checked before the folder is touched
         io.check_output_dir(run_dir, "run folder", "run", _hint(run_dir), overwrite)
     records = [] if fresh else read_metrics(metrics_path, max_step=ckpt.step)  # up to it
+    if not fresh:
+        _check_records(records, metrics_path, ckpt)
     if dataset is None:
         dataset = load_dataset(cfg, ckpt.norm if ckpt else None, progress)
     if not main:
@@ -277,10 +347,15 @@ def run(
     else:
         lock = io.FolderLock(run_dir, "run folder").acquire()
     started = []  # set once the first step has run
+    # A run replaced by --overwrite waits aside until the new one has a checkpoint; released
+    # before that (a failure, Ctrl-C), the lock puts it back as it was.
+    saved = lock.discard_replaced if lock is not None else lambda: None
     try:
-        return _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started)
+        return _train(
+            cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started, saved
+        )
     except BaseException:
-        if fresh and main and not started:
+        if fresh and main and not started and lock.replaced is None:
             shutil.rmtree(run_dir, ignore_errors=True)  # a run that never started leaves nothing
         raise
     finally:
@@ -288,8 +363,8 @@ def run(
             lock.release()
 
 
-def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started):
-    """The body of `run`, inside the run folder's lock."""
+def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started, saved):
+    """The body of `run`, inside the run folder's lock; `saved()` after each checkpoint."""
     k_init, k_train, _ = jax.random.split(jax.random.key(cfg.seed), 3)
     main = devices.is_main()  # process 0 writes the run folder
     if main:
@@ -382,11 +457,12 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
                 params, opt_state = devices.to_host((state.params, state.opt_state))
                 checkpoint.save_checkpoint(
                     run_dir, step, params, opt_state, key, cfg, dataset.norm,
-                    log_window={"sums": sums, "count": count},
+                    log_window={"sums": sums, "count": count, "records": len(records)},
                 )  # fmt: skip
                 checkpoint.prune_checkpoints(
                     run_dir, cfg.keep_checkpoints, protect=dagger.round_starts(cfg)
                 )
+                saved()
     if pending is not None:
         handle(*pending)
     bar.close()
@@ -415,7 +491,7 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             "offline": offline_report(evaluator, state.params, dataset),
         }
         if main:
-            io.write_json(run_dir / "report.json", report, allow_nan=True)
+            io.write_json(run_dir / REPORT, report, allow_nan=True)
             io.write_text_atomic(run_dir / "REPORT.md", report_markdown(report, cfg))
     traces = train_step.trace_count - traces_before
     return RunResult(run_dir, state, end, report, steps_per_s, traces)

@@ -16,6 +16,7 @@ cv2's Hershey fonts have only ASCII glyphs, so captions name characters by codep
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -267,10 +268,16 @@ class Mp4Writer:
         if not fps > 0 or min(self.size_wh) < 1:
             raise ConfigError(f"Mp4Writer: fps={fps} and size {self.size_wh} must be positive")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.stem}.tmp.mp4")
+        # A name of its own: two writers of one video never share their temporary file.
+        fd, tmp = tempfile.mkstemp(
+            dir=self.path.parent, prefix=f".{self.path.stem}.", suffix=".tmp.mp4"
+        )
+        os.close(fd)
+        self._tmp = Path(tmp)
         fourcc = cv2.VideoWriter_fourcc(*"mp4v")
         self._writer = cv2.VideoWriter(str(self._tmp), fourcc, float(fps), self.size_wh)
         if not self._writer.isOpened():
+            self._tmp.unlink(missing_ok=True)
             raise ConfigError(f"cannot open an 'mp4v' video writer for {self.path}")
         self.frames = 0
 
@@ -289,6 +296,7 @@ class Mp4Writer:
         """Finishes the file (renamed to `path` when `keep`, else deleted)."""
         self._writer.release()
         if keep:
+            os.chmod(self._tmp, 0o666 & ~io.UMASK)  # mkstemp makes it private
             self._tmp.replace(self.path)
         else:
             self._tmp.unlink(missing_ok=True)

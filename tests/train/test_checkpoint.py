@@ -190,6 +190,32 @@ def test_a_changed_digit_of_the_metadata_is_refused(saved):
     )
 
 
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("step", "20", r"step is '20', expected an integer >= 0"),
+        ("step", None, r"step is None, expected an integer >= 0"),
+        ("arrays_sha256", 7, r"arrays_sha256 is 7, expected 64 hex digits"),
+        ("config", [], r"config is \[\], expected a JSON object"),
+        ("key_impl", None, r"key_impl is None, expected a string"),
+        ("log_window", {"sums": {}, "count": "x"}, r"log_window is .*, expected"),
+        ("log_window", 3, r"log_window is 3, expected"),
+        ("normalization", "0.5", r"normalization is '0.5', expected a JSON object"),
+    ],
+)
+def test_a_malformed_metadata_field_is_refused_by_name(saved, field, value, message):
+    _, _, _, path = saved
+    meta = json.loads((path / "meta.json").read_text())
+    del meta["meta_sha256"]  # no checksum to catch it first (as before checksums existed)
+    meta[field] = value
+    (path / "meta.json").write_text(json.dumps(meta, indent=1))
+    with pytest.raises(CheckpointError, match=r"meta.json: " + message):
+        checkpoint.load_checkpoint(path)
+    (path / "meta.json").write_text("[1, 2]")
+    with pytest.raises(CheckpointError, match=r"meta.json holds no JSON object"):
+        checkpoint.load_checkpoint(path)
+
+
 def test_corrupt_or_missing_files_are_refused(saved, tmp_path):
     _, _, _, path = saved
     data = bytearray((path / "arrays.npz").read_bytes())

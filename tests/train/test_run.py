@@ -3,7 +3,10 @@ run folders, the offline report and the loss-curve PNG, on a tiny model and tiny
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import shutil
 
 import cv2
 import jax
@@ -222,3 +225,126 @@ def test_train_or_resume_skips_a_finished_run_and_resumes_a_partial_one(
     assert checkpoint.load_checkpoint(partial).step == 6
     assert train_run.train_or_resume(cfg, tmp_path / "new", progress=False)
     assert checkpoint.load_checkpoint(tmp_path / "new").step == 6
+
+
+# ------------------------------------------------------------- nothing lost: overwrite, resume
+
+
+def _sums(folder):
+    """{relative path: sha256} of every file under `folder`."""
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_a_failed_overwrite_puts_the_old_run_back_byte_for_byte(
+    demos_dir, dataset, straight, tmp_path, monkeypatch
+):
+    old = tmp_path / "old"
+    shutil.copytree(straight.run_dir, old)
+    before = _sums(old)
+    cfg = tiny_config(demos_dir)
+
+    def broken(*args, **kwargs):
+        raise OverflowError("before the first step")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt  # Ctrl-C after some steps, before the first checkpoint
+
+    for module, name, fake, error in (
+        (train_run, "TrainStep", broken, OverflowError),
+        (checkpoint, "save_checkpoint", interrupted, KeyboardInterrupt),
+    ):
+        with monkeypatch.context() as patch:
+            patch.setattr(module, name, fake)
+            with pytest.raises(error):
+                train_run.run(cfg, old, overwrite=True, progress=False, dataset=dataset)
+        assert _sums(old) == before
+        assert [p.name for p in tmp_path.iterdir()] == ["old"]  # nothing left aside
+
+    seen = []  # the old run is still aside while the first checkpoint is written
+    save = checkpoint.save_checkpoint
+
+    def watched(*args, **kwargs):
+        seen.append(sorted(p.name for p in tmp_path.iterdir()))
+        return save(*args, **kwargs)
+
+    monkeypatch.setattr(checkpoint, "save_checkpoint", watched)
+    train_run.run(cfg, old, overwrite=True, stop_at=3, progress=False, dataset=dataset)
+    assert seen == [[f".old.old-{os.getpid()}", "old"]]
+    assert [p.name for p in tmp_path.iterdir()] == ["old"]  # replaced once it had a checkpoint
+    assert [p.name for p in checkpoint.list_checkpoints(old)] == ["ckpt_00000003"]
+
+
+def test_resuming_an_older_checkpoint_is_refused_while_newer_ones_exist(
+    dataset, logged_every_2, tmp_path, capsys
+):
+    cfg, straight_dir = logged_every_2
+    run_dir = tmp_path / "r"
+    shutil.copytree(straight_dir, run_dir)
+    before = _sums(run_dir)
+    with pytest.raises(ConfigError, match=r"holds ckpt_00000006, report.json \(step 6\), newer "
+                       r"than ckpt_00000003: .*--resume .*ckpt_00000003 --out NEW"):  # fmt: skip
+        train_run.run(cfg, resume=run_dir / "ckpt_00000003", stop_at=5, progress=False,
+                      dataset=dataset)  # fmt: skip
+    assert _sums(run_dir) == before
+    # Continuing from it in a new folder leaves the run alone.
+    train_run.run(cfg, tmp_path / "branch", resume=run_dir / "ckpt_00000003", stop_at=5,
+                  progress=False, dataset=dataset)  # fmt: skip
+    assert _sums(run_dir) == before
+    assert checkpoint.load_checkpoint(tmp_path / "branch").step == 5
+
+
+def test_a_run_stopped_before_its_report_resumes_to_write_it(
+    dataset, logged_every_2, tmp_path, monkeypatch
+):
+    cfg, straight_dir = logged_every_2
+    run_dir = tmp_path / "r"
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # after the last checkpoint, before the report
+
+    with monkeypatch.context() as patch:
+        patch.setattr(train_run, "offline_report", killed)
+        with pytest.raises(KeyboardInterrupt):
+            train_run.run(cfg, run_dir, progress=False, dataset=dataset)
+    assert checkpoint.load_checkpoint(run_dir).step == 6 and not (run_dir / "report.json").exists()
+    result = train_run.run(cfg, resume=run_dir, progress=False, dataset=dataset)
+    want = json.loads((straight_dir / "report.json").read_text())["offline"]
+    assert result.report["offline"] == want
+    assert json.loads((run_dir / "report.json").read_text())["offline"] == want
+    assert (run_dir / "REPORT.md").is_file() and _records(run_dir) == _records(straight_dir)
+    with pytest.raises(ConfigError, match=r"at step 6 >= steps=6"):  # now it is finished
+        train_run.run(cfg, resume=run_dir, progress=False, dataset=dataset)
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda good: "", r"holds 0 records up to step 3, but 2 were written before ckpt_00000003"),
+        (lambda good: good.splitlines(True)[0], r"holds 1 records up to step 3, but 2"),
+        (lambda good: good.replace('"step": 2,', '"step": "2",', 1),
+         r"line 1 has step '2': expected an integer >= 0"),
+        (lambda good: good.replace('"step": 2,', '"step": null,', 1),
+         r"line 1 has step None: expected an integer >= 0"),
+        (lambda good: good.replace('"split": "train"', '"split": 3', 1),
+         r"line 1 has split 3: expected train or val"),
+        (lambda good: good.encode().replace(b'"train"', b'"tr\xff\xfein"', 1),
+         r"line 1 is not UTF-8 text"),
+    ],
+)  # fmt: skip
+def test_damaged_metrics_are_refused_by_name_and_line(
+    dataset, logged_every_2, tmp_path, damage, message
+):
+    cfg, _ = logged_every_2
+    run_dir = tmp_path / "r"
+    train_run.run(cfg, run_dir, stop_at=3, progress=False, dataset=dataset)
+    metrics = run_dir / "metrics.jsonl"
+    damaged = damage(metrics.read_text())
+    metrics.write_bytes(damaged if isinstance(damaged, bytes) else damaged.encode())
+    before = _sums(run_dir)
+    with pytest.raises(ConfigError, match=r"metrics.jsonl " + message):
+        train_run.run(cfg, resume=run_dir, progress=False, dataset=dataset)
+    assert _sums(run_dir) == before

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import stat
+
 import cv2
 import numpy as np
 import pytest
 
 import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import io
 from calligrax.errors import ConfigError
 from calligrax.task import glyphs
 from calligrax.viz import figures
@@ -106,3 +109,27 @@ def test_mp4_interrupted_leaves_nothing(tmp_path):
             writer.write(np.zeros((16, 16, 3), np.uint8))
             raise RuntimeError("interrupted")
     assert list(tmp_path.iterdir()) == []
+
+
+def _frames(path):
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    return n
+
+
+def test_two_writers_of_one_video_both_finish(tmp_path):
+    path = tmp_path / "same.mp4"  # two `write ... --video same.mp4` at once
+    first = figures.Mp4Writer(path, 20.0, (16, 16))
+    second = figures.Mp4Writer(path, 20.0, (16, 16))
+    for _ in range(3):
+        first.write(np.zeros((16, 16, 3), np.uint8))
+        second.write(np.full((16, 16, 3), 255, np.uint8))
+    second.write(np.full((16, 16, 3), 255, np.uint8))
+    first.close()
+    assert _frames(path) == 3
+    second.close()  # the last to finish wins, whole
+    assert _frames(path) == 4
+    assert [p.name for p in tmp_path.iterdir()] == ["same.mp4"]
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~io.UMASK
