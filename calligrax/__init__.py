@@ -9,6 +9,7 @@ on JAX's persistent compilation cache (`~/.cache/calligrax/jax`; `CALLIGRAX_CACH
 
 from calligrax import _platform
 
+_platform.exit_on_early_interrupt()  # a command's Ctrl-C while jax and MuJoCo load
 _platform.configure_xla()
 _platform.use_cache(_platform.configure_cache())
 _platform.import_mjx_quietly()

@@ -14,11 +14,18 @@ A user's own choice of either flag in XLA_FLAGS always wins.
 
 Compiled programs are kept in a persistent cache (`configure_cache`), so a second
 evaluation or training of the same shapes does not compile again.
+
+Ctrl-C of a command (`python -m calligrax...`) prints "interrupted" and exits 130 whenever it
+comes: while the command imports (`exit_on_early_interrupt`) and after (`calligrax.cli`).
 """
 
 from __future__ import annotations
 
 import os
+import signal
+import sys
+import threading
+import time
 
 CPU_FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _FLAG_NAME = "xla_cpu_use_fusion_emitters"
@@ -131,3 +138,88 @@ def import_mjx_quietly() -> None:
 
     with contextlib.redirect_stdout(io.StringIO()):
         import mujoco.mjx  # noqa: F401, PLC0415
+
+
+INTERRUPTED = 130
+"""The exit status of a command stopped by Ctrl-C (128 + SIGINT), as shells report it."""
+
+
+def exit_interrupted() -> None:
+    """Prints "interrupted" and ends the process with `INTERRUPTED` at once.
+
+    `os._exit`, not `sys.exit`: a Ctrl-C that lands while XLA compiles leaves jaxlib's
+    objects so that the interpreter's teardown dies of SIGSEGV (exit -11 instead of 130);
+    nothing is left to tear down that matters (files are written atomically, folders and
+    locks are cleaned up as the KeyboardInterrupt unwinds).
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+    os.write(2, b"interrupted\n")
+    os._exit(INTERRUPTED)
+
+
+def _interrupted_now(signum, frame) -> None:
+    exit_interrupted()
+
+
+def _run_as_command() -> bool:
+    """Whether this process is `python -m calligrax...`, still importing its module (Python
+    sets sys.argv[0] to "-m" while it does)."""
+    if sys.argv[:1] != ["-m"]:
+        return False
+    args = list(getattr(sys, "orig_argv", []))
+    for k, arg in enumerate(args):
+        name = args[k + 1] if arg == "-m" and k + 1 < len(args) else arg[2:]
+        if arg.startswith("-m"):
+            return name.split(".")[0] == "calligrax"
+    return False
+
+
+def exit_on_early_interrupt() -> None:
+    """While a `python -m calligrax...` command imports, Ctrl-C exits at once (there is
+    nothing to clean up yet) instead of a traceback; `calligrax.cli.run_main` takes over.
+    A SIGINT the parent ignores (a background job) stays ignored; a library import changes
+    nothing."""
+    if (
+        _run_as_command()
+        and threading.current_thread() is threading.main_thread()
+        and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    ):
+        signal.signal(signal.SIGINT, _interrupted_now)
+
+
+def take_interrupts() -> None:
+    """From here on Ctrl-C raises KeyboardInterrupt (so that folders and locks are cleaned
+    up as it unwinds), also one that lands where Python would swallow it: in a garbage
+    collection callback or a `__del__` (jax has both), it is raised again just after."""
+    if signal.getsignal(signal.SIGINT) is _interrupted_now:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if getattr(sys.unraisablehook, "_calligrax", False):
+        return
+    previous = sys.unraisablehook
+
+    swallowed = threading.Event()
+    main = threading.main_thread().ident
+
+    def send_again() -> None:
+        while True:
+            swallowed.wait()
+            swallowed.clear()
+            time.sleep(0.02)  # the hook has returned by then
+            signal.pthread_kill(main, signal.SIGINT)
+
+    # Sent again from a thread waiting for it: one raised (or a thread started) in the hook
+    # would be lost as well.
+    threading.Thread(target=send_again, name="calligrax-interrupts", daemon=True).start()
+
+    def hook(unraisable) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            swallowed.set()
+            return
+        previous(unraisable)
+
+    hook._calligrax = True
+    sys.unraisablehook = hook

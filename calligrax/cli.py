@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
+from calligrax import _platform
 from calligrax.errors import CalligraxError
 
 
@@ -19,13 +20,14 @@ class ArgumentParser(argparse.ArgumentParser):
 def run_main(
     main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None
 ) -> None:
-    """Runs `main`, turning a `CalligraxError` into one line on stderr and exit code 1."""
+    """Runs `main`, turning a `CalligraxError` into one line on stderr and exit code 1, and
+    Ctrl-C into "interrupted" and exit code 130 (`_platform.exit_interrupted`)."""
+    _platform.take_interrupts()
     try:
         code = main(argv)
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        sys.exit(130)
+        _platform.exit_interrupted()
     sys.exit(code or 0)
