@@ -105,8 +105,8 @@ def make_sheet(
     out = io.check_output_file(out, "--out", ".png")
     if per_character < 1:
         raise ConfigError(f"--per-character {per_character}: expected >= 1")
-    if cell < 8:
-        raise ConfigError(f"--cell {cell}: expected >= 8 px")
+    if not 8 <= cell <= 1024:
+        raise ConfigError(f"--cell {cell}: expected 8 to 1024 px")
     groups: dict[str, list[tuple[str, Demo]]] = {}
     for path in list_demos(directory):
         codepoint = file_codepoint(path)

@@ -53,6 +53,10 @@ DART_LENGTH = 1.5
 it); it ends where the expert's phase reaches the plan's last step."""
 
 
+MAX_PER_CHARACTER = 1000
+"""Demonstrations of one character at most: `style_seed` is unique below it."""
+
+
 def style_seed(char: str, index: int) -> int:
     """The style seed of demonstration `index` of `char` (unique per character and index)."""
     return ord(char) * 1000 + index
@@ -83,8 +87,11 @@ def generate(
     Returns:
       The MCAP paths, in character then index order.
     """
-    if per_character < 1:
-        raise ConfigError(f"--per-character {per_character}: must be at least 1")
+    if not 1 <= per_character <= MAX_PER_CHARACTER:
+        raise ConfigError(
+            f"--per-character {per_character}: must be in [1, {MAX_PER_CHARACTER}] (the style "
+            "seeds of one character's demonstrations, `style_seed`)"
+        )
     chars = list(dict.fromkeys(characters))  # unique, in order
     if not chars:
         raise ConfigError("--characters is empty: give one or more characters, e.g. 一人")

@@ -74,8 +74,11 @@ class DataConfig:
             raise ConfigError(
                 f"data.characters={self.characters!r}: must be non-empty, each character once"
             )
-        if self.per_character < 1:
-            raise ConfigError(f"data.per_character={self.per_character}: must be >= 1")
+        if not 1 <= self.per_character <= 1000:
+            raise ConfigError(
+                f"data.per_character={self.per_character}: must be in [1, 1000] (the "
+                "demonstrations' style seeds, calligrax.data.generate.style_seed)"
+            )
         if not 0 <= self.val_per_character < self.per_character:
             raise ConfigError(
                 f"data.val_per_character={self.val_per_character}: must be in "
@@ -262,6 +265,10 @@ def _type_name(hint: Any) -> str:
     )
 
 
+INT_MIN, INT_MAX = -(2**31), 2**31 - 1
+"""The range of every int field: jax's int32 (steps, seeds and sizes all become one)."""
+
+
 def _coerce(value: Any, hint: Any, where: str) -> Any:  # noqa: PLR0911  (one return per type)
     """A JSON value or a CLI string -> the field's type (ConfigError naming the field)."""
     bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
@@ -292,11 +299,15 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:  # noqa: PLR0911  (one re
     if hint is int:
         if isinstance(value, str):
             try:
-                return int(value)
+                value = int(value)
             except ValueError:
                 raise bad from None
         if isinstance(value, bool) or not isinstance(value, int):
             raise bad
+        if not INT_MIN <= value <= INT_MAX:
+            raise ConfigError(
+                f"{where}={value}: out of range; an int field takes [{INT_MIN}, {INT_MAX}]"
+            )
         return value
     if hint is float:
         if isinstance(value, str):

@@ -161,6 +161,11 @@ def test_sheet_usage_errors(demo_dir: Path, tmp_path: Path, capsys) -> None:
         1,
         f"error: --out {tmp_path}/dir.png is a folder: give a .png file name\n",
     )
+    for cell in ("7", "99999999999999999999"):  # a sheet too large to allocate
+        assert run_in_process(capsys, "sheet", str(demo_dir), "--out", out, "--cell", cell) == (
+            1,
+            f"error: --cell {cell}: expected 8 to 1024 px\n",
+        )
     code, err = run_in_process(capsys, "sheet", str(demo_dir))
     assert code == 2
     assert "the following arguments are required: --out" in err

@@ -19,8 +19,9 @@ from calligrax.world import engine as world_engine
 def test_arguments_are_refused_before_any_rollout(tmp_path):
     with pytest.raises(ConfigError, match=r"--characters is empty: give one or more"):
         generate.generate("", 1, tmp_path / "d")
-    with pytest.raises(ConfigError, match=r"--per-character 0: must be at least 1"):
-        generate.generate("一", 0, tmp_path / "d")
+    for n in (0, 1001, 10**20):
+        with pytest.raises(ConfigError, match=rf"--per-character {n}: must be in \[1, 1000\]"):
+            generate.generate("一", n, tmp_path / "d")
     (tmp_path / "file").write_text("x")
     with pytest.raises(ConfigError, match=r"--out .*file exists and is not a folder"):
         generate.generate("一", 1, tmp_path / "file")

@@ -96,6 +96,21 @@ def test_bad_overrides_name_the_field():
         resolve_config(["nope"])
 
 
+def test_integers_too_large_for_their_type_are_refused_by_field_and_range():
+    base = TrainConfig()
+    for override in ("seed=99999999999999999999", "steps=2147483648", "model.channels=8,1e99",
+                     "model.channels=8,99999999999", "dagger.episodes=-2147483649"):  # fmt: skip
+        field = override.split("=")[0]
+        with pytest.raises(ConfigError, match=rf"{field}.*out of range|expected"):
+            apply_overrides(base, override)
+    with pytest.raises(ConfigError, match=r"seed=99999999999999999999: out of range; an int "
+                       r"field takes \[-2147483648, 2147483647\]"):  # fmt: skip
+        apply_overrides(base, "seed=99999999999999999999")
+    with pytest.raises(ConfigError, match=r"steps=4294967296: out of range"):
+        config_from_dict({"steps": 2**32})  # a config file or a checkpoint's config
+    assert apply_overrides(base, "seed=2147483647").seed == 2**31 - 1
+
+
 def test_named_configs_are_the_paper_ablations():
     names = set(available_configs())
     assert {"default", "full", "ablation_uni_lstm", "ablation_no_vae", "ablation_resnet",
