@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import functools
 import os
+import socket
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,11 +35,28 @@ AXIS = "devices"
 ENV = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
 
 
+TIMEOUT_ENV = "CALLIGRAX_DISTRIBUTED_TIMEOUT"
+"""Seconds a process waits for the others of a multi-host run (default 300)."""
+
+
 @functools.cache
 def initialize() -> None:
     """Joins the other processes of a multi-host run, once, when the environment says so
-    (`ENV`, or `CALLIGRAX_DISTRIBUTED=1` for a cluster jax detects); else does nothing."""
+    (`ENV`, or `CALLIGRAX_DISTRIBUTED=1` for a cluster jax detects); else does nothing.
+
+    Every setting is checked before jax sees it; a process other than 0 says that it waits
+    for the coordinator, and gives up after `TIMEOUT_ENV` seconds.
+
+    Raises:
+      ConfigError: a missing or malformed setting, no cluster to detect, or a coordinator
+        that did not answer in time.
+    """
     given = [name for name in ENV if os.environ.get(name)]
+    auto = os.environ.get("CALLIGRAX_DISTRIBUTED", "")
+    if auto not in ("", "0", "1"):
+        raise ConfigError(
+            f"CALLIGRAX_DISTRIBUTED={auto!r}: set 1 (a cluster jax detects) or unset it"
+        )
     if given and len(given) < len(ENV):
         missing = ", ".join(n for n in ENV if n not in given)
         raise ConfigError(f"{', '.join(given)} set but {missing} not: set all of {', '.join(ENV)}")
@@ -48,11 +67,79 @@ def initialize() -> None:
             raise ConfigError("JAX_NUM_PROCESSES and JAX_PROCESS_ID must be integers") from None
         if not 0 <= i < n:
             raise ConfigError(f"JAX_PROCESS_ID={i}: must be in [0, JAX_NUM_PROCESSES={n})")
+        address = os.environ["JAX_COORDINATOR_ADDRESS"]
+        host, port = coordinator(address)
+        timeout_s = wait_timeout()
+        if i != 0:
+            _wait_for_coordinator(host, port, address, i, n, timeout_s)
         _cpu_collectives()
-        jax.distributed.initialize(os.environ["JAX_COORDINATOR_ADDRESS"], n, i)
-    elif os.environ.get("CALLIGRAX_DISTRIBUTED") == "1":
+        jax.distributed.initialize(address, n, i, initialization_timeout=int(timeout_s))
+    elif auto == "1":
         _cpu_collectives()
-        jax.distributed.initialize()
+        try:
+            jax.distributed.initialize(initialization_timeout=int(wait_timeout()))
+        except (ValueError, RuntimeError) as err:
+            reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise ConfigError(
+                f"CALLIGRAX_DISTRIBUTED=1 but jax found no cluster to join ({reason}): run "
+                f"under Slurm or Open MPI, or set {', '.join(ENV)}, or unset CALLIGRAX_DISTRIBUTED"
+            ) from None
+
+
+def coordinator(address: str) -> tuple[str, int]:
+    """(host, port) of a `host:port` coordinator address (`[v6 address]:port` too).
+
+    Raises:
+      ConfigError: naming the address and what would be valid.
+    """
+    host, sep, port = address.strip().rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ConfigError(
+            f"JAX_COORDINATOR_ADDRESS={address!r}: expected host:port with a port in "
+            "[1, 65535], e.g. host0:1234 (process 0's host)"
+        )
+    return host, int(port)
+
+
+def wait_timeout() -> float:
+    """`TIMEOUT_ENV`'s seconds (ConfigError unless a number in [1, 86400])."""
+    text = os.environ.get(TIMEOUT_ENV, "300")
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 1 <= value <= 86400:
+        raise ConfigError(f"{TIMEOUT_ENV}={text!r}: expected seconds in [1, 86400]")
+    return value
+
+
+def _wait_for_coordinator(host: str, port: int, address: str, i: int, n: int, timeout_s: float):
+    """Waits until the coordinator accepts connections (jax itself would abort the process
+    after its timeout, with a page of C++ stack): ConfigError after `timeout_s`."""
+    start = time.monotonic()
+    said = False
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=2.0):
+                return
+        except OSError as err:
+            reason = err.strerror or str(err) or type(err).__name__
+        if time.monotonic() - start >= timeout_s:
+            raise ConfigError(
+                f"the coordinator at {address} (process 0) did not answer in {timeout_s:g} s "
+                f"({reason}): start process 0 there, check JAX_COORDINATOR_ADDRESS, or wait "
+                f"longer with {TIMEOUT_ENV}=SECONDS"
+            )
+        if not said:
+            print(
+                f"process {i} of {n}: waiting up to {timeout_s:g} s for the coordinator at "
+                f"{address} (process 0) ...",
+                file=sys.stderr,
+                flush=True,
+            )
+            said = True
+        time.sleep(0.5)
 
 
 _COMPILE_EVENTS = (

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -98,6 +99,44 @@ def test_distributed_environment_is_checked(monkeypatch):
         ConfigError, match=r"JAX_PROCESS_ID=2: must be in \[0, JAX_NUM_PROCESSES=2\)"
     ):
         devices.initialize()
+
+
+def test_distributed_settings_are_checked_before_jax_sees_them(monkeypatch, capsys):
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "2")
+    monkeypatch.setenv("JAX_PROCESS_ID", "1")
+    for address in ("nohost", "host:abc", "localhost:99999", ":1234", "host:"):
+        devices.initialize.cache_clear()
+        monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", address)
+        with pytest.raises(ConfigError, match=r"JAX_COORDINATOR_ADDRESS=.*expected host:port"):
+            devices.initialize()
+    with socket.socket() as sock:  # a port nobody listens on
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", f"127.0.0.1:{port}")
+    for bad in ("0", "soon", "nan"):
+        devices.initialize.cache_clear()
+        monkeypatch.setenv(devices.TIMEOUT_ENV, bad)
+        with pytest.raises(ConfigError, match=rf"{devices.TIMEOUT_ENV}='{bad}': expected seconds"):
+            devices.initialize()
+    devices.initialize.cache_clear()
+    monkeypatch.setenv(devices.TIMEOUT_ENV, "1.5")
+    with pytest.raises(ConfigError, match=rf"coordinator at 127.0.0.1:{port} \(process 0\) did "
+                       r"not answer in 1.5 s"):  # fmt: skip
+        devices.initialize()
+    assert f"waiting up to 1.5 s for the coordinator at 127.0.0.1:{port}" in capsys.readouterr().err
+    devices.initialize.cache_clear()
+
+
+def test_calligrax_distributed_without_a_cluster_is_one_line(tmp_path):
+    script = "from calligrax import cli, devices\ncli.run_main(lambda argv: devices.initialize())"
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "SLURM", "OMPI"))}
+    for value, message in (("1", "but jax found no cluster to join"), ("yes", "set 1")):
+        out = subprocess.run(
+            [sys.executable, "-c", script], capture_output=True, text=True, check=False,
+            env={**env, "CALLIGRAX_DISTRIBUTED": value}, timeout=300,
+        )  # fmt: skip
+        assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr[-2000:]
+        assert out.stderr.startswith("error: CALLIGRAX_DISTRIBUTED=") and message in out.stderr
 
 
 @pytest.mark.slow
