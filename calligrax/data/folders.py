@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 from collections.abc import Iterable
@@ -81,6 +82,21 @@ def read_dir(directory: str | os.PathLike, characters: Iterable[str] | None = No
     return [read_checked(p) for p in list_demos(directory, characters)]
 
 
+def kind_of(demo: Demo) -> tuple[str | None, str | None]:
+    """What made a demonstration: its "dart_noise" and "feedback" metadata ((None, None): the
+    expert's own execution, `calligrax.data.generate.noise_meta`)."""
+    return demo.extra.get("dart_noise"), demo.extra.get("feedback")
+
+
+def describe_kind(kind: tuple[str | None, str | None]) -> str:
+    """A kind (`kind_of`) in words."""
+    noise, feedback = kind
+    if noise is None and feedback is None:
+        return "plain (the expert's own execution)"
+    digest = hashlib.sha256((feedback or "").encode()).hexdigest()[:8]
+    return f"DART noise {noise} (feedback expert {digest})"
+
+
 def _kib(n_bytes: int) -> str:
     return f"{n_bytes / 1024:.1f} KiB" if n_bytes < 1024**2 else f"{n_bytes / 1024**2:.1f} MiB"
 
@@ -93,7 +109,8 @@ def check_dir(directory: str | os.PathLike, progress: bool = False) -> list[str]
       progress: show a tqdm progress bar on stderr (only when there are more than 20 files).
 
     Raises:
-      RecordingError: on the first bad file, naming it and the problem.
+      RecordingError: on the first bad file, naming it and the problem; or when the folder
+        mixes kinds of demonstrations (`kind_of`: plain, DART of another noise or feedback).
     """
     from tqdm import tqdm  # noqa: PLC0415 (only the CLI needs it)
 
@@ -102,6 +119,7 @@ def check_dir(directory: str | os.PathLike, progress: bool = False) -> list[str]
     steps = 0
     size = 0
     chars: dict[str, int] = {}
+    kinds: dict[tuple[str | None, str | None], list[str]] = {}
     for path in tqdm(
         files,
         desc="check",
@@ -115,12 +133,21 @@ def check_dir(directory: str | os.PathLike, progress: bool = False) -> list[str]
         steps += demo.steps
         size += n_bytes
         chars[demo.char] = chars.get(demo.char, 0) + 1
+        kinds.setdefault(kind_of(demo), []).append(path.name)
         h, w = demo.image_hw
         lines.append(
             f"{path.name}  {demo.char} U+{ord(demo.char):04X}  T={demo.steps}"
             f" ({demo.steps / demo.control_hz:.2f} s at {demo.control_hz:g} Hz)"
             f"  image {h}x{w}  canvas {demo.canvas_HxW.shape[0]}x{demo.canvas_HxW.shape[1]}"
             f"  seeds {demo.style_seed}/{demo.perturbation_seed}  {_kib(n_bytes)}"
+        )
+    if len(kinds) > 1:
+        found = "; ".join(
+            f"{len(names)} {describe_kind(kind)} (e.g. {names[0]})" for kind, names in kinds.items()
+        )
+        raise RecordingError(
+            f"{directory} mixes {len(kinds)} kinds of demonstrations: {found}; a training "
+            "reads one kind: move the others to a folder of their own"
         )
     shown = "".join(list(chars)[:30]) + ("..." if len(chars) > 30 else "")
     lines.append(

@@ -10,7 +10,9 @@ tracking noise drawn from perturbation seed = the style seed, far above evaluati
 evaluation uses. The recorded expert command (metadata `expert_pose_Tx7`) is what the expert
 commanded, its heights pressed by feel. The demonstrations of one character run as one batch.
 Files are written atomically; existing valid files are kept (so an interrupted run
-resumes), unless `--force`.
+resumes), unless `--force`. A folder never mixes kinds of demonstrations (plain, DART of
+another noise or feedback expert): files of another kind are refused, or with `--force`
+replaced where this command makes them.
 
 With `--noise MM` (and `--holds RATE`) the demonstrations are DART's (docs/decisions.md#dart):
 the expert executes its own label plus a smooth x-y drift of that std and stalls
@@ -39,7 +41,7 @@ from tqdm.auto import tqdm
 import calligrax
 from calligrax import cli, io
 from calligrax.data import demo as data_demo
-from calligrax.data import recordings
+from calligrax.data import folders, recordings
 from calligrax.errors import ConfigError, RecordingError
 from calligrax.task import expert, feedback, glyphs
 from calligrax.world import cell, ink, scene
@@ -103,12 +105,18 @@ def generate(
     paper_xy = tuple(float(v) for v in model.body_pos[scene.scene_ids(model).paper_body][:2])
     paths = []
     todo: list[tuple[str, int, Path]] = []
+    want = kind_of_noise(noise)
+    other = []  # requested files of another kind
     for c in chars:
         for i in range(per_character):
             path = data_demo.demo_path(out, c, i)
             paths.append(path)
-            if force or not _valid(path, noise):
+            kind = _kind(path)
+            if kind is not None and kind != want:
+                other.append((path, kind))
+            if force or kind != want:  # missing, unreadable (None) or of another kind
                 todo.append((c, i, path))
+    _refuse_mixing(out, set(paths), other, want, force)
     if not todo:
         return paths
     engine = engine or world_engine.Engine(model)
@@ -250,16 +258,41 @@ def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
     }
 
 
-def _valid(path: Path, noise: feedback.NoiseConfig) -> bool:
-    """An existing demonstration that reads and was made with the same noise and expert."""
+def kind_of_noise(noise: feedback.NoiseConfig) -> tuple[str | None, str | None]:
+    """The kind (`folders.kind_of`) of the demonstrations `noise` makes."""
+    meta = noise_meta(noise)
+    return meta.get("dart_noise"), meta.get("feedback")
+
+
+def _kind(path: Path) -> tuple[str | None, str | None] | None:
+    """The kind of an existing demonstration that reads (None: missing or unreadable)."""
     if not path.exists():
-        return False
+        return None
     try:
-        demo = recordings.read_demo(path)
+        return folders.kind_of(recordings.read_demo(path))
     except RecordingError:
-        return False
-    want = noise_meta(noise)
-    return all(demo.extra.get(k) == want.get(k) for k in ("dart_noise", "feedback"))
+        return None
+
+
+def _refuse_mixing(out: Path, requested: set[Path], other: list, want, force: bool) -> None:
+    """Refuses to leave a folder of mixed kinds: requested files of another kind unless
+    `force` (they are replaced), any other file of another kind always."""
+    stray = [(p, kind) for p in sorted(out.glob("*.mcap")) if p not in requested
+             and (kind := _kind(p)) is not None and kind != want]  # fmt: skip
+    if stray:
+        path, kind = stray[0]
+        raise ConfigError(
+            f"--out {out} holds {len(stray)} demonstration(s) of another kind that this command "
+            f"does not make (e.g. {path.name}: {folders.describe_kind(kind)}; this command makes "
+            f"{folders.describe_kind(want)}): choose another --out, or move them away"
+        )
+    if other and not force:
+        path, kind = other[0]
+        raise ConfigError(
+            f"--out {out} holds {len(other)} of these demonstrations made another way (e.g. "
+            f"{path.name}: {folders.describe_kind(kind)}; this command makes "
+            f"{folders.describe_kind(want)}): pass --force to replace them, or choose another --out"
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -160,7 +160,7 @@ def check_noise(data: DataConfig, path: Path, demo: data_demo.Demo) -> None:
             f"not today's {meta['feedback']}: regenerate the folder with python -m "
             f"calligrax.demos --characters {data.characters} --per-character "
             f"{data.per_character} --noise {data.dart_noise_mm:g} --holds {data.dart_holds:g} "
-            f"--start {data.dart_start:g} --out {data.demos}"
+            f"--start {data.dart_start:g} --out {data.demos} --force"
         )
 
 

@@ -7,10 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from tiny_train import fake_demo
 
 from calligrax.data import demo as data_demo
-from calligrax.data import generate, recordings
-from calligrax.errors import ConfigError
+from calligrax.data import folders, generate, recordings
+from calligrax.errors import ConfigError, RecordingError
 from calligrax.task import expert, feedback, glyphs
 from calligrax.world import cell, render, scene
 from calligrax.world import engine as world_engine
@@ -75,8 +76,9 @@ def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
     home = np.asarray(result.qpos_BxTx7[0, 0])  # the noise-free run above starts at home
     np.testing.assert_allclose(demo.qpos_Tx7[0] - home, np.asarray(offset[0]), atol=0.02)
     assert np.abs(demo.qpos_Tx7[0] - home).max() > 0.02
-    # The same folder asked for plain demonstrations regenerates the file, not keeps it.
-    assert not generate._valid(path, feedback.NoiseConfig())
+    # The same folder asked for plain demonstrations is refused, not silently regenerated.
+    with pytest.raises(ConfigError, match=r"made another way .*pass --force"):
+        generate.generate("一", 1, tmp_path, progress=False, engine=small_engine)
 
 
 @pytest.mark.slow
@@ -101,3 +103,48 @@ def test_demonstrations_of_several_characters_compile_once(small_engine, tmp_pat
         )  # fmt: skip
         assert demo.char == char and demo.steps == plan.num_steps
         np.testing.assert_array_equal(data_demo.expert_pen_down(demo), plan.pen_down_T)
+
+
+def _write(folder, char, index, noise=None, feedback_meta=None):
+    """A fake demonstration of `char`: plain, or DART's with `noise` (and another feedback)."""
+    demo = fake_demo(char, index)
+    if noise is not None:
+        meta = generate.noise_meta(noise)
+        extra = {**demo.extra, **meta, "feedback": feedback_meta or meta["feedback"]}
+        demo = dataclasses.replace(demo, extra=extra)
+    return recordings.write_demo(data_demo.demo_path(folder, char, index), demo)
+
+
+def test_recordings_of_another_kind_are_never_replaced_silently(tmp_path):
+    plain = tmp_path / "plain"
+    paths = [_write(plain, "一", i) for i in range(2)]
+    before = {p: p.read_bytes() for p in paths}
+    dart = feedback.NoiseConfig(drift_m=0.002)
+    with pytest.raises(ConfigError, match=r"--out .*plain holds 2 of these demonstrations made "
+                       r"another way \(e.g. 04e00_000.mcap: plain .*this command makes DART noise "
+                       r".*pass --force to replace them"):  # fmt: skip
+        generate.generate("一", 2, plain, noise=dart, progress=False)
+    with pytest.raises(ConfigError, match=r"holds 2 demonstration\(s\) of another kind that this "
+                       r"command does not make .*choose another --out"):  # fmt: skip
+        generate.generate("人", 1, plain, noise=dart, force=True, progress=False)
+    # Another noise, or another feedback expert, is another kind too.
+    other = tmp_path / "dart"
+    _write(other, "一", 0, feedback.NoiseConfig(drift_m=0.001))
+    _write(other, "一", 1, dart, feedback_meta='{"revision": 0}')
+    for i in (0, 1):
+        with pytest.raises(ConfigError, match=rf"04e00_00{i}.mcap: DART noise .*--force"):
+            generate.generate("一", 2, other, noise=dart, progress=False)
+        (other / f"04e00_00{i}.mcap").unlink()
+    # The same kind is kept as it is, with nothing to generate.
+    assert generate.generate("一", 2, plain, progress=False) == paths
+    assert {p: p.read_bytes() for p in paths} == before and len(list(plain.iterdir())) == 2
+
+
+def test_data_check_reports_a_folder_that_mixes_kinds(tmp_path):
+    _write(tmp_path, "一", 0)
+    _write(tmp_path, "一", 1, feedback.NoiseConfig(drift_m=0.002))
+    with pytest.raises(RecordingError, match=r"mixes 2 kinds of demonstrations: 1 plain .*\(e.g. "
+                       r"04e00_000.mcap\); 1 DART noise .*\(e.g. 04e00_001.mcap\)"):  # fmt: skip
+        folders.check_dir(tmp_path)
+    (tmp_path / "04e00_000.mcap").unlink()
+    assert folders.check_dir(tmp_path)[-1].startswith("ok: 1 files")

@@ -210,6 +210,5 @@ def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path, fi
         r".* --noise 2 --holds 0 --start 1 --out ",
     ):
         train_dataset.load_dataset(cfg, progress=False)
-    assert not generate._valid(
-        data_demo.demo_path(tmp_path, CHARS[0], 0), train_dataset.dart_noise(cfg.data)
-    )
+    path = data_demo.demo_path(tmp_path, CHARS[0], 0)
+    assert generate._kind(path) != generate.kind_of_noise(train_dataset.dart_noise(cfg.data))
