@@ -42,6 +42,10 @@ def main() -> int:
     parser.add_argument("--char", default="一")
     parser.add_argument("--out", default="runs/interrupts")
     args = parser.parse_args()
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        # A background job's shell ignores SIGINT and its children would inherit that: the
+        # commands get it as a terminal's Ctrl-C delivers it.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)

@@ -19,6 +19,8 @@ from calligrax.train.config import config_to_dict
 
 def _interrupt(cmd, ready, cwd, env=None, timeout=300):
     """Starts `cmd`, sends SIGINT once `ready()` (polled), returns (returncode, stderr)."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # pytest run as a background job
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # `cmd` must not inherit it
     proc = subprocess.Popen(
         cmd, cwd=cwd, env={**os.environ, **(env or {})}, stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE, text=True,
