@@ -53,7 +53,7 @@ from calligrax.train.config import resolve_config
 
 
 def _named_model(name: str) -> ModelConfig:
-    """The model of a named config (`experiments/configs/NAME.json`)."""
+    """The model of a named config (`calligrax/configs/NAME.json`)."""
     return resolve_config([name]).model
 
 

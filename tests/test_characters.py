@@ -1,4 +1,4 @@
-"""The character lists of experiments/characters: the wide training set and the held-out set."""
+"""The packaged character lists (calligrax/characters): the wide training set and the held-out set."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from calligrax import resources
 from calligrax.eval.config import DEFAULT_CHARACTERS
 from calligrax.task import glyphs
 
@@ -15,8 +16,9 @@ HERE = Path(__file__).resolve().parents[1] / "experiments" / "characters"
 
 
 def read_list(name: str) -> str:
-    text = (HERE / name).read_text(encoding="utf-8")
+    text = (resources.CHARACTER_DIR / name).read_text(encoding="utf-8")
     assert text.endswith("\n") and "\n" not in text[:-1] and " " not in text
+    assert text[:-1] == resources.character_list(name.removesuffix(".txt"))
     return text[:-1]
 
 

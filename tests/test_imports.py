@@ -2,8 +2,9 @@
 
 Rooms, in the order data flows through them (glyphs -> expert -> rollout -> recordings ->
 training -> policy -> rollout -> scores): a module may import the shared modules, its own room
-and the rooms before it, never one after it. The entry points (`python -m calligrax.expert`,
-`calligrax.demos`, `calligrax.write`) import anything and nothing imports them.
+and the rooms before it, never one after it. The entry points (the `calligrax` command,
+`python -m calligrax.expert`, `calligrax.demos`, `calligrax.write`) import anything and nothing
+imports them.
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "calligrax"
 ROOMS = ("task", "viz", "world", "data", "policy", "train", "eval")
 SHARED = ("calligrax", "calligrax._platform", "calligrax.errors", "calligrax.cli",
-          "calligrax.io", "calligrax.geometry", "calligrax.devices")  # fmt: skip
-ENTRIES = ("calligrax.expert", "calligrax.demos", "calligrax.write")
+          "calligrax.io", "calligrax.geometry", "calligrax.devices",
+          "calligrax.resources")  # fmt: skip
+ENTRIES = ("calligrax.__main__", "calligrax.expert", "calligrax.demos", "calligrax.write")
 
 
 def module_name(path: Path) -> str:

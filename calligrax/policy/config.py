@@ -13,7 +13,7 @@ ENCODERS = ("fpn", "resnet")
 class ModelConfig:
     """Architecture of the policy; the defaults are the model `make train` trains.
 
-    The paper's own model is `experiments/configs/paper.json`, the GPU size `full.json`.
+    The paper's own model is `calligrax/configs/paper.json`, the GPU size `full.json`.
     Why each extension is on: `docs/decisions.md` (anchors named below).
 
     Attributes:

@@ -12,14 +12,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from calligrax import resources
 from calligrax.errors import ConfigError
 from calligrax.policy import augment as policy_augment
 from calligrax.policy import loss as policy_loss
 from calligrax.policy.config import ModelConfig
 from calligrax.policy.rules import PlannerRules
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "experiments" / "configs"
-"""Where the named configs live (the repository's experiments/configs)."""
+CONFIG_DIR = resources.CONFIG_DIR
+"""Where the named configs live (`calligrax/configs`, inside the package)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -405,7 +406,7 @@ def apply_overrides(cfg: TrainConfig, *overrides: dict | str) -> TrainConfig:
 
 def available_configs() -> list[str]:
     """Names of the named configs in `CONFIG_DIR`."""
-    return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+    return resources.config_names()
 
 
 def named_config(name: str) -> dict:
@@ -414,11 +415,11 @@ def named_config(name: str) -> dict:
     path = Path(name) if name.endswith(".json") else CONFIG_DIR / f"{name}.json"
     if not path.is_file():
         raise ConfigError(
-            f"unknown config {name!r}; configs in {CONFIG_DIR}: {', '.join(available_configs())}"
+            f"unknown config {name!r}; the named configs are {', '.join(available_configs())}"
             " (or pass a path to a .json file)"
         )
     try:
-        d = json.loads(path.read_text())
+        d = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ConfigError(f"config {path} is not valid JSON: {err}") from None
     if not isinstance(d, dict):

@@ -4,7 +4,7 @@
                               [--overwrite] [--set model.latent_dim=32 ...] [field=value ...]
 
 Config is typed frozen dataclasses (`TrainConfig` and its sections) with the CPU default in
-code. A named config `experiments/configs/NAME.json` holds overrides on top of it (`default`:
+code. A named config `calligrax/configs/NAME.json` holds overrides on top of it (`default`:
 none, the CPU run of `make train`; `full`: the GPU size; `ablation_*`: the paper's ablations);
 several `--config` apply in order (`--config full --config ablation_no_vae` is the ablation at
 GPU size). On a GPU without `--config`, `full` is used. `--set field=value` (or a bare
@@ -433,7 +433,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="append",
         default=[],
         metavar="NAME",
-        help=f"named config from experiments/configs ({', '.join(available_configs())}) or a "
+        help=f"named config from calligrax/configs ({', '.join(available_configs())}) or a "
         ".json path; repeat to stack; default: 'default' on a CPU, 'full' on a GPU",
     )
     parser.add_argument("--steps", type=int, help="total optimizer steps (overrides the config)")

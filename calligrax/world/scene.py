@@ -1,6 +1,7 @@
 """The MuJoCo scene: the xArm7 with its pen, the table, the paper and the overview camera.
 
-The model lives in `assets/xarm7/scene.xml` (our own MJCF, see `assets/xarm7/README.md`).
+The model is `scene.xml` of the package's `assets/xarm7/` (our own MJCF, see its README.md;
+the repository's top-level `assets/xarm7` links there).
 World frame: table top at z = 0, `link_base` at the origin, +x forward from the robot, +z up.
 The paper body `paper` sits at `PAPER_CENTER`, the centre of the sheet's top surface.
 
@@ -26,10 +27,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from calligrax import resources
 from calligrax.errors import CalligraxError
-
-ASSETS_DIR = Path(__file__).resolve().parents[2] / "assets" / "xarm7"
-SCENE_XML = ASSETS_DIR / "scene.xml"
 
 ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7")
 ARM_ACTUATORS = ("act1", "act2", "act3", "act4", "act5", "act6", "act7")
@@ -64,7 +63,7 @@ def load_model(path: Path | str | None = None) -> mujoco.MjModel:
     """Compiles the scene (once per path) and returns a private copy of it.
 
     Args:
-      path: the scene XML; default `SCENE_XML`.
+      path: the scene XML; default the packaged one (`resources.scene_xml()`).
 
     Returns:
       A fresh `mujoco.MjModel` the caller may modify without affecting later calls.
@@ -72,11 +71,10 @@ def load_model(path: Path | str | None = None) -> mujoco.MjModel:
     Raises:
       CalligraxError: the XML file is missing or does not compile.
     """
-    xml = Path(SCENE_XML if path is None else path)
+    xml = resources.scene_xml() if path is None else Path(path)
     if not xml.is_file():
-        raise CalligraxError(
-            f"scene XML not found: {xml} (expected the repository's assets/xarm7/scene.xml)"
-        )
+        hint = "the package is missing its assets: reinstall it" if path is None else "no file"
+        raise CalligraxError(f"scene XML not found: {xml} ({hint})")
     try:
         model = _compile(str(xml.resolve()))
     except ValueError as err:

@@ -4,7 +4,7 @@
                                         [--characters 一人あ永書] [--runs runs/ablations]
 
 `make ablations` runs it. Each variant is the base config plus one ablation config of
-`experiments/configs/` (`ablation_uni_lstm`, `ablation_no_vae`, `ablation_resnet`,
+`calligrax/configs/` (`ablation_uni_lstm`, `ablation_no_vae`, `ablation_resnet`,
 `ablation_no_image_aug`, `ablation_no_pose_aug`), trained with the same steps, batch and seed
 on the same demonstrations of `--characters` (one character: the paper's per-character mode)
 into `<runs>/<variant>/`, then evaluated in closed loop on the same

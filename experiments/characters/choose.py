@@ -2,7 +2,8 @@
 
     python experiments/characters/choose.py [--check]
 
-Writes `wide.txt` (120 characters) and `heldout.txt` (20) beside this file, one line each,
+Writes `wide.txt` (120 characters) and `heldout.txt` (20) to the package's
+`calligrax/characters/` (read with `calligrax.resources.character_list`), one line each,
 and prints their counts by script and stroke count; `--check` writes nothing and fails if the
 files differ from what it would write. docs/decisions.md#character-lists says why.
 
@@ -35,9 +36,9 @@ from pathlib import Path
 from calligrax.task import glyphs
 
 SEED = 19
-HERE = Path(__file__).resolve().parent
-WIDE_FILE = HERE / "wide.txt"
-HELDOUT_FILE = HERE / "heldout.txt"
+LISTS = Path(__file__).resolve().parents[2] / "calligrax" / "characters"
+WIDE_FILE = LISTS / "wide.txt"
+HELDOUT_FILE = LISTS / "heldout.txt"
 
 HIRAGANA = (
     "あいうえおかきくけこさしすせそたちつてとなにぬねのはひふへほまみむめもやゆよらりるれろわをん"

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from pathlib import Path
 
 import pytest
 
 import calligrax  # noqa: F401  (XLA flags before jax)
+from calligrax import resources
 from calligrax.errors import ConfigError
 from calligrax.policy.config import ModelConfig
 from calligrax.policy.rules import PlannerRules
@@ -149,8 +149,7 @@ def test_removed_fields_load_at_their_off_value_and_are_refused_otherwise():
 
 
 def test_the_wide_configs_train_on_the_wide_list():
-    lists = Path(__file__).resolve().parents[2] / "experiments" / "characters"
-    wide = (lists / "wide.txt").read_text(encoding="utf-8").strip()
+    wide = resources.character_list("wide")
     cfg = resolve_config(["wide"])
     assert cfg.name == "wide" and cfg.data.characters == wide
     assert cfg.data.demos == "data/demos_wide" and cfg.data.per_character == 3
