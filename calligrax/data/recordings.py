@@ -10,7 +10,10 @@ starting at 0):
                   and the spring force [N] (Foxglove plots both in its Plot panel)
 
 plus one `/canvas` foxglove.CompressedImage (8-bit grey PNG of the final written canvas) at
-t_T = T / control_hz, and a metadata record "calligrax" with every scalar of the `Demo`.
+t_T = T / control_hz, and a metadata record "calligrax" with every scalar of the `Demo`. A
+demonstration that carries the expert's command (metadata "expert_pose_Tx7") also has it per
+step on `/expert/command` (foxglove.PoseInFrame) for Foxglove to plot beside `/pen/pose`
+(`docs/foxglove-layout.json`); the reader takes the command from the metadata and ignores it.
 Schemas are JSON Schema ("jsonschema"), messages JSON ("json"): Foxglove's well-known schemas,
 so Foxglove shows the pose in 3D and the images in its Image panel.
 
@@ -48,15 +51,17 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 import calligrax
-from calligrax.data.demo import QUAT_NORM_TOL, Demo, step_time_ns
+from calligrax.data.demo import QUAT_NORM_TOL, Demo, expert_command, step_time_ns
 from calligrax.data.schemas import (
     CAMERA_FRAME,
     CANVAS_FRAME,
+    COMMAND_SCHEMA,
     EXTRA_METADATA_NAME,
     JOINT_NAMES,
     METADATA_NAME,
     STEP_TOPICS,
     TOPIC_CANVAS,
+    TOPIC_COMMAND,
     TOPIC_COMPRESSION,
     TOPIC_IMAGE,
     TOPIC_JOINTS,
@@ -116,12 +121,28 @@ def _metadata(demo: Demo) -> dict[str, str]:
     }
 
 
+def _pose_in_world(pose_7: np.ndarray) -> dict[str, Any]:
+    """A foxglove.PoseInFrame payload (without its timestamp) of a pen pose (xyz, wxyz)."""
+    x, y, z, qw, qx, qy, qz = (float(v) for v in pose_7)
+    return {
+        "frame_id": WORLD_FRAME,
+        "pose": {
+            "position": {"x": x, "y": y, "z": z},
+            "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
+        },
+    }
+
+
 def _write_stream(stream: Any, demo: Demo) -> None:
     writer = Writer(stream, compression=CompressionType.NONE, enable_data_crcs=True)
     writer.start(profile="", library=f"calligrax {calligrax.__version__}")
+    command_Tx7 = expert_command(demo) if "expert_pose_Tx7" in demo.extra else None
+    topics = dict(TOPIC_SCHEMAS)
+    if command_Tx7 is not None:
+        topics[TOPIC_COMMAND] = COMMAND_SCHEMA
     schema_ids: dict[str, int] = {}
     channel_ids: dict[str, int] = {}
-    for topic, (schema_name, text) in TOPIC_SCHEMAS.items():
+    for topic, (schema_name, text) in topics.items():
         if schema_name not in schema_ids:
             schema_ids[schema_name] = writer.register_schema(
                 name=schema_name, encoding=SchemaEncoding.JSONSchema, data=text.encode()
@@ -141,19 +162,9 @@ def _write_stream(stream: Any, demo: Demo) -> None:
         # The arrays are mutable, so recheck what the constructor checked before writing.
         if not (np.isfinite(pose).all() and np.isfinite(qpos).all()):
             raise RecordingError(f"Demo step {k}: pose or qpos is not finite (NaN or inf)")
-        x, y, z, qw, qx, qy, qz = (float(v) for v in pose)
-        add(
-            TOPIC_POSE,
-            k,
-            t_ns,
-            {
-                "frame_id": WORLD_FRAME,
-                "pose": {
-                    "position": {"x": x, "y": y, "z": z},
-                    "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
-                },
-            },
-        )
+        add(TOPIC_POSE, k, t_ns, _pose_in_world(pose))
+        if command_Tx7 is not None:
+            add(TOPIC_COMMAND, k, t_ns, _pose_in_world(command_Tx7[k]))
         add(
             TOPIC_IMAGE,
             k,

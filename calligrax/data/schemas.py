@@ -10,6 +10,9 @@ TOPIC_IMAGE = "/camera/image"
 TOPIC_JOINTS = "/arm/joints"
 TOPIC_COMPRESSION = "/pen/compression"
 TOPIC_CANVAS = "/canvas"
+TOPIC_COMMAND = "/expert/command"
+"""The expert's commanded pen pose per step, for viewing: written when the demonstration
+carries one (metadata "expert_pose_Tx7", which training reads), never required."""
 STEP_TOPICS = (TOPIC_POSE, TOPIC_IMAGE, TOPIC_JOINTS, TOPIC_COMPRESSION)
 METADATA_NAME = "calligrax"
 EXTRA_METADATA_NAME = "calligrax.extra"
@@ -144,7 +147,7 @@ COMPRESSED_IMAGE_SCHEMA_TEXT = _schema_text(COMPRESSED_IMAGE_SCHEMA)
 JOINT_POSITIONS_SCHEMA_TEXT = _schema_text(JOINT_POSITIONS_SCHEMA)
 PEN_COMPRESSION_SCHEMA_TEXT = _schema_text(PEN_COMPRESSION_SCHEMA)
 
-# topic -> (schema name, its JSON Schema text)
+# topic -> (schema name, its JSON Schema text): the topics every recording has.
 TOPIC_SCHEMAS = {
     TOPIC_POSE: ("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA_TEXT),
     TOPIC_IMAGE: ("foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA_TEXT),
@@ -152,3 +155,6 @@ TOPIC_SCHEMAS = {
     TOPIC_COMPRESSION: ("calligrax.PenCompression", PEN_COMPRESSION_SCHEMA_TEXT),
     TOPIC_CANVAS: ("foxglove.CompressedImage", COMPRESSED_IMAGE_SCHEMA_TEXT),
 }
+
+COMMAND_SCHEMA = ("foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA_TEXT)
+"""The schema of `TOPIC_COMMAND`."""

@@ -172,6 +172,24 @@ def test_file_layout_read_independently(demo_file: Path) -> None:
     assert metadata["calligrax.extra"] == {"expert": "scripted", "note": "ü"}
 
 
+def test_the_expert_command_is_a_topic_when_the_demo_carries_one(tmp_path: Path) -> None:
+    demo = make_demo()
+    command_Tx7 = np.roll(demo.pose_Tx7, 1, axis=0)  # any unit-quaternion poses
+    extra = {**demo.extra, "expert_pose_Tx7": json.dumps(command_Tx7.tolist())}
+    demo = dataclasses.replace(demo, extra=extra)
+    path = write_demo(tmp_path / "a.mcap", demo)
+    with open(path, "rb") as f:
+        found = list(make_reader(f).iter_messages(topics=["/expert/command"]))
+    assert [s.name for s, _, _ in found] == ["foxglove.PoseInFrame"] * T
+    assert [m.log_time for _, _, m in found] == [k * 50_000_000 for k in range(T)]
+    x, y, z, qw, qx, qy, qz = command_Tx7[3].tolist()
+    pose = json.loads(found[3][2].data)["pose"]
+    assert pose == {"position": {"x": x, "y": y, "z": z},
+                    "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}  # fmt: skip
+    assert_same_demo(read_demo(path), demo)  # the reader takes the command from the metadata
+    np.testing.assert_array_equal(data_demo.expert_command(read_demo(path)), command_Tx7)
+
+
 def test_schemas_are_foxglove_json_schemas() -> None:
     pose = json.loads(data_schemas.POSE_IN_FRAME_SCHEMA_TEXT)
     assert pose["title"] == "foxglove.PoseInFrame"
