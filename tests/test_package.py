@@ -61,7 +61,8 @@ def test_the_character_lists_load_and_kanjivg_has_them():
 
 def test_no_module_finds_files_from_its_source_path():
     for path in PACKAGE.rglob("*.py"):
-        assert "parents[" not in path.read_text(encoding="utf-8"), path
+        text = path.read_text(encoding="utf-8")
+        assert "__file__" not in text and "parents[" not in text, path
 
 
 def test_the_command_runs_each_verb_as_python_m_does(capsys):
