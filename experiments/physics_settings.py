@@ -9,9 +9,9 @@ integrator instead of implicitfast) and `_noeulerdamp` (`mjDSBL_EULERDAMP`) as o
 20 Hz, so substeps = 50 ms / timestep, and the ink is sampled 5 times per control step where the
 substeps allow (`ink_every` = substeps / 5). The paper contact's solref timeconst is set to
 the firmest MuJoCo's refsafe allows, max(4 ms, 2 x timestep) (refsafe would raise a smaller one
-to 2 x timestep anyway). `dt2_it10_ls10` (4 ms contact) is the reference the requirements are
-measured against, always run first: the scene's setting before `dt5_it5_ls8` (10 ms contact),
-the one assets/xarm7/ now holds (docs/decisions.md#physics-step).
+to 2 x timestep anyway). `dt2_it10_ls10` (4 ms contact) is the scene's setting (assets/xarm7/), the
+reference the requirements are measured against, always run first
+(docs/decisions.md#physics-step).
 
 Per setting and character, the scripted expert replays its nominal plan open loop, pressing by
 feel (`engine.expert_planner`), in one batched rollout of `--seeds` nominal episodes and
@@ -77,7 +77,7 @@ DEFAULT_SETTINGS = (
     "dt10_it5_ls8",
 )
 CONTROL_S = 0.05  # 20 Hz
-INK_SAMPLES = 5  # ink samples per control step (10 substeps, ink_every 2)
+INK_SAMPLES = 5  # ink samples per control step (25 substeps, ink_every 5)
 FIRMEST_TIMECONST = 0.004  # s: the paper contact's solref timeconst at a 2 ms step
 EPISODE_FACTOR = 1.25
 MIN_PERTURBED_COMPLETION = 0.95

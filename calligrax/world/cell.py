@@ -35,14 +35,14 @@ class CellConfig:
     """How the plan is executed.
 
     Attributes:
-      substeps: physics steps per control step (timestep 5 ms -> 10 at 20 Hz).
-      ink_every: substeps between ink samples (2 -> the brush sees 5 segments per step).
+      substeps: physics steps per control step (timestep 2 ms -> 25 at 20 Hz).
+      ink_every: substeps between ink samples (5 -> the brush sees 5 segments per step).
       ink: canvas and brush.
       ik: mink settings.
     """
 
-    substeps: int = 10
-    ink_every: int = 2
+    substeps: int = 25
+    ink_every: int = 5
     ink: world_ink.InkConfig = world_ink.InkConfig()
     ik: world_ik.IKConfig = world_ik.IKConfig()
 

@@ -82,8 +82,8 @@ class RolloutConfig:
     """
 
     control_hz: float = 20.0
-    substeps: int = 10
-    ink_every: int = 2
+    substeps: int = 25
+    ink_every: int = 5
     chunk: int = 50
     record_images: bool = True
     ink: world_ink.InkConfig = world_ink.InkConfig()

@@ -69,8 +69,8 @@ def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
     # label is the expert's correction from there.
     off = np.linalg.norm(demo.pose_Tx7[1:, :2] - label[1:, :2], axis=1)
     assert 0.001 < np.median(off) < 0.01
-    # (33 of the plan's 38 pressed steps: the drift pushes the pen ahead near the stroke's end.)
-    assert data_demo.expert_pen_down(demo).sum() >= plan.pen_down_T.sum() - 6
+    # (35 of the plan's 38 pressed steps: the drift pushes the pen ahead near the stroke's end.)
+    assert data_demo.expert_pen_down(demo).sum() >= plan.pen_down_T.sum() - 4
     # The execution starts from the seed's evaluation-spread initial joints, not from home.
     offset = small_engine.perturbations(seeds, 0.0, 1.0, ("initial_joints",)).qpos0_offset_7
     home = np.asarray(result.qpos_BxTx7[0, 0])  # the noise-free run above starts at home

@@ -229,7 +229,7 @@ def test_demonstrations_of_other_physics_are_refused_in_one_line(tmp_path):
     with pytest.raises(
         ConfigError,
         match=r"04eba_002.mcap: recorded under the physics \(unrecorded, older\), not the scene's "
-        r'\{"timestep": 0.005.*regenerate the folder with python -m calligrax.demos --force '
+        r'\{"timestep": 0.002.*regenerate the folder with python -m calligrax.demos --force '
         r"--characters 一人 --per-character 3 --out ",
     ):
         train_dataset.load_dataset(cfg, progress=False)

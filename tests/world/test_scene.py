@@ -253,9 +253,9 @@ def test_actuators_are_pd_servos(model):
 
 
 def test_options_and_keyframe(model):
-    assert model.opt.timestep == 0.005
+    assert model.opt.timestep == 0.002
     assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    assert model.opt.iterations == 5 and model.opt.ls_iterations == 8
+    assert model.opt.iterations == 10 and model.opt.ls_iterations == 10
     key = model.key(scene.HOME_KEY)
     np.testing.assert_allclose(key.qpos, [*scene.HOME_QPOS, 0.0])
     np.testing.assert_allclose(key.ctrl, scene.HOME_QPOS)
@@ -344,7 +344,7 @@ def test_tip_touching_paper_contacts_only_the_plane(model, ids):
     assert data.ncon == 0
 
 
-def _settle(model, q_start_7, q_target_7, seconds=1.6) -> mujoco.MjData:
+def _settle(model, q_start_7, q_target_7, seconds=0.8) -> mujoco.MjData:
     data = _forward(model, q_start_7)
     data.ctrl[:] = q_target_7
     for _ in range(int(seconds / model.opt.timestep)):
@@ -356,8 +356,8 @@ def _settle(model, q_start_7, q_target_7, seconds=1.6) -> mujoco.MjData:
 @pytest.mark.parametrize("press_mm", [1.0, 2.0, 3.0])
 def test_holder_compression_balances_the_contact_force(model, ids, press_mm):
     # The pen holder's tip commanded press_mm below the paper: at rest the pen has slid back by
-    # about that (the firm paper gives about 2 % of it: 0.065 mm at 3 mm), and the spring's force
-    # k x c equals the paper's normal force on the tip (the pen is weightless under gravcomp).
+    # about that (the firm paper gives under 0.05 mm), and the spring's force k x c equals the
+    # paper's normal force on the tip (the pen is weightless under gravcomp).
     q_above = _ik_tip_down(model, ids, scene.PAPER_CENTER + [0, 0, 0.005], scene.HOME_QPOS)
     q_press = _ik_tip_down(model, ids, scene.PAPER_CENTER - [0, 0, press_mm / 1e3], q_above)
     data = _settle(model, q_above, q_press)
@@ -365,7 +365,7 @@ def test_holder_compression_balances_the_contact_force(model, ids, press_mm):
     tip_z = data.site_xpos[ids.tip_site][2]
     # Where the holder's tip actually is (the arm gives a little) decides the compression.
     expected = scene.PAPER_CENTER[2] - tip_z
-    assert c == pytest.approx(expected, rel=0.03)
+    assert c == pytest.approx(expected, abs=5e-5)
     assert abs(c - press_mm / 1e3) < 0.3e-3
     assert data.ncon == 1
     force_6 = np.zeros(6)
@@ -373,7 +373,7 @@ def test_holder_compression_balances_the_contact_force(model, ids, press_mm):
     assert force_6[0] == pytest.approx(scene.PEN_STIFFNESS * c, rel=2e-3)
     # The tip (pen_nib) is on the paper, the compression above the holder's tip.
     nib_z = data.site_xpos[ids.nib_site][2]
-    assert abs(nib_z - scene.PAPER_CENTER[2]) < 0.03 * c
+    assert abs(nib_z - scene.PAPER_CENTER[2]) < 5e-5
     axis_z = data.site_xmat[ids.tip_site][8]  # the pen's axis, up the pen, in world z
     assert nib_z - tip_z == pytest.approx(c * axis_z, abs=1e-9)
 

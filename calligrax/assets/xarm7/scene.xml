@@ -33,11 +33,11 @@
       <!-- The pen tip's contact surface (conaffinity 2 meets the tip's contype 2). Invisible:
            alpha 0 without a material, which mjx.ray and the renderer skip, and group 3.
            priority 1 makes its condim/solref/solimp those of the contact. Firm, as paper on a
-           table is (10 ms, the least MuJoCo's refsafe allows at a 5 ms step): the pen's spring, not the paper, takes up the press (a 1.5 mm press
+           table is: the pen's spring, not the paper, takes up the press (a 1.5 mm press
            compresses the spring 1.5 mm and sinks the tip under 0.05 mm into the contact).
            Frictionless: condim 3 would tie the normal compliance to the friction. -->
       <geom name="paper_contact" type="plane" size="0.075 0.075 0.01" rgba="0 0 0 0" group="3"
-        contype="0" conaffinity="2" priority="1" condim="1" solref="0.01 1"
+        contype="0" conaffinity="2" priority="1" condim="1" solref="0.004 1"
         solimp="0.95 0.99 0.001"/>
     </body>
 

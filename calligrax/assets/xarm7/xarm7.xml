@@ -12,9 +12,9 @@
 -->
 <mujoco model="xarm7_pen">
   <compiler angle="radian" autolimits="true"/>
-  <!-- 5 ms steps, 5 solver and 8 line-search iterations: the cheapest measured setting that
-       keeps the expert's writing (docs/decisions.md#physics-step). -->
-  <option timestep="0.005" integrator="implicitfast" iterations="5" ls_iterations="8"/>
+  <!-- 2 ms steps, 10 and 10 iterations: the cheaper settings measured change how the learned
+       policy writes (docs/decisions.md#physics-step). -->
+  <option timestep="0.002" integrator="implicitfast" iterations="10" ls_iterations="10"/>
 
   <default>
     <default class="xarm7">
