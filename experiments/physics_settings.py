@@ -285,8 +285,9 @@ def run_character(
             for b in range(n_nom + args.seeds)
         ]
     )
+    glyph_ref = metrics.glyph_reference(glyph, boxes_BxNxN.shape[-1], box.size)
     completion_B = [
-        metrics.score_canvas(image, glyph, box.size, metrics.ScoreConfig())["completion"]
+        metrics.score_canvas(image, glyph, box.size, reference=glyph_ref)["completion"]
         for image in boxes_BxNxN
     ]
     down_T = down_mask_T(plan, n_steps)

@@ -107,14 +107,16 @@ def describe_kind(kind: Kind) -> str:
 
 def _describe_physics(physics: str | None) -> str:
     """Recorded physics in a few words."""
+    if physics is None:
+        return "physics unrecorded (older)"
     try:
-        p = json.loads(physics) if physics else None
+        p = json.loads(physics)
         return (
             f"physics {1e3 * p['timestep']:g} ms x {p['substeps']}, "
             f"{p['iterations']}/{p['ls_iterations']} iterations"
         )
-    except (TypeError, KeyError, ValueError):
-        return "physics unrecorded (older)" if physics is None else f"physics {physics}"
+    except (TypeError, KeyError, ValueError):  # not the JSON physics_meta writes
+        return f"physics {physics}"
 
 
 def _kib(n_bytes: int) -> str:

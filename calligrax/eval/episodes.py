@@ -64,7 +64,7 @@ def score_character(
     papers: tuple[np.ndarray, np.ndarray, np.ndarray],
     ink_cfg: ink.InkConfig,
     cfg: EvalConfig,
-) -> tuple[dict, dict[int, np.ndarray]]:
+) -> tuple[dict, np.ndarray]:
     """Scores the 2N episodes of one character (N nominal, then N perturbed).
 
     Writes each final writing box to `out/canvases/<codepoint>/<condition>/<seed>.png`.
@@ -73,7 +73,7 @@ def score_character(
       papers: (paper_offset_Bx3, paper_xy_Bx2, paper_z_B) of the episodes, world m.
 
     Returns:
-      (the character's report.json entry, the writing-box images by episode index).
+      (the character's report.json entry, the 2N writing boxes, (2N, N, N) uint8).
     """
     paper_offset_Bx3, paper_xy_Bx2, paper_z_B = papers
     n = cfg.seeds
@@ -90,12 +90,10 @@ def score_character(
     scores_B = world_episodes.score_episodes(
         tip_BxTx3[:, :n_steps], boxes_BxNxN, glyph, reference, paper_z_B, cfg.box, cfg.score
     )
-    boxes = {}
     for ci, cond in enumerate(CONDITIONS):
         episodes = []
         for k, seed in enumerate(seeds):
             b = ci * n + k
-            boxes[b] = boxes_BxNxN[b]
             rel = f"canvases/{cp}/{cond}/{seed}.png"
             figures.save_png(out / rel, boxes_BxNxN[b])
             scores = scores_B[b]
@@ -111,4 +109,4 @@ def score_character(
         entry[cond] = {"summary": metrics.aggregate(score_dicts), "episodes": episodes}
     for ci, cond in enumerate(CONDITIONS):
         entry[cond]["distinct_canvases"] = distinct(canvas_BxHxW[ci * n : (ci + 1) * n])
-    return entry, boxes
+    return entry, boxes_BxNxN

@@ -246,8 +246,7 @@ def rollout_round(
         print(f"dagger round {round_}: {len(seeds)} episodes", file=sys.stderr)
     result = episodes.rollout(engine, planner, state, pert, steps_B, progress=progress).rollout
     paths = []
-    done = dict.fromkeys(chars, 0)
-    glyph_refs: dict[str, metrics.GlyphReference] = {}
+    canvases: dict[str, list[np.ndarray]] = {c: [] for c in chars}
     bar = tqdm(total=len(seeds), desc=f"dagger round {round_}: recording", unit="episode",
                disable=not progress)  # fmt: skip
     for b, (c, j) in enumerate(zip(char_B, episode_B, strict=True)):
@@ -257,16 +256,11 @@ def rollout_round(
         demo = _recording(result, b, int(steps_B[b]), char, int(seeds[b]), plans[c], dcfg,
                           round_, box, canvas, engine, t0)  # fmt: skip
         recordings.write_demo(path, demo)
-        glyph = glyphs.load_glyph(char)
-        if char not in glyph_refs:
-            glyph_refs[char] = metrics.glyph_reference(glyph, canvas.shape[0], box.size)
-        done[char] += metrics.score_canvas(canvas, glyph, box.size, reference=glyph_refs[char])[
-            "completion"
-        ]
+        canvases[char].append(canvas)
         paths.append(path)
         bar.update(1)
     bar.close()
-    completed = {c: f"{k}/{n}" for c, k in done.items()}
+    completed = {c: f"{_completed(c, canvases[c], box)}/{n}" for c in chars}
     io.write_json(
         out / COMPLETE,
         {"round": round_, "step": ckpt.step, "completed": completed,
@@ -276,6 +270,15 @@ def rollout_round(
         print(f"dagger round {round_}: the policy completed " + ", ".join(
             f"{c} {v}" for c, v in completed.items()))  # fmt: skip
     return paths
+
+
+def _completed(char: str, canvases: list[np.ndarray], box: glyphs.WritingBox) -> int:
+    """How many of a character's writing boxes complete it (the glyph's reference built once)."""
+    glyph = glyphs.load_glyph(char)
+    ref = metrics.glyph_reference(glyph, canvases[0].shape[0], box.size)
+    return sum(
+        metrics.score_canvas(c, glyph, box.size, reference=ref)["completion"] for c in canvases
+    )
 
 
 def _recording(result, j, T, char, seed, plan, dcfg, round_, box, canvas, engine, t0):

@@ -189,6 +189,15 @@ def test_demonstrations_of_other_dart_noise_are_refused_in_one_line(demos_dir):
         DataConfig(dart_holds=1.5)
 
 
+def _write_fake_demos(folder, edit_extra) -> None:
+    """The tiny config's fake demonstrations, each one's metadata `edit_extra(c, i, extra)`."""
+    for c in CHARS:
+        for i in range(3):
+            demo = fake_demo(c, i)
+            demo = dataclasses.replace(demo, extra=edit_extra(c, i, demo.extra))
+            recordings.write_demo(data_demo.demo_path(folder, c, i), demo)
+
+
 @pytest.mark.parametrize("field", ["max_return", "revision"])
 def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path, field):
     """DART labels made by an older feedback expert (another `FeedbackConfig`, or another
@@ -197,12 +206,14 @@ def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path, fi
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, dart_noise_mm=2.0))
     meta = generate.noise_meta(train_dataset.dart_noise(cfg.data))
     old = {**json.loads(meta["feedback"]), field: 1}
-    for c in CHARS:
-        for i in range(3):
-            demo = fake_demo(c, i)
-            extra = {**demo.extra, "dart_noise": meta["dart_noise"], "feedback": json.dumps(old)}
-            demo = dataclasses.replace(demo, extra=extra)
-            recordings.write_demo(data_demo.demo_path(tmp_path, c, i), demo)
+    _write_fake_demos(
+        tmp_path,
+        lambda c, i, extra: {
+            **extra,
+            "dart_noise": meta["dart_noise"],
+            "feedback": json.dumps(old),
+        },
+    )
     with pytest.raises(
         ConfigError,
         match=r"04e00_000.mcap: its labels come from the feedback "
@@ -219,13 +230,12 @@ def test_dart_demonstrations_of_another_feedback_expert_are_refused(tmp_path, fi
 def test_demonstrations_of_other_physics_are_refused_in_one_line(tmp_path):
     """A recording made under another physics step (or before physics was recorded) is stale."""
     cfg = tiny_config(tmp_path)
-    for c in CHARS:
-        for i in range(3):
-            demo = fake_demo(c, i)
-            extra = {k: v for k, v in demo.extra.items() if k != "physics" or (c, i) != ("人", 2)}
-            recordings.write_demo(
-                data_demo.demo_path(tmp_path, c, i), dataclasses.replace(demo, extra=extra)
-            )
+    _write_fake_demos(
+        tmp_path,
+        lambda c, i, extra: {
+            k: v for k, v in extra.items() if k != "physics" or (c, i) != ("人", 2)
+        },
+    )
     with pytest.raises(
         ConfigError,
         match=r"04eba_002.mcap: recorded under the physics \(unrecorded, older\), not the scene's "
