@@ -71,3 +71,12 @@ def character_list(name: str) -> str:
             f"character list {path}: expected one line of characters with no spaces"
         )
     return text
+
+
+def characters(text: str) -> str:
+    """`text` itself, or the list it names as `@NAME` (`@wide`: `character_list("wide")`)."""
+    return character_list(text[1:]) if text.startswith("@") else text
+
+
+DEFAULT_CHARACTERS = character_list("default")
+"""The characters the default recipe writes (`characters/default.txt`): 一人あ永書."""

@@ -1,14 +1,14 @@
-"""Plain cloning, DART and DAgger (rounds 1, 2, 3) over training seeds: the recipes' table.
+"""Recipes over training seeds, side by side: plain cloning and the default (DAgger) recipe.
 
     python experiments/recipes.py [--seeds-train 0 1 2] [--seeds 64] [--jobs 1]
-                                  [--runs runs/recipes] [--recipes default dart dagger]
+                                  [--runs runs/recipes] [--recipes plain default] [--every-round]
 
-Each recipe is a named config (`default` is plain cloning, then `dart`, `dagger`) trained per
-training seed with `experiments/train_seeds.py` into `<runs>/<recipe>/seed<S>/` and evaluated
-with `eval --seeds N` (no video). A DAgger run keeps every checkpoint; its own `eval/` is of
-the policy the run chose (`train.dagger.choose`), and the checkpoint at the end of each round r
-(step `steps - (rounds - r) * steps_per_round`) is evaluated too, into
-`<runs>/dagger/seed<S>/eval_round<r>/` (a copy of `eval/` where the run chose it). What is
+Each recipe is a named config (`plain`, `default`, `dart`, ...) trained per training seed with
+`experiments/train_seeds.py` into `<runs>/<recipe>/seed<S>/` and evaluated with
+`eval --seeds N` (no video). A DAgger run keeps every checkpoint; its own `eval/` is of the
+policy the run chose (`train.dagger.choose`); with `--every-round` the checkpoint at the end of
+each round r (step `steps - (rounds - r) * steps_per_round`) is evaluated too, into
+`<runs>/<recipe>/seed<S>/eval_round<r>/` (a copy of `eval/` where the run chose it). What is
 complete is not redone. `--jobs N` runs N of these processes at once (on one GPU they share
 it). Writes `<runs>/RECIPES.md` and `<runs>/recipes.json`: per recipe (and round), nominal and perturbed
 completion pooled over the training seeds with its 95 % Wilson interval, each seed's count,
@@ -47,11 +47,11 @@ def _run(cmd: list[str], log: Path) -> None:
 def seed_job(recipe: str, seed: int, args) -> None:
     """Trains and evaluates one recipe and seed (train_seeds), then a DAgger run's rounds."""
     runs = Path(args.runs) / recipe
-    keep = ["keep_checkpoints=0"] if recipe == "dagger" else []
+    keep = ["keep_checkpoints=0"] if rounds(recipe) else []
     cmd = [sys.executable, str(HERE / "train_seeds.py"), "--config", recipe, "--seeds-train",
            str(seed), "--seeds", str(args.seeds), "--runs", str(runs), *keep]  # fmt: skip
     _run(cmd, runs / "logs" / f"seed{seed}.log")
-    rs = rounds(recipe)
+    rs = rounds(recipe) if args.every_round else []
     chosen = runs / f"seed{seed}" / "eval"
     chosen_path = json.loads((chosen / "report.json").read_text())["source"]["path"] if rs else ""
     for r, step in rs:
@@ -77,11 +77,11 @@ def rows(args) -> list[tuple[str, list[Path]]]:
     out = []
     for recipe in args.recipes:
         base = Path(args.runs) / recipe
-        rs = rounds(recipe)
+        rs = rounds(recipe) if args.every_round else []
         for r, _ in [*rs, (None, None)]:
             name = "eval" if r is None else f"eval_round{r}"
             label = recipe if r is None else f"{recipe} round {r}"
-            if r is None and rs:
+            if r is None and rounds(recipe):
                 label = f"{recipe}, the run's choice"
             out.append(
                 (label, [base / f"seed{s}" / name / "report.json" for s in args.seeds_train])
@@ -129,7 +129,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds-train", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
-    parser.add_argument("--recipes", nargs="+", default=["default", "dart", "dagger"])
+    parser.add_argument("--recipes", nargs="+", default=["plain", "default"])
+    parser.add_argument(
+        "--every-round", action="store_true", help="also evaluate each DAgger round's checkpoint"
+    )
     parser.add_argument("--runs", default="runs/recipes")
     parser.add_argument("--jobs", type=int, default=1)
     args = parser.parse_args()

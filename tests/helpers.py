@@ -17,7 +17,7 @@ from calligrax.policy import model, normalize
 from calligrax.policy.config import ModelConfig
 from calligrax.task import expert, glyphs
 from calligrax.train import checkpoint, optim
-from calligrax.train.config import DataConfig, TrainConfig
+from calligrax.train.config import DaggerConfig, DataConfig, TrainConfig
 from calligrax.world import episodes, scene
 
 WHOLE_GLYPH = dict(glimpse=False, stroke_guide=False, glimpse_ahead=0.0)
@@ -88,6 +88,7 @@ def tiny_policy_config(characters: str = "一人", **model_overrides) -> TrainCo
         data=DataConfig(characters=characters),
         model=dataclasses.replace(EVAL_MODEL, **model_overrides),
         steps=10,
+        dagger=DaggerConfig(rounds=0),
         name="tiny",
     )
 

@@ -44,18 +44,21 @@ def test_the_scene_loads_from_the_package_and_assets_xarm7_is_it():
 
 def test_every_named_config_loads():
     names = resources.config_names()
-    assert {"default", "full", "dagger", "wide", "wide_gpu"} <= set(names)
+    assert {"default", "plain", "full", "wide", "wide_gpu"} <= set(names)
     for name in names:
         assert isinstance(resolve_config([name]), TrainConfig)
 
 
 def test_the_character_lists_load_and_kanjivg_has_them():
-    assert resources.character_list_names() == ["heldout", "wide"]
+    assert resources.character_list_names() == ["default", "heldout", "wide"]
+    assert resources.DEFAULT_CHARACTERS == "一人あ永書" == TrainConfig().data.characters
     covered = glyphs.available_characters()
     for name in resources.character_list_names():
         chars = resources.character_list(name)
         assert chars and set(chars) <= covered, name
-    with pytest.raises(CalligraxError, match=r"no character list 'nope'; there are: heldout, wide"):
+    with pytest.raises(
+        CalligraxError, match=r"no character list 'nope'; there are: default, heldout, wide"
+    ):
         resources.character_list("nope")
 
 

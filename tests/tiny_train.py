@@ -11,6 +11,7 @@ import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.data import demo as data_demo
 from calligrax.policy.config import ModelConfig
 from calligrax.train.config import (
+    DaggerConfig,
     DataConfig,
     OptimConfig,
     TrainConfig,
@@ -37,7 +38,8 @@ def tiny_config(tmp_path, **overrides) -> TrainConfig:
             decoder_hidden=8, window=3, **WHOLE_GLYPH,
         ),
         optim=OptimConfig(lr=3e-3, warmup_steps=2),
-        steps=6, batch_size=4, log_every=1, ckpt_every=3, eval_every=3, keep_checkpoints=0,
+        dagger=DaggerConfig(rounds=0), steps=6, batch_size=4, log_every=1, ckpt_every=3,
+        eval_every=3, keep_checkpoints=0,
         name="tiny",
     )  # fmt: skip
     return apply_overrides(cfg, *overrides.values()) if overrides else cfg

@@ -39,7 +39,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import calligrax
-from calligrax import cli, io
+from calligrax import cli, io, resources
 from calligrax.data import demo as data_demo
 from calligrax.data import folders, recordings
 from calligrax.errors import ConfigError, RecordingError
@@ -47,7 +47,7 @@ from calligrax.task import expert, feedback, glyphs
 from calligrax.world import cell, ink, scene
 from calligrax.world import engine as world_engine
 
-DEFAULT_CHARACTERS = "一人あ永書"
+DEFAULT_CHARACTERS = resources.DEFAULT_CHARACTERS
 DEFAULT_PER_CHARACTER = 20
 DEFAULT_OUT = "data/demos"
 DART_LENGTH = 1.5

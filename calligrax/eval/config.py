@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 
+from calligrax import resources
 from calligrax.errors import ConfigError
 from calligrax.task import glyphs, metrics
 from calligrax.world import episodes, perturb
 
 CONDITIONS = ("nominal", "perturbed")
-DEFAULT_CHARACTERS = "一人あ永書"  # for --expert (a checkpoint brings its own)
+DEFAULT_CHARACTERS = resources.DEFAULT_CHARACTERS  # for --expert (a checkpoint brings its own)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -37,10 +37,11 @@ class PlannerRules:
       lift_rise: a predicted height this far above the measured one is a lift, whatever the
         pen head says, m (#lift-rise).
       lift_above_press: where the pen head says "up" the target is at least this far above
-        the press height, m (#lift-above-press).
+        the press height, m (#lift-above-press); off by default, the DAgger policy lifts by
+        itself.
       rise_before_press: after a lift the measured tip must have been this far above the press
         height before the pen may press again, m; until then the up target is held
-        `rise_margin` higher (#rise-before-press).
+        `rise_margin` higher (#rise-before-press); off by default, as lift_above_press.
       rise_margin: see rise_before_press, m.
       max_turn_deg: the target orientation differs from the measured one by at most this much
         per control step, deg (#turn-limit).
@@ -53,8 +54,8 @@ class PlannerRules:
     press: bool = True
     press_step: float | None = 0.0015
     lift_rise: float | None = 0.0003
-    lift_above_press: float | None = 0.003
-    rise_before_press: float | None = 0.006
+    lift_above_press: float | None = None  # plain cloning's 0.003 (configs/plain.json)
+    rise_before_press: float | None = None  # plain cloning's 0.006 (configs/plain.json)
     rise_margin: float = 0.001
     max_turn_deg: float | None = 3.3
     safety_box: bool = True

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from calligrax import resources
-from calligrax.errors import ConfigError
+from calligrax.errors import CalligraxError, ConfigError
 from calligrax.policy import augment as policy_augment
 from calligrax.policy import loss as policy_loss
 from calligrax.policy.config import ModelConfig
@@ -37,7 +37,8 @@ class DataConfig:
 
     Attributes:
       demos: folder of the MCAP demonstrations (generated there when missing).
-      characters: the characters, one string.
+      characters: the characters, one string, or `@NAME` for a packaged list
+        (`calligrax/characters/NAME.txt`, e.g. `@wide`), read when the config is made.
       per_character: demonstrations per character (indices 0 .. per_character - 1).
       val_per_character: per character, the first this many are validation.
       val_windows: windows of the fixed validation subset scored during training.
@@ -53,7 +54,7 @@ class DataConfig:
     """
 
     demos: str = "data/demos"
-    characters: str = "一人あ永書"
+    characters: str = resources.DEFAULT_CHARACTERS
     per_character: int = 20
     val_per_character: int = 2
     val_windows: int = 256
@@ -63,6 +64,11 @@ class DataConfig:
     dart_start: float = 1.0
 
     def __post_init__(self):
+        if self.characters.startswith("@"):
+            try:
+                object.__setattr__(self, "characters", resources.characters(self.characters))
+            except CalligraxError as err:
+                raise ConfigError(f"data.characters={self.characters!r}: {err}") from None
         if not 0 <= self.dart_noise_mm <= 10:
             raise ConfigError(f"data.dart_noise_mm={self.dart_noise_mm}: must be in [0, 10] mm")
         if not 0 <= self.dart_holds < 1:
@@ -135,7 +141,7 @@ class DaggerConfig:
 
     Attributes:
       rounds: rounds of (roll out the policy, label its states with the expert, train on);
-        0: plain behaviour cloning.
+        0: plain behaviour cloning (configs/plain.json).
       episodes: episodes per character per round.
       steps_per_round: optimizer updates after each round's rollouts (part of `steps`).
       beta: per control step, the chance that the expert's command is executed instead of the
@@ -143,7 +149,7 @@ class DaggerConfig:
       lighting_scale, pose_scale: the rollouts' perturbation, as evaluation's.
     """
 
-    rounds: int = 0
+    rounds: int = 2
     episodes: int = 16
     steps_per_round: int = 1400
     beta: float = 0.0
@@ -195,7 +201,7 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     rules: PlannerRules = field(default_factory=PlannerRules)
-    steps: int = 5600  # docs/decisions.md#steps-5600
+    steps: int = 7000  # 4200 plain, then 2 rounds of 1400 (docs/decisions.md#default-recipe)
     batch_size: int = 16
     log_every: int = 25
     ckpt_every: int = 500
@@ -420,15 +426,27 @@ def available_configs() -> list[str]:
     return resources.config_names()
 
 
-def named_config(name: str) -> dict:
-    """The overrides of a named config (or of a .json file path, a run's config.json too);
-    "description" and "parallel" are dropped."""
+REMOVED_CONFIGS = {
+    "dagger": "DAgger is the default recipe now: leave --config dagger out "
+    "(--config plain for behaviour cloning alone; docs/decisions.md#default-recipe)",
+}
+"""Named configs that are gone: the one line that says what to use instead."""
+
+
+def named_config(name: str, _chain: tuple[str, ...] = ()) -> dict:
+    """The overrides of a named config (or of a .json file path, a run's config.json too),
+    the configs it names in `"base"` (a name or a list) merged first; "description" and
+    "parallel" are dropped."""
+    if name in REMOVED_CONFIGS:
+        raise ConfigError(f"config {name!r} was removed: {REMOVED_CONFIGS[name]}")
     path = Path(name) if name.endswith(".json") else CONFIG_DIR / f"{name}.json"
     if not path.is_file():
         raise ConfigError(
             f"unknown config {name!r}; the named configs are {', '.join(available_configs())}"
             " (or pass a path to a .json file)"
         )
+    if name in _chain:
+        raise ConfigError(f"config {name!r} builds on itself: {' -> '.join((*_chain, name))}")
     try:
         d = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -437,7 +455,14 @@ def named_config(name: str) -> dict:
         raise ConfigError(f"config {path}: expected a JSON object of overrides")
     d.pop("description", None)
     d.pop("parallel", None)  # a run's config.json: the devices it ran on, not a setting
-    return d
+    bases = d.pop("base", [])
+    bases = [bases] if isinstance(bases, str) else bases
+    if not isinstance(bases, list) or not all(isinstance(b, str) for b in bases):
+        raise ConfigError(f'config {path}: "base" must be a config name or a list of them')
+    merged: dict = {}
+    for base in bases:
+        merged = _merge(merged, named_config(base, (*_chain, name)), TrainConfig)
+    return _merge(merged, d, TrainConfig)
 
 
 def resolve_config(names: Sequence[str] = (), sets: Sequence[str] = ()) -> TrainConfig:

@@ -347,19 +347,23 @@ def choose_step(scores: dict[int, int]) -> int:
 def choose(run_dir: Path, cfg: TrainConfig) -> dict:
     """Chooses a finished DAgger run's policy from its rounds' rollouts (rounds 1 .. rounds + 1,
     each complete) and writes it to `<run>/best.json`; returns what it wrote."""
-    scores, completed = {}, {}
+    scores, completed, totals = {}, {}, {}
     for r, step in enumerate(round_starts(cfg), start=1):
         meta = json.loads((round_dir(run_dir, r) / COMPLETE).read_text())
         counts = [tuple(map(int, v.split("/"))) for v in meta["completed"].values()]
-        scores[step] = sum(k for k, _ in counts)
-        completed[str(step)] = f"{scores[step]}/{sum(n for _, n in counts)}"
+        scores[step], totals[step] = sum(k for k, _ in counts), sum(n for _, n in counts)
+        completed[str(step)] = f"{scores[step]}/{totals[step]}"
     step = choose_step(scores)
+    lo, hi = metrics.wilson_interval(scores[step], totals[step])
     best = {
         "step": step,
         "checkpoint": checkpoint.checkpoint_dir(run_dir, step).name,
+        "completion": round(scores[step] / totals[step], 4),
+        "wilson95": [round(lo, 4), round(hi, 4)],
         "completed": completed,
         "why": "the checkpoint whose DAgger rollouts (perturbed seeds disjoint from "
-        "evaluation's) completed most episodes; ties to the later",
+        "evaluation's, scored as evaluation scores completion) completed most episodes; "
+        "ties to the later",
     }
     io.write_json(Path(run_dir) / checkpoint.BEST_FILE, best)
     return best

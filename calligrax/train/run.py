@@ -274,7 +274,11 @@ def _choose(cfg, run_dir: Path, result: RunResult | None, engine, progress: bool
     best = dagger.choose(run_dir, cfg)
     if progress:
         scores = ", ".join(f"step {k}: {v}" for k, v in best["completed"].items())
-        print(f"dagger: the run's policy is {best['checkpoint']} (rollouts completed {scores})")
+        lo, hi = best["wilson95"]
+        print(
+            f"dagger: the run's policy is {best['checkpoint']}, completion "
+            f"{best['completion']:.2f} [{lo:.2f}, {hi:.2f}] (rollouts completed {scores})"
+        )
     if result is not None:
         return result
     report = run_dir / REPORT

@@ -33,6 +33,7 @@ import random
 import sys
 from pathlib import Path
 
+from calligrax import resources
 from calligrax.task import glyphs
 
 SEED = 19
@@ -65,7 +66,7 @@ GRADE_3 = (
     "面問役薬由油有遊予羊洋葉陽様落流旅両緑礼列練路和"
 )
 MAX_STROKES = 12
-DEFAULTS = "一人あ永書"
+DEFAULTS = resources.DEFAULT_CHARACTERS
 SHOWCASE = "花"
 WIDE_SIZES = {"hiragana": 20, "katakana": 20, "kanji": 80}
 HELDOUT_SIZES = {"hiragana": 2, "katakana": 2, "kanji": 16}

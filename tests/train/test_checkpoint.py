@@ -19,7 +19,7 @@ from calligrax.policy import model, normalize
 from calligrax.policy.config import ModelConfig
 from calligrax.train import checkpoint, optim
 from calligrax.train import step as train_step
-from calligrax.train.config import TrainConfig
+from calligrax.train.config import DaggerConfig, TrainConfig
 
 
 def tiny_config(**model_overrides) -> TrainConfig:
@@ -28,7 +28,7 @@ def tiny_config(**model_overrides) -> TrainConfig:
         glyph_dim=4, encoder_hidden=8, latent_dim=4, lstm_hidden=8, decoder_hidden=8, window=3, **WHOLE_GLYPH,
     )  # fmt: skip
     m.update(model_overrides)
-    return TrainConfig(model=ModelConfig(**m), steps=10, name="tiny")
+    return TrainConfig(model=ModelConfig(**m), steps=10, dagger=DaggerConfig(rounds=0), name="tiny")
 
 
 NORM = normalize.Normalization(

@@ -52,16 +52,15 @@ def test_overrides_parse_with_the_field_type():
 
 def test_the_rules_section_switches_rules_off_and_round_trips():
     cfg = resolve_config(
-        ["dagger"], ["rules.rise_before_press=none", "rules.max_turn_deg=5", "rules.press=false"]
+        ["plain"], ["rules.rise_before_press=none", "rules.max_turn_deg=5", "rules.press=false"]
     )
-    assert cfg.rules == PlannerRules(
-        rise_before_press=None, lift_above_press=None, max_turn_deg=5.0, press=False
-    )
-    # The DAgger recipe itself writes without the two lift floors; plain cloning keeps them.
-    assert resolve_config(["dagger"]).rules == PlannerRules(
-        rise_before_press=None, lift_above_press=None
-    )
+    assert cfg.rules == PlannerRules(lift_above_press=0.003, max_turn_deg=5.0, press=False)
+    # The default (DAgger) recipe writes without the two lift floors; plain cloning keeps them.
     assert TrainConfig().rules == PlannerRules()
+    assert PlannerRules().rise_before_press is None and PlannerRules().lift_above_press is None
+    assert resolve_config(["plain"]).rules == PlannerRules(
+        rise_before_press=0.006, lift_above_press=0.003
+    )
     d = json.loads(json.dumps(config_to_dict(cfg)))
     assert d["rules"]["rise_before_press"] is None
     assert config_from_dict(d) == cfg
@@ -122,11 +121,17 @@ def test_named_configs_are_the_paper_ablations():
     assert resolve_config(["paper"]).model == dataclasses.replace(
         ModelConfig(), window=8, glimpse=False, stroke_guide=False, glimpse_ahead=0.0
     )
-    # The GPU recipe: full's model, 20000 plain updates, then dagger.json's three rounds.
+    # The GPU recipe: full's model and its steps on the default's DAgger rounds, by name.
     full_cfg = resolve_config(["full"])
-    rounds = full_cfg.dagger
-    assert (rounds.rounds, rounds.episodes) == (3, resolve_config(["dagger"]).dagger.episodes)
-    assert full_cfg.steps - rounds.rounds * rounds.steps_per_round == 20000
+    assert full_cfg.dagger == TrainConfig().dagger and full_cfg.rules == TrainConfig().rules
+    assert full_cfg.dagger.rounds == 2 and full_cfg.steps == 26000
+    # Plain cloning: no rounds, 5600 steps; the configs that are plain cloning build on it.
+    plain = resolve_config(["plain"])
+    assert plain.dagger.rounds == 0 and plain.steps == 5600
+    for name in ("wide", "dart", "paper", "wide_gpu"):
+        cfg = resolve_config([name])
+        assert cfg.dagger.rounds == 0 and cfg.rules == plain.rules, name
+    assert resolve_config(["wide_gpu"]).model == full_cfg.model
     full = full_cfg.model
     assert full.channels == (32, 64, 128, 256) and full.blocks_per_stage == 2
     assert full.glimpse and full.stroke_guide and full.glimpse_ahead == 12.0
@@ -169,8 +174,35 @@ def test_the_wide_configs_train_on_the_wide_list():
     assert cfg.name == "wide" and cfg.data.characters == wide
     assert cfg.data.demos == "data/demos_wide" and cfg.data.per_character == 3
     assert cfg.data.val_per_character == 1  # two training demonstrations a character
-    assert cfg.model == ModelConfig() and cfg.steps == 2 * TrainConfig().steps
-    gpu = resolve_config(["full", "wide_gpu"])
+    assert cfg.model == ModelConfig() and cfg.steps == 2 * resolve_config(["plain"]).steps
+    gpu = resolve_config(["wide_gpu"])
     assert gpu.data.characters == wide and gpu.data.demos == cfg.data.demos
     assert gpu.model == resolve_config(["full"]).model and gpu.data.per_character == 10
     assert gpu.steps == 20000 and gpu.dagger.rounds == 0  # plain: rounds over 120 unmeasured
+    # The list is read from its file (one source): "@NAME" in a config or an override.
+    assert apply_overrides(TrainConfig(), "data.characters=@heldout").data.characters == (
+        resources.character_list("heldout")
+    )
+    with pytest.raises(ConfigError, match=r"data.characters='@nope': no character list 'nope'"):
+        apply_overrides(TrainConfig(), "data.characters=@nope")
+
+
+def test_named_configs_build_on_others_by_name_and_removed_ones_say_what_replaced_them(
+    tmp_path,
+):
+    a = tmp_path / "a.json"
+    a.write_text(json.dumps({"base": "plain", "steps": 100, "seed": 3}))
+    b = tmp_path / "b.json"
+    b.write_text(json.dumps({"base": [str(a)], "seed": 4}))
+    cfg = resolve_config([str(b)])
+    assert (cfg.steps, cfg.seed, cfg.dagger.rounds) == (100, 4, 0)  # later wins, bases first
+    loop = tmp_path / "loop.json"
+    loop.write_text(json.dumps({"base": str(loop)}))
+    with pytest.raises(ConfigError, match="builds on itself"):
+        resolve_config([str(loop)])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"base": 3}))
+    with pytest.raises(ConfigError, match='"base" must be a config name or a list'):
+        resolve_config([str(bad)])
+    with pytest.raises(ConfigError, match="'dagger' was removed: DAgger is the default recipe"):
+        resolve_config(["dagger"])

@@ -53,6 +53,13 @@ def test_the_run_chooses_the_policy_its_rollouts_completed_most_with(tmp_path):
     best = dagger.choose(tmp_path, cfg)
     assert best["step"] == 9 and best["checkpoint"] == "ckpt_00000009"  # a tie: the later
     assert best["completed"] == {"3": "1/4", "6": "3/4", "9": "3/4"}
+    assert best["completion"] == 0.75
+    lo, hi = best["wilson95"]  # 3/4: Wilson's 95 % interval, by hand
+    z, n, p = 1.96, 4, 0.75
+    mid, half = (p + z * z / (2 * n)), z * ((p * (1 - p) + z * z / (4 * n)) / n) ** 0.5
+    assert (lo, hi) == pytest.approx(
+        ((mid - half) / (1 + z * z / n), (mid + half) / (1 + z * z / n)), abs=1e-4
+    )
     assert json.loads((tmp_path / checkpoint.BEST_FILE).read_text()) == best
     assert dagger.choose_step({3: 1, 6: 4, 9: 3}) == 6
     with pytest.raises(ValueError, match="no scored checkpoint"):

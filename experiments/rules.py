@@ -1,0 +1,183 @@
+"""The planner's hand rules, each switched off alone and all together, over training seeds.
+
+    python experiments/rules.py RUN [RUN ...] [--seeds 64] [--jobs 1] [--out runs/rules]
+
+Each RUN is a training run folder (one per training seed; its chosen policy is evaluated).
+For every setting of `SETTINGS` the run is evaluated with `eval --seeds N --no-video` and
+those `--rules` into `<RUN>/eval_rules/<setting>/` (the setting "as trained" is the run's own
+rules; `<RUN>/eval/` is reused where it holds the same seeds). What is complete is not redone,
+so an interrupted study resumes. `--jobs N` evaluates N runs at once, one process each (on one
+GPU they share it). Writes `<out>/RULES.md` and `<out>/rules.json`: per setting, nominal and
+perturbed completion pooled over the runs (95 % Wilson interval), each run's count, and the
+paired difference from "as trained" with a 95 % bootstrap interval over runs x episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+import calligrax  # noqa: F401, I001  (XLA flags before jax)
+from calligrax import io
+from calligrax.eval.config import CONDITIONS
+from calligrax.task import metrics
+
+SETTINGS = {
+    "as trained": [],
+    "all off": ["none"],
+    "press off": ["press=false"],
+    "safety_box off": ["safety_box=false"],
+    "max_turn_deg off": ["max_turn_deg=none"],
+    "lift_rise off": ["lift_rise=none"],
+    "press_step off": ["press_step=none"],
+    "plain's lift floors on": ["rise_before_press=0.006", "lift_above_press=0.003"],
+}
+"""Setting name -> `--rules` overrides of the run's own rules, in the order they are run."""
+BOOTSTRAP = 4000
+
+
+def folder(run: Path, setting: str) -> Path:
+    return run / "eval_rules" / setting.replace(" ", "_").replace("'", "")
+
+
+def evaluate_run(run: Path, seeds: int, settings: list[str]) -> None:
+    """Every setting of one run, one after another in one process."""
+    from calligrax.eval import run as eval_run  # noqa: PLC0415
+    from calligrax.eval.config import EvalConfig  # noqa: PLC0415
+
+    for setting in settings:
+        out = folder(run, setting)
+        if _complete(out / "report.json", seeds):
+            continue
+        own = run / "eval" / "report.json"
+        if not SETTINGS[setting] and _complete(own, seeds):
+            shutil.copytree(own.parent, out, dirs_exist_ok=True)
+            continue
+        if out.exists():
+            shutil.rmtree(out)
+        print(f"[{run}] {setting}", file=sys.stderr, flush=True)
+        eval_run.evaluate_checkpoint(
+            run, EvalConfig(seeds=seeds, video=False), None, out, progress=False,
+            rules=SETTINGS[setting],
+        )  # fmt: skip
+
+
+def _complete(report: Path, seeds: int) -> bool:
+    return report.is_file() and json.loads(report.read_text())["seeds"] == list(range(seeds))
+
+
+def outcomes(report: dict, cond: str) -> np.ndarray:
+    """Completion (0/1) of every episode of every character under `cond`, in report order."""
+    return np.asarray(
+        [
+            bool(e["completion"])
+            for c in report["characters"]
+            for e in report["per_character"][c][cond]["episodes"]
+        ],
+        float,
+    )
+
+
+def paired_difference(base: list[np.ndarray], other: list[np.ndarray], seed: int = 0):
+    """Pooled rate of `other` minus `base` (episodes paired: the same seeds) and its 95 %
+    bootstrap interval, episodes resampled within each run."""
+    rng = np.random.default_rng(seed)
+    diff = [o - b for b, o in zip(base, other, strict=True)]
+    n = sum(len(d) for d in diff)
+    point = sum(d.sum() for d in diff) / n
+    draws = np.zeros(BOOTSTRAP)
+    for d in diff:
+        idx = rng.integers(0, len(d), (BOOTSTRAP, len(d)))
+        draws += d[idx].sum(axis=1)
+    lo, hi = np.percentile(draws / n, [2.5, 97.5])
+    return float(point), float(lo), float(hi)
+
+
+def table(runs: list[Path]) -> tuple[str, dict]:
+    """RULES.md and its numbers."""
+    reports = {
+        s: [
+            json.loads(p.read_text()) for r in runs if (p := folder(r, s) / "report.json").is_file()
+        ]
+        for s in SETTINGS
+    }
+    lines = [
+        "# The planner's rules switched off",
+        "",
+        f"Runs: {', '.join(str(r) for r in runs)}. `eval --seeds N --no-video` with the `--rules` "
+        "of each setting; completed episodes pooled over the runs (95 % Wilson interval), each "
+        "run's count, and the paired difference from the rules the runs were trained with "
+        f"(95 % bootstrap over runs x episodes, {BOOTSTRAP} draws).",
+        "",
+        "| setting | `--rules` | nominal | per run | Δ nominal | perturbed | per run | Δ perturbed |",
+        "| --- | --- | ---: | --- | ---: | ---: | --- | ---: |",
+    ]
+    numbers: dict = {}
+    base = reports["as trained"]
+    for setting, rules in SETTINGS.items():
+        reps = reports[setting]
+        if len(reps) < len(runs):
+            lines.append(f"| {setting} | {' '.join(rules)} | missing {len(runs) - len(reps)} "
+                         f"of {len(runs)} runs | | | | | |")  # fmt: skip
+            continue
+        cells, entry = [], {"rules": rules}
+        for cond in CONDITIONS:
+            each = [outcomes(r, cond) for r in reps]
+            k, n = [int(e.sum()) for e in each], [len(e) for e in each]
+            lo, hi = metrics.wilson_interval(sum(k), sum(n))
+            entry[cond] = {"per_run": k, "n_per_run": n, "ci95": [lo, hi]}
+            cells += [f"{sum(k)}/{sum(n)} [{lo:.2f}, {hi:.2f}]", "/".join(map(str, k))]
+            if len(base) == len(runs) and rules:
+                d, dlo, dhi = paired_difference([outcomes(r, cond) for r in base], each)
+                entry[cond]["difference"] = [d, dlo, dhi]
+                cells.append(f"{d:+.3f} [{dlo:+.3f}, {dhi:+.3f}]")
+            else:
+                cells.append("")
+        numbers[setting] = entry
+        lines.append(f"| {setting} | {' '.join(rules) or '(the run’s)'} | {' | '.join(cells)} |")
+    return "\n".join(lines) + "\n", numbers
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=Path("runs/rules"))
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)  # a job's process
+    args = parser.parse_args()
+    if args.one:
+        evaluate_run(args.runs[0], args.seeds, args.settings)
+        return 0
+    missing = [str(r) for r in args.runs if not r.is_dir()]
+    if missing:
+        raise SystemExit(f"error: no run folder {', '.join(missing)}")
+
+    def job(run: Path) -> None:
+        cmd = [sys.executable, __file__, str(run), "--one", "--seeds", str(args.seeds),
+               "--settings", *args.settings]  # fmt: skip
+        log = args.out / "logs" / f"{run.name}.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with log.open("w") as f:
+            if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False).returncode:
+                print(f"error: {' '.join(cmd)} failed; see {log}", file=sys.stderr)
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(job, args.runs))
+    text, numbers = table(args.runs)
+    io.write_text_atomic(args.out / "RULES.md", text)
+    io.write_json(args.out / "rules.json", numbers)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
