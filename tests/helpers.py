@@ -15,6 +15,7 @@ import numpy as np
 
 from calligrax.policy import model, normalize
 from calligrax.policy.config import ModelConfig
+from calligrax.policy.rules import PlannerRules
 from calligrax.task import expert, glyphs
 from calligrax.train import checkpoint, optim
 from calligrax.train.config import DaggerConfig, DataConfig, TrainConfig
@@ -80,6 +81,10 @@ NORM = normalize.Normalization(  # host arrays: importing this starts no JAX bac
     pose_mean_3=np.array([0.42, 0.0, 0.01], np.float32),
     pose_std_3=np.array([0.03, 0.03, 0.01], np.float32),
 )
+
+
+PLAIN_RULES = PlannerRules(rise_before_press=0.006, lift_above_press=0.003)
+"""The rules plain cloning writes with (configs/plain.json): the default's and the lift floors."""
 
 
 def tiny_policy_config(characters: str = "一人", **model_overrides) -> TrainConfig:

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import WHOLE_GLYPH, random_params
+from helpers import PLAIN_RULES, WHOLE_GLYPH, random_params
 
 import calligrax  # noqa: F401  (sets the CPU XLA flag before jax starts)
 from calligrax import geometry
@@ -103,7 +103,9 @@ NORM_PRESS = dataclasses.replace(NORM, press_z=PRESS_Z, press_compression=PRESS_
 @jax.jit
 def _run_press(params, state, obs):
     """`_run` with a known press height, so the pen-head rules apply."""
-    return jax.vmap(policy_planner.make_planner(params, CFG, NORM_PRESS, HZ))(state, obs)
+    return jax.vmap(policy_planner.make_planner(params, CFG, NORM_PRESS, HZ, rules=PLAIN_RULES))(
+        state, obs
+    )
 
 
 def _slerp_limited(from_4, to_4, max_angle):
@@ -228,7 +230,7 @@ def test_pen_head_presses_by_feel_only_where_it_says_so(params):
     compression[0] = 0.0008
     obs = dataclasses.replace(obs, pose_7=jnp.asarray(pose), compression=jnp.asarray(compression))
     last_z = pose[:, 2]
-    lifted_z = np.maximum(last_z, press_z + PlannerRules().lift_above_press)  # "up": off the paper
+    lifted_z = np.maximum(last_z, press_z + PLAIN_RULES.lift_above_press)  # "up": off the paper
     # Pressed, by hand (calligrax.task.press): touching, the felt surface z + c a_z minus the
     # demonstrations' compression; in the air, press_step below the measured tip.
     a_z = 1 - 2 * (pose[:, 4] ** 2 + pose[:, 5] ** 2)
@@ -433,7 +435,7 @@ def test_after_a_lift_the_pen_rises_before_it_presses_again(params):
     target, state = _run_press(down, lifted, low)
     assert not np.any(state.pen_down)
     np.testing.assert_allclose(
-        np.asarray(target)[:, 2], PRESS_Z + PlannerRules().rise_before_press + 0.001, atol=1e-6
+        np.asarray(target)[:, 2], PRESS_Z + PLAIN_RULES.rise_before_press + 0.001, atol=1e-6
     )
     # Once the tip has been up there, the head's "down" presses again.
     high = dataclasses.replace(low, pose_7=low.pose_7.at[:, 2].set(PRESS_Z + 0.0065))

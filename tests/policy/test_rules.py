@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import PLAIN_RULES
 
 from calligrax.errors import ConfigError
 from calligrax.policy import rules
@@ -40,8 +41,8 @@ def test_without_rules_the_prediction_is_the_target():
     np.testing.assert_array_equal(out.target_7, TIP)
 
 
-def test_default_rules_by_hand():
-    r = PlannerRules()
+def test_plain_rules_by_hand():
+    r = PLAIN_RULES
     box = tuple(jnp.asarray(v) for v in rules.safety_bounds(r, (0.42, 0.0, 0.0005), 0.075))
     pred = jnp.asarray([0.9, 0.0, 0.0095, *_turned(40.0)], jnp.float32)
     down = APPLY(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True), PRESS, box, AIR)
