@@ -201,7 +201,7 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     rules: PlannerRules = field(default_factory=PlannerRules)
-    steps: int = 7000  # 4200 plain, then 2 rounds of 1400 (docs/decisions.md#default-recipe)
+    steps: int = 8400  # 5600 plain, then 2 rounds of 1400 (docs/decisions.md#default-recipe)
     batch_size: int = 16
     log_every: int = 25
     ckpt_every: int = 500
