@@ -41,7 +41,7 @@ the image boxes of the moving geoms' bounding spheres, against only those geoms,
 hits nearer than the static ones over the static view with the current ink. Without shadows
 only: it equals `render(cfg with shadows=False)` up to float rounding (at most 1/255, on about
 0.1 % of the pixels, all on the inked paper). 64 seeds on the 2-core CPU: about 3x faster with
-the pen in view, 5-6x with the arm out of it (`experiments/bench_render.py`).
+the pen in view, 5-6x with the arm out of it (docs/decisions.md#static-image).
 
 Visibility matches MuJoCo's default: geoms in groups 0-2 (`RenderConfig.geomgroup`) whose
 effective alpha is non-zero. Invisible collision geoms (the `paper_contact` plane) are skipped that
