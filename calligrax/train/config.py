@@ -343,16 +343,21 @@ REMOVED_FIELDS = {
     "augment.pose_drift_along": (1.0, "removed-pose-drift-along"),
     "dagger.label_step": (0.012, "dagger"),  # its default: the feedback expert bounds its labels
 }
-"""Fields measured no better and removed: (off value, decision anchor). A saved config (an
-older checkpoint's) that holds one at its off value loads without it."""
+"""Fields removed (measured no better, or never used): (off value, decision anchor). A saved
+config (an older checkpoint's or run's) that holds one at its off value loads without it."""
 
 
 def _check_removed(name: str, value: Any) -> None:
+    """Passes a removed field at its off value (a CLI string too); refuses any other."""
     off, anchor = REMOVED_FIELDS[name]
-    if value != off:
+    try:
+        same = _coerce(value, type(off), name) == off
+    except ConfigError:
+        same = False
+    if not same:
         raise ConfigError(
-            f"config field {name}={value!r} was removed (measured no better, "
-            f"docs/decisions.md#{anchor}); only its off value {off!r} still loads"
+            f"config field {name}={value!r} was removed (docs/decisions.md#{anchor}); "
+            f"only its off value {off!r} still loads"
         )
 
 
@@ -383,9 +388,12 @@ def _merge(base: dict, overrides: dict, cls: type, where: str = "") -> dict:
     out = dict(base)
     types = _fields(cls)
     for name, value in overrides.items():
+        full = f"{where}.{name}" if where else name
+        if full in REMOVED_FIELDS:  # a run's config.json from before the removal
+            _check_removed(full, value)
+            continue
         if name not in types:
             raise _unknown(where, name, cls)
-        full = f"{where}.{name}" if where else name
         if dataclasses.is_dataclass(types[name]):
             if not isinstance(value, dict):
                 raise ConfigError(

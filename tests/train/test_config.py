@@ -168,6 +168,20 @@ def test_removed_fields_load_at_their_off_value_and_are_refused_otherwise():
         config_from_dict(on)
 
 
+def test_a_runs_config_file_with_removed_fields_loads_at_their_off_value(tmp_path):
+    # `--config runs/<run>/config.json` of a run from before the removals (merged, not loaded).
+    saved = config_to_dict(TrainConfig())
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({**saved, "model": {**saved["model"], "time_skip": False}}))
+    assert resolve_config([str(path)]) == TrainConfig()  # its "name" is the default's
+    assert resolve_config([], ["model.time_skip=false"]) == TrainConfig()  # the CLI's string
+    with pytest.raises(ConfigError) as err:
+        resolve_config([], ["model.time_skip=true"])
+    assert str(err.value).count("\n") == 0 and "docs/decisions.md#removed-time-skip" in str(
+        err.value
+    )
+
+
 def test_the_wide_configs_train_on_the_wide_list():
     wide = resources.character_list("wide")
     cfg = resolve_config(["wide"])
