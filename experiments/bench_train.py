@@ -86,7 +86,6 @@ def synthetic_batch(key: jax.Array, cfg: ModelConfig, batch_size: int) -> Batch:
         pose_BxTx7=poses(k_trans, k_quat, (b, t)),
         glyph_BxGxG=jax.random.uniform(k_glyph, (b, cfg.glyph_size, cfg.glyph_size)),
         time_BxT=jnp.broadcast_to(jnp.arange(t, dtype=jnp.float32) / 200.0, (b, t)),
-        compression_BxT=jax.random.uniform(k_glyph, (b, t), maxval=2.0),
         next_pose_Bx7=poses(k_tn, k_qn, (b,)),
         next_image_BxHxWx3=jax.random.randint(k_next, (b, s, s, 3), 0, 256).astype(jnp.uint8),
         next_pen_down_B=(jax.random.uniform(k_glyph, (b,)) < 0.3).astype(jnp.float32),

@@ -33,8 +33,6 @@ class ModelConfig:
       bidirectional: BiLSTM (the paper) or a forward LSTM (ablation).
       variational: q(z|s) a Gaussian with reparameterized samples (the paper) or z = mu.
       use_time: feed the time input to the encoder.
-      compression_input: also feed the pen's measured compression to the encoder; off, only
-        the press rule reads it (#compression-input).
       residual_pose: predict the next translation as a residual on the last pose's.
       residual_scale: the residual is this times the decoder's output (normalized units).
       pose_skip: the pose and pen decoders also see the last pose and the glyph embedding,
@@ -69,7 +67,6 @@ class ModelConfig:
     bidirectional: bool = True
     variational: bool = True
     use_time: bool = True
-    compression_input: bool = False
     residual_pose: bool = True
     residual_scale: float = 0.1
     pose_skip: bool = True

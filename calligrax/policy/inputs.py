@@ -17,8 +17,6 @@ class Batch:
       pose_BxTx7: the pen poses at those frames: normalized translation (3) + unit quat wxyz (4).
       glyph_BxGxG: the reference glyph of the target character, float32 in [0, 1], 1 = ink.
       time_BxT: seconds since the start of the demonstration / 10.
-      compression_BxT: the pen's compression in its holder at those frames
-        (`normalize.compression_in`).
       pen_uv_Bx2: where the glimpse looks: where the last pose's tip is over the glyph, or off
         it when the pen is high (`normalize.glimpse_uv`); needed by `ModelConfig.glimpse`
         models.
@@ -33,7 +31,6 @@ class Batch:
     pose_BxTx7: jax.Array
     glyph_BxGxG: jax.Array
     time_BxT: jax.Array
-    compression_BxT: jax.Array
     pen_uv_Bx2: jax.Array | None = None
     glimpse_BxGxG: jax.Array | None = None
     next_pose_Bx7: jax.Array | None = None
@@ -51,7 +48,6 @@ class Observation:
       pose_7: pen pose, normalized translation (3) + unit quaternion wxyz (4).
       glyph_GxG: reference glyph, float32 in [0, 1], 1 = ink.
       time: scalar, seconds since the episode's start / 10.
-      compression: scalar, the pen's compression (`normalize.compression_in`).
       pen_uv_2: where the glimpse looks (`normalize.glimpse_uv`); `glimpse` models.
       glimpse_GxG: what the glimpse samples (`Batch.glimpse_BxGxG`); `glimpse_ahead` models.
     """
@@ -60,7 +56,6 @@ class Observation:
     pose_7: jax.Array
     glyph_GxG: jax.Array
     time: jax.Array
-    compression: jax.Array
     pen_uv_2: jax.Array | None = None
     glimpse_GxG: jax.Array | None = None
 

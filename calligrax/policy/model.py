@@ -84,9 +84,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     else:
         image_encoder = nn.init_resnet_encoder(k_img, 3, cfg.channels, cfg.blocks_per_stage)
 
-    head_in = (
-        cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.compression_input) + int(cfg.use_time)
-    )
+    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.use_time)
     head_out = 2 * z if cfg.variational else z
     lstm_in = z + cfg.glyph_dim
     if cfg.bidirectional:
@@ -229,7 +227,6 @@ def _encode_with_glyph(
     pose_BxTx7: jax.Array,
     time_BxT: jax.Array,
     glyph_BxE: jax.Array,
-    compression_BxT: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     b, t = image_BxTxHxWx3.shape[:2]
     with jax.named_scope("image_encoder"):
@@ -241,8 +238,6 @@ def _encode_with_glyph(
         jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1])),
         pose_BxTx7,
     ]
-    if cfg.compression_input:
-        parts.append(compression_BxT[..., None])
     if cfg.use_time:
         parts.append(time_BxT[..., None])
     with jax.named_scope("encoder_head"):
@@ -261,18 +256,15 @@ def encode(
     pose_BxTx7: jax.Array,
     glyph_BxGxG: jax.Array,
     time_BxT: jax.Array,
-    compression_BxT: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
-    """The encoder q(z|s) at every window step (the image, the pose and the compression).
+    """The encoder q(z|s) at every window step (the image, the pose and the time).
 
     Returns:
       (mu_BxTxZ, logstd_BxTxZ): mean and log standard deviation of the diagonal Gaussian
       (logstd is zeros, and unused, when not `cfg.variational`).
     """
     glyph_BxE = embed_glyph(params, cfg, glyph_BxGxG)
-    return _encode_with_glyph(
-        params, cfg, image_BxTxHxWx3, pose_BxTx7, time_BxT, glyph_BxE, compression_BxT
-    )
+    return _encode_with_glyph(params, cfg, image_BxTxHxWx3, pose_BxTx7, time_BxT, glyph_BxE)
 
 
 def predict_latent(
@@ -358,7 +350,6 @@ def _check_batch(cfg: ModelConfig, batch: Batch) -> None:
         "pose_BxTx7": (b, cfg.window, 7),
         "glyph_BxGxG": (b, cfg.glyph_size, cfg.glyph_size),
         "time_BxT": (b, cfg.window),
-        "compression_BxT": (b, cfg.window),
     }
     for name, shape in want.items():
         got = getattr(batch, name).shape
@@ -386,9 +377,8 @@ def policy_apply(
     _check_batch(cfg, batch)
     glyph_BxE = embed_glyph(params, cfg, batch.glyph_BxGxG)
     mu, logstd = _encode_with_glyph(
-        params, cfg, batch.image_BxTxHxWx3, batch.pose_BxTx7, batch.time_BxT, glyph_BxE,
-        batch.compression_BxT,
-    )  # fmt: skip
+        params, cfg, batch.image_BxTxHxWx3, batch.pose_BxTx7, batch.time_BxT, glyph_BxE
+    )
     if train and cfg.variational:
         if key is None:
             raise ConfigError("policy_apply(train=True) of a variational model needs a PRNG key")
@@ -455,7 +445,6 @@ def policy_step(
         obs.pose_7[None, None],
         jnp.reshape(obs.time, (1, 1)),
         glyph_1xE,
-        jnp.reshape(obs.compression, (1, 1)),
     )
     mu_Z = mu[0, 0]
     slid = jnp.concatenate([state.mu_WxZ[1:], mu_Z[None]], axis=0)

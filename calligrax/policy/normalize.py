@@ -115,15 +115,6 @@ def fit(
     )
 
 
-COMPRESSION_SCALE = 1e-3
-"""Metres of compression per unit of the policy's compression input."""
-
-
-def compression_in(compression: jax.Array) -> jax.Array:
-    """The pen's compression (m) -> the policy's input (`COMPRESSION_SCALE` per unit)."""
-    return jnp.asarray(compression, jnp.float32) / COMPRESSION_SCALE
-
-
 def pose_in(norm: Normalization, pose_x7: jax.Array) -> jax.Array:
     """World pen pose(s) (..., 7) -> the policy's normalized pose."""
     t = (pose_x7[..., :3] - norm.pose_mean_3) / norm.pose_std_3

@@ -177,7 +177,6 @@ def model_observation(
     return Observation(
         image_HxWx3=normalize.image_in(obs.image_HxWx3),
         pose_7=pose_n_7,
-        compression=normalize.compression_in(obs.compression),
         glyph_GxG=guide_GxG,
         time=normalize.time_in(norm, seconds),
         pen_uv_2=normalize.glimpse_uv(norm, pose_n_7),

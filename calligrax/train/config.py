@@ -342,6 +342,7 @@ REMOVED_FIELDS = {
     "model.time_skip": (False, "removed-time-skip"),
     "augment.pose_drift_along": (1.0, "removed-pose-drift-along"),
     "dagger.label_step": (0.012, "dagger"),  # its default: the feedback expert bounds its labels
+    "model.compression_input": (False, "removed-compression-input"),
 }
 """Fields removed (measured no better, or never used): (off value, decision anchor). A saved
 config (an older checkpoint's or run's) that holds one at its off value loads without it."""

@@ -38,7 +38,6 @@ class DeviceData:
         expert's command issued at step n - 1; `DataConfig.target`), or pose_Nx7's.
       pen_down_N: float32, 1.0 where the expert's command at frame n presses the pen (zeros
         for models without a pen head).
-      compression_N: the pen's compression inputs (`normalize.compression_in`).
       time_N: time inputs (`normalize.time_in` of k / control_hz; with
         `ModelConfig.stroke_guide`, of the stroke clock's time, `strokes.clock_steps`).
       start_N: int32, index of the first frame of the frame's demonstration.
@@ -59,7 +58,6 @@ class DeviceData:
     target_Nx7: jax.Array
     pen_down_N: jax.Array
     time_N: jax.Array
-    compression_N: jax.Array
     start_N: jax.Array
     char_N: jax.Array
     guide_N: jax.Array
@@ -313,7 +311,6 @@ def build_dataset(
         target_Nx7=normalize.pose_in(norm, jnp.asarray(np.concatenate(targets))),
         pen_down_N=jnp.asarray(np.concatenate(pens), jnp.float32),
         time_N=normalize.time_in(norm, np.concatenate(times)),
-        compression_N=normalize.compression_in(np.concatenate(compressions)),
         start_N=jnp.asarray(np.concatenate(starts)),
         char_N=jnp.asarray(np.concatenate(char_ids)),
         guide_N=jnp.asarray(np.minimum(np.concatenate(guide_ids), slots - 1), jnp.int32),
@@ -364,7 +361,6 @@ def gather_batch(data: DeviceData, t_B: jax.Array, window: int, ahead: float = 0
         pose_BxTx7=data.pose_Nx7[idx_BxW],
         glyph_BxGxG=data.guides_CxSxGxG[data.char_N[t_B], data.guide_N[t_B]],
         time_BxT=data.time_N[idx_BxW],
-        compression_BxT=data.compression_N[idx_BxW],
         next_pose_Bx7=data.target_Nx7[t_B + 1],
         next_image_BxHxWx3=normalize.image_in(data.frames_NxHxWx3[t_B + 1]),
         next_pen_down_B=data.pen_down_N[t_B + 1],

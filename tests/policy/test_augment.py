@@ -28,7 +28,6 @@ def make_batch(seed=0, b=3, t=2, s=12):
         pose_BxTx7=np.concatenate([rng.normal(size=(b, t, 3)), quat], -1),
         glyph_BxGxG=rng.uniform(size=(b, 8, 8)),
         time_BxT=rng.uniform(size=(b, t)),
-        compression_BxT=rng.uniform(0, 2, size=(b, t)),
         next_pose_Bx7=rng.normal(size=(b, 7)),
         next_image_BxHxWx3=rng.uniform(0.2, 0.8, size=(b, s, s, 3)),
     )

@@ -66,7 +66,6 @@ def test_policy_step_equals_policy_apply_with_the_glimpse():
         pose_7=_world_pose_n(NORM, np.array([0.42, 0.0]) + 0.03 * rng.normal(size=(w, 2))),
         glyph_GxG=jnp.broadcast_to(jnp.asarray(rng.uniform(size=(8, 8)), jnp.float32), (w, 8, 8)),
         time=jnp.arange(w, dtype=jnp.float32) / 10,
-        compression=jnp.linspace(0.0, 1.5, w, dtype=jnp.float32),
     )
     obs = dataclasses.replace(obs, pen_uv_2=normalize.glyph_uv(NORM, obs.pose_7))
 
@@ -80,7 +79,6 @@ def test_policy_step_equals_policy_apply_with_the_glimpse():
         pose_BxTx7=obs.pose_7[None],
         glyph_BxGxG=obs.glyph_GxG[:1],
         time_BxT=obs.time[None],
-        compression_BxT=obs.compression[None],
         pen_uv_Bx2=obs.pen_uv_2[-1:],
     )
     out = model.policy_apply(params, cfg, batch, None, False)

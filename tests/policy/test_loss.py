@@ -36,7 +36,6 @@ def make_batch(seed, cfg, b=2, dtype=np.float32):
         ),
         glyph_BxGxG=rng.uniform(size=(b, cfg.glyph_size, cfg.glyph_size)),
         time_BxT=np.sort(rng.uniform(size=(b, t)), axis=1),
-        compression_BxT=rng.uniform(0, 2, size=(b, t)),
         next_pose_Bx7=np.concatenate([rng.normal(size=(b, 3)), unit(rng.normal(size=(b, 4)))], -1),
         next_image_BxHxWx3=rng.uniform(size=(b, s, s, 3)),
         next_pen_down_B=rng.integers(0, 2, size=b),

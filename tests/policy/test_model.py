@@ -36,7 +36,6 @@ def make_batch(seed, cfg, b=2):
         pose_BxTx7=pose,
         glyph_BxGxG=rng.uniform(size=(b, cfg.glyph_size, cfg.glyph_size)),
         time_BxT=np.sort(rng.uniform(size=(b, t)), axis=1),
-        compression_BxT=rng.uniform(0, 2, size=(b, t)),
         next_pose_Bx7=next_pose,
         next_image_BxHxWx3=rng.uniform(size=(b, s, s, 3)),
         next_pen_down_B=rng.integers(0, 2, size=b),
@@ -155,17 +154,6 @@ def test_pose_skip_lets_the_decoder_see_the_last_pose(skip):
         np.testing.assert_allclose(moved[:, 3:], 0, atol=1e-6)
 
 
-@pytest.mark.parametrize("on", [False, True])
-def test_compression_reaches_the_encoder_only_when_asked(on):
-    cfg = dataclasses.replace(TINY, compression_input=on)
-    params = model.init_policy(jax.random.key(0), cfg)
-    batch = make_batch(0, cfg)
-    pressed = dataclasses.replace(batch, compression_BxT=batch.compression_BxT + 1.0)
-    mu = model.policy_apply(params, cfg, batch, None, train=False)["mu_BxTxZ"]
-    mu_pressed = model.policy_apply(params, cfg, pressed, None, train=False)["mu_BxTxZ"]
-    assert np.allclose(mu, mu_pressed) != on
-
-
 def test_config_validation():
     with pytest.raises(ConfigError, match="encoder"):
         ModelConfig(encoder="vit")
@@ -203,7 +191,6 @@ def _window_batch(obs_seq, k, w):
         pose_BxTx7=obs_seq.pose_7[None, idx],
         glyph_BxGxG=obs_seq.glyph_GxG[None, 0],
         time_BxT=obs_seq.time[None, idx],
-        compression_BxT=obs_seq.compression[None, idx],
     )
 
 
@@ -218,7 +205,6 @@ def test_policy_step_equals_policy_apply_on_the_window():
         pose_7=seq.pose_BxTx7,
         glyph_GxG=jnp.broadcast_to(seq.glyph_BxGxG[:, None], (seeds, steps, 8, 8)),
         time=seq.time_BxT,
-        compression=seq.compression_BxT,
     )
 
     def rollout(obs_K):

@@ -153,7 +153,6 @@ def test_planner_equals_policy_step_on_hand_normalized_observation(params):
             pose_7=jnp.asarray(np.concatenate([(pose[:, :3] - MEAN_3) / STD_3, pose[:, 3:]], 1)),
             glyph_GxG=jnp.asarray(glyph),
             time=jnp.full((B,), step / HZ / 10.0, jnp.float32),
-            compression=jnp.asarray(obs.compression) / 1e-3,
         )
         ref_n_Bx7, ref_window = reference(ref_window, hand)
         ref_n_Bx7 = np.asarray(ref_n_Bx7)
@@ -406,7 +405,6 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
             pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
             glimpse_GxG=jnp.asarray(glimpse_B, jnp.float32),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
-            compression=jnp.asarray(obs.compression) / 1e-3,
         )
         want, ref_window = reference(ref_window, hand)
         got_xy = np.asarray(target)[:, :2]

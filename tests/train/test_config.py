@@ -156,16 +156,30 @@ def test_named_configs_are_the_paper_ablations():
     assert stacked.model.lstm_hidden == full.lstm_hidden
 
 
-def test_removed_fields_load_at_their_off_value_and_are_refused_otherwise():
+def test_removed_fields_load_at_their_off_value():
     saved = config_to_dict(TrainConfig())
     old = {**saved, "model": {**saved["model"], "stroke_start": False, "stroke_time": "turn",
-                              "time_skip": False},
+                              "time_skip": False, "compression_input": False},
            "augment": {**saved["augment"], "pose_drift_along": 1.0},
            "dagger": {**saved["dagger"], "label_step": 0.012}}  # fmt: skip
     assert config_from_dict(old) == TrainConfig()
-    on = {**saved, "model": {**saved["model"], "time_skip": True}}
-    with pytest.raises(ConfigError, match=r"model.time_skip=True was removed .*removed-time-skip"):
-        config_from_dict(on)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "anchor"),
+    [
+        ("model.time_skip", True, "removed-time-skip"),
+        ("model.compression_input", True, "removed-compression-input"),
+    ],
+)
+def test_a_removed_field_at_another_value_is_refused_in_one_line(field, value, anchor):
+    section, name = field.split(".")
+    saved = config_to_dict(TrainConfig())
+    with pytest.raises(ConfigError) as err:
+        config_from_dict({**saved, section: {**saved[section], name: value}})
+    message = str(err.value)
+    assert "\n" not in message and message.startswith(f"config field {field}={value!r} was removed")
+    assert f"docs/decisions.md#{anchor}" in message
 
 
 def test_a_runs_config_file_with_removed_fields_loads_at_their_off_value(tmp_path):

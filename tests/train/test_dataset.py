@@ -36,7 +36,6 @@ def test_windows_repeat_the_first_frame_before_the_start():
         target_Nx7=jnp.broadcast_to(100 + jnp.arange(n, dtype=jnp.float32)[:, None], (n, 7)),
         pen_down_N=jnp.asarray([0, 1, 0, 0, 0, 0, 1, 0], jnp.float32),
         time_N=jnp.arange(n, dtype=jnp.float32),
-        compression_N=jnp.linspace(0.0, 1.5, n, dtype=jnp.float32),
         start_N=jnp.array([0, 0, 0, 0, 4, 4, 4, 4], jnp.int32),
         char_N=jnp.array([0, 0, 0, 0, 1, 1, 1, 1], jnp.int32),
         guide_N=jnp.zeros(n, jnp.int32),
@@ -83,11 +82,8 @@ def test_targets_are_the_expert_command_or_the_measured_pose(demos_dir, dataset)
     np.testing.assert_array_equal(dataset.device.pen_down_N[:T], [3 <= k < 8 for k in range(T)])
     train_cmd = [data_demo.expert_command(fake_demo(c, i))[3:8, 2] for c in CHARS for i in (1, 2)]
     assert dataset.norm.press_z == pytest.approx(float(np.mean(train_cmd)), rel=1e-6)
-    # The press compression is the measured one where pressed; the inputs in units of 1 mm.
+    # The press compression is the measured one where pressed.
     assert dataset.norm.press_compression == pytest.approx(0.0015, rel=1e-6)
-    np.testing.assert_allclose(
-        dataset.device.compression_N[:T], [1.5 if 3 <= k < 8 else 0.0 for k in range(T)], rtol=1e-6
-    )
 
 
 def test_a_demonstration_without_the_command_is_refused_by_name(tmp_path):
