@@ -33,8 +33,8 @@ class ModelConfig:
       bidirectional: BiLSTM (the paper) or a forward LSTM (ablation).
       variational: q(z|s) a Gaussian with reparameterized samples (the paper) or z = mu.
       use_time: feed the time input to the encoder.
-      residual_pose: predict the next translation as a residual on the last pose's.
-      residual_scale: the residual is this times the decoder's output (normalized units).
+      residual_scale: the next translation is the last pose's plus this times the decoder's
+        output (normalized units; #residual-pose).
       pose_skip: the pose and pen decoders also see the last pose and the glyph embedding,
         not only the latent (#pose-skip).
       pen_head: also predict the logit of "the pen is pressed at the next step" (#pen-head).
@@ -67,7 +67,6 @@ class ModelConfig:
     bidirectional: bool = True
     variational: bool = True
     use_time: bool = True
-    residual_pose: bool = True
     residual_scale: float = 0.1
     pose_skip: bool = True
     pen_head: bool = True

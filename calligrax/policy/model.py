@@ -11,7 +11,7 @@ The paper's planning policy pi(s_{t+1} | s_t) (Xie et al., "variational imitatio
    step's input [z_t, glyph embedding]; its output at the last step, through a dense layer, is
    the predicted next latent z_{T+1}.
 3. Decoders p(s'|z) from z_{T+1}: the next pen pose (MLP -> translation, as a residual on the
-   last pose's translation when `residual_pose`, and a unit quaternion) and the next camera
+   last pose's translation, and a unit quaternion) and the next camera
    image (transposed convolutions -> HxWx3 in [0, 1]). With `pose_skip` the pose MLP also sees
    the last pose itself, not only through the latent (see `ModelConfig`). With `pen_head` a
    third decoder, from the same input as the pose MLP, gives the logit of "the pen is pressed
@@ -295,7 +295,7 @@ def decode_pose(
     last_pose_Bx7: jax.Array,
     glyph_BxE: jax.Array,
 ) -> jax.Array:
-    """Next pose_Bx7: translation (residual on last_pose's if `cfg.residual_pose`) + unit quat.
+    """Next pose_Bx7: translation (a residual on last_pose's, `cfg.residual_scale`) + unit quat.
 
     `glyph_BxE` (the decoders' conditioning, `_condition`: the glyph embedding, and the
     glimpse feature with `cfg.glimpse`) is used with `cfg.pose_skip`.
@@ -304,9 +304,7 @@ def decode_pose(
     w = 0 would make the output discontinuous. `canonicalize_pose` does it at output time.
     """
     out = nn.mlp(params["pose_decoder"], _decoder_input(cfg, z_BxZ, last_pose_Bx7, glyph_BxE))
-    trans = out[..., :3]
-    if cfg.residual_pose:
-        trans = cfg.residual_scale * trans + last_pose_Bx7[..., :3]
+    trans = cfg.residual_scale * out[..., :3] + last_pose_Bx7[..., :3]
     quat = out[..., 3:]
     quat = quat * jax.lax.rsqrt(jnp.sum(quat * quat, axis=-1, keepdims=True) + 1e-12)
     return jnp.concatenate([trans, quat], axis=-1)

@@ -343,6 +343,7 @@ REMOVED_FIELDS = {
     "augment.pose_drift_along": (1.0, "removed-pose-drift-along"),
     "dagger.label_step": (0.012, "dagger"),  # its default: the feedback expert bounds its labels
     "model.compression_input": (False, "removed-compression-input"),
+    "model.residual_pose": (True, "removed-absolute-pose"),  # True: the residual that remains
 }
 """Fields removed (measured no better, or never used): (off value, decision anchor). A saved
 config (an older checkpoint's or run's) that holds one at its off value loads without it."""

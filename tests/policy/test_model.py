@@ -47,7 +47,7 @@ def make_batch(seed, cfg, b=2):
 APPLY = jax.jit(model.policy_apply, static_argnums=(1, 4))
 ABLATIONS = [
     {"encoder": "resnet", "bidirectional": False, "variational": False},
-    {"use_time": False, "residual_pose": False, "blocks_per_stage": 2},
+    {"use_time": False, "blocks_per_stage": 2},
 ]
 
 
@@ -68,7 +68,7 @@ def test_policy_apply_values(tiny):
     np.testing.assert_allclose(jnp.linalg.norm(out["next_pose_Bx7"][:, 3:], axis=-1), 1, atol=1e-5)
     image = np.asarray(out["next_image_BxHxWx3"])
     assert image.min() >= 0 and image.max() <= 1
-    # The pose head starts small: with residual_pose the prediction starts near the last pose.
+    # The pose head starts small: the residual prediction starts near the last pose.
     step = out["next_pose_Bx7"][:, :3] - batch.pose_BxTx7[:, -1, :3]
     assert np.abs(step).max() < 0.5
     for leaf in jax.tree.leaves(out):

@@ -159,7 +159,8 @@ def test_named_configs_are_the_paper_ablations():
 def test_removed_fields_load_at_their_off_value():
     saved = config_to_dict(TrainConfig())
     old = {**saved, "model": {**saved["model"], "stroke_start": False, "stroke_time": "turn",
-                              "time_skip": False, "compression_input": False},
+                              "time_skip": False, "compression_input": False,
+                              "residual_pose": True},
            "augment": {**saved["augment"], "pose_drift_along": 1.0},
            "dagger": {**saved["dagger"], "label_step": 0.012}}  # fmt: skip
     assert config_from_dict(old) == TrainConfig()
@@ -170,6 +171,7 @@ def test_removed_fields_load_at_their_off_value():
     [
         ("model.time_skip", True, "removed-time-skip"),
         ("model.compression_input", True, "removed-compression-input"),
+        ("model.residual_pose", False, "removed-absolute-pose"),
     ],
 )
 def test_a_removed_field_at_another_value_is_refused_in_one_line(field, value, anchor):
@@ -189,6 +191,7 @@ def test_a_runs_config_file_with_removed_fields_loads_at_their_off_value(tmp_pat
     path.write_text(json.dumps({**saved, "model": {**saved["model"], "time_skip": False}}))
     assert resolve_config([str(path)]) == TrainConfig()  # its "name" is the default's
     assert resolve_config([], ["model.time_skip=false"]) == TrainConfig()  # the CLI's string
+    assert resolve_config([], ["model.residual_pose=true"]) == TrainConfig()
     with pytest.raises(ConfigError) as err:
         resolve_config([], ["model.time_skip=true"])
     assert str(err.value).count("\n") == 0 and "docs/decisions.md#removed-time-skip" in str(
