@@ -186,7 +186,7 @@ def expert_command(demo: Demo) -> np.ndarray:
         raise RecordingError(
             f"demonstration of {demo.char!r} (style seed {demo.style_seed}) has no expert "
             "command (metadata 'expert_pose_Tx7'): regenerate it with python -m calligrax.demos"
-            " --force, or train on data.target=measured"
+            " --force"
         )
     try:
         command = np.asarray(json.loads(text), np.float64)

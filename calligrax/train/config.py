@@ -27,10 +27,6 @@ CONFIG_DIR = resources.CONFIG_DIR
 # Config.
 
 
-TARGETS = ("command", "measured")
-"""The choices of `DataConfig.target`."""
-
-
 @dataclass(frozen=True)
 class DataConfig:
     """Which demonstrations, and how they are split.
@@ -42,9 +38,6 @@ class DataConfig:
       per_character: demonstrations per character (indices 0 .. per_character - 1).
       val_per_character: per character, the first this many are validation.
       val_windows: windows of the fixed validation subset scored during training.
-      target: what the policy learns to predict for step t + 1: "command", the pose the
-        expert commanded (`demo.expert_command`), or "measured", the pose the pen reached
-        (docs/decisions.md#data-target).
       dart_noise_mm, dart_holds: DART's noise in the demonstrations (`calligrax.demos
         --noise --holds`, docs/decisions.md#dart): the x-y drift's std, mm, and the per-step
         chance of a stall; 0 and 0: the expert's own execution. The folder's demonstrations
@@ -58,7 +51,6 @@ class DataConfig:
     per_character: int = 20
     val_per_character: int = 2
     val_windows: int = 256
-    target: str = "command"
     dart_noise_mm: float = 0.0
     dart_holds: float = 0.0
     dart_start: float = 1.0
@@ -75,8 +67,6 @@ class DataConfig:
             raise ConfigError(f"data.dart_holds={self.dart_holds}: must be in [0, 1) per step")
         if not 0 <= self.dart_start <= 10:
             raise ConfigError(f"data.dart_start={self.dart_start}: must be in [0, 10]")
-        if self.target not in TARGETS:
-            raise ConfigError(f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}")
         if not self.characters or len(set(self.characters)) != len(self.characters):
             raise ConfigError(
                 f"data.characters={self.characters!r}: must be non-empty, each character once"
@@ -344,6 +334,7 @@ REMOVED_FIELDS = {
     "dagger.label_step": (0.012, "dagger"),  # its default: the feedback expert bounds its labels
     "model.compression_input": (False, "removed-compression-input"),
     "model.residual_pose": (True, "removed-absolute-pose"),  # True: the residual that remains
+    "data.target": ("command", "removed-measured-target"),
 }
 """Fields removed (measured no better, or never used): (off value, decision anchor). A saved
 config (an older checkpoint's or run's) that holds one at its off value loads without it."""

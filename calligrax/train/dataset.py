@@ -35,7 +35,7 @@ class DeviceData:
       frames_NxHxWx3: camera frames, uint8 RGB.
       pose_Nx7: normalized poses (`normalize.pose_in`), as measured: the policy's inputs.
       target_Nx7: normalized target poses: frame n's is the pose commanded for step n (the
-        expert's command issued at step n - 1; `DataConfig.target`), or pose_Nx7's.
+        expert's command issued at step n - 1; docs/decisions.md#data-target).
       pen_down_N: float32, 1.0 where the expert's command at frame n presses the pen (zeros
         for models without a pen head).
       time_N: time inputs (`normalize.time_in` of k / control_hz; with
@@ -242,9 +242,7 @@ def build_dataset(
         poses.append(demo.pose_Tx7)
         compressions.append(demo.compression_T)
         try:
-            targets.append(
-                data_demo.expert_command(demo) if cfg.data.target == "command" else demo.pose_Tx7
-            )
+            targets.append(data_demo.expert_command(demo))
             pens.append(
                 data_demo.expert_pen_down(demo)
                 if cfg.model.pen_head

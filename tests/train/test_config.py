@@ -161,6 +161,7 @@ def test_removed_fields_load_at_their_off_value():
     old = {**saved, "model": {**saved["model"], "stroke_start": False, "stroke_time": "turn",
                               "time_skip": False, "compression_input": False,
                               "residual_pose": True},
+           "data": {**saved["data"], "target": "command"},
            "augment": {**saved["augment"], "pose_drift_along": 1.0},
            "dagger": {**saved["dagger"], "label_step": 0.012}}  # fmt: skip
     assert config_from_dict(old) == TrainConfig()
@@ -172,6 +173,7 @@ def test_removed_fields_load_at_their_off_value():
         ("model.time_skip", True, "removed-time-skip"),
         ("model.compression_input", True, "removed-compression-input"),
         ("model.residual_pose", False, "removed-absolute-pose"),
+        ("data.target", "measured", "removed-measured-target"),
     ],
 )
 def test_a_removed_field_at_another_value_is_refused_in_one_line(field, value, anchor):

@@ -68,16 +68,12 @@ def test_windows_repeat_the_first_frame_before_the_start():
     np.testing.assert_array_equal(batch.glyph_BxGxG[:, 0, 0], [0, 0, 1])
 
 
-def test_targets_are_the_expert_command_or_the_measured_pose(demos_dir, dataset):
+def test_targets_are_the_expert_command(dataset):
     norm = dataset.norm
     command = normalize.pose_out(norm, dataset.device.target_Nx7)
     measured = normalize.pose_out(norm, dataset.device.pose_Nx7)
-    np.testing.assert_allclose(command[:, 0] - measured[:, 0], 0.001, atol=1e-6)
+    np.testing.assert_allclose(command[:, 0] - measured[:, 0], 0.001, atol=1e-6)  # its 1 mm lead
     np.testing.assert_allclose(command[:, 1:], measured[:, 1:], atol=1e-6)
-    same = train_dataset.load_dataset(
-        tiny_config(demos_dir, target="data.target=measured"), progress=False
-    )
-    np.testing.assert_array_equal(same.device.target_Nx7, same.device.pose_Nx7)
     # Pen-down labels from the metadata; the press height is the commanded one where pressed.
     np.testing.assert_array_equal(dataset.device.pen_down_N[:T], [3 <= k < 8 for k in range(T)])
     train_cmd = [data_demo.expert_command(fake_demo(c, i))[3:8, 2] for c in CHARS for i in (1, 2)]
@@ -88,7 +84,7 @@ def test_targets_are_the_expert_command_or_the_measured_pose(demos_dir, dataset)
 
 def test_a_demonstration_without_the_command_is_refused_by_name(tmp_path):
     demo = dataclasses.replace(fake_demo("一", 0), extra={})
-    with pytest.raises(ConfigError, match="no expert command.*data.target=measured"):
+    with pytest.raises(ConfigError, match="no expert command.*calligrax.demos --force"):
         train_dataset.build_dataset([("一", 0, demo)], tiny_config(tmp_path))
     no_pen = dict(fake_demo("一", 0).extra)
     del no_pen["expert_pen_down_T"]
@@ -99,8 +95,6 @@ def test_a_demonstration_without_the_command_is_refused_by_name(tmp_path):
     bad = dataclasses.replace(fake_demo("一", 0), extra={"expert_pose_Tx7": "[[1, 2]]"})
     with pytest.raises(ConfigError, match="expected \\(12, 7\\)"):
         train_dataset.build_dataset([("一", 0, bad)], tiny_config(tmp_path))
-    with pytest.raises(ConfigError, match="data.target='plan': must be one of command, measured"):
-        DataConfig(target="plan")
 
 
 def test_dataset_split_normalization_and_indices(dataset):
