@@ -134,15 +134,12 @@ class DaggerConfig:
         0: plain behaviour cloning (configs/plain.json).
       episodes: episodes per character per round.
       steps_per_round: optimizer updates after each round's rollouts (part of `steps`).
-      beta: per control step, the chance that the expert's command is executed instead of the
-        policy's (beta-mixing); 0: the policy alone.
       lighting_scale, pose_scale: the rollouts' perturbation, as evaluation's.
     """
 
     rounds: int = 2
     episodes: int = 16
     steps_per_round: int = 1400
-    beta: float = 0.0
     lighting_scale: float = 1.0
     pose_scale: float = 1.0
 
@@ -157,8 +154,6 @@ class DaggerConfig:
                 f"dagger.rounds={self.rounds}, dagger.episodes={self.episodes}: at most 99 "
                 "rounds of 1000 episodes (their seeds, calligrax.train.dagger.dagger_seed)"
             )
-        if not 0 <= self.beta <= 1:
-            raise ConfigError(f"dagger.beta={self.beta}: must be in [0, 1]")
         for name in ("lighting_scale", "pose_scale"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 0")
@@ -335,6 +330,7 @@ REMOVED_FIELDS = {
     "model.compression_input": (False, "removed-compression-input"),
     "model.residual_pose": (True, "removed-absolute-pose"),  # True: the residual that remains
     "data.target": ("command", "removed-measured-target"),
+    "dagger.beta": (0.0, "removed-dagger-beta"),
 }
 """Fields removed (measured no better, or never used): (off value, decision anchor). A saved
 config (an older checkpoint's or run's) that holds one at its off value loads without it."""

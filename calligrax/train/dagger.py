@@ -4,8 +4,8 @@ After the first `TrainConfig.steps`, each of `dagger.rounds` rounds (docs/decisi
 
 1. rolls out the newest checkpoint's policy in the batched engine for `dagger.episodes`
    perturbed seeds per character (`dagger_seed`: far above evaluation's seeds), with the
-   run's planner rules (`TrainConfig.rules`, evaluation's too); where `dagger.beta` > 0 the
-   expert's command is executed instead of the policy's on that share of the steps;
+   run's planner rules (`TrainConfig.rules`, evaluation's too): the policy's commands are
+   executed;
 2. labels every visited state with the expert (`task.feedback`, on the reference of its
    nominal plan's noise-free replay, its phase kept within the stroke the policy's stroke
    clock shows: `guide_window`) and writes each episode as a recording under
@@ -119,7 +119,7 @@ def stroke_spans(pen_down_T) -> StrokeSpans:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class LabeledState:
-    """`labeled_planner`'s state (one seed): the policy's, the expert's, the beta draw.
+    """`labeled_planner`'s state (one seed): the policy's, the expert's, the trace.
 
     spans: None, or the plan's `StrokeSpans`: the expert labels within the stroke the
     policy's stroke clock shows it (a stroke-guided policy; docs/decisions.md#dagger).
@@ -127,8 +127,6 @@ class LabeledState:
 
     policy: policy_planner.PlannerState
     expert: feedback.PlannerState
-    key: jax.Array
-    beta: jax.Array
     trace: Trace
     spans: StrokeSpans | None = None
 
@@ -144,9 +142,8 @@ def guide_window(spans: StrokeSpans, clock: strokes.StrokeClock, phase):
 
 
 def labeled_planner(policy):
-    """An engine planner that executes the policy's command (or, with probability beta per
-    step, the expert's) and traces the expert's label of every state (within the stroke the
-    policy's clock shows, where the state has `spans`)."""
+    """An engine planner that executes the policy's command and traces the expert's label of
+    every state (within the stroke the policy's clock shows, where the state has `spans`)."""
 
     def planner(state: LabeledState, obs):
         target, ps = policy(state.policy, obs)
@@ -156,13 +153,8 @@ def labeled_planner(policy):
             lo, hi, phase = guide_window(state.spans, ps.clock, state.expert.phase)
             expert_in = dataclasses.replace(state.expert, phase=phase)
             _, es = feedback.planner(expert_in, obs, window=(lo, hi))
-        label = es.trace
-        expert_drives = jax.random.uniform(jax.random.fold_in(state.key, obs.step)) < state.beta
-        sent = jnp.where(expert_drives, label.pose_7, target)
-        down = jnp.where(expert_drives, label.down, ps.pen_down)
-        ps = dataclasses.replace(ps, pen_down=down)
-        trace = Trace(label, down)
-        return sent, dataclasses.replace(state, policy=ps, expert=es, trace=trace)
+        trace = Trace(es.trace, ps.pen_down)
+        return target, dataclasses.replace(state, policy=ps, expert=es, trace=trace)
 
     return planner
 
@@ -229,17 +221,12 @@ def rollout_round(
     start = np.stack([plans[c].pose_Tx7[0] for c in char_B])
     keys = jnp.concatenate([jax.random.split(jax.random.key(0), n)] * len(chars))
     es = feedback.initial_state(refs, keys, start, feedback.NoiseConfig(), engine.cfg.control_hz)
-    beta_keys = jnp.concatenate([
-        jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), round_ * 1000 + ci), n)
-        for ci in range(len(chars))
-    ])  # fmt: skip
     spans = None
     if model_cfg.stroke_guide:
         spans = jax.tree.map(lambda x: x[char_B], _spans(plans))
     state = LabeledState(
-        policy=ps, expert=es, key=beta_keys, beta=jnp.full(len(seeds), dcfg.beta, jnp.float32),
-        trace=Trace(es.trace, jnp.zeros(len(seeds), bool)), spans=spans,
-    )  # fmt: skip
+        policy=ps, expert=es, trace=Trace(es.trace, jnp.zeros(len(seeds), bool)), spans=spans
+    )
     steps_B = np.asarray([episodes.episode_steps(plans[c]) for c in char_B])
     t0 = time.perf_counter()
     if progress:
@@ -310,7 +297,7 @@ def _recording(result, j, T, char, seed, plan, dcfg, round_, box, canvas, engine
             "expert_pose_Tx7": json.dumps(np.round(command, 7).tolist()),
             "expert_pen_down_T": data_demo.flags_text(down),
             "clock_pen_down_T": data_demo.flags_text(clock),
-            "dagger": json.dumps({"round": round_, "beta": dcfg.beta, "seed": seed}),
+            "dagger": json.dumps({"round": round_, "seed": seed}),
             "feedback": feedback.meta(),
             "rollout_seconds": f"{time.perf_counter() - t0:.2f}",
         },

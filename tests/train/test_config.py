@@ -163,7 +163,7 @@ def test_removed_fields_load_at_their_off_value():
                               "residual_pose": True},
            "data": {**saved["data"], "target": "command"},
            "augment": {**saved["augment"], "pose_drift_along": 1.0},
-           "dagger": {**saved["dagger"], "label_step": 0.012}}  # fmt: skip
+           "dagger": {**saved["dagger"], "label_step": 0.012, "beta": 0.0}}  # fmt: skip
     assert config_from_dict(old) == TrainConfig()
 
 
@@ -174,6 +174,7 @@ def test_removed_fields_load_at_their_off_value():
         ("model.compression_input", True, "removed-compression-input"),
         ("model.residual_pose", False, "removed-absolute-pose"),
         ("data.target", "measured", "removed-measured-target"),
+        ("dagger.beta", 0.5, "removed-dagger-beta"),
     ],
 )
 def test_a_removed_field_at_another_value_is_refused_in_one_line(field, value, anchor):

@@ -87,7 +87,7 @@ class _Obs:
         self.pose_7, self.compression, self.step = pose_7, jnp.float32(0.0), step
 
 
-def _labeled(beta, pen_xy=(0.0, 0.0)):
+def _labeled(pen_xy=(0.0, 0.0)):
     """One step of the labeled planner around a policy that always sends the same pose, the
     pen `pen_xy` (m) off the plan's first pose."""
     T = 10
@@ -110,8 +110,8 @@ def _labeled(beta, pen_xy=(0.0, 0.0)):
         return policy_target, _PolicyState(jnp.bool_(True))
 
     state = dagger.LabeledState(
-        policy=_PolicyState(jnp.bool_(False)), expert=es, key=jax.random.key(2),
-        beta=jnp.float32(beta), trace=dagger.Trace(es.trace, jnp.bool_(False)),
+        policy=_PolicyState(jnp.bool_(False)), expert=es,
+        trace=dagger.Trace(es.trace, jnp.bool_(False)),
     )  # fmt: skip
     planner = dagger.labeled_planner(policy)
     obs = _Obs(jnp.asarray(pose[0]).at[:2].add(jnp.asarray(pen_xy, jnp.float32)), jnp.int32(0))
@@ -120,13 +120,13 @@ def _labeled(beta, pen_xy=(0.0, 0.0)):
 
 
 def test_the_policy_drives_and_the_expert_labels():
-    sent, new, target, pose = _labeled(0.0)
-    np.testing.assert_array_equal(sent, target)
+    sent, new, target, pose = _labeled()
+    np.testing.assert_array_equal(sent, target)  # the policy's command is executed
     np.testing.assert_allclose(np.asarray(new.trace.label.pose_7), pose[1], atol=1e-6)
-    assert bool(new.trace.clock_down) and bool(new.policy.pen_down)  # the policy's press
-    sent, new, _, pose = _labeled(1.0)  # beta = 1: the expert drives, its pen is counted
-    np.testing.assert_allclose(sent, pose[1], atol=1e-6)
-    assert not bool(new.trace.clock_down) and not bool(new.policy.pen_down)
+    # The expert's pen (up: the plan is lifted) is traced as the label; the clock counts the
+    # policy's press.
+    assert not bool(new.trace.label.down)
+    assert bool(new.trace.clock_down) and bool(new.policy.pen_down)
 
 
 @pytest.mark.slow
@@ -189,7 +189,7 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
 def test_a_policy_far_off_its_path_is_labelled_back_at_the_plans_speed():
     """The label of a pen 50 mm off the plan moves it from where it is by the plan's own step
     plus at most `max_return`, towards the path (a jump would ask for 50 mm)."""
-    _, new, _, pose = _labeled(0.0, pen_xy=(0.03, 0.04))
+    _, new, _, pose = _labeled(pen_xy=(0.03, 0.04))
     label = np.asarray(new.trace.label.pose_7)
     pen = pose[0, :2] + np.array([0.03, 0.04])
     lead = pose[1, :2] - pose[0, :2]  # the plan's own step (its tips are its poses here)
