@@ -11,7 +11,7 @@ The paper's planning policy pi(s_{t+1} | s_t) (Xie et al., "variational imitatio
    step's input [z_t, glyph embedding]; its output at the last step, through a dense layer, is
    the predicted next latent z_{T+1}.
 3. Decoders p(s'|z) from z_{T+1}: the next pen pose (MLP -> translation, as a residual on the
-   last pose's translation when `residual_pose`, and a unit quaternion) and the next camera
+   last pose's translation, and a unit quaternion) and the next camera
    image (transposed convolutions -> HxWx3 in [0, 1]). With `pose_skip` the pose MLP also sees
    the last pose itself, not only through the latent (see `ModelConfig`). With `pen_head` a
    third decoder, from the same input as the pose MLP, gives the logit of "the pen is pressed
@@ -84,9 +84,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     else:
         image_encoder = nn.init_resnet_encoder(k_img, 3, cfg.channels, cfg.blocks_per_stage)
 
-    head_in = (
-        cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.compression_input) + int(cfg.use_time)
-    )
+    head_in = cfg.image_feature_dim + cfg.glyph_dim + 7 + int(cfg.use_time)
     head_out = 2 * z if cfg.variational else z
     lstm_in = z + cfg.glyph_dim
     if cfg.bidirectional:
@@ -229,7 +227,6 @@ def _encode_with_glyph(
     pose_BxTx7: jax.Array,
     time_BxT: jax.Array,
     glyph_BxE: jax.Array,
-    compression_BxT: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
     b, t = image_BxTxHxWx3.shape[:2]
     with jax.named_scope("image_encoder"):
@@ -241,8 +238,6 @@ def _encode_with_glyph(
         jnp.broadcast_to(glyph_BxE[:, None], (b, t, glyph_BxE.shape[-1])),
         pose_BxTx7,
     ]
-    if cfg.compression_input:
-        parts.append(compression_BxT[..., None])
     if cfg.use_time:
         parts.append(time_BxT[..., None])
     with jax.named_scope("encoder_head"):
@@ -261,18 +256,15 @@ def encode(
     pose_BxTx7: jax.Array,
     glyph_BxGxG: jax.Array,
     time_BxT: jax.Array,
-    compression_BxT: jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
-    """The encoder q(z|s) at every window step (the image, the pose and the compression).
+    """The encoder q(z|s) at every window step (the image, the pose and the time).
 
     Returns:
       (mu_BxTxZ, logstd_BxTxZ): mean and log standard deviation of the diagonal Gaussian
       (logstd is zeros, and unused, when not `cfg.variational`).
     """
     glyph_BxE = embed_glyph(params, cfg, glyph_BxGxG)
-    return _encode_with_glyph(
-        params, cfg, image_BxTxHxWx3, pose_BxTx7, time_BxT, glyph_BxE, compression_BxT
-    )
+    return _encode_with_glyph(params, cfg, image_BxTxHxWx3, pose_BxTx7, time_BxT, glyph_BxE)
 
 
 def predict_latent(
@@ -303,7 +295,7 @@ def decode_pose(
     last_pose_Bx7: jax.Array,
     glyph_BxE: jax.Array,
 ) -> jax.Array:
-    """Next pose_Bx7: translation (residual on last_pose's if `cfg.residual_pose`) + unit quat.
+    """Next pose_Bx7: translation (a residual on last_pose's, `cfg.residual_scale`) + unit quat.
 
     `glyph_BxE` (the decoders' conditioning, `_condition`: the glyph embedding, and the
     glimpse feature with `cfg.glimpse`) is used with `cfg.pose_skip`.
@@ -312,9 +304,7 @@ def decode_pose(
     w = 0 would make the output discontinuous. `canonicalize_pose` does it at output time.
     """
     out = nn.mlp(params["pose_decoder"], _decoder_input(cfg, z_BxZ, last_pose_Bx7, glyph_BxE))
-    trans = out[..., :3]
-    if cfg.residual_pose:
-        trans = cfg.residual_scale * trans + last_pose_Bx7[..., :3]
+    trans = cfg.residual_scale * out[..., :3] + last_pose_Bx7[..., :3]
     quat = out[..., 3:]
     quat = quat * jax.lax.rsqrt(jnp.sum(quat * quat, axis=-1, keepdims=True) + 1e-12)
     return jnp.concatenate([trans, quat], axis=-1)
@@ -358,7 +348,6 @@ def _check_batch(cfg: ModelConfig, batch: Batch) -> None:
         "pose_BxTx7": (b, cfg.window, 7),
         "glyph_BxGxG": (b, cfg.glyph_size, cfg.glyph_size),
         "time_BxT": (b, cfg.window),
-        "compression_BxT": (b, cfg.window),
     }
     for name, shape in want.items():
         got = getattr(batch, name).shape
@@ -386,9 +375,8 @@ def policy_apply(
     _check_batch(cfg, batch)
     glyph_BxE = embed_glyph(params, cfg, batch.glyph_BxGxG)
     mu, logstd = _encode_with_glyph(
-        params, cfg, batch.image_BxTxHxWx3, batch.pose_BxTx7, batch.time_BxT, glyph_BxE,
-        batch.compression_BxT,
-    )  # fmt: skip
+        params, cfg, batch.image_BxTxHxWx3, batch.pose_BxTx7, batch.time_BxT, glyph_BxE
+    )
     if train and cfg.variational:
         if key is None:
             raise ConfigError("policy_apply(train=True) of a variational model needs a PRNG key")
@@ -455,7 +443,6 @@ def policy_step(
         obs.pose_7[None, None],
         jnp.reshape(obs.time, (1, 1)),
         glyph_1xE,
-        jnp.reshape(obs.compression, (1, 1)),
     )
     mu_Z = mu[0, 0]
     slid = jnp.concatenate([state.mu_WxZ[1:], mu_Z[None]], axis=0)

@@ -27,10 +27,6 @@ CONFIG_DIR = resources.CONFIG_DIR
 # Config.
 
 
-TARGETS = ("command", "measured")
-"""The choices of `DataConfig.target`."""
-
-
 @dataclass(frozen=True)
 class DataConfig:
     """Which demonstrations, and how they are split.
@@ -42,9 +38,6 @@ class DataConfig:
       per_character: demonstrations per character (indices 0 .. per_character - 1).
       val_per_character: per character, the first this many are validation.
       val_windows: windows of the fixed validation subset scored during training.
-      target: what the policy learns to predict for step t + 1: "command", the pose the
-        expert commanded (`demo.expert_command`), or "measured", the pose the pen reached
-        (docs/decisions.md#data-target).
       dart_noise_mm, dart_holds: DART's noise in the demonstrations (`calligrax.demos
         --noise --holds`, docs/decisions.md#dart): the x-y drift's std, mm, and the per-step
         chance of a stall; 0 and 0: the expert's own execution. The folder's demonstrations
@@ -58,7 +51,6 @@ class DataConfig:
     per_character: int = 20
     val_per_character: int = 2
     val_windows: int = 256
-    target: str = "command"
     dart_noise_mm: float = 0.0
     dart_holds: float = 0.0
     dart_start: float = 1.0
@@ -75,8 +67,6 @@ class DataConfig:
             raise ConfigError(f"data.dart_holds={self.dart_holds}: must be in [0, 1) per step")
         if not 0 <= self.dart_start <= 10:
             raise ConfigError(f"data.dart_start={self.dart_start}: must be in [0, 10]")
-        if self.target not in TARGETS:
-            raise ConfigError(f"data.target={self.target!r}: must be one of {', '.join(TARGETS)}")
         if not self.characters or len(set(self.characters)) != len(self.characters):
             raise ConfigError(
                 f"data.characters={self.characters!r}: must be non-empty, each character once"
@@ -144,15 +134,12 @@ class DaggerConfig:
         0: plain behaviour cloning (configs/plain.json).
       episodes: episodes per character per round.
       steps_per_round: optimizer updates after each round's rollouts (part of `steps`).
-      beta: per control step, the chance that the expert's command is executed instead of the
-        policy's (beta-mixing); 0: the policy alone.
       lighting_scale, pose_scale: the rollouts' perturbation, as evaluation's.
     """
 
     rounds: int = 2
     episodes: int = 16
     steps_per_round: int = 1400
-    beta: float = 0.0
     lighting_scale: float = 1.0
     pose_scale: float = 1.0
 
@@ -167,8 +154,6 @@ class DaggerConfig:
                 f"dagger.rounds={self.rounds}, dagger.episodes={self.episodes}: at most 99 "
                 "rounds of 1000 episodes (their seeds, calligrax.train.dagger.dagger_seed)"
             )
-        if not 0 <= self.beta <= 1:
-            raise ConfigError(f"dagger.beta={self.beta}: must be in [0, 1]")
         for name in ("lighting_scale", "pose_scale"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"dagger.{name}={getattr(self, name)}: must be >= 0")
@@ -342,17 +327,26 @@ REMOVED_FIELDS = {
     "model.time_skip": (False, "removed-time-skip"),
     "augment.pose_drift_along": (1.0, "removed-pose-drift-along"),
     "dagger.label_step": (0.012, "dagger"),  # its default: the feedback expert bounds its labels
+    "model.compression_input": (False, "removed-compression-input"),
+    "model.residual_pose": (True, "removed-absolute-pose"),  # True: the residual that remains
+    "data.target": ("command", "removed-measured-target"),
+    "dagger.beta": (0.0, "removed-dagger-beta"),
 }
-"""Fields measured no better and removed: (off value, decision anchor). A saved config (an
-older checkpoint's) that holds one at its off value loads without it."""
+"""Fields removed (measured no better, or never used): (off value, decision anchor). A saved
+config (an older checkpoint's or run's) that holds one at its off value loads without it."""
 
 
 def _check_removed(name: str, value: Any) -> None:
+    """Passes a removed field at its off value (a CLI string too); refuses any other."""
     off, anchor = REMOVED_FIELDS[name]
-    if value != off:
+    try:
+        same = _coerce(value, type(off), name) == off
+    except ConfigError:
+        same = False
+    if not same:
         raise ConfigError(
-            f"config field {name}={value!r} was removed (measured no better, "
-            f"docs/decisions.md#{anchor}); only its off value {off!r} still loads"
+            f"config field {name}={value!r} was removed (docs/decisions.md#{anchor}); "
+            f"only its off value {off!r} still loads"
         )
 
 
@@ -383,9 +377,12 @@ def _merge(base: dict, overrides: dict, cls: type, where: str = "") -> dict:
     out = dict(base)
     types = _fields(cls)
     for name, value in overrides.items():
+        full = f"{where}.{name}" if where else name
+        if full in REMOVED_FIELDS:  # a run's config.json from before the removal
+            _check_removed(full, value)
+            continue
         if name not in types:
             raise _unknown(where, name, cls)
-        full = f"{where}.{name}" if where else name
         if dataclasses.is_dataclass(types[name]):
             if not isinstance(value, dict):
                 raise ConfigError(
