@@ -16,8 +16,8 @@ replaced where this command makes them.
 
 With `--noise MM` (and `--holds RATE`) the demonstrations are DART's (docs/decisions.md#dart):
 the expert executes its own label plus a smooth x-y drift of that std and stalls
-(`task.feedback.NoiseConfig`), and what is recorded as the command is its label of the state
-the pen is in (`task.feedback`), not what was executed. Each execution starts from the arm's
+(`task.dart`), and what is recorded as the command is its label of the state the pen is in
+(`task.feedback`), not what was executed. Each execution starts from the arm's
 initial joints perturbed as in evaluation (`--start`, the pose scale; seed = the style seed),
 and a noise-free replay of each plan from home first gives the expert its reference tips. The
 metadata key "dart_noise" records the noise.
@@ -43,7 +43,7 @@ from calligrax import cli, io, resources
 from calligrax.data import demo as data_demo
 from calligrax.data import folders, recordings
 from calligrax.errors import ConfigError, RecordingError
-from calligrax.task import expert, feedback, glyphs
+from calligrax.task import dart, expert, feedback, glyphs
 from calligrax.world import cell, ink, scene
 from calligrax.world import engine as world_engine
 
@@ -72,7 +72,7 @@ def generate(
     progress: bool = True,
     box: glyphs.WritingBox = glyphs.WritingBox(),
     engine: world_engine.Engine | None = None,
-    noise: feedback.NoiseConfig = feedback.NoiseConfig(),
+    noise: dart.NoiseConfig = dart.NoiseConfig(),
 ) -> list[Path]:
     """Generates the missing demonstrations and returns the paths of all requested ones.
 
@@ -221,7 +221,7 @@ def references(engine, plans, pert, length: int, progress: bool = False) -> feed
     )
 
 
-def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progress: bool):
+def dart_rollout(engine, plans, seeds, pert, noise: dart.NoiseConfig, progress: bool):
     """DART episodes of `plans`: the rollout and, per plan, (command_Tx7, pen_down_T), the
     expert's labels aligned as `command_Tx7`'s, cut where it sends the plan's last command.
     The execution starts from `pert`'s joints plus the seed's initial-joint offset at
@@ -230,11 +230,11 @@ def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progre
     refs = references(engine, plans, pert, t_long, progress)
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(DART_KEY), s))(jnp.asarray(seeds))
     start = np.stack([p.pose_Tx7[0] for p in plans])
-    state = feedback.initial_state(refs, keys, start, noise, engine.cfg.control_hz)
+    state = dart.initial_state(refs, keys, start, noise, engine.cfg.control_hz)
     scale = noise.start_scale if noise.any else 0.0
     joints = engine.perturbations(seeds, 0.0, scale, ("initial_joints",)).qpos0_offset_7
     executed = dataclasses.replace(pert, qpos0_offset_7=jnp.asarray(pert.qpos0_offset_7) + joints)
-    result = engine.rollout(feedback.planner, state, executed, t_long, progress=progress)
+    result = engine.rollout(dart.planner, state, executed, t_long, progress=progress)
     labels = []
     for b, p in enumerate(plans):
         # Row j holds the label of step j - 1; the plan's last command is sent from phase last - 1.
@@ -252,7 +252,7 @@ DART_KEY = 0xDA27
 """Root of the DART noise keys (folded with the style seed)."""
 
 
-def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
+def noise_meta(noise: dart.NoiseConfig) -> dict[str, str]:
     """The metadata that says a demonstration is DART's ({} for the expert's own)."""
     if not noise.any:
         return {}
@@ -262,7 +262,7 @@ def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
     }
 
 
-def kind_of_noise(noise: feedback.NoiseConfig, physics: str) -> folders.Kind:
+def kind_of_noise(noise: dart.NoiseConfig, physics: str) -> folders.Kind:
     """The kind (`folders.kind_of`) of the demonstrations `noise` makes under `physics`
     (`world.engine.physics_meta`)."""
     meta = noise_meta(noise)
@@ -314,15 +314,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--holds", type=float, default=0.0, metavar="RATE",
         help="DART: per-step chance that the execution stalls for "
-        f"{feedback.NoiseConfig.hold_steps} steps",
+        f"{dart.NoiseConfig.hold_steps} steps",
     )  # fmt: skip
     parser.add_argument(
-        "--start", type=float, default=feedback.NoiseConfig.start_scale, metavar="SCALE",
+        "--start", type=float, default=dart.NoiseConfig.start_scale, metavar="SCALE",
         help="DART: the executions start from initial joints perturbed at this pose scale "
         "(1: evaluation's spread, 0: home)",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    noise = feedback.NoiseConfig(
+    noise = dart.NoiseConfig(
         drift_m=args.noise * 1e-3, hold_rate=args.holds, start_scale=args.start
     )
     t0 = time.perf_counter()

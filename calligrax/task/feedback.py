@@ -2,7 +2,8 @@
 
 The scripted expert's `task.expert.Plan` is a pose series in time. `command` turns it into
 feedback for one seed (pure JAX; the engine vmaps it), so the expert can label the states a
-learner or a noisy execution visits (DART, DAgger; docs/decisions.md#feedback-expert):
+learner or a noisy execution visits (DART: `task.dart`; DAgger;
+docs/decisions.md#feedback-expert):
 
 - **reference.** Besides the plan's commands, the expert knows where its pen goes when it
   executes them without noise (`tip_Tx3`, the measured tip of a noise-free replay): the
@@ -207,43 +208,6 @@ def _orientation(ref: Reference, phase, k, quat_4, wait, cfg: FeedbackConfig):
     return jnp.where(jnp.all(quat_4 == q_ref) & ~jnp.asarray(wait), ref.pose_Tx7[k, 3:], q)
 
 
-@dataclasses.dataclass(frozen=True)
-class NoiseConfig:
-    """DART's injected noise: what the executed command adds to the expert's label.
-
-    Attributes:
-      drift_m: std of a smooth x-y drift (Ornstein-Uhlenbeck) added to the command, m.
-      drift_time_s: its correlation time, s.
-      hold_rate: per control step, the chance that the executed command freezes (a stall).
-      hold_steps: how many steps a stall lasts.
-      start_scale: the execution starts from the arm's initial joints perturbed as in
-        evaluation at this pose scale (`world.perturb`, factor `initial_joints`); the
-        reference replay starts from home. Used only where there is drift or stalls.
-    """
-
-    drift_m: float = 0.0
-    drift_time_s: float = 0.5
-    hold_rate: float = 0.0
-    hold_steps: int = 4
-    start_scale: float = 1.0
-
-    def __post_init__(self):
-        if not (isinstance(self.drift_m, int | float) and 0 <= self.drift_m <= 0.01):
-            raise ConfigError(f"--noise {self.drift_m * 1e3!r} mm: must be in [0, 10] mm")
-        if not (isinstance(self.drift_time_s, int | float) and self.drift_time_s > 0):
-            raise ConfigError(f"NoiseConfig.drift_time_s={self.drift_time_s!r}: must be > 0")
-        if not (isinstance(self.hold_rate, int | float) and 0 <= self.hold_rate < 1):
-            raise ConfigError(f"--holds {self.hold_rate!r}: must be in [0, 1) per step")
-        if not (isinstance(self.hold_steps, int) and self.hold_steps >= 1):
-            raise ConfigError(f"NoiseConfig.hold_steps={self.hold_steps!r}: must be an int >= 1")
-        if not (isinstance(self.start_scale, int | float) and 0 <= self.start_scale <= 10):
-            raise ConfigError(f"--start {self.start_scale!r}: must be in [0, 10] (1: evaluation's)")
-
-    @property
-    def any(self) -> bool:
-        return self.drift_m > 0 or self.hold_rate > 0
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Label:
@@ -269,52 +233,29 @@ class PlannerState:
       ref: the plan and its reference tips.
       phase: the plan step the pen was at last step (-1 before the first).
       trace: the last step's `Label` (recorded by the engine).
-      key: the seed's noise key (typed PRNG key; a fresh fold per step).
-      drift_xy: the current drift, m.
-      hold_left: steps the current stall still lasts.
-      sent_7: the last executed command (what a stall holds).
       lost: int32, steps the pen has touched while the plan at the phase was lifted.
       waited: int32, steps in a row the phase has not moved on by itself.
-      decay, drift_std, hold_rate, hold_steps: the `NoiseConfig` as numbers (0 std and rate:
-        the expert's own execution, label = command).
     """
 
     ref: Reference
     phase: jax.Array
     trace: Label
-    key: jax.Array
-    drift_xy: jax.Array
-    hold_left: jax.Array
-    sent_7: jax.Array
     lost: jax.Array
     waited: jax.Array
-    decay: jax.Array
-    drift_std: jax.Array
-    hold_rate: jax.Array
-    hold_steps: jax.Array
 
 
-def initial_state(refs: Reference, keys, start_7, noise: NoiseConfig, control_hz: float):
-    """The batched `planner` state: references (leading axis B), one noise key per seed, the
-    start poses (B, 7) (the plans' first rows), the noise of every seed."""
+def initial_state(refs: Reference, start_7) -> PlannerState:
+    """The batched `planner` state: references (leading axis B) and the start poses (B, 7)
+    (the plans' first rows)."""
     B = refs.last.shape[0]
-    f32 = jnp.float32
-    full = lambda v, dtype=f32: jnp.full((B,), v, dtype)  # noqa: E731
-    start_7 = jnp.asarray(start_7, f32)
+    full = lambda v: jnp.full((B,), v, jnp.int32)  # noqa: E731
+    start_7 = jnp.asarray(start_7, jnp.float32)
     return PlannerState(
         ref=refs,
-        phase=full(-1, jnp.int32),
-        trace=Label(start_7, jnp.zeros(B, bool), full(0, jnp.int32)),
-        key=keys,
-        drift_xy=jnp.zeros((B, 2), f32),
-        hold_left=full(0, jnp.int32),
-        sent_7=start_7,
-        lost=full(0, jnp.int32),
-        waited=full(0, jnp.int32),
-        decay=full(math.exp(-1.0 / (noise.drift_time_s * control_hz))),
-        drift_std=full(noise.drift_m),
-        hold_rate=full(noise.hold_rate),
-        hold_steps=full(noise.hold_steps, jnp.int32),
+        phase=full(-1),
+        trace=Label(start_7, jnp.zeros(B, bool), full(0)),
+        lost=full(0),
+        waited=full(0),
     )
 
 
@@ -338,7 +279,7 @@ def resync(
 
 def planner(state: PlannerState, obs, window=None, cfg: FeedbackConfig = FeedbackConfig()):
     """The engine planner (`world.engine`): the expert's label of the measured state, executed
-    with the state's DART noise (a drift in x-y and stalls); the label is the trace.
+    as it is (DART executes it with noise: `task.dart.planner`); the label is the trace.
 
     window: None, or (lo, hi) int32: the phase stays within plan steps lo .. hi (DAgger: the
     steps of the stroke the learner's guide shows; a phase before lo starts at lo).
@@ -367,17 +308,7 @@ def planner(state: PlannerState, obs, window=None, cfg: FeedbackConfig = Feedbac
         command(ref, phase, obs.pose_7, obs.compression, wait=True, cfg=cfg),
         (target, down),
     )
-    k_drift, k_hold = jax.random.split(jax.random.fold_in(state.key, obs.step))
-    a = state.decay
-    drift = a * state.drift_xy + jnp.sqrt(1 - a * a) * state.drift_std * jax.random.normal(
-        k_drift, (2,)
-    )
-    start = (state.hold_left == 0) & (jax.random.uniform(k_hold) < state.hold_rate)
-    hold_left = jnp.where(start, state.hold_steps - 1, jnp.maximum(state.hold_left - 1, 0))
-    holding = start | (state.hold_left > 0)
-    sent = jnp.where(holding, state.sent_7, target.at[:2].add(drift))
     new = dataclasses.replace(
-        state, phase=phase, trace=Label(target, down, phase), drift_xy=drift,
-        hold_left=hold_left, sent_7=sent, lost=lost, waited=waited,
-    )  # fmt: skip
-    return sent, new
+        state, phase=phase, trace=Label(target, down, phase), lost=lost, waited=waited
+    )
+    return target, new

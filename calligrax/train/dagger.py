@@ -227,8 +227,7 @@ def rollout_round(
     )
     refs = jax.tree.map(lambda x: x[char_B], refs_C)
     start = np.stack([plans[c].pose_Tx7[0] for c in char_B])
-    keys = jnp.concatenate([jax.random.split(jax.random.key(0), n)] * len(chars))
-    es = feedback.initial_state(refs, keys, start, feedback.NoiseConfig(), engine.cfg.control_hz)
+    es = feedback.initial_state(refs, start)
     beta_keys = jnp.concatenate([
         jax.random.split(jax.random.fold_in(jax.random.key(cfg.seed), round_ * 1000 + ci), n)
         for ci in range(len(chars))

@@ -17,7 +17,7 @@ from calligrax.data import folders, generate
 from calligrax.errors import ConfigError, RecordingError
 from calligrax.policy import normalize, strokes
 from calligrax.policy.inputs import Batch
-from calligrax.task import feedback, glyphs
+from calligrax.task import dart, glyphs
 from calligrax.train.config import DataConfig, TrainConfig
 from calligrax.world import engine as world_engine
 from calligrax.world import scene
@@ -137,9 +137,9 @@ def ensure_demos(data: DataConfig, progress: bool = True) -> None:
     )
 
 
-def dart_noise(data: DataConfig) -> feedback.NoiseConfig:
+def dart_noise(data: DataConfig) -> dart.NoiseConfig:
     """The DART noise the config's demonstrations are made with."""
-    return feedback.NoiseConfig(
+    return dart.NoiseConfig(
         drift_m=data.dart_noise_mm * 1e-3, hold_rate=data.dart_holds, start_scale=data.dart_start
     )
 

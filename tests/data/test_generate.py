@@ -12,7 +12,7 @@ from tiny_train import fake_demo
 from calligrax.data import demo as data_demo
 from calligrax.data import folders, generate, recordings
 from calligrax.errors import ConfigError, RecordingError
-from calligrax.task import expert, feedback, glyphs
+from calligrax.task import dart, expert, glyphs
 from calligrax.world import cell, render, scene
 from calligrax.world import engine as world_engine
 
@@ -50,7 +50,7 @@ def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
     quiet = dataclasses.replace(pert, tracking_noise_std=np.zeros(1, np.float32))
     # Its own noise-free states: the label is the plan's command, the phase the step.
     result, [(command, down)] = generate.dart_rollout(
-        small_engine, [plan], seeds, quiet, feedback.NoiseConfig(), progress=False
+        small_engine, [plan], seeds, quiet, dart.NoiseConfig(), progress=False
     )
     T = plan.num_steps
     assert len(command) == T
@@ -59,7 +59,7 @@ def test_dart_demonstrations_record_the_experts_label_not_its_noisy_execution(
     np.testing.assert_allclose(command[1:, 3:], plan.pose_Tx7[1:, 3:], atol=1e-6)
     np.testing.assert_array_equal(down, plan.pen_down_T)
 
-    noise = feedback.NoiseConfig(drift_m=0.002, hold_rate=0.05)
+    noise = dart.NoiseConfig(drift_m=0.002, hold_rate=0.05)
     [path] = generate.generate("一", 1, tmp_path, progress=False, engine=small_engine, noise=noise)
     demo = recordings.read_demo(path)
     assert json.loads(demo.extra["dart_noise"])["drift_m"] == 0.002
@@ -124,21 +124,21 @@ def test_recordings_of_another_kind_are_never_replaced_silently(tmp_path):
     plain = tmp_path / "plain"
     paths = [_write(plain, "一", i) for i in range(2)]
     before = {p: p.read_bytes() for p in paths}
-    dart = feedback.NoiseConfig(drift_m=0.002)
+    noise = dart.NoiseConfig(drift_m=0.002)
     with pytest.raises(ConfigError, match=r"--out .*plain holds 2 of these demonstrations made "
                        r"another way \(e.g. 04e00_000.mcap: plain .*this command makes DART noise "
                        r".*pass --force to replace them"):  # fmt: skip
-        generate.generate("一", 2, plain, noise=dart, progress=False)
+        generate.generate("一", 2, plain, noise=noise, progress=False)
     with pytest.raises(ConfigError, match=r"holds 2 demonstration\(s\) of another kind that this "
                        r"command does not make .*choose another --out"):  # fmt: skip
-        generate.generate("人", 1, plain, noise=dart, force=True, progress=False)
+        generate.generate("人", 1, plain, noise=noise, force=True, progress=False)
     # Another noise, or another feedback expert, is another kind too.
     other = tmp_path / "dart"
-    _write(other, "一", 0, feedback.NoiseConfig(drift_m=0.001))
-    _write(other, "一", 1, dart, feedback_meta='{"revision": 0}')
+    _write(other, "一", 0, dart.NoiseConfig(drift_m=0.001))
+    _write(other, "一", 1, noise, feedback_meta='{"revision": 0}')
     for i in (0, 1):
         with pytest.raises(ConfigError, match=rf"04e00_00{i}.mcap: DART noise .*--force"):
-            generate.generate("一", 2, other, noise=dart, progress=False)
+            generate.generate("一", 2, other, noise=noise, progress=False)
         (other / f"04e00_00{i}.mcap").unlink()
     # The same kind is kept as it is, with nothing to generate.
     assert generate.generate("一", 2, plain, progress=False) == paths
@@ -147,7 +147,7 @@ def test_recordings_of_another_kind_are_never_replaced_silently(tmp_path):
 
 def test_data_check_reports_a_folder_that_mixes_kinds(tmp_path):
     _write(tmp_path, "一", 0)
-    _write(tmp_path, "一", 1, feedback.NoiseConfig(drift_m=0.002))
+    _write(tmp_path, "一", 1, dart.NoiseConfig(drift_m=0.002))
     with pytest.raises(RecordingError, match=r"mixes 2 kinds of demonstrations: 1 plain .*\(e.g. "
                        r"04e00_000.mcap\); 1 DART noise .*\(e.g. 04e00_001.mcap\)"):  # fmt: skip
         folders.check_dir(tmp_path)

@@ -1,106 +1,40 @@
 """The expert you can ask (`task.feedback`) in a kinematic world: its own states, a displaced
-pen, a stalled one, and DART's noise."""
+pen, a stalled one (DART's noise: tests/task/test_dart.py)."""
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from kinematic_pen import LAG, Obs, compression, kinematic_rollout, move, return_xy, straight_plan
 
 from calligrax.errors import ConfigError
 from calligrax.task import feedback
-from calligrax.task import press as task_press
-
-LAG = 0.6
-"""The kinematic pen moves this share of the way to its command each step (a servo's lag)."""
 
 
-class Obs:
-    """The fields of `world.engine.Observation` the feedback planner reads."""
-
-    def __init__(self, pose_7, compression, step):
-        self.pose_7, self.compression, self.step = pose_7, compression, step
-
-
-def _plan(T: int = 80):
-    """A 12 cm stroke along x: 30 steps in the air, T - 40 pressed (3 mm a step for T = 80),
-    10 in the air; the reference tips are the lagged pen's."""
-    n = T - 40
-    x = np.concatenate([np.zeros(30), 0.12 / n * np.arange(n), np.full(10, 0.12 / n * (n - 1))])
-    pose = np.zeros((T, 7), np.float32)
-    pose[:, 0], pose[:, 1], pose[:, 3] = x, 0.01, 1.0
-    pose[:, 2] = np.where((np.arange(T) >= 30) & (np.arange(T) < T - 10), 0.0, 0.01)
-    down = (np.arange(T) >= 30) & (np.arange(T) < T - 10)
-    tip = np.zeros((T, 3), np.float32)
-    tip[0] = pose[0, :3]
-    cfg = task_press.PressConfig()
-    for k in range(1, T):  # the plan replayed in this world, its height pressed by feel
-        z = task_press.press_height(
-            pose[k, 2], down[k], np.concatenate([tip[k - 1], pose[k, 3:]]),
-            _compression(tip[k - 1]), PRESS, cfg,
-        )  # fmt: skip
-        cmd = np.array([pose[k, 0], pose[k, 1], z], np.float32)
-        tip[k] = _move(tip[k - 1], cmd)
-    return feedback.Reference(
-        pose_Tx7=jnp.asarray(pose), down_T=jnp.asarray(down), tip_Tx3=jnp.asarray(tip),
-        quat_Tx4=jnp.asarray(pose[:, 3:]), press=jnp.float32(PRESS), last=jnp.int32(T - 1),
-    )  # fmt: skip
-
-
-PRESS = 0.0015
-"""The compression the kinematic pen reads while it is on the paper (z = 0), m."""
-
-
-def _compression(tip_3):
-    return jnp.where(tip_3[2] <= 1e-9, jnp.float32(PRESS), jnp.float32(0.0))
-
-
-def _move(tip_3, command_3):
-    """The lagged pen one step on towards its command, stopped by the paper at z = 0."""
-    return jnp.asarray(tip_3 + LAG * (command_3 - tip_3)).at[2].max(0.0)
-
-
-@functools.partial(jax.jit, static_argnames="extra")
-def _kinematic_rollout(ref, start_tip_3, kick_step, kick_xy, noise_state, extra=0):
-    """Runs `feedback.planner` on the lagged pen for the plan's length (plus `extra` steps); at
-    `kick_step` the pen is pushed by `kick_xy`. Returns (tips_Tx3, labels, sent_Tx7)."""
-    T = ref.pose_Tx7.shape[0]
-
-    def step(carry, k):
-        tip, state = carry
-        tip = tip.at[:2].add(jnp.where(k == kick_step, kick_xy, 0.0))
-        obs = Obs(jnp.concatenate([tip, ref.pose_Tx7[0, 3:]]), _compression(tip), k)
-        sent, state = feedback.planner(state, obs)
-        return (_move(tip, sent[:3]), state), (tip, state.trace, sent)
-
-    _, (tips, labels, sent) = jax.lax.scan(
-        step, (start_tip_3, noise_state), jnp.arange(T - 1 + extra)
-    )
-    return tips, labels, sent
-
-
-def _state(ref, noise=feedback.NoiseConfig(), seed=0):
+def _state(ref):
     refs = jax.tree.map(lambda x: jnp.asarray(x)[None], ref)
-    state = feedback.initial_state(
-        refs, jax.random.key(seed)[None], ref.pose_Tx7[:1], noise, control_hz=20.0
-    )
-    return jax.tree.map(lambda x: x[0], state)
+    return jax.tree.map(lambda x: x[0], feedback.initial_state(refs, ref.pose_Tx7[:1]))
 
 
-def test_on_its_own_states_the_expert_commands_its_plan():
-    ref = _plan()
-    tips, labels, sent = _kinematic_rollout(ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref))
+def _rollout(ref, start_tip_3, kick_step, kick_xy, state, extra=0):
+    """`kinematic_rollout` of the expert's own execution (`feedback.planner`)."""
+    return kinematic_rollout(feedback.planner, ref, start_tip_3, kick_step, kick_xy, state, extra)
+
+
+def test_on_its_own_states_the_expert_commands_itsstraight_plan():
+    ref = straight_plan()
+    tips, labels, sent = _rollout(ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref))
     np.testing.assert_array_equal(np.asarray(labels.phase), np.arange(79))
     # (x-y: the kinematic pen feels no touch, so a press searches down to the paper.)
     np.testing.assert_allclose(np.asarray(tips)[:, :2], ref.tip_Tx3[:79, :2], atol=1e-6)
     np.testing.assert_allclose(np.asarray(labels.pose_7[:, :2]), ref.pose_Tx7[1:, :2], atol=1e-6)
     np.testing.assert_allclose(np.asarray(labels.pose_7[:, 3:]), ref.pose_Tx7[1:, 3:], atol=1e-6)
     np.testing.assert_array_equal(np.asarray(labels.down), np.asarray(ref.down_T[1:]))
-    # Lifted, the height is the plan's; without noise the label is what is executed.
+    # Lifted, the height is the plan's; the label is what is executed.
     up = ~np.asarray(ref.down_T[1:])
     np.testing.assert_allclose(np.asarray(labels.pose_7[up, 2]), ref.pose_Tx7[1:][up, 2], atol=1e-6)
     np.testing.assert_array_equal(np.asarray(sent), np.asarray(labels.pose_7))
@@ -108,9 +42,9 @@ def test_on_its_own_states_the_expert_commands_its_plan():
 
 @pytest.mark.parametrize("kick_mm", [(0.0, 10.0), (0.0, -10.0), (-7.0, 7.0)])
 def test_a_displaced_pen_returns_to_the_path_within_eight_steps(kick_mm):
-    ref = _plan()
+    ref = straight_plan()
     kick = jnp.asarray(kick_mm, jnp.float32) * 1e-3
-    tips, labels, _ = _kinematic_rollout(ref, ref.tip_Tx3[0], 40, kick, _state(ref), extra=10)
+    tips, labels, _ = _rollout(ref, ref.tip_Tx3[0], 40, kick, _state(ref), extra=10)
     tips, phase = np.asarray(tips), np.asarray(labels.phase)
     off = np.linalg.norm(tips[:, :2] - np.asarray(ref.tip_Tx3)[phase, :2], axis=1)
     assert off[40] > 0.006
@@ -124,25 +58,14 @@ def test_a_displaced_pen_returns_to_the_path_within_eight_steps(kick_mm):
     # The return is bounded: from the pen, the label is the plan's own step plus at most
     # max_return, so a pen 10 mm off is brought back over several steps, not in one jump.
     cfg = feedback.FeedbackConfig()
-    back = _return_xy(ref, tips, labels)
+    back = return_xy(ref, tips, labels)
     assert np.linalg.norm(back, axis=1).max() <= cfg.max_return + 1e-6
     assert np.linalg.norm(back[40]) > cfg.max_return - 1e-6  # capped at the push
 
 
-def _return_xy(ref, tips, labels):
-    """Per step, the label's x-y less the pen's plus the plan's own step from its phase (none
-    while the phase waits for the pen at a press that is due)."""
-    phase = np.asarray(labels.phase)
-    k = np.minimum(phase + 1, int(ref.last))
-    lead = np.asarray(ref.pose_Tx7)[k, :2] - np.asarray(ref.tip_Tx3)[phase, :2]
-    waits = np.asarray(ref.down_T)[k] & ~np.asarray(labels.down)
-    lead[waits] = 0.0
-    return np.asarray(labels.pose_7)[:, :2] - np.asarray(tips)[:, :2] - lead
-
-
 def test_a_pen_pushed_ahead_along_its_stroke_moves_the_phase_ahead():
-    ref = _plan()
-    _, labels, _ = _kinematic_rollout(
+    ref = straight_plan()
+    _, labels, _ = _rollout(
         ref, ref.tip_Tx3[0], 40, jnp.asarray([0.009, 0.0], jnp.float32), _state(ref)
     )
     phase = np.asarray(labels.phase)
@@ -150,58 +73,15 @@ def test_a_pen_pushed_ahead_along_its_stroke_moves_the_phase_ahead():
     assert np.all(np.diff(phase) >= 0)
 
 
-def test_the_phase_waits_for_a_stalled_pen_and_then_goes_on():
-    ref = _plan()
-    noise = feedback.NoiseConfig(hold_rate=0.2, hold_steps=4)
-    tips, labels, sent = _kinematic_rollout(
-        ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref, noise)
-    )
-    sent, phase = np.asarray(sent), np.asarray(labels.phase)
-    held = np.all(sent[1:] == sent[:-1], axis=1) & (
-        np.asarray(ref.pose_Tx7)[1:79, 0] != np.asarray(ref.pose_Tx7)[:78, 0]
-    )
-    assert held.sum() >= 4  # some stalls fell on the moving part
-    assert phase[-1] < 78  # the stalls cost time: the phase is behind the clock
-    assert np.all(np.diff(phase) >= 0)
-    # A label never stalls: it is the plan's next step from the pen plus a bounded return.
-    assert not np.any(
-        np.all(np.asarray(labels.pose_7)[1:] == np.asarray(labels.pose_7)[:-1], axis=1) & held
-    )
-
-
-def test_dart_drift_has_the_asked_size_and_the_label_corrects_it():
-    ref = _plan(400)
-    noise = feedback.NoiseConfig(drift_m=0.002, drift_time_s=0.5)
-    tips, labels, sent = _kinematic_rollout(
-        ref, ref.tip_Tx3[0], -1, jnp.zeros(2), _state(ref, noise, seed=3)
-    )
-    executed_minus_label = np.asarray(sent)[:, :2] - np.asarray(labels.pose_7)[:, :2]
-    assert 0.0012 < executed_minus_label.std() < 0.0028
-    # The pen is off the path by the drift, and the label brings it back: its return from the
-    # pen points towards the reference tip.
-    phase = np.asarray(labels.phase)
-    off = np.asarray(ref.tip_Tx3)[phase, :2] - np.asarray(tips)[:, :2]
-    back = _return_xy(ref, tips, labels)
-    big = np.linalg.norm(off, axis=1) > 0.001
-    assert big.sum() > 50
-    cos = np.sum(off[big] * back[big], axis=1) / np.linalg.norm(off[big], axis=1)
-    np.testing.assert_allclose(cos, np.linalg.norm(back[big], axis=1), rtol=1e-3, atol=1e-6)
-
-
 def test_bad_settings_are_refused_in_one_line():
-    with pytest.raises(ConfigError, match=r"--noise 20.0 mm: must be in \[0, 10\] mm"):
-        feedback.NoiseConfig(drift_m=0.02)
-    with pytest.raises(ConfigError, match=r"--holds 1.5: must be in \[0, 1\) per step"):
-        feedback.NoiseConfig(hold_rate=1.5)
     with pytest.raises(ConfigError, match=r"FeedbackConfig.max_skip=0"):
         feedback.FeedbackConfig(max_skip=0)
-    assert dataclasses.asdict(feedback.NoiseConfig())["drift_m"] == 0.0
 
 
 def test_a_pen_writing_a_stroke_the_phase_has_not_reached_brings_the_phase_there():
     """A policy that travels faster than the plan presses on the stroke while the phase is
     still in the air: after `resync_after` touching steps the phase jumps to that stroke."""
-    ref = _plan()  # pressed from step 30, 3 mm a step
+    ref = straight_plan()  # pressed from step 30, 3 mm a step
     cfg = feedback.FeedbackConfig()
     pen = ref.tip_Tx3[34, :2]
     touch = jnp.float32(0.0015)
@@ -223,7 +103,7 @@ def test_a_pen_writing_a_stroke_the_phase_has_not_reached_brings_the_phase_there
 def test_a_window_keeps_the_phase_within_its_steps():
     """`planner(window=(lo, hi))`: a phase behind lo starts at lo, one that would pass hi stays
     at hi, and inside the window it is the unwindowed phase."""
-    ref = _plan()
+    ref = straight_plan()
     state = _state(ref)
 
     def phase(prev, tip_step, window):
@@ -243,14 +123,14 @@ def test_a_pen_lifted_off_its_stroke_goes_on_and_does_not_climb():
     last pressed step (the pen is above it), and the pen rises to the plan's height, not
     beyond (in x-y alone the last pressed step stayed nearest, and the lift's lead raised the
     pen step after step)."""
-    ref = _plan()  # the last press is step 69, then 10 mm up
+    ref = straight_plan()  # the last press is step 69, then 10 mm up
     pen = ref.tip_Tx3[69] + jnp.asarray([-0.003, 0.0, 0.004])
     state = dataclasses.replace(_state(ref), phase=jnp.int32(69))
-    step = jax.jit(lambda st, p, k: feedback.planner(st, Obs(p, _compression(p[:3]), k)))
+    step = jax.jit(lambda st, p, k: feedback.planner(st, Obs(p, compression(p[:3]), k)))
     heights = []
     for k in range(70, 110):
         sent, state = step(state, jnp.concatenate([pen, ref.pose_Tx7[0, 3:]]), k)
-        pen = _move(pen, sent[:3])
+        pen = move(pen, sent[:3])
         heights.append(float(pen[2]))
     assert int(state.phase) == 79
     assert max(heights) <= float(ref.pose_Tx7[-1, 2]) + 0.002
@@ -262,11 +142,11 @@ def test_a_pen_lifted_off_its_stroke_goes_on_and_does_not_climb():
 def test_a_pen_that_does_not_come_on_is_led_on_at_the_plans_pace():
     """A pen frozen mid-stroke: the phase waits `max_wait` steps, then moves on one step a
     control step, and the label asks the pen on along the stroke (its return capped)."""
-    ref = _plan()
+    ref = straight_plan()
     cfg = feedback.FeedbackConfig()
     pen = jnp.concatenate([ref.tip_Tx3[50], ref.pose_Tx7[0, 3:]])
     state = dataclasses.replace(_state(ref), phase=jnp.int32(50))
-    step = jax.jit(lambda st, k: feedback.planner(st, Obs(pen, _compression(pen[:3]), k)))
+    step = jax.jit(lambda st, k: feedback.planner(st, Obs(pen, compression(pen[:3]), k)))
     phases, xs = [], []
     for k in range(cfg.max_wait + 10):
         _, state = step(state, k)
@@ -283,10 +163,10 @@ def test_a_pen_a_drift_ahead_is_brought_back_not_followed():
     """Pushed 3 mm ahead along its stroke (under `skip_after`), the pen is not followed: the
     phase goes on one step at a time and the pen comes back onto the reference. Followed, the
     label is the plan's step from where the pen is, and a drift ahead becomes speed."""
-    ref = _plan()  # 3 mm a step while pressed
+    ref = straight_plan()  # 3 mm a step while pressed
     cfg = feedback.FeedbackConfig()
     kick = jnp.asarray([0.003, 0.0], jnp.float32)
-    tips, labels, _ = _kinematic_rollout(ref, ref.tip_Tx3[0], 50, kick, _state(ref))
+    tips, labels, _ = _rollout(ref, ref.tip_Tx3[0], 50, kick, _state(ref))
     tips, phase = np.asarray(tips), np.asarray(labels.phase)
     assert cfg.skip_after > 0.003
     assert np.all(np.diff(phase[45:65]) == 1)  # (pressed from step 42 on)
@@ -300,9 +180,9 @@ def test_a_pen_a_drift_ahead_is_brought_back_not_followed():
 
 
 def _turning_plan(deg_per_step: float = 2.0):
-    """`_plan()` whose pen turns about z by `deg_per_step` a step while it presses; the
+    """`straight_plan()` whose pen turns about z by `deg_per_step` a step while it presses; the
     reference orientations are the lagged pen's."""
-    ref = _plan()
+    ref = straight_plan()
     T = ref.pose_Tx7.shape[0]
     down = np.asarray(ref.down_T)
     angle = np.radians(deg_per_step) * np.cumsum(down)
@@ -333,19 +213,19 @@ def test_the_label_turns_the_pen_back_at_a_bounded_rate():
     ref = _turning_plan()
     cfg = feedback.FeedbackConfig()
     state = _state(ref)
-    step = jax.jit(lambda st, p, k: feedback.planner(st, Obs(p, _compression(p[:3]), k)))
+    step = jax.jit(lambda st, p, k: feedback.planner(st, Obs(p, compression(p[:3]), k)))
     pen = jnp.concatenate([ref.tip_Tx3[0], ref.quat_Tx4[0]])
     for k in range(45):  # its own states: the label is the plan's next command
         sent, state = step(state, pen, k)
         np.testing.assert_allclose(
             np.asarray(sent[3:]), np.asarray(ref.pose_Tx7[k + 1, 3:]), atol=1e-6
         )
-        pen = jnp.concatenate([_move(pen[:3], sent[:3]), jnp.asarray(_turn(pen[3:], sent[3:]))])
+        pen = jnp.concatenate([move(pen[:3], sent[:3]), jnp.asarray(_turn(pen[3:], sent[3:]))])
     # The orientation stands still for 6 steps while the pen goes on along its path.
     frozen = pen[3:]
     for k in range(45, 51):
         sent, state = step(state, pen, k)
-        pen = jnp.concatenate([_move(pen[:3], sent[:3]), frozen])
+        pen = jnp.concatenate([move(pen[:3], sent[:3]), frozen])
     phase = int(state.phase)
     behind = _angle_deg(np.asarray(frozen), np.asarray(ref.quat_Tx4[phase]))
     assert behind > 8.0  # the plan turned on, 2 degrees a step

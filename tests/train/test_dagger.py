@@ -98,12 +98,7 @@ def _labeled(beta, pen_xy=(0.0, 0.0)):
         jnp.float32(0.0015), jnp.int32(T - 1),
     )  # fmt: skip
     refs = jax.tree.map(lambda x: x[None], ref)
-    es = jax.tree.map(
-        lambda x: x[0],
-        feedback.initial_state(
-            refs, jax.random.key(1)[None], pose[:1], feedback.NoiseConfig(), 20.0
-        ),
-    )
+    es = jax.tree.map(lambda x: x[0], feedback.initial_state(refs, pose[:1]))
     policy_target = jnp.asarray([0.3, 0.1, 0.05, 1, 0, 0, 0], jnp.float32)
 
     def policy(state, obs):
