@@ -22,7 +22,7 @@ import numpy as np
 from mujoco import mjx
 
 import calligrax  # noqa: F401  (CPU XLA flag before jax starts)
-from calligrax.world import perturb, render, scene
+from calligrax.world import perturb, render, scene, static_image
 
 
 def _pen_down_qpos(model: mujoco.MjModel, ids, targets_Bx3: np.ndarray) -> np.ndarray:
@@ -103,13 +103,15 @@ def main() -> None:
     )
     prepare = jax.jit(
         jax.vmap(
-            lambda m, d, light: render.prepare_static(m, d, light, ids.camera, ids, cfg),
+            lambda m, d, light: static_image.prepare_static(m, d, light, ids.camera, ids, cfg),
             in_axes=(axes, 0, 0),
         )
     )
     moving = jax.jit(
         jax.vmap(
-            lambda m, d, c, light, s: render.render_moving(m, d, c, light, s, ids.camera, ids, cfg),
+            lambda m, d, c, light, s: static_image.render_moving(
+                m, d, c, light, s, ids.camera, ids, cfg
+            ),
             in_axes=(axes, 0, 0, 0, 0),
         )
     )

@@ -35,7 +35,7 @@ from calligrax.eval import agents
 from calligrax.task import glyphs
 from calligrax.train import checkpoint
 from calligrax.world import engine as world_engine
-from calligrax.world import ik, ink, render, scene, servo
+from calligrax.world import ik, ink, render, scene, servo, static_image
 
 
 def _median_ms(fn, *args, repeats: int = 5) -> float:
@@ -74,10 +74,10 @@ def components(engine, agent, char, out, B) -> dict:
         return render.render(m, d, c, li, ids.camera, ids, cfg.render)
 
     def moving(d, c, li, static):
-        return render.render_moving(m, d, c, li, static, ids.camera, ids, cfg.render)
+        return static_image.render_moving(m, d, c, li, static, ids.camera, ids, cfg.render)
 
     static_B = jax.jit(
-        jax.vmap(lambda d, li: render.prepare_static(m, d, li, ids.camera, ids, cfg.render))
+        jax.vmap(lambda d, li: static_image.prepare_static(m, d, li, ids.camera, ids, cfg.render))
     )(d_B, lighting_B)
     obs_B = world_engine.Observation(
         image_HxWx3=jax.jit(jax.vmap(image))(d_B, canvas_B, lighting_B),

@@ -15,7 +15,7 @@ One call of `Engine.rollout` runs B seeds for T control steps inside one jit-com
 4. the brush of `calligrax.world.ink` inks the canvas from the tip (`pen_nib`) positions and
    the compression every `ink_every` substeps;
 5. the camera image is ray-cast from the new state with the seed's lighting
-   (`calligrax.world.render.render_moving`: the static scene's part, traced once per episode,
+   (`calligrax.world.static_image.render_moving`: the static scene's part, traced once per episode,
    and the moving arm and pen where they may be seen), the measured pen pose is read off
    the `pen_tip` site and the compression off the `pen_slide` joint.
 
@@ -59,7 +59,7 @@ from calligrax.task import press as task_press
 from calligrax.world import cell as world_cell
 from calligrax.world import ik as world_ik
 from calligrax.world import ink as world_ink
-from calligrax.world import perturb, scene, servo
+from calligrax.world import perturb, scene, servo, static_image
 from calligrax.world import render as world_render
 
 
@@ -310,7 +310,7 @@ class Engine:
             return d, nibs_Sx4[cfg.ink_every - 1 :: cfg.ink_every]
 
         def observe(m, d, canvas, lighting, static, step):
-            image = world_render.render_moving(m, d, canvas, lighting, static, cam, ids, cfg.render)
+            image = static_image.render_moving(m, d, canvas, lighting, static, cam, ids, cfg.render)
             return Observation(
                 image_HxWx3=image,
                 pose_7=pen_pose(d, ids.tip_site),
@@ -319,7 +319,7 @@ class Engine:
             )
 
         def prepare(m, d, lighting):
-            return world_render.prepare_static(m, d, lighting, cam, ids, cfg.render)
+            return static_image.prepare_static(m, d, lighting, cam, ids, cfg.render)
 
         # Only the perturbed fields (paper, table, camera) carry a seed axis; the rest is shared.
         m_axes = perturb.model_axes(m0)

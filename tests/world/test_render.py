@@ -15,84 +15,23 @@ import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
+from render_scene import CFG, LIGHT, XML, H, Ids, W, jit_kinematics, jit_render, load_scene, pen_to
 
 import calligrax  # noqa: F401  (sets the CPU XLA flag before jax starts)
 from calligrax.errors import ConfigError
 from calligrax.world import perturb, render
 from calligrax.world import scene as world_scene
 
-# A paper sheet like the real scene's, seen from straight above by `top` (image up = world +x,
-# image left = world +y, like the canvas), with one primitive of each kind beside it on the
-# table, an invisible material box and a group-3 sphere above the paper.
-XML = """
-<mujoco model="render_test">
-  <visual><headlight ambient="0.3 0.3 0.3" diffuse="0 0 0" specular="0 0 0"/></visual>
-  <asset>
-    <material name="white" rgba="1 1 1 1"/>
-    <material name="grey" rgba="0.5 0.5 0.5 1"/>
-  </asset>
-  <worldbody>
-    <light name="sun" directional="true" pos="0 0 2" dir="0.3 0.2 -1" diffuse="0.8 0.8 0.8"/>
-    <geom name="table" type="box" size="0.6 0.6 0.02" pos="0.3 0 -0.02" material="grey"/>
-    <body name="paper" pos="0.42 0 0.0005">
-      <geom name="paper" type="box" size="0.075 0.075 0.0005" pos="0 0 -0.0005" material="white"/>
-      <geom name="paper_contact" type="plane" size="0.075 0.075 0.01" rgba="1 0 0 0" group="3"/>
-    </body>
-    <geom name="ball" type="sphere" size="0.012" pos="0.47 0.097 0.03" rgba="0.9 0.2 0.2 1"/>
-    <body name="arm" pos="0.38 -0.1 0.03">
-      <joint name="hinge" type="hinge" axis="0 0 1"/>
-      <geom name="stick" type="capsule" fromto="-0.02 0 0 0.02 0 0" size="0.008"
-        rgba="0.2 0.8 0.2 1"/>
-    </body>
-    <geom name="block" type="box" size="0.012 0.015 0.01" pos="0.52 -0.06 0.01"
-      rgba="0.2 0.2 0.9 1"/>
-    <geom name="egg" type="ellipsoid" size="0.012 0.008 0.006" pos="0.31 0.05 0.01"
-      rgba="0.9 0.9 0.2 1"/>
-    <geom name="ghost" type="box" size="0.01 0.01 0.01" pos="0.40 0.03 0.02" material="white"
-      rgba="0 0 1 0"/>
-    <geom name="hidden" type="sphere" size="0.01" pos="0.44 -0.03 0.02" rgba="0 1 0 1" group="3"/>
-    <camera name="top" pos="0.42 0 0.3" xyaxes="0 -1 0 1 0 0"/>
-    <camera name="oblique" pos="0.15 -0.25 0.45" xyaxes="0 -0.8742 -0.4856 0.8856 -0.2256 0.406"/>
-  </worldbody>
-</mujoco>
-"""
-
-H = W = 64
-CFG = render.RenderConfig(height=H, width=W, shadows=True)
-# The light travels along +x and down at 45 deg: shadows fall 1 m along +x per metre of height.
-LIGHT = render.Lighting(
-    direction_3=jnp.array([1.0, 0.0, -1.0]) / jnp.sqrt(2.0),
-    diffuse_3=jnp.array([0.8, 0.8, 0.8]),
-    ambient_3=jnp.array([0.3, 0.3, 0.3]),
-)
-
-
-@dataclasses.dataclass(frozen=True)
-class Ids:
-    paper_body: int
-    paper_geom: int
-    camera: int
-
 
 @pytest.fixture(scope="module")
 def scene():
-    model = mujoco.MjModel.from_xml_string(XML)
-    data = mujoco.MjData(model)
-    mujoco.mj_forward(model, data)
-    mjx_model = mjx.put_model(model)
-    mjx_data = _kinematics(mjx_model, mjx.put_data(model, data))
-    ids = Ids(model.body("paper").id, model.geom("paper").id, model.camera("top").id)
-    return model, data, mjx_model, mjx_data, ids
-
-
-_render = jax.jit(render.render, static_argnames=("cam_id", "ids", "cfg"))
-_kinematics = jax.jit(render.kinematics)
+    return load_scene()
 
 
 def _image(scene, canvas=None, lighting=LIGHT, cfg=CFG):
     _, _, mjx_model, mjx_data, ids = scene
     canvas = jnp.zeros((300, 300)) if canvas is None else canvas
-    return np.asarray(_render(mjx_model, mjx_data, canvas, lighting, ids.camera, ids, cfg))
+    return np.asarray(jit_render(mjx_model, mjx_data, canvas, lighting, ids.camera, ids, cfg))
 
 
 def _project(model, data, cam, point_3, height, width):
@@ -108,7 +47,7 @@ def _project(model, data, cam, point_3, height, width):
 def _geom_ids(mjx_model, mjx_data):
     """Geom id hit by each pixel's ray of camera 0, 40x72 (-1: none)."""
     origin_3, dirs_HxWx3 = render.camera_rays(mjx_model, mjx_data, 0, 40, 72)
-    ray_model = render._ray_model(mjx_model, render.effective_rgba(mjx_model))
+    ray_model = render.ray_model(mjx_model, render.effective_rgba(mjx_model))
     groups = tuple(int(g) for g in CFG.geomgroup)
     cast = jax.vmap(lambda v: mjx.ray(ray_model, mjx_data, origin_3, v, geomgroup=groups))
     return cast(dirs_HxWx3.reshape(-1, 3))[1].reshape(40, 72)
@@ -152,7 +91,7 @@ def test_camera_matches_mujoco_renderer(scene, tmp_path):
             cam_pos=mjx_model.cam_pos.at[0].set(mjx_model.cam_pos[cam_id]),
             cam_quat=mjx_model.cam_quat.at[0].set(mjx_model.cam_quat[cam_id]),
         )
-        ids = np.asarray(_geom_ids(moved, _kinematics(moved, mjx_data)))
+        ids = np.asarray(_geom_ids(moved, jit_kinematics(moved, mjx_data)))
         assert set(np.unique(seg)) == set(np.unique(ids)), cam
         assert np.mean(ids == seg) > 0.995, cam  # differences only on silhouette edges
 
@@ -253,7 +192,7 @@ def test_canvas_orientation_matches_png_convention(scene):
 def test_summed_area_box_filter():
     canvas = jax.random.uniform(jax.random.key(0), (7, 5))
     sat = render._summed_area(canvas)
-    mean = jax.jit(render._box_mean)
+    mean = jax.jit(render.box_mean)
     # A whole block of texels: the plain mean.
     np.testing.assert_allclose(mean(sat, 3.0, 2.5, 2.0, 1.5), canvas[1:5, 1:4].mean(), rtol=1e-5)
     # A one-texel box is bilinear interpolation between texel centres.
@@ -312,7 +251,7 @@ def test_jit_vmap_over_seeds_equals_unbatched(scene):
     for b, hinge in enumerate((0.0, 0.7)):
         pert = jax.tree.map(lambda x, b=b: x[b], perts)
         m = apply(mjx_model, pert, ids)
-        d = _kinematics(m, mjx_data.replace(qpos=jnp.array([hinge])))
+        d = jit_kinematics(m, mjx_data.replace(qpos=jnp.array([hinge])))
         singles.append((m, d, pert.lighting))
     datas = jax.tree.map(lambda *x: np.stack(x), *[d for _, d, _ in singles])
 
@@ -325,7 +264,7 @@ def test_jit_vmap_over_seeds_equals_unbatched(scene):
     images = np.asarray(batched(models, datas, canvas_BxHxW, perts.lighting))
     assert images.shape == (2, H, W, 3) and images.dtype == np.uint8
     for b, (m, d, light) in enumerate(singles):
-        expected = np.asarray(_render(m, d, canvas_BxHxW[b], light, ids.camera, ids, CFG))
+        expected = np.asarray(jit_render(m, d, canvas_BxHxW[b], light, ids.camera, ids, CFG))
         diff = np.abs(images[b].astype(int) - expected)
         assert diff.max() <= 1 and np.mean(diff > 0) < 0.01
     assert np.mean(images[0] != images[1]) > 0.1
@@ -333,7 +272,7 @@ def test_jit_vmap_over_seeds_equals_unbatched(scene):
 
 def test_ray_batches_agree(scene):
     """Chunks of rays with a padded last chunk (3000 + 1096 of 4096) give the default image."""
-    assert render._ray_batch(CFG, H * W) == render.CPU_RAY_BATCH  # 32 chunks, none padded
+    assert render.ray_batch(CFG, H * W) == render.CPU_RAY_BATCH  # 32 chunks, none padded
     canvas = jnp.zeros((300, 300)).at[40:260, 140:160].set(1.0)
     padded = _image(scene, canvas, cfg=dataclasses.replace(CFG, ray_batch=3000))
     np.testing.assert_array_equal(padded, _image(scene, canvas))
@@ -350,7 +289,7 @@ def test_no_material_model_renders():
     mjx_data = jax.jit(render.kinematics)(mjx_model, mjx.make_data(mjx_model))
     ids = Ids(paper_body=0, paper_geom=-1, camera=0)
     cfg = render.RenderConfig(height=8, width=8, shadows=False)
-    image = np.asarray(_render(mjx_model, mjx_data, jnp.zeros((4, 4)), LIGHT, 0, ids, cfg))
+    image = np.asarray(jit_render(mjx_model, mjx_data, jnp.zeros((4, 4)), LIGHT, 0, ids, cfg))
     assert image[4, 4, 0] > 0 and image[4, 4, 1] == 0  # the red ball in the middle
     assert tuple(image[0, 0]) == tuple(round(c * 255) for c in cfg.background_rgb)
 
@@ -377,18 +316,6 @@ def test_config_validation():
         render.RenderConfig(ray_batch=0)
 
 
-def _pen_to(model, data, ids, target_3):
-    """Moves data.qpos so the pen tip is at target_3 (damped least squares, C MuJoCo)."""
-    jac = np.zeros((3, model.nv))
-    for _ in range(100):
-        mujoco.mj_kinematics(model, data)
-        mujoco.mj_comPos(model, data)
-        err = target_3 - data.site_xpos[ids.tip_site]
-        mujoco.mj_jacSite(model, data, jac, None, ids.tip_site)
-        data.qpos[:] += jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(3), err)
-    assert np.linalg.norm(err) < 1e-3
-
-
 @pytest.mark.slow
 def test_real_scene_shows_paper_ink_and_pen():
     model = world_scene.load_model()
@@ -402,8 +329,8 @@ def test_real_scene_shows_paper_ink_and_pen():
     cfg = dataclasses.replace(CFG, shadows=False)
 
     def image_at(qpos, canvas=canvas):
-        d = _kinematics(mjx_model, mjx.put_data(model, data).replace(qpos=qpos))
-        return np.asarray(_render(mjx_model, d, canvas, light, ids.camera, ids, cfg)).astype(int)
+        d = jit_kinematics(mjx_model, mjx.put_data(model, data).replace(qpos=qpos))
+        return np.asarray(jit_render(mjx_model, d, canvas, light, ids.camera, ids, cfg)).astype(int)
 
     home = image_at(jnp.asarray(data.qpos))
     assert np.all(home > 200, axis=-1).mean() > 0.1  # the white sheet
@@ -412,126 +339,15 @@ def test_real_scene_shows_paper_ink_and_pen():
     assert np.sum(np.any(home < blank - 60, axis=-1)) >= 10
     dark = np.all(home < 60, axis=-1)
     # Pen down at the paper centre.
-    _pen_to(model, data, ids, world_scene.PAPER_CENTER + [0.0, 0.0, 0.002])
+    pen_to(model, data, ids, world_scene.PAPER_CENTER + [0.0, 0.0, 0.002])
     pen = image_at(jnp.asarray(data.qpos))
     assert np.sum(np.all(pen < 60, axis=-1) & ~dark) > 10  # the dark pen barrel
 
 
-FLAT = dataclasses.replace(CFG, shadows=False)  # what the engine renders
-_prepare = jax.jit(render.prepare_static, static_argnames=("cam_id", "ids", "cfg"))
-_render_moving = jax.jit(render.render_moving, static_argnames=("cam_id", "ids", "cfg"))
-
-
-def _random_canvas(key, shape=(300, 300)):
-    """Ink of random strength on about 30 % of the texels."""
-    key_mask, key_value = jax.random.split(key)
-    mask = jax.random.uniform(key_mask, shape) > 0.7
-    return jnp.where(mask, jax.random.uniform(key_value, shape), 0.0)
-
-
-def test_render_moving_equals_render(scene):
-    """The stick at three hinge angles for two perturbed seeds, on a random canvas."""
-    model, _, mjx_model, mjx_data, ids = scene
-    perts = jax.jit(perturb.sample_batch)(jnp.array([5, 6]), 1.0, 1.0, LIGHT)
-    apply = jax.jit(perturb.apply_to_model, static_argnums=2)
-    canvas = _random_canvas(jax.random.key(0))
-    diffs, images = [], []
-    for b in range(2):
-        pert = jax.tree.map(lambda x, b=b: x[b], perts)
-        m = apply(mjx_model, pert, ids)
-        static = _prepare(m, _kinematics(m, mjx_data), pert.lighting, ids.camera, ids, FLAT)
-        for hinge in (0.0, 0.8, 2.0):
-            d = _kinematics(m, mjx_data.replace(qpos=jnp.array([hinge])))
-            expected = np.asarray(_render(m, d, canvas, pert.lighting, ids.camera, ids, FLAT))
-            image = _render_moving(m, d, canvas, pert.lighting, static, ids.camera, ids, FLAT)
-            images.append(np.asarray(image))
-            diffs.append(np.abs(images[-1].astype(int) - expected))
-    diff_NxHxWx3 = np.stack(diffs)
-    assert images[0].shape == (H, W, 3) and images[0].dtype == np.uint8
-    assert diff_NxHxWx3.max() <= 1
-    assert np.mean(np.any(diff_NxHxWx3 > 0, axis=-1)) < 0.01
-    assert np.mean(images[0] != images[1]) > 0.001  # the stick moved
-
-
 def test_summed_area_blocked_equals_cumsum():
     canvas = np.random.default_rng(1).uniform(size=(300, 300)).astype(np.float32)
-    blocked = jax.jit(render._summed_area_blocked)
+    blocked = jax.jit(render.summed_area_blocked)
     for shape in ((300, 300), (41, 23)):  # whole blocks, and blocks with padding
         c = canvas[: shape[0], : shape[1]]
         expected = np.pad(np.cumsum(np.cumsum(c, 0, np.float64), 1), ((1, 0), (1, 0)))
         np.testing.assert_allclose(blocked(c), expected, rtol=1e-6, atol=1e-4)
-
-
-def test_prepare_static_refuses_moving_views(scene):
-    _, _, mjx_model, mjx_data, ids = scene
-    with pytest.raises(ConfigError, match="shadows"):
-        render.prepare_static(mjx_model, mjx_data, LIGHT, ids.camera, ids, CFG)
-    xml = """<mujoco><worldbody><body><joint type="hinge"/><geom size="0.1"/>
-      <camera name="wrist"/></body></worldbody></mujoco>"""
-    model = mujoco.MjModel.from_xml_string(xml)
-    mjx_model = mjx.put_model(model)
-    with pytest.raises(ConfigError, match="camera 0 moves"):
-        render.prepare_static(mjx_model, mjx.make_data(mjx_model), LIGHT, 0, ids, FLAT)
-
-
-@pytest.mark.slow
-def test_render_moving_equals_render_real_scene():
-    """8 seeds vmapped as in the engine, 4 nominal and 4 perturbed: the arm near home on the
-    even ones, the pen anywhere over the paper on the odd ones; random canvases."""
-    model = world_scene.load_model()
-    ids = world_scene.scene_ids(model)
-    mjx_model = mjx.put_model(model)
-    cfg = render.RenderConfig(shadows=False)
-    rng = np.random.default_rng(0)
-    sample = jax.jit(perturb.sample_batch)
-    nominal = render.nominal_lighting(model)
-    perts = jax.tree.map(
-        lambda *x: jnp.concatenate(x),
-        sample(jnp.arange(4), 0.0, 0.0, nominal),
-        sample(jnp.arange(4, 8), 1.0, 1.0, nominal),
-    )
-    models = jax.jit(perturb.apply_to_batch, static_argnums=2)(mjx_model, perts, ids)
-    qpos_Bx7 = np.array(perturb.initial_qpos(world_scene.HOME_QPOS, perts))
-    qpos_Bx7[::2] += rng.normal(0.0, 0.1, (4, 7))
-    data = mujoco.MjData(model)
-    for b in range(1, 8, 2):  # the pen tip up to 5 cm off the paper centre, 2 cm above it
-        offset_3 = np.r_[rng.uniform(-0.05, 0.05, 2), rng.uniform(0.0, 0.02)]
-        data.qpos[:7], data.qpos[7] = world_scene.HOME_QPOS, 0.0
-        _pen_to(model, data, ids, world_scene.PAPER_CENTER + offset_3)
-        qpos_Bx7[b] = data.qpos[:7]
-    axes = perturb.model_axes(mjx_model)
-    data0 = mjx.make_data(mjx_model)
-    datas = jax.jit(
-        jax.vmap(
-            lambda m, q: render.kinematics(m, data0.replace(qpos=jnp.append(q, 0.0))),
-            in_axes=(axes, 0),
-        )
-    )(models, jnp.asarray(qpos_Bx7, jnp.float32))
-    canvas_BxHxW = jax.vmap(_random_canvas)(jax.random.split(jax.random.key(2), 8))
-    reference = jax.jit(
-        jax.vmap(
-            lambda m, d, c, light: render.render(m, d, c, light, ids.camera, ids, cfg),
-            in_axes=(axes, 0, 0, 0),
-        )
-    )
-    statics = jax.jit(
-        jax.vmap(
-            lambda m, d, light: render.prepare_static(m, d, light, ids.camera, ids, cfg),
-            in_axes=(axes, 0, 0),
-        )
-    )(models, datas, perts.lighting)
-    moving = jax.jit(
-        jax.vmap(
-            lambda m, d, c, light, s: render.render_moving(m, d, c, light, s, ids.camera, ids, cfg),
-            in_axes=(axes, 0, 0, 0, 0),
-        )
-    )
-    expected = np.asarray(reference(models, datas, canvas_BxHxW, perts.lighting)).astype(int)
-    images = np.asarray(moving(models, datas, canvas_BxHxW, perts.lighting, statics))
-    diff_BxHxWx3 = np.abs(images.astype(int) - expected)
-    assert diff_BxHxWx3.max() <= 1
-    assert np.mean(np.any(diff_BxHxWx3 > 0, axis=-1)) < 0.01
-    # The pen is in view where it writes: dark pixels that no static pixel has.
-    static_rgb = np.asarray(statics.rgb_Px3).reshape(8, 64, 64, 3)
-    pen = np.all(images[1::2] < 60, axis=-1) & np.all(static_rgb[1::2] > 0.3, axis=-1)
-    assert np.all(pen.sum(axis=(1, 2)) > 10)
