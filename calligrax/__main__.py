@@ -13,11 +13,11 @@ from calligrax.data import commands, generate
 from calligrax.errors import ConfigError
 from calligrax.eval import run as eval_run
 from calligrax.eval import write
-from calligrax.train import run as train_run
+from calligrax.train import __main__ as train_cli
 from calligrax.world import cell
 
 VERBS: dict[str, tuple[Callable[[Sequence[str] | None], int], str]] = {
-    "train": (train_run.main, "train the policy (generates missing demonstrations first)"),
+    "train": (train_cli.main, "train the policy (generates missing demonstrations first)"),
     "eval": (eval_run.main, "closed-loop evaluation of a checkpoint or of the expert"),
     "write": (write.main, "the learned policy writes one character to a PNG"),
     "expert": (cell.main, "the scripted expert writes one character to a PNG"),

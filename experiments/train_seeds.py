@@ -28,8 +28,7 @@ from calligrax.errors import CalligraxError
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import CONDITIONS, EvalConfig
 from calligrax.task import metrics
-from calligrax.train import checkpoint
-from calligrax.train import run as train_run
+from calligrax.train import checkpoint, rounds
 from calligrax.train.config import resolve_config
 
 
@@ -38,7 +37,7 @@ def run_seed(seed: int, args) -> dict:
     run_dir = Path(args.runs) / f"seed{seed}"
     cfg = resolve_config([args.config], [*args.overrides, f"seed={seed}", f"name=seed{seed}"])
     print(f"[seed {seed}] {cfg.steps} training steps into {run_dir}", file=sys.stderr)
-    train_run.train_or_resume(cfg, run_dir)
+    rounds.train_or_resume(cfg, run_dir)
     eval_dir = run_dir / "eval"
     report_path = eval_dir / "report.json"
     if report_path.is_file():

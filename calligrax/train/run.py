@@ -1,14 +1,7 @@
-"""Training the policy on the expert demonstrations: one jitted step, checkpoints, exact resume.
+"""The plain training loop: one jitted step, checkpoints, exact resume, the run folder.
 
-    python -m calligrax.train [--config NAME ...] [--steps N] [--out DIR] [--resume DIR]
-                              [--overwrite] [--set model.latent_dim=32 ...] [field=value ...]
-
-Config is typed frozen dataclasses (`TrainConfig` and its sections) with the CPU default in
-code. A named config `calligrax/configs/NAME.json` holds overrides on top of it (`default`:
-none, the CPU run of `make train`; `full`: the GPU size; `ablation_*`: the paper's ablations);
-several `--config` apply in order (`--config full --config ablation_no_vae` is the ablation at
-GPU size). On a GPU without `--config`, `full` is used. `--set field=value` (or a bare
-`field=value`) sets any field, the value parsed with the field's type.
+`run` trains (or continues) one config into its run folder; DAgger's rounds around it are
+`calligrax.train.rounds`, the command line `calligrax.train.__main__`.
 
 Data: every frame of the demonstrations stays on the device as uint8, with its normalized pose
 and time. A training sample is (demonstration, step t) for t in [0, T-2]: the window of frames
@@ -23,7 +16,7 @@ state, step, key) continues bit for bit. Metrics are fetched one step late so th
 waits for the device; a non-finite loss term or gradient raises `TrainingDivergedError` before
 anything of that state is saved.
 
-A run folder `runs/<name>-<YYYYmmdd-HHMMSS>/` (or `--out`) gets config.json at the start,
+A run folder `runs/<name>-<YYYYmmdd-HHMMSS>/` (or `run_dir`) gets config.json at the start,
 metrics.jsonl, loss_curves.png, ckpt_<step>/ (see `calligrax.train.checkpoint`), and at the end
 report.json + REPORT.md: the offline (teacher-forced) errors per character on the validation
 demonstrations and, for comparison, on as many training demonstrations.
@@ -36,7 +29,6 @@ import json
 import shutil
 import sys
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,18 +39,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import calligrax
-from calligrax import cli, devices, io
-from calligrax.errors import CalligraxError, ConfigError
+from calligrax import devices, io
+from calligrax.errors import ConfigError
 from calligrax.train import checkpoint, dagger
-from calligrax.train.config import (
-    TrainConfig,
-    apply_overrides,
-    available_configs,
-    config_from_dict,
-    config_to_dict,
-    resolve_config,
-)
-from calligrax.train.dataset import Dataset, build_dataset, load_dataset, read_demos
+from calligrax.train.config import TrainConfig, config_to_dict
+from calligrax.train.dataset import Dataset, load_dataset
 from calligrax.train.offline import Evaluator, offline_report, report_markdown
 from calligrax.train.step import LOSS_TERMS, TrainState, TrainStep, check_finite, init_state
 from calligrax.viz import plots
@@ -181,112 +166,6 @@ class RunResult:
     report: dict | None
     steps_per_s: float
     trace_count: int
-
-
-def train_or_resume(cfg: TrainConfig, run_dir: str | Path, progress: bool = True) -> bool:
-    """Trains `cfg` into `run_dir` unless a checkpoint there has reached `cfg.steps`; resumes a
-    folder with an earlier checkpoint (for studies that resume). Returns whether it trained."""
-    run_dir = Path(run_dir)
-    try:
-        chosen = not cfg.dagger.rounds or (run_dir / checkpoint.BEST_FILE).is_file()
-        done = chosen and (run_dir / REPORT).is_file()
-        if checkpoint.load_checkpoint(run_dir).step >= cfg.steps and done:
-            return False
-        resume = run_dir
-    except CalligraxError:
-        resume = None
-    if resume is not None:
-        train_all(cfg, resume=resume, progress=progress)
-    else:
-        train_all(cfg, run_dir, overwrite=run_dir.exists(), progress=progress)
-    return True
-
-
-def train_all(
-    cfg: TrainConfig,
-    run_dir: str | Path | None = None,
-    resume: str | Path | None = None,
-    overwrite: bool = False,
-    stop_at: int | None = None,
-    progress: bool = True,
-    engine=None,
-) -> RunResult:
-    """`run` up to the DAgger rounds, then each round of `cfg.dagger` (`calligrax.train.dagger`):
-    its rollouts unless complete, then its updates on the grown dataset, resuming the run; at
-    the last step, the final policy's rollouts and the run's choice of policy (`_choose`).
-    Arguments as `run`'s, and the rollouts' engine (default `dagger.make_engine()`); without
-    rounds it is `run`."""
-    rounds = cfg.dagger.rounds
-    if not rounds:
-        return run(cfg, run_dir, resume, overwrite, stop_at, progress)
-    if jax.process_count() > 1:
-        raise ConfigError(
-            f"dagger.rounds={rounds}: a round's rollouts run in one process, not "
-            f"{jax.process_count()}; train across hosts with dagger.rounds=0"
-        )
-    starts = dagger.round_starts(cfg)  # the steps each round starts from, then the last one
-    base = starts[0]
-    limit = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
-    result = None
-    if resume is None or checkpoint.load_checkpoint(resume).step < base:
-        result = run(cfg, run_dir, resume, overwrite, min(base, limit), progress)
-        run_dir = result.run_dir
-    else:
-        run_dir = checkpoint.resolve(resume).parent
-    demos = None
-    for r, end in enumerate(starts[1:], start=1):
-        if limit <= starts[r - 1]:
-            break
-        ckpt = checkpoint.load_checkpoint(run_dir)
-        if ckpt.step >= end and (end < cfg.steps or (run_dir / REPORT).is_file()):
-            continue
-        folder = dagger.round_dir(run_dir, r)
-        if not (folder / dagger.COMPLETE).is_file():
-            engine = engine or dagger.make_engine()
-            dagger.rollout_round(engine, ckpt, cfg, r, folder, progress)
-        demos = demos or read_demos(cfg, progress)  # read once for every round
-        extra = [
-            rec for k in range(1, r + 1)
-            for rec in dagger.round_recordings(run_dir, k, cfg.data.characters)
-        ]  # fmt: skip
-        dataset = build_dataset([*demos, *extra], cfg, ckpt.norm)
-        result = run(cfg, resume=run_dir, stop_at=min(end, limit), progress=progress,
-                     dataset=dataset)  # fmt: skip
-    if limit >= cfg.steps and (
-        result is not None or not (run_dir / checkpoint.BEST_FILE).is_file()
-    ):
-        result = _choose(cfg, run_dir, result, engine, progress)
-    if result is None:  # every round was done already
-        raise ConfigError(f"{run_dir} is at step {cfg.steps} = steps: nothing left to train")
-    return result
-
-
-def _choose(cfg, run_dir: Path, result: RunResult | None, engine, progress: bool) -> RunResult:
-    """Rolls out the final policy (round `rounds + 1`) unless done and chooses the run's policy
-    (`dagger.choose`); the run's result, read back from its checkpoint if nothing trained."""
-    ckpt = checkpoint.load_checkpoint(run_dir)
-    if ckpt.step != cfg.steps:
-        raise ConfigError(f"{ckpt.path} is past steps={cfg.steps}: the rounds do not end there")
-    folder = dagger.round_dir(run_dir, cfg.dagger.rounds + 1)
-    if not (folder / dagger.COMPLETE).is_file():
-        engine = engine or dagger.make_engine()
-        dagger.rollout_round(engine, ckpt, cfg, cfg.dagger.rounds + 1, folder, progress)
-    best = dagger.choose(run_dir, cfg)
-    if progress:
-        scores = ", ".join(f"step {k}: {v}" for k, v in best["completed"].items())
-        lo, hi = best["wilson95"]
-        print(
-            f"dagger: the run's policy is {best['checkpoint']}, completion "
-            f"{best['completion']:.2f} [{lo:.2f}, {hi:.2f}] (rollouts completed {scores})"
-        )
-    if result is not None:
-        return result
-    report = run_dir / REPORT
-    state = TrainState(ckpt.params, ckpt.opt_state, jnp.asarray(ckpt.step, jnp.int32))
-    return RunResult(
-        run_dir, state, ckpt.step, json.loads(report.read_text()) if report.is_file() else None,
-        0.0, 0,
-    )  # fmt: skip
 
 
 def run(
@@ -499,78 +378,3 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             io.write_text_atomic(run_dir / "REPORT.md", report_markdown(report, cfg))
     traces = train_step.trace_count - traces_before
     return RunResult(run_dir, state, end, report, steps_per_s, traces)
-
-
-# --------------------------------------------------------------------------------------------
-# CLI.
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Trains the policy on the expert demonstrations (generating them first when missing)."""
-    parser = cli.ArgumentParser(prog="python -m calligrax.train", description=main.__doc__)
-    parser.add_argument(
-        "--config",
-        action="append",
-        default=[],
-        metavar="NAME",
-        help=f"named config from calligrax/configs ({', '.join(available_configs())}) or a "
-        ".json path; repeat to stack; default: 'default' on a CPU, 'full' on a GPU",
-    )
-    parser.add_argument("--steps", type=int, help="total optimizer steps (overrides the config)")
-    parser.add_argument("--out", help="run folder (default runs/<name>-<timestamp>)")
-    parser.add_argument(
-        "--resume", metavar="DIR", help="continue a run folder from its newest checkpoint"
-    )
-    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out folder")
-    parser.add_argument(
-        "--stop-at", type=int, metavar="N", help="stop after N steps (with a checkpoint)"
-    )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a config field, e.g. --set model.latent_dim=32 (repeatable)",
-    )
-    parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
-    args = parser.parse_args(argv)
-    devices.initialize()
-    devices.check_shared_folder(bool(args.out or args.resume), "--out DIR (or --resume DIR)")
-
-    sets = [*args.set, *args.overrides]
-    if args.steps is not None:
-        sets.append(f"steps={args.steps}")
-    if args.resume:
-        if args.config:
-            raise ConfigError(
-                "--resume continues with the run's saved config: drop --config, use --set"
-            )
-        meta = checkpoint.read_meta(args.resume)
-        cfg = apply_overrides(config_from_dict(meta["config"]), *sets)
-    else:
-        names = args.config
-        if not names and jax.default_backend() == "gpu":
-            print("GPU found and no --config given: training the 'full' config")
-            names = ["full"]
-        cfg = resolve_config(names, sets)
-    result = train_all(
-        cfg,
-        run_dir=args.out,
-        resume=args.resume,
-        overwrite=args.overwrite,
-        stop_at=args.stop_at,
-        progress=not args.no_progress,
-    )
-    print(f"run folder: {result.run_dir} (step {result.step}, {result.steps_per_s:.2f} steps/s)")
-    if result.report is not None:
-        for split in ("val", "train"):
-            r = result.report["offline"].get(split, {}).get("all")
-            if r:
-                print(
-                    f"{split}: translation RMSE {r['trans_rmse_mm']:.2f} mm (hold "
-                    f"{r['hold_rmse_mm']:.2f}), rotation {r['rot_err_deg']:.2f} deg, image MSE "
-                    f"{r['image_mse']:.5f} over {r['windows']} windows"
-                )
-        print(f"per character: {result.run_dir / 'REPORT.md'}")
-    return 0

@@ -35,7 +35,7 @@ import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import EvalConfig
 from calligrax.task import glyphs
-from calligrax.train import run as train_run
+from calligrax.train import rounds
 from calligrax.train.config import resolve_config
 
 HERE = Path(__file__).resolve().parent
@@ -58,7 +58,7 @@ def run_variant(name, ablation, args) -> dict:
     sets += [f"steps={args.steps}"] if args.steps else []
     cfg = resolve_config(names, sets)
     print(f"[{name}] {cfg.steps} training steps into {run_dir}", file=sys.stderr, flush=True)
-    train_run.train_or_resume(cfg, run_dir)
+    rounds.train_or_resume(cfg, run_dir)
     eval_dir = run_dir / "eval"
     report_path = eval_dir / "report.json"
     if report_path.is_file():

@@ -17,8 +17,7 @@ from calligrax.errors import ConfigError
 from calligrax.eval.config import EvalConfig
 from calligrax.policy import strokes
 from calligrax.task import expert, feedback, glyphs
-from calligrax.train import checkpoint, dagger
-from calligrax.train import run as train_run
+from calligrax.train import checkpoint, dagger, rounds
 from calligrax.train.config import DaggerConfig, apply_overrides
 from calligrax.world import cell, perturb, render, scene
 from calligrax.world import engine as world_engine
@@ -70,9 +69,9 @@ def test_rounds_across_processes_are_refused_before_anything_is_written(monkeypa
     cfg = apply_overrides(
         tiny_config("x"), "steps=9", "dagger.rounds=1", "dagger.steps_per_round=3"
     )
-    monkeypatch.setattr(train_run.jax, "process_count", lambda: 2)
+    monkeypatch.setattr(rounds.jax, "process_count", lambda: 2)
     with pytest.raises(ConfigError, match=r"dagger.rounds=1: .* one process, not 2"):
-        train_run.train_all(cfg, tmp_path / "run", progress=False)
+        rounds.train_all(cfg, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()
 
 
@@ -134,7 +133,7 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
         scene.load_model(),
         world_engine.RolloutConfig(render=render.RenderConfig(16, 16, shadows=False)),
     )
-    straight = train_run.train_all(cfg, tmp_path / "a", progress=False, engine=engine)
+    straight = rounds.train_all(cfg, tmp_path / "a", progress=False, engine=engine)
     round1 = dagger.round_dir(straight.run_dir, 1)
     meta = json.loads((round1 / dagger.COMPLETE).read_text())
     assert meta["recordings"] == ["04e00_1000.mcap", "04e00_1001.mcap", "04eba_1000.mcap",
@@ -162,19 +161,19 @@ def test_rounds_grow_the_data_and_resume_exactly(demos_dir, tmp_path):
     assert straight.step == 9 and straight.report is not None
 
     # Stopped inside the round's updates, then resumed: the same weights, the rollouts kept.
-    part = train_run.train_all(cfg, tmp_path / "b", stop_at=7, progress=False, engine=engine)
+    part = rounds.train_all(cfg, tmp_path / "b", stop_at=7, progress=False, engine=engine)
     assert part.step == 7
     mtime = (dagger.round_dir(part.run_dir, 1) / dagger.COMPLETE).stat().st_mtime
-    done = train_run.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
+    done = rounds.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
     assert done.step == 9
     assert (dagger.round_dir(part.run_dir, 1) / dagger.COMPLETE).stat().st_mtime == mtime
     assert (part.run_dir / checkpoint.BEST_FILE).is_file()
     with pytest.raises(ConfigError, match="nothing left to train"):
-        train_run.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
+        rounds.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
     # A finished run from before the choice: resuming rolls out the final policy and chooses.
     (part.run_dir / checkpoint.BEST_FILE).unlink()
     shutil.rmtree(dagger.round_dir(part.run_dir, 2))
-    again = train_run.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
+    again = rounds.train_all(cfg, resume=part.run_dir, progress=False, engine=engine)
     assert again.step == 9 and (part.run_dir / checkpoint.BEST_FILE).is_file()
     a = checkpoint.load_checkpoint(straight.run_dir).params
     b = checkpoint.load_checkpoint(done.run_dir).params

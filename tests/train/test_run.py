@@ -17,7 +17,8 @@ from tiny_train import CHARS, T, tiny_config
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import cli, io
 from calligrax.errors import CalligraxError, CheckpointError, ConfigError
-from calligrax.train import checkpoint
+from calligrax.train import __main__ as train_cli
+from calligrax.train import checkpoint, rounds
 from calligrax.train import run as train_run
 from calligrax.train.config import (
     config_to_dict,
@@ -97,12 +98,12 @@ def test_existing_run_folder_is_refused(demos_dir, dataset, tmp_path):
 
 def test_cli_errors_are_one_line(capsys):
     with pytest.raises(SystemExit) as exit_info:
-        cli.run_main(train_run.main, ["--config", "nope"])
+        cli.run_main(train_cli.main, ["--config", "nope"])
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert err.startswith("error: unknown config 'nope'") and err.count("\n") == 1
     with pytest.raises(ConfigError, match="drop --config"):
-        train_run.main(["--resume", "runs/x", "--config", "full"])
+        train_cli.main(["--resume", "runs/x", "--config", "full"])
 
 
 def test_cli_trains_from_a_config_file_and_refuses_a_finished_resume(
@@ -112,12 +113,12 @@ def test_cli_trains_from_a_config_file_and_refuses_a_finished_resume(
     path = tmp_path / "tiny.json"
     path.write_text(json.dumps(config_to_dict(tiny_config(demos_dir))))
     out = tmp_path / "cli_run"
-    assert train_run.main(["--config", str(path), "--out", str(out), "--no-progress"]) == 0
+    assert train_cli.main(["--config", str(path), "--out", str(out), "--no-progress"]) == 0
     stdout = capsys.readouterr().out
     assert f"run folder: {out}" in stdout and "val: translation RMSE" in stdout
     assert (out / "report.json").is_file()
     with pytest.raises(ConfigError, match=r"at step 6 >= steps=6: pass --steps N with N > 6"):
-        train_run.main(["--resume", str(out), "--no-progress"])
+        train_cli.main(["--resume", str(out), "--no-progress"])
 
 
 def _records(run_dir):
@@ -218,12 +219,12 @@ def test_train_or_resume_skips_a_finished_run_and_resumes_a_partial_one(
     demos_dir, straight, tmp_path
 ):
     cfg = tiny_config(demos_dir)
-    assert not train_run.train_or_resume(cfg, straight.run_dir, progress=False)  # 6 of 6 done
+    assert not rounds.train_or_resume(cfg, straight.run_dir, progress=False)  # 6 of 6 done
     partial = tmp_path / "partial"
     train_run.run(cfg, partial, stop_at=3, progress=False)
-    assert train_run.train_or_resume(cfg, partial, progress=False)
+    assert rounds.train_or_resume(cfg, partial, progress=False)
     assert checkpoint.load_checkpoint(partial).step == 6
-    assert train_run.train_or_resume(cfg, tmp_path / "new", progress=False)
+    assert rounds.train_or_resume(cfg, tmp_path / "new", progress=False)
     assert checkpoint.load_checkpoint(tmp_path / "new").step == 6
 
 
