@@ -11,14 +11,14 @@ from collections.abc import Callable, Sequence
 from calligrax import cli
 from calligrax.data import commands, generate
 from calligrax.errors import ConfigError
-from calligrax.eval import run as eval_run
+from calligrax.eval import __main__ as eval_cli
 from calligrax.eval import write
 from calligrax.train import __main__ as train_cli
 from calligrax.world import cell
 
 VERBS: dict[str, tuple[Callable[[Sequence[str] | None], int], str]] = {
     "train": (train_cli.main, "train the policy (generates missing demonstrations first)"),
-    "eval": (eval_run.main, "closed-loop evaluation of a checkpoint or of the expert"),
+    "eval": (eval_cli.main, "closed-loop evaluation of a checkpoint or of the expert"),
     "write": (write.main, "the learned policy writes one character to a PNG"),
     "expert": (cell.main, "the scripted expert writes one character to a PNG"),
     "demos": (generate.main, "record expert demonstrations to MCAP"),

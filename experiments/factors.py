@@ -28,8 +28,7 @@ import numpy as np
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import cli, io
 from calligrax.errors import ConfigError
-from calligrax.eval import agents
-from calligrax.eval import run as eval_run
+from calligrax.eval import agents, checkpoints
 from calligrax.eval.config import DEFAULT_CHARACTERS, EvalConfig
 from calligrax.task import glyphs, metrics
 from calligrax.train import checkpoint
@@ -148,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     chars = args.characters
     if "policy" in names:
         ckpt = checkpoint.load_checkpoint(args.checkpoint)
-        chars = eval_run.check_compatible(ckpt.config, engine.cfg.render, chars, ckpt.path)
+        chars = checkpoints.check_compatible(ckpt.config, engine.cfg.render, chars, ckpt.path)
         built["policy"] = agents.policy_agent(
             ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars
         )

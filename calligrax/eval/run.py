@@ -1,10 +1,7 @@
 """Closed-loop evaluation of a trained policy across many perturbation seeds at once.
 
-    python -m calligrax.eval [--checkpoint RUN_OR_CKPT] [--characters 一人] [--seeds 64]
-                             [--first-seed 0] [--lighting-scale 1.0] [--pose-scale 1.0]
-                             [--factor NAME ...]
-                             [--batch N] [--out DIR] [--no-video] [--expert]
-                             [--rules none] [--rules FIELD=VALUE ...] [--ik graph|mink]
+`evaluate` runs and scores an agent, `evaluate_checkpoint` a checkpoint's policy; the command
+line is `calligrax.eval.__main__`.
 
 The learned policy is the planner of the batched engine (`calligrax.world.engine.Engine`): each
 control step it sees the rendered 64x64 image and the measured pen pose, predicts the next
@@ -102,10 +99,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import calligrax
-from calligrax import cli, devices, io
-from calligrax.errors import CheckpointError, ConfigError
-from calligrax.eval.agents import Agent, expert_agent, policy_agent
-from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS, EvalConfig
+from calligrax import devices, io
+from calligrax.errors import ConfigError
+from calligrax.eval.agents import Agent, policy_agent
+from calligrax.eval.checkpoints import load_policy, training_mark
+from calligrax.eval.config import CONDITIONS, EvalConfig
 from calligrax.eval.episodes import (
     EPISODE_INFO,
     episode_perturbations,
@@ -120,14 +118,10 @@ from calligrax.eval.report import (
     shift_table,
 )
 from calligrax.eval.video import write_video
-from calligrax.policy.config import ModelConfig
-from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs, metrics
-from calligrax.train import checkpoint
 from calligrax.viz import figures
 from calligrax.world import engine as world_engine
-from calligrax.world import episodes, perturb, render, scene
-from calligrax.world import ik as world_ik
+from calligrax.world import episodes, scene
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,103 +134,7 @@ class EvalResult:
 
 
 # --------------------------------------------------------------------------------------------
-# Checkpoints and folders.
-
-
-def latest_run(runs_dir: str | Path = io.RUNS_DIR) -> Path:
-    """The run folder under `runs_dir` whose newest complete checkpoint was written last.
-
-    Raises:
-      CheckpointError: no run folder there holds a complete checkpoint.
-    """
-    runs_dir = Path(runs_dir)
-    found = []
-    if runs_dir.is_dir():
-        for run in runs_dir.iterdir():
-            ckpts = checkpoint.list_checkpoints(run) if run.is_dir() else []
-            if ckpts:
-                found.append(((ckpts[-1] / checkpoint.META_FILE).stat().st_mtime, run.name, run))
-    if not found:
-        raise CheckpointError(
-            f"no checkpoint under {runs_dir}/: run `make train` first, or pass --checkpoint"
-        )
-    return max(found)[2]
-
-
-def check_compatible(
-    config: Any, render_cfg: render.RenderConfig, characters: str | None, where: Any
-) -> str:
-    """Checks a checkpoint's training config against the evaluation; returns the characters.
-
-    Any character KanjiVG covers may be asked for, trained on or not: the policy is
-    conditioned on the reference glyph, rendered from KanjiVG (a whole-glyph image, or a stroke
-    guide and the glimpse ahead), and none of its weights belongs to one character, so nothing
-    stops it from being shown one it never saw.
-
-    Args:
-      config: the checkpoint's `train.TrainConfig`.
-      render_cfg: the engine's camera settings (`RolloutConfig.render`).
-      characters: the characters to evaluate (None: all the checkpoint was trained on).
-      where: the checkpoint path, for messages.
-
-    Raises:
-      CheckpointError: the policy sees images of another size than the engine renders.
-      UnknownCharacterError: a requested character that KanjiVG does not cover.
-    """
-    model_cfg = getattr(config, "model", None)
-    trained = getattr(getattr(config, "data", None), "characters", None)
-    if not isinstance(model_cfg, ModelConfig) or not isinstance(trained, str):
-        raise CheckpointError(
-            f"checkpoint {where}: its config has no model and data.characters sections; "
-            "pass a checkpoint of `python -m calligrax.train`"
-        )
-    size = model_cfg.image_size
-    if (render_cfg.height, render_cfg.width) != (size, size):
-        raise CheckpointError(
-            f"checkpoint {where} sees {size}x{size} camera images (model.image_size={size}) but "
-            f"the evaluation camera renders {render_cfg.height}x{render_cfg.width} (the "
-            "demonstrations' size): evaluate a policy trained on those images"
-        )
-    if characters is None:
-        return trained
-    if not characters:
-        raise ConfigError("--characters is empty: give one or more characters, e.g. 一人")
-    chars = "".join(dict.fromkeys(characters))
-    for c in chars:
-        glyphs.load_glyph(c)  # UnknownCharacterError naming it
-    return chars
-
-
-def load_policy(
-    path: str | Path,
-    characters: str | None,
-    engine: world_engine.Engine | None = None,
-    ik: str = "graph",
-) -> tuple[checkpoint.Checkpoint, str, world_engine.RolloutConfig]:
-    """Loads a checkpoint and checks it against the engine and the characters (`check_compatible`).
-
-    Args:
-      path: a run folder (its chosen checkpoint, else its newest: `checkpoint.resolve_policy`),
-        `<run>/latest`, `<run>/best` or a ckpt_* folder.
-      characters: the characters to write (None: all the checkpoint was trained on).
-      engine: the engine it will run in (None: the default one, not built here).
-      ik: the default engine's IK backend (`RolloutConfig.ik_backend`).
-
-    Returns:
-      (the checkpoint, the characters, the engine's `RolloutConfig`).
-
-    Raises:
-      CheckpointError: a missing, corrupt or mismatched checkpoint.
-      UnknownCharacterError: a character KanjiVG lacks.
-    """
-    ckpt = checkpoint.load_checkpoint(checkpoint.resolve_policy(path))
-    rollout_cfg = (
-        engine.cfg
-        if engine is not None
-        else world_engine.RolloutConfig(record_images=False, ik_backend=ik)
-    )
-    chars = check_compatible(ckpt.config, rollout_cfg.render, characters, ckpt.path)
-    return ckpt, chars, rollout_cfg
+# The report folder.
 
 
 OUT_HINT = "choose a new folder (reports are never overwritten)"
@@ -249,11 +147,6 @@ def prepare_out_dir(out: str | Path) -> Path:
 
 # --------------------------------------------------------------------------------------------
 # The evaluation.
-
-
-def training_mark(char: str, trained: str) -> str:
-    """Whether `char` is among the `trained` characters: "trained" or "unseen"."""
-    return "trained" if char in trained else "unseen"
 
 
 def summarize(per_char: dict, chars: Sequence[str]) -> dict:
@@ -517,119 +410,3 @@ def evaluate_checkpoint(
     offline = read_offline(run_dir)
     trained = ckpt.config.data.characters
     return evaluate(engine, agent, chars, cfg, out, source, offline, progress, trained)
-
-
-# --------------------------------------------------------------------------------------------
-# CLI.
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Closed-loop evaluation of a trained policy across perturbation seeds."""
-    parser = cli.ArgumentParser(prog="python -m calligrax.eval", description=main.__doc__)
-    parser.add_argument(
-        "--checkpoint",
-        help="run folder (its chosen checkpoint, else its newest), <run>/latest, <run>/best or "
-        "ckpt_* (default: latest run in runs/)",
-    )
-    parser.add_argument(
-        "--expert", action="store_true", help="evaluate the scripted expert's open-loop replay"
-    )
-    parser.add_argument(
-        "--characters",
-        help="characters to evaluate, any KanjiVG covers (default: the checkpoint's own; the "
-        "report marks each trained or unseen)",
-    )
-    parser.add_argument("--seeds", type=int, default=EvalConfig.seeds, help="seeds per character")
-    parser.add_argument("--first-seed", type=int, default=EvalConfig.first_seed)
-    parser.add_argument("--lighting-scale", type=float, default=EvalConfig.lighting_scale)
-    parser.add_argument("--pose-scale", type=float, default=EvalConfig.pose_scale)
-    parser.add_argument(
-        "--factor",
-        action="append",
-        default=[],
-        metavar="NAME",
-        help="perturb only this quantity in the perturbed condition (repeatable; default all): "
-        + ", ".join(perturb.FACTORS),
-    )
-    parser.add_argument(
-        "--batch",
-        type=int,
-        help="most episodes per rollout (default: all on a GPU, up to 4096; 128 on the CPU)",
-    )
-    parser.add_argument(
-        "--max-steps", type=int, help="cap on the episode length in control steps (smoke runs)"
-    )
-    parser.add_argument("--out", help="report folder (default <run_dir>/eval-<timestamp>)")
-    parser.add_argument(
-        "--rules",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a planner rule of the checkpoint's config (its rules section, "
-        "PlannerRules), e.g. --rules max_turn_deg=5 or press_step=none; `--rules none` "
-        "switches every rule off (the learned policy alone), `--rules default` the defaults",
-    )
-    parser.add_argument(
-        "--ik",
-        choices=world_ik.BACKENDS,
-        default="graph",
-        help="IK in the jitted rollout (graph, default) or mink on the host (the reference)",
-    )
-    parser.add_argument("--no-video", action="store_true", help="skip rollouts.mp4")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    args = parser.parse_args(argv)
-    devices.initialize()
-    devices.check_shared_folder(bool(args.out), "--out DIR")
-
-    cfg = EvalConfig(
-        seeds=args.seeds,
-        first_seed=args.first_seed,
-        lighting_scale=args.lighting_scale,
-        pose_scale=args.pose_scale,
-        factors=tuple(args.factor) or perturb.FACTORS,
-        batch=args.batch,
-        max_steps=args.max_steps,
-        video=not args.no_video,
-    )
-    progress = not args.no_progress
-    PlannerRules().with_overrides(args.rules)  # a bad --rules fails before any loading
-    if args.expert:
-        if args.checkpoint:
-            raise ConfigError("--expert evaluates the scripted expert: drop --checkpoint")
-        if args.rules:
-            raise ConfigError(
-                "--rules are the learned policy's planner rules: drop them with --expert"
-            )
-        out = Path(args.out or io.RUNS_DIR / f"eval-expert-{io.timestamp()}")
-        if devices.is_main():
-            prepare_out_dir(out)
-        engine = world_engine.Engine(
-            scene.load_model(),
-            world_engine.RolloutConfig(record_images=False, ik_backend=args.ik),
-        )
-        chars = args.characters or DEFAULT_CHARACTERS
-        result = evaluate(
-            engine, expert_agent(engine.model, cfg.box, chars), chars, cfg, out, {}, None, progress
-        )
-    else:
-        path = args.checkpoint or latest_run(io.RUNS_DIR)
-        result = evaluate_checkpoint(
-            path, cfg, args.characters, args.out, progress=progress, rules=args.rules, ik=args.ik
-        )
-    if not devices.is_main():
-        return 0  # process 0 reports
-    groups = result.report.get("summary_by_training", {})
-    shown = [("", result.report["summary"])]
-    if len(groups) > 1:
-        shown += [(f"{mark} {g['characters']}, ", g) for mark, g in groups.items()]
-    for label, summary in shown:
-        for cond in CONDITIONS:
-            s = summary[cond]
-            lo, hi = s["completion_ci95"]
-            dtw = s.get("dtw_mm_mean")
-            print(
-                f"{label}{cond}: completion {s['completion_rate']:.2f} [{lo:.2f}, {hi:.2f}] over "
-                f"{s['n']} episodes, DTW {'n/a' if dtw is None else f'{dtw:.2f} mm'}"
-            )
-    print(f"report: {result.out_dir / 'REPORT.md'} ({result.timing['total_s']:.0f} s)")
-    return 0

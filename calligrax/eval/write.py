@@ -22,8 +22,8 @@ import numpy as np
 
 from calligrax import cli, io
 from calligrax.eval.agents import Agent, policy_agent
+from calligrax.eval.checkpoints import latest_run, load_policy, training_mark
 from calligrax.eval.config import EvalConfig
-from calligrax.eval.run import latest_run, load_policy, training_mark
 from calligrax.eval.video import write_video
 from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs

@@ -23,7 +23,8 @@ from helpers import reference_plan, run_processes, save_fake_checkpoint, tiny_po
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import cli, io
 from calligrax.errors import CheckpointError, ConfigError, UnknownCharacterError
-from calligrax.eval import agents
+from calligrax.eval import __main__ as eval_cli
+from calligrax.eval import agents, checkpoints
 from calligrax.eval import run as eval_run
 from calligrax.eval.config import EvalConfig
 from calligrax.eval.report import report_markdown, shift_table
@@ -68,16 +69,16 @@ def test_mismatched_checkpoints_are_refused_and_any_kanjivg_character_accepted(t
     cfg = tiny_policy_config()
     path = save_fake_checkpoint(tmp_path / "run", cfg)
     ckpt = checkpoint.load_checkpoint(path)
-    assert eval_run.check_compatible(ckpt.config, TINY_RENDER, None, path) == "一人"
-    assert eval_run.check_compatible(ckpt.config, TINY_RENDER, "人人", path) == "人"
+    assert checkpoints.check_compatible(ckpt.config, TINY_RENDER, None, path) == "一人"
+    assert checkpoints.check_compatible(ckpt.config, TINY_RENDER, "人人", path) == "人"
     # A glyph-conditioned policy may be shown characters it never saw, not ones KanjiVG lacks.
-    assert eval_run.check_compatible(ckpt.config, TINY_RENDER, "一永花", path) == "一永花"
+    assert checkpoints.check_compatible(ckpt.config, TINY_RENDER, "一永花", path) == "一永花"
     with pytest.raises(UnknownCharacterError, match=r"'Ω' \(U\+03A9\) is not in KanjiVG"):
-        eval_run.check_compatible(ckpt.config, TINY_RENDER, "一Ω", path)
+        checkpoints.check_compatible(ckpt.config, TINY_RENDER, "一Ω", path)
     with pytest.raises(
         CheckpointError, match=r"sees 16x16 camera images .* renders 24x24 \(the demonstrations"
     ):
-        eval_run.check_compatible(ckpt.config, render.RenderConfig(24, 24), None, path)
+        checkpoints.check_compatible(ckpt.config, render.RenderConfig(24, 24), None, path)
     # The default evaluation camera is the demonstrations' 64x64: refused before any engine.
     with pytest.raises(CheckpointError, match="renders 64x64"):
         eval_run.evaluate_checkpoint(tmp_path / "run", out=tmp_path / "out")
@@ -88,26 +89,26 @@ def test_cli_refuses_in_one_line(tmp_path, capsys):
     save_fake_checkpoint(tmp_path / "run", tiny_policy_config(image_size=64))
     argv = ["--checkpoint", str(tmp_path / "run"), "--characters", "永Ω", "--no-progress"]
     with pytest.raises(SystemExit) as exit_info:
-        cli.run_main(eval_run.main, argv)
+        cli.run_main(eval_cli.main, argv)
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: character 'Ω'") and "KanjiVG" in err
     with pytest.raises(SystemExit) as exit_info:
-        cli.run_main(eval_run.main, ["--seeds", "0"])
+        cli.run_main(eval_cli.main, ["--seeds", "0"])
     assert exit_info.value.code == 1
     assert "EvalConfig.seeds=0" in capsys.readouterr().err
 
 
 def test_latest_run(tmp_path):
     with pytest.raises(CheckpointError, match="run `make train` first"):
-        eval_run.latest_run(tmp_path / "runs")
+        checkpoints.latest_run(tmp_path / "runs")
     cfg = tiny_policy_config()
     old = save_fake_checkpoint(tmp_path / "runs" / "b-old", cfg)
     new = save_fake_checkpoint(tmp_path / "runs" / "a-new", cfg)
     (tmp_path / "runs" / "eval-expert-x").mkdir()  # no checkpoint: not a run
     t = os.stat(new / checkpoint.META_FILE).st_mtime
     os.utime(old / checkpoint.META_FILE, (t - 100, t - 100))
-    assert eval_run.latest_run(tmp_path / "runs") == tmp_path / "runs" / "a-new"
+    assert checkpoints.latest_run(tmp_path / "runs") == tmp_path / "runs" / "a-new"
 
 
 # --------------------------------------------------------------------------------------------
