@@ -1,6 +1,9 @@
 """`calligrax VERB [ARGS]` (the installed command, or `python -m calligrax`): one command per verb.
 
-Each verb runs the `main()` of `python -m calligrax.VERB` with the rest of the arguments.
+Each verb's command line is the module `python -m calligrax.VERB` runs: `calligrax/VERB.py`
+(expert, demos, write) or `calligrax/VERB/__main__.py` (train, eval, data), whose `main(argv)`
+parses the arguments (program name `calligrax VERB`) and calls the library; `calligrax VERB`
+runs the same `main` with the rest of the arguments.
 """
 
 from __future__ import annotations
@@ -8,21 +11,19 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Sequence
 
-from calligrax import cli
-from calligrax.data import commands, generate
+from calligrax import cli, demos, expert, write
+from calligrax.data import __main__ as data_cli
 from calligrax.errors import ConfigError
 from calligrax.eval import __main__ as eval_cli
-from calligrax.eval import write
 from calligrax.train import __main__ as train_cli
-from calligrax.world import cell
 
 VERBS: dict[str, tuple[Callable[[Sequence[str] | None], int], str]] = {
     "train": (train_cli.main, "train the policy (generates missing demonstrations first)"),
     "eval": (eval_cli.main, "closed-loop evaluation of a checkpoint or of the expert"),
     "write": (write.main, "the learned policy writes one character to a PNG"),
-    "expert": (cell.main, "the scripted expert writes one character to a PNG"),
-    "demos": (generate.main, "record expert demonstrations to MCAP"),
-    "data": (commands.main, "check demonstrations or draw their contact sheet"),
+    "expert": (expert.main, "the scripted expert writes one character to a PNG"),
+    "demos": (demos.main, "record expert demonstrations to MCAP"),
+    "data": (data_cli.main, "check demonstrations or draw their contact sheet"),
 }
 """verb -> (its `main`, one line of help)."""
 

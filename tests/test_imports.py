@@ -2,9 +2,9 @@
 
 Rooms, in the order data flows through them (glyphs -> expert -> rollout -> recordings ->
 training -> policy -> rollout -> scores): a module may import the shared modules, its own room
-and the rooms before it, never one after it. The entry points (the `calligrax` command,
-`python -m calligrax.expert`, `calligrax.demos`, `calligrax.write`) import anything and nothing
-imports them.
+and the rooms before it, never one after it. The entry points (each verb's command line, the
+module `python -m calligrax.VERB` runs, and the `calligrax` command that runs them all) import
+anything; nothing but the `calligrax` command imports them.
 """
 
 from __future__ import annotations
@@ -19,7 +19,9 @@ ROOMS = ("task", "viz", "world", "data", "policy", "train", "eval")
 SHARED = ("calligrax", "calligrax._platform", "calligrax.errors", "calligrax.cli",
           "calligrax.io", "calligrax.geometry", "calligrax.devices",
           "calligrax.resources")  # fmt: skip
-ENTRIES = ("calligrax.__main__", "calligrax.expert", "calligrax.demos", "calligrax.write")
+COMMAND = "calligrax.__main__"
+ENTRIES = (COMMAND, "calligrax.expert", "calligrax.demos", "calligrax.write",
+           "calligrax.train.__main__", "calligrax.eval.__main__", "calligrax.data.__main__")  # fmt: skip
 
 
 def module_name(path: Path) -> str:
@@ -104,14 +106,14 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def backward_imports(graph: dict[str, set[str]]) -> list[str]:
     """Every import that goes against the flow: a room importing a later one, a shared module
-    importing a room, anything importing an entry point."""
+    importing a room, anything but the `calligrax` command importing an entry point."""
     order = {room: i for i, room in enumerate(ROOMS)}
     bad = []
     for module, targets in graph.items():
         src = room_of(module)
         for target in targets:
             dst = room_of(target)
-            if dst == "entry":
+            if dst == "entry" and module != COMMAND:
                 bad.append(f"{module} imports the entry point {target}")
             elif dst == "shared" or src == "entry":
                 continue
@@ -135,6 +137,19 @@ def test_no_room_imports_one_later_in_the_flow():
 
 def test_no_lazy_imports_of_calligrax():
     assert LAZY == []
+
+
+def test_every_verb_is_one_entry_point_the_command_runs():
+    """Each verb's command line is the module `python -m calligrax.VERB` runs; besides the
+    shared modules, every top-level module and every `__main__` is one, and the `calligrax`
+    command imports each."""
+    assert {m.split(".")[1] for m in ENTRIES if m != COMMAND} == {
+        "train", "eval", "write", "expert", "demos", "data"
+    }  # fmt: skip
+    top = {m for m in GRAPH if m.count(".") == 1 and m.split(".")[1] not in ROOMS}
+    mains = {m for m in GRAPH if m.endswith(".__main__")}
+    assert (top | mains) - set(SHARED) == set(ENTRIES)
+    assert GRAPH[COMMAND] >= set(ENTRIES) - {COMMAND}
 
 
 def test_every_module_is_in_a_room():

@@ -4,6 +4,8 @@ and a built wheel that holds them and works outside the repository."""
 from __future__ import annotations
 
 import fnmatch
+import importlib
+import importlib.util
 import os
 import subprocess
 import sys
@@ -74,7 +76,12 @@ def test_the_command_runs_each_verb_as_python_m_does(capsys):
         with pytest.raises(SystemExit) as exit_:
             command.main([verb, "--help"])
         assert exit_.value.code == 0
-        assert capsys.readouterr().out.startswith(f"usage: python -m calligrax.{verb}")
+        assert capsys.readouterr().out.startswith(f"usage: calligrax {verb} ")
+        # It is the `main` of the module `python -m calligrax.VERB` runs (as runpy finds it).
+        name = f"calligrax.{verb}"
+        if importlib.util.find_spec(name).submodule_search_locations is not None:
+            name += ".__main__"
+        assert command.VERBS[verb][0] is importlib.import_module(name).main
     assert command.main(["--help"]) == 0 and "expert  the scripted" in capsys.readouterr().out
     assert command.main([]) == 2 and capsys.readouterr().err.startswith("usage: calligrax VERB")
     with pytest.raises(ConfigError, match=r"unknown verb 'nope': expected one of train, eval"):

@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -39,7 +38,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import calligrax
-from calligrax import cli, io, resources
+from calligrax import io, resources
 from calligrax.data import demo as data_demo
 from calligrax.data import folders, recordings
 from calligrax.errors import ConfigError, RecordingError
@@ -298,38 +297,3 @@ def _refuse_mixing(out: Path, requested: set[Path], other: list, want, force: bo
             f"{path.name}: {folders.describe_kind(kind)}; this command makes "
             f"{folders.describe_kind(want)}): pass --force to replace them, or choose another --out"
         )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Records expert demonstrations to MCAP through the batched engine."""
-    parser = cli.ArgumentParser(prog="python -m calligrax.demos", description=main.__doc__)
-    parser.add_argument("--characters", default=DEFAULT_CHARACTERS, help="characters to write")
-    parser.add_argument("--per-character", type=int, default=DEFAULT_PER_CHARACTER)
-    parser.add_argument("--out", default=DEFAULT_OUT, help="output directory")
-    parser.add_argument("--force", action="store_true", help="regenerate existing files")
-    parser.add_argument(
-        "--noise", type=float, default=0.0, metavar="MM",
-        help="DART: std of the x-y drift injected into the expert's execution, mm (0: none)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--holds", type=float, default=0.0, metavar="RATE",
-        help="DART: per-step chance that the execution stalls for "
-        f"{dart.NoiseConfig.hold_steps} steps",
-    )  # fmt: skip
-    parser.add_argument(
-        "--start", type=float, default=dart.NoiseConfig.start_scale, metavar="SCALE",
-        help="DART: the executions start from initial joints perturbed at this pose scale "
-        "(1: evaluation's spread, 0: home)",
-    )  # fmt: skip
-    args = parser.parse_args(argv)
-    noise = dart.NoiseConfig(
-        drift_m=args.noise * 1e-3, hold_rate=args.holds, start_scale=args.start
-    )
-    t0 = time.perf_counter()
-    paths = generate(args.characters, args.per_character, args.out, args.force, noise=noise)
-    size = sum(p.stat().st_size for p in paths)
-    print(
-        f"{len(paths)} demonstrations in {args.out} ({size / 2**20:.1f} MiB) "
-        f"in {time.perf_counter() - t0:.0f} s"
-    )
-    return 0

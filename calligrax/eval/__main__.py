@@ -30,7 +30,7 @@ from calligrax.world import perturb, scene
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Closed-loop evaluation of a trained policy across perturbation seeds."""
-    parser = cli.ArgumentParser(prog="python -m calligrax.eval", description=main.__doc__)
+    parser = cli.ArgumentParser(prog="calligrax eval", description=main.__doc__)
     parser.add_argument(
         "--checkpoint",
         help="run folder (its chosen checkpoint, else its newest), <run>/latest, <run>/best or "

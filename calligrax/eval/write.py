@@ -1,6 +1,4 @@
-"""The learned policy writes one character once: `python -m calligrax.write CHAR --out written.png`.
-
-    python -m calligrax.write 花 --out written.png [--checkpoint RUN] [--video written.mp4]
+"""The learned policy writes one character once (`calligrax write`, `python -m calligrax.write`).
 
 The policy of a checkpoint (default: the latest run under runs/, as `calligrax.eval`) writes
 CHAR, any character KanjiVG covers, trained on or not, in the batched engine: one episode of
@@ -15,12 +13,11 @@ box, as evaluation's rollouts.mp4. It prints whether the writing completes
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from calligrax import cli, io
+from calligrax import io
 from calligrax.eval.agents import Agent, policy_agent
 from calligrax.eval.checkpoints import latest_run, load_policy, training_mark
 from calligrax.eval.config import EvalConfig
@@ -143,37 +140,3 @@ def write_checkpoint(
     written = write_character(engine, agent, char, cfg, video, trained, progress)
     figures.save_png(out, written.box_HxW)
     return written
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m calligrax.write CHAR --out written.png`: the learned policy writes one character."""
-    parser = cli.ArgumentParser(prog="python -m calligrax.write", description=main.__doc__)
-    parser.add_argument("char", help="one character KanjiVG covers, trained on or not, e.g. 花")
-    parser.add_argument("--out", default="written.png", help="PNG of the written writing box")
-    parser.add_argument(
-        "--checkpoint", help="run folder, <run>/latest or ckpt_* (default: latest run in runs/)"
-    )
-    parser.add_argument("--video", help="optional MP4 of the episode beside its writing box")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
-    cfg = EvalConfig()
-    written = write_checkpoint(
-        args.checkpoint, args.char, args.out, args.video, cfg, progress=not args.no_progress
-    )
-    s = written.scores
-    chamfer = f"{s['chamfer_mm']:.2f} mm" + (" (no ink)" if s["ink_fraction"] == 0 else "")
-    print(
-        f"{args.char} (U+{ord(args.char):04X}, {written.training}): {s['num_strokes']} strokes, "
-        f"{written.steps} control steps"
-    )
-    print(
-        f"complete: {'yes' if s['completion'] else 'no'} ({s['strokes_covered']}/"
-        f"{s['num_strokes']} strokes covered, stray ink {s['stray_fraction']:.3f}); "
-        f"Chamfer {chamfer}"
-    )
-    image = written.box_HxW
-    print(
-        f"wrote {args.out} ({image.shape[1]}x{image.shape[0]} px, the "
-        f"{cfg.box.size * 1e3:.0f} mm writing box)" + (f" and {args.video}" if args.video else "")
-    )
-    return 0

@@ -36,7 +36,7 @@ from calligrax.train.rounds import train_all
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Trains the policy on the expert demonstrations (generating them first when missing)."""
-    parser = cli.ArgumentParser(prog="python -m calligrax.train", description=main.__doc__)
+    parser = cli.ArgumentParser(prog="calligrax train", description=main.__doc__)
     parser.add_argument(
         "--config",
         action="append",

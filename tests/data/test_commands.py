@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 
 from calligrax.cli import run_main
-from calligrax.data import commands
-from calligrax.data.commands import SHEET_LABEL_H, SHEET_PAD, main, sheet_size
+from calligrax.data import sheet as data_sheet
+from calligrax.data.__main__ import main
 from calligrax.data.demo import Demo, demo_path
 from calligrax.data.folders import check_dir
 from calligrax.data.recordings import write_demo
+from calligrax.data.sheet import SHEET_LABEL_H, SHEET_PAD, sheet_size
 
 T, H, W = 5, 16, 16
 CANVAS = 24
@@ -135,7 +136,7 @@ def test_sheet_size_and_pixels(demo_dir: Path, tmp_path: Path) -> None:
     expected = cv2.resize(expected, (cell, cell), interpolation=cv2.INTER_NEAREST)
     np.testing.assert_array_equal(canvas, np.repeat(expected[..., None], 3, axis=2))
     # Row 0 has one demonstration: its second tile is background.
-    assert (sheet[SHEET_PAD + SHEET_LABEL_H :, left:][:cell] == commands._BACKGROUND).all()
+    assert (sheet[SHEET_PAD + SHEET_LABEL_H :, left:][:cell] == data_sheet._BACKGROUND).all()
     # The label strip has dark text pixels.
     assert (sheet[SHEET_PAD : SHEET_PAD + SHEET_LABEL_H, SHEET_PAD:left] < 100).any()
 

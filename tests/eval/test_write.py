@@ -15,6 +15,7 @@ from helpers import save_fake_checkpoint, tiny_policy_config
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax import cli
+from calligrax import write as write_cli
 from calligrax.eval import agents, write
 from calligrax.eval.config import EvalConfig
 from calligrax.task import glyphs
@@ -25,7 +26,7 @@ from calligrax.world import render, scene
 def refusal(argv, capsys) -> str:
     """The one line `python -m calligrax.write ARGV` prints on stderr when it exits 1."""
     with pytest.raises(SystemExit) as exit_info:
-        cli.run_main(write.main, argv)
+        cli.run_main(write_cli.main, argv)
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("error: "), err

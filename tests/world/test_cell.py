@@ -10,6 +10,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from calligrax import expert as expert_cli
 from calligrax import geometry
 from calligrax.task import expert, glyphs, metrics
 from calligrax.world import cell, ik, ink, scene, servo
@@ -116,7 +117,7 @@ def test_cli_bad_box_size(tmp_path):
     from calligrax.errors import ConfigError  # noqa: PLC0415
 
     with pytest.raises(ConfigError, match="box-size"):
-        cell.main(["永", "--box-size", "0.5", "--out", str(tmp_path / "w.png")])
+        expert_cli.main(["永", "--box-size", "0.5", "--out", str(tmp_path / "w.png")])
     assert not (tmp_path / "w.png").exists()
 
 
@@ -124,12 +125,12 @@ def test_cli_checks_its_arguments_before_the_arm_moves(tmp_path):
     from calligrax.errors import ConfigError  # noqa: PLC0415
 
     with pytest.raises(ConfigError, match=r"--style-seed -1: must be an integer >= 0"):
-        cell.main(["永", "--style-seed", "-1", "--out", str(tmp_path / "w.png")])
+        expert_cli.main(["永", "--style-seed", "-1", "--out", str(tmp_path / "w.png")])
     with pytest.raises(ConfigError, match=r"w.jpg: expected a .png file name"):
-        cell.main(["永", "--out", str(tmp_path / "w.jpg")])
+        expert_cli.main(["永", "--out", str(tmp_path / "w.jpg")])
     (tmp_path / "d.png").mkdir()
     with pytest.raises(ConfigError, match=r"d.png is a folder"):
-        cell.main(["永", "--out", str(tmp_path / "d.png")])
+        expert_cli.main(["永", "--out", str(tmp_path / "d.png")])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.png"]
 
 

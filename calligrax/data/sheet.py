@@ -1,12 +1,6 @@
-"""Command line for demonstration folders: check them, and draw a contact sheet.
+"""Contact sheets of demonstration folders (`calligrax data sheet`).
 
-  python -m calligrax.data check DIR
-  python -m calligrax.data sheet DIR --out sheet.png [--per-character 4] [--cell 128]
-
-`check` reads and checks every `DIR/*.mcap` (see `calligrax.data.recordings.read_demo`), prints one
-line per file and a summary, and exits 1 with `error: <file>: <what>` on the first bad file.
-
-`sheet` draws one row per character: for its first few demonstrations (by file name), the last
+A sheet draws one row per character: for its first few demonstrations (by file name), the last
 camera frame (upscaled, nearest neighbour) beside the written canvas, under a label with the
 file's codepoint and index (e.g. `06c38_000`). cv2's Hershey fonts have no CJK glyphs, so
 labels are codepoints, not the characters themselves.
@@ -15,16 +9,14 @@ labels are codepoints, not the characters themselves.
 from __future__ import annotations
 
 import os
-import sys
 from collections.abc import Sequence
 
 import cv2
 import numpy as np
 
 from calligrax import io
-from calligrax.cli import ArgumentParser
 from calligrax.data.demo import Demo
-from calligrax.data.folders import check_dir, file_codepoint, list_demos
+from calligrax.data.folders import file_codepoint, list_demos
 from calligrax.data.recordings import read_demo
 from calligrax.errors import ConfigError, RecordingError
 from calligrax.viz import figures
@@ -122,29 +114,3 @@ def make_sheet(
     rows = [groups[c] for c in sorted(groups)]
     figures.save_png(out, render_sheet(rows, per_character, cell))
     return len(rows), sum(len(r) for r in rows)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of `python -m calligrax.data`; returns the exit code."""
-    parser = ArgumentParser(prog="python -m calligrax.data", description=__doc__.splitlines()[0])
-    commands = parser.add_subparsers(dest="command", required=True)
-    check = commands.add_parser("check", help="check every DIR/*.mcap demonstration")
-    check.add_argument("dir", help="folder of demonstration .mcap files")
-    sheet = commands.add_parser(
-        "sheet",
-        help="contact sheet: per character, last camera frames and written canvases"
-        " (labels are codepoints: cv2 cannot draw CJK glyphs)",
-    )
-    sheet.add_argument("dir", help="folder of demonstration .mcap files")
-    sheet.add_argument("--out", required=True, help="PNG file to write")
-    sheet.add_argument("--per-character", type=int, default=4, help="demonstrations per row")
-    sheet.add_argument("--cell", type=int, default=128, help="image side in a tile [px]")
-    args = parser.parse_args(argv)
-
-    if args.command == "check":
-        for line in check_dir(args.dir, progress=sys.stderr.isatty()):
-            print(line)
-    else:
-        n_chars, n_demos = make_sheet(args.dir, args.out, args.per_character, args.cell)
-        print(f"wrote {args.out}: {n_chars} characters, {n_demos} demonstrations")
-    return 0
