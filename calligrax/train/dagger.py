@@ -22,6 +22,8 @@ the last round's updates one more rollout, round `rounds + 1`, scores the final 
 the run chooses the checkpoint whose rollouts completed most (`choose`; ties to the later):
 `<run>/best.json`, the policy `calligrax.eval` and `calligrax.write` take from the run folder
 (docs/decisions.md#dagger-choice). Its recordings are the next round's, were the run extended.
+
+The loop over the rounds, around the plain training loop, is `calligrax.train.rounds`.
 """
 
 from __future__ import annotations
