@@ -16,8 +16,8 @@ replaced where this command makes them.
 
 With `--noise MM` (and `--holds RATE`) the demonstrations are DART's (docs/decisions.md#dart):
 the expert executes its own label plus a smooth x-y drift of that std and stalls
-(`task.feedback.NoiseConfig`), and what is recorded as the command is its label of the state
-the pen is in (`task.feedback`), not what was executed. Each execution starts from the arm's
+(`task.dart`), and what is recorded as the command is its label of the state the pen is in
+(`task.feedback`), not what was executed. Each execution starts from the arm's
 initial joints perturbed as in evaluation (`--start`, the pose scale; seed = the style seed),
 and a noise-free replay of each plan from home first gives the expert its reference tips. The
 metadata key "dart_noise" records the noise.
@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -39,11 +38,11 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import calligrax
-from calligrax import cli, io, resources
+from calligrax import io, resources
 from calligrax.data import demo as data_demo
 from calligrax.data import folders, recordings
 from calligrax.errors import ConfigError, RecordingError
-from calligrax.task import expert, feedback, glyphs
+from calligrax.task import dart, expert, feedback, glyphs
 from calligrax.world import cell, ink, scene
 from calligrax.world import engine as world_engine
 
@@ -72,7 +71,7 @@ def generate(
     progress: bool = True,
     box: glyphs.WritingBox = glyphs.WritingBox(),
     engine: world_engine.Engine | None = None,
-    noise: feedback.NoiseConfig = feedback.NoiseConfig(),
+    noise: dart.NoiseConfig = dart.NoiseConfig(),
 ) -> list[Path]:
     """Generates the missing demonstrations and returns the paths of all requested ones.
 
@@ -221,7 +220,7 @@ def references(engine, plans, pert, length: int, progress: bool = False) -> feed
     )
 
 
-def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progress: bool):
+def dart_rollout(engine, plans, seeds, pert, noise: dart.NoiseConfig, progress: bool):
     """DART episodes of `plans`: the rollout and, per plan, (command_Tx7, pen_down_T), the
     expert's labels aligned as `command_Tx7`'s, cut where it sends the plan's last command.
     The execution starts from `pert`'s joints plus the seed's initial-joint offset at
@@ -230,11 +229,11 @@ def dart_rollout(engine, plans, seeds, pert, noise: feedback.NoiseConfig, progre
     refs = references(engine, plans, pert, t_long, progress)
     keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.key(DART_KEY), s))(jnp.asarray(seeds))
     start = np.stack([p.pose_Tx7[0] for p in plans])
-    state = feedback.initial_state(refs, keys, start, noise, engine.cfg.control_hz)
+    state = dart.initial_state(refs, keys, start, noise, engine.cfg.control_hz)
     scale = noise.start_scale if noise.any else 0.0
     joints = engine.perturbations(seeds, 0.0, scale, ("initial_joints",)).qpos0_offset_7
     executed = dataclasses.replace(pert, qpos0_offset_7=jnp.asarray(pert.qpos0_offset_7) + joints)
-    result = engine.rollout(feedback.planner, state, executed, t_long, progress=progress)
+    result = engine.rollout(dart.planner, state, executed, t_long, progress=progress)
     labels = []
     for b, p in enumerate(plans):
         # Row j holds the label of step j - 1; the plan's last command is sent from phase last - 1.
@@ -252,7 +251,7 @@ DART_KEY = 0xDA27
 """Root of the DART noise keys (folded with the style seed)."""
 
 
-def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
+def noise_meta(noise: dart.NoiseConfig) -> dict[str, str]:
     """The metadata that says a demonstration is DART's ({} for the expert's own)."""
     if not noise.any:
         return {}
@@ -262,7 +261,7 @@ def noise_meta(noise: feedback.NoiseConfig) -> dict[str, str]:
     }
 
 
-def kind_of_noise(noise: feedback.NoiseConfig, physics: str) -> folders.Kind:
+def kind_of_noise(noise: dart.NoiseConfig, physics: str) -> folders.Kind:
     """The kind (`folders.kind_of`) of the demonstrations `noise` makes under `physics`
     (`world.engine.physics_meta`)."""
     meta = noise_meta(noise)
@@ -298,38 +297,3 @@ def _refuse_mixing(out: Path, requested: set[Path], other: list, want, force: bo
             f"{path.name}: {folders.describe_kind(kind)}; this command makes "
             f"{folders.describe_kind(want)}): pass --force to replace them, or choose another --out"
         )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Records expert demonstrations to MCAP through the batched engine."""
-    parser = cli.ArgumentParser(prog="python -m calligrax.demos", description=main.__doc__)
-    parser.add_argument("--characters", default=DEFAULT_CHARACTERS, help="characters to write")
-    parser.add_argument("--per-character", type=int, default=DEFAULT_PER_CHARACTER)
-    parser.add_argument("--out", default=DEFAULT_OUT, help="output directory")
-    parser.add_argument("--force", action="store_true", help="regenerate existing files")
-    parser.add_argument(
-        "--noise", type=float, default=0.0, metavar="MM",
-        help="DART: std of the x-y drift injected into the expert's execution, mm (0: none)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--holds", type=float, default=0.0, metavar="RATE",
-        help="DART: per-step chance that the execution stalls for "
-        f"{feedback.NoiseConfig.hold_steps} steps",
-    )  # fmt: skip
-    parser.add_argument(
-        "--start", type=float, default=feedback.NoiseConfig.start_scale, metavar="SCALE",
-        help="DART: the executions start from initial joints perturbed at this pose scale "
-        "(1: evaluation's spread, 0: home)",
-    )  # fmt: skip
-    args = parser.parse_args(argv)
-    noise = feedback.NoiseConfig(
-        drift_m=args.noise * 1e-3, hold_rate=args.holds, start_scale=args.start
-    )
-    t0 = time.perf_counter()
-    paths = generate(args.characters, args.per_character, args.out, args.force, noise=noise)
-    size = sum(p.stat().st_size for p in paths)
-    print(
-        f"{len(paths)} demonstrations in {args.out} ({size / 2**20:.1f} MiB) "
-        f"in {time.perf_counter() - t0:.0f} s"
-    )
-    return 0

@@ -22,6 +22,8 @@ the last round's updates one more rollout, round `rounds + 1`, scores the final 
 the run chooses the checkpoint whose rollouts completed most (`choose`; ties to the later):
 `<run>/best.json`, the policy `calligrax.eval` and `calligrax.write` take from the run folder
 (docs/decisions.md#dagger-choice). Its recordings are the next round's, were the run extended.
+
+The loop over the rounds, around the plain training loop, is `calligrax.train.rounds`.
 """
 
 from __future__ import annotations
@@ -219,8 +221,7 @@ def rollout_round(
     )
     refs = jax.tree.map(lambda x: x[char_B], refs_C)
     start = np.stack([plans[c].pose_Tx7[0] for c in char_B])
-    keys = jnp.concatenate([jax.random.split(jax.random.key(0), n)] * len(chars))
-    es = feedback.initial_state(refs, keys, start, feedback.NoiseConfig(), engine.cfg.control_hz)
+    es = feedback.initial_state(refs, start)
     spans = None
     if model_cfg.stroke_guide:
         spans = jax.tree.map(lambda x: x[char_B], _spans(plans))
