@@ -137,7 +137,7 @@ class DaggerConfig:
       lighting_scale, pose_scale: the rollouts' perturbation, as evaluation's.
     """
 
-    rounds: int = 2
+    rounds: int = 3
     episodes: int = 16
     steps_per_round: int = 1400
     lighting_scale: float = 1.0
@@ -186,7 +186,7 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     dagger: DaggerConfig = field(default_factory=DaggerConfig)
     rules: PlannerRules = field(default_factory=PlannerRules)
-    steps: int = 8400  # 5600 plain, then 2 rounds of 1400 (docs/decisions.md#default-recipe)
+    steps: int = 9800  # 5600 plain, then 3 rounds of 1400 (docs/decisions.md#default-recipe)
     batch_size: int = 16
     log_every: int = 25
     ckpt_every: int = 500
