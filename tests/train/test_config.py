@@ -124,7 +124,7 @@ def test_named_configs_are_the_paper_ablations():
     # The GPU recipe: full's model and its steps on the default's DAgger rounds, by name.
     full_cfg = resolve_config(["full"])
     assert full_cfg.dagger == TrainConfig().dagger and full_cfg.rules == TrainConfig().rules
-    assert full_cfg.dagger.rounds == 2 and full_cfg.steps == 26000
+    assert full_cfg.dagger.rounds == 3 and full_cfg.steps == 26000
     # Plain cloning: no rounds, 5600 steps; the configs that are plain cloning build on it.
     plain = resolve_config(["plain"])
     assert plain.dagger.rounds == 0 and plain.steps == 5600
