@@ -18,7 +18,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "calligrax"
 ROOMS = ("task", "viz", "world", "data", "policy", "train", "eval")
 SHARED = ("calligrax", "calligrax._platform", "calligrax.errors", "calligrax.cli",
           "calligrax.io", "calligrax.geometry", "calligrax.devices",
-          "calligrax.resources")  # fmt: skip
+          "calligrax.resources", "calligrax.config")  # fmt: skip
 COMMAND = "calligrax.__main__"
 ENTRIES = (COMMAND, "calligrax.expert", "calligrax.demos", "calligrax.write",
            "calligrax.train.__main__", "calligrax.eval.__main__", "calligrax.data.__main__")  # fmt: skip

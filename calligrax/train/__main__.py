@@ -63,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="override a config field, e.g. --set model.latent_dim=32 (repeatable)",
     )
     parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # FIELD=VALUE before and after flags
     devices.initialize()
     devices.check_shared_folder(bool(args.out or args.resume), "--out DIR (or --resume DIR)")
 

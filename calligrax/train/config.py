@@ -1,18 +1,16 @@
-"""The training config: typed frozen sections, named configs and `field=value` overrides."""
+"""The training config: typed frozen sections, named configs and `field=value` overrides
+(parsed by `calligrax.config`, as every command's)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import types
-import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calligrax import resources
+from calligrax import config, resources
 from calligrax.errors import CalligraxError, ConfigError
 from calligrax.policy import augment as policy_augment
 from calligrax.policy import loss as policy_loss
@@ -211,116 +209,6 @@ class TrainConfig:
             raise ConfigError(f"name={self.name!r}: must be a plain folder name")
 
 
-def config_to_dict(cfg: Any) -> dict:
-    """A config dataclass -> nested JSON-able dict (tuples as lists)."""
-    out = {}
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(value):
-            value = config_to_dict(value)
-        elif isinstance(value, tuple):
-            value = list(value)
-        out[f.name] = value
-    return out
-
-
-def _fields(cls: type) -> dict[str, Any]:
-    """Field name -> resolved type of a config dataclass."""
-    hints = typing.get_type_hints(cls)
-    return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
-
-
-def _unknown(where: str, name: str, cls: type) -> ConfigError:
-    prefix = f"{where}." if where else ""
-    return ConfigError(
-        f"unknown config field {prefix + name!r}; valid fields{' of ' + where if where else ''}: "
-        + ", ".join(_fields(cls))
-    )
-
-
-def _optional(hint: Any) -> Any:
-    """X of a hint `X | None`, else None."""
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(hint) if a is not type(None)]
-        if len(args) == 1 and len(typing.get_args(hint)) == 2:
-            return args[0]
-    return None
-
-
-def _type_name(hint: Any) -> str:
-    if (inner := _optional(hint)) is not None:
-        return f"{_type_name(inner)} or none (off)"
-    if typing.get_origin(hint) is tuple:
-        return "a list of ints, e.g. 8,16,32"
-    return {bool: "true or false", int: "an int", float: "a number", str: "a string"}.get(
-        hint, str(hint)
-    )
-
-
-INT_MIN, INT_MAX = -(2**31), 2**31 - 1
-"""The range of every int field: jax's int32 (steps, seeds and sizes all become one)."""
-
-
-def _coerce(value: Any, hint: Any, where: str) -> Any:  # noqa: PLR0911  (one return per type)
-    """A JSON value or a CLI string -> the field's type (ConfigError naming the field)."""
-    bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
-    if dataclasses.is_dataclass(hint):
-        return config_from_dict(value, hint, where)
-    if (inner := _optional(hint)) is not None:
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "off", "null")):
-            return None
-        try:
-            return _coerce(value, inner, where)
-        except ConfigError:
-            raise bad from None
-    if typing.get_origin(hint) is tuple:
-        if isinstance(value, str):
-            text = value.strip().strip("[]()")
-            value = [v for v in text.replace(" ", "").split(",") if v]
-        if not isinstance(value, list | tuple):
-            raise bad
-        return tuple(
-            _coerce(v, typing.get_args(hint)[0], f"{where}[{i}]") for i, v in enumerate(value)
-        )
-    if hint is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-            return value.lower() in ("true", "1", "yes")
-        raise bad
-    if hint is int:
-        if isinstance(value, str):
-            try:
-                value = int(value)
-            except ValueError:
-                raise bad from None
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise bad
-        if not INT_MIN <= value <= INT_MAX:
-            raise ConfigError(
-                f"{where}={value}: out of range; an int field takes [{INT_MIN}, {INT_MAX}]"
-            )
-        return value
-    if hint is float:
-        if isinstance(value, str):
-            try:
-                value = float(value)
-            except ValueError:
-                raise bad from None
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not math.isfinite(value)
-        ):
-            raise bad
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise bad
-        return value
-    raise ConfigError(f"{where}: unsupported config type {hint}")
-
-
 REMOVED_FIELDS = {
     "model.stroke_start": (False, "removed-stroke-start"),
     "model.stroke_time": ("turn", "removed-stroke-time-phase"),
@@ -336,86 +224,26 @@ REMOVED_FIELDS = {
 config (an older checkpoint's or run's) that holds one at its off value loads without it."""
 
 
-def _check_removed(name: str, value: Any) -> None:
-    """Passes a removed field at its off value (a CLI string too); refuses any other."""
-    off, anchor = REMOVED_FIELDS[name]
-    try:
-        same = _coerce(value, type(off), name) == off
-    except ConfigError:
-        same = False
-    if not same:
-        raise ConfigError(
-            f"config field {name}={value!r} was removed (docs/decisions.md#{anchor}); "
-            f"only its off value {off!r} still loads"
-        )
+config_to_dict = config.to_dict
+parse_override = config.parse_override
 
 
-def config_from_dict(d: Any, cls: type | None = None, where: str = "") -> Any:
-    """Nested dict -> config dataclass (`TrainConfig` by default); missing fields keep defaults.
+def config_from_dict(d: Any) -> TrainConfig:
+    """Nested dict (a config.json, a checkpoint's) -> `TrainConfig`; missing fields keep defaults.
 
     Raises:
       ConfigError: an unknown field (listing the valid ones) or a value of the wrong type.
     """
-    cls = cls or TrainConfig
-    if not isinstance(d, dict):
-        raise ConfigError(f"{where or 'config'}: expected a JSON object of fields, got {d!r}")
-    types = _fields(cls)
-    kwargs = {}
-    for name, value in d.items():
-        full = f"{where}.{name}" if where else name
-        if full in REMOVED_FIELDS:
-            _check_removed(full, value)
-            continue
-        if name not in types:
-            raise _unknown(where, name, cls)
-        kwargs[name] = _coerce(value, types[name], f"{where}.{name}" if where else name)
-    return cls(**kwargs)
+    return config.from_dict(d, TrainConfig, removed=REMOVED_FIELDS)
 
 
-def _merge(base: dict, overrides: dict, cls: type, where: str = "") -> dict:
-    """Deep-merges override dicts into a config dict, checking every name against `cls`."""
-    out = dict(base)
-    types = _fields(cls)
-    for name, value in overrides.items():
-        full = f"{where}.{name}" if where else name
-        if full in REMOVED_FIELDS:  # a run's config.json from before the removal
-            _check_removed(full, value)
-            continue
-        if name not in types:
-            raise _unknown(where, name, cls)
-        if dataclasses.is_dataclass(types[name]):
-            if not isinstance(value, dict):
-                raise ConfigError(
-                    f"{full} is a section; set its fields, e.g. {full}."
-                    f"{next(iter(_fields(types[name])))}=...; fields: "
-                    + ", ".join(_fields(types[name]))
-                )
-            out[name] = _merge(base.get(name, {}), value, types[name], full)
-        else:
-            out[name] = value
-    return out
-
-
-def parse_override(text: str) -> dict:
-    """`"model.latent_dim=32"` -> `{"model": {"latent_dim": "32"}}` (value still a string)."""
-    if "=" not in text:
-        raise ConfigError(f"override {text!r}: expected field=value, e.g. model.latent_dim=32")
-    path, value = text.split("=", 1)
-    names = path.strip().split(".")
-    if not all(names):
-        raise ConfigError(f"override {text!r}: bad field name {path!r}")
-    nested: dict = {names[-1]: value}
-    for name in reversed(names[:-1]):
-        nested = {name: nested}
-    return nested
+def _merge(base: dict, overrides: dict) -> dict:
+    return config.merge(base, overrides, TrainConfig, removed=REMOVED_FIELDS)
 
 
 def apply_overrides(cfg: TrainConfig, *overrides: dict | str) -> TrainConfig:
-    """`cfg` with nested-dict or `field=value` overrides applied in order."""
-    d = config_to_dict(cfg)
-    for o in overrides:
-        d = _merge(d, parse_override(o) if isinstance(o, str) else o, TrainConfig)
-    return config_from_dict(d)
+    """`cfg` with nested-dict or `field=value` overrides applied in order (`calligrax.config`)."""
+    return config.apply_overrides(cfg, *overrides, removed=REMOVED_FIELDS)
 
 
 def available_configs() -> list[str]:
@@ -458,8 +286,8 @@ def named_config(name: str, _chain: tuple[str, ...] = ()) -> dict:
         raise ConfigError(f'config {path}: "base" must be a config name or a list of them')
     merged: dict = {}
     for base in bases:
-        merged = _merge(merged, named_config(base, (*_chain, name)), TrainConfig)
-    return _merge(merged, d, TrainConfig)
+        merged = _merge(merged, named_config(base, (*_chain, name)))
+    return _merge(merged, d)
 
 
 def resolve_config(names: Sequence[str] = (), sets: Sequence[str] = ()) -> TrainConfig:

@@ -89,7 +89,7 @@ def test_bad_overrides_name_the_field():
         apply_overrides(base, "model=3")
     with pytest.raises(ConfigError, match=r"encoder='vit'.*fpn"):
         apply_overrides(base, "model.encoder=vit")
-    with pytest.raises(ConfigError, match="field=value"):
+    with pytest.raises(ConfigError, match="expected FIELD=VALUE"):
         parse_override("steps")
     with pytest.raises(ConfigError, match=r"unknown config 'nope'.*ablation_no_vae.*default.*full"):
         resolve_config(["nope"])
