@@ -3,11 +3,11 @@
     python experiments/rules.py RUN [RUN ...] [--seeds 64] [--jobs 1] [--out runs/rules]
 
 Each RUN is a training run folder (one per training seed; its chosen policy is evaluated).
-For every setting of `SETTINGS` the run is evaluated with `eval --seeds N --no-video` and
-those `--rules` into `<RUN>/eval_rules/<setting>/` (the setting "as trained" is the run's own
-rules; `<RUN>/eval/` is reused where it holds the same seeds). What is complete is not redone,
-so an interrupted study resumes. `--jobs N` evaluates N runs at once, one process each (on one
-GPU they share it). Writes `<out>/RULES.md` and `<out>/rules.json`: per setting, nominal and
+For every setting of `SETTINGS` the run is evaluated with `eval seeds=N video=false` and the
+setting's `rules` overrides into `<RUN>/eval_rules/<setting>/` (the setting "as trained" is the
+run's own rules; `<RUN>/eval/` is reused where it holds the same seeds). What is complete is
+not redone, so an interrupted study resumes. `--jobs N` evaluates N runs at once, one process
+each (on one GPU they share it). Writes `<out>/RULES.md` and `<out>/rules.json`: per setting, nominal and
 perturbed completion pooled over the runs (95 % Wilson interval), each run's count, and the
 paired difference from "as trained" with a 95 % bootstrap interval over runs x episodes.
 """
@@ -31,15 +31,15 @@ from calligrax.task import metrics
 
 SETTINGS = {
     "as trained": [],
-    "all off": ["none"],
-    "press off": ["press=false"],
-    "safety_box off": ["safety_box=false"],
-    "max_turn_deg off": ["max_turn_deg=none"],
-    "lift_rise off": ["lift_rise=none"],
-    "press_step off": ["press_step=none"],
-    "plain's lift floors on": ["rise_before_press=0.006", "lift_above_press=0.003"],
+    "all off": ["rules=none"],
+    "press off": ["rules.press=false"],
+    "safety_box off": ["rules.safety_box=false"],
+    "max_turn_deg off": ["rules.max_turn_deg=none"],
+    "lift_rise off": ["rules.lift_rise=none"],
+    "press_step off": ["rules.press_step=none"],
+    "plain's lift floors on": ["rules.rise_before_press=0.006", "rules.lift_above_press=0.003"],
 }
-"""Setting name -> `--rules` overrides of the run's own rules, in the order they are run."""
+"""Setting name -> `eval` overrides over the run's own rules, in the order they are run."""
 BOOTSTRAP = 4000
 
 
@@ -49,8 +49,8 @@ def folder(run: Path, setting: str) -> Path:
 
 def evaluate_run(run: Path, seeds: int, settings: list[str]) -> None:
     """Every setting of one run, one after another in one process."""
+    from calligrax.eval import checkpoints  # noqa: PLC0415
     from calligrax.eval import run as eval_run  # noqa: PLC0415
-    from calligrax.eval.config import EvalConfig  # noqa: PLC0415
 
     for setting in settings:
         out = folder(run, setting)
@@ -63,10 +63,8 @@ def evaluate_run(run: Path, seeds: int, settings: list[str]) -> None:
         if out.exists():
             shutil.rmtree(out)
         print(f"[{run}] {setting}", file=sys.stderr, flush=True)
-        eval_run.evaluate_checkpoint(
-            run, EvalConfig(seeds=seeds, video=False), None, out, progress=False,
-            rules=SETTINGS[setting],
-        )  # fmt: skip
+        cfg = checkpoints.eval_config([f"seeds={seeds}", "video=false", *SETTINGS[setting]], run)
+        eval_run.evaluate_checkpoint(run, cfg, None, out, progress=False)
 
 
 def _complete(report: Path, seeds: int) -> bool:
@@ -111,12 +109,12 @@ def table(runs: list[Path]) -> tuple[str, dict]:
     lines = [
         "# The planner's rules switched off",
         "",
-        f"Runs: {', '.join(str(r) for r in runs)}. `eval --seeds N --no-video` with the `--rules` "
+        f"Runs: {', '.join(str(r) for r in runs)}. `eval seeds=N video=false` with the overrides "
         "of each setting; completed episodes pooled over the runs (95 % Wilson interval), each "
         "run's count, and the paired difference from the rules the runs were trained with "
         f"(95 % bootstrap over runs x episodes, {BOOTSTRAP} draws).",
         "",
-        "| setting | `--rules` | nominal | per run | Δ nominal | perturbed | per run | Δ perturbed |",
+        "| setting | overrides | nominal | per run | Δ nominal | perturbed | per run | Δ perturbed |",
         "| --- | --- | ---: | --- | ---: | ---: | --- | ---: |",
     ]
     numbers: dict = {}

@@ -1,13 +1,17 @@
 """The checkpoint an evaluation runs: the latest run's, loaded and checked against the engine
-and the characters, and whether a character is one it was trained on."""
+and the characters; whether a character is one it was trained on; the evaluation's config,
+its rules over the checkpoint's."""
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from calligrax import io
+from calligrax import config, io
 from calligrax.errors import CheckpointError, ConfigError
+from calligrax.eval.config import EvalConfig
 from calligrax.policy.config import ModelConfig
 from calligrax.task import glyphs
 from calligrax.train import checkpoint
@@ -114,3 +118,22 @@ def load_policy(
 def training_mark(char: str, trained: str) -> str:
     """Whether `char` is among the `trained` characters: "trained" or "unseen"."""
     return "trained" if char in trained else "unseen"
+
+
+def eval_config(
+    overrides: Sequence[str | dict], path: str | Path | None = None, base: EvalConfig = EvalConfig()
+) -> EvalConfig:
+    """`base` with `FIELD=VALUE` overrides (`calligrax.config`), `rules.FIELD=VALUE` set over
+    the planner rules of the checkpoint at `path` (`load_policy`'s; None: the defaults).
+
+    Every name and value is checked before the checkpoint is read. Without a rules override,
+    `rules` stays `base.rules` (None: the checkpoint's own, read when it is loaded).
+
+    Raises:
+      ConfigError: a bad field or value; CheckpointError: no readable checkpoint at `path`.
+    """
+    cfg = config.apply_overrides(base, *overrides)
+    if path is None or base.rules is not None or "rules" not in config.overridden(overrides):
+        return cfg
+    own = checkpoint.read_config(checkpoint.resolve_policy(path)).rules
+    return config.apply_overrides(dataclasses.replace(base, rules=own), *overrides)

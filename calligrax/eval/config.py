@@ -1,4 +1,8 @@
-"""What a closed-loop evaluation runs: seeds, conditions, episode length, outputs."""
+"""What a closed-loop evaluation runs: seeds, conditions, episode length, outputs, rules.
+
+`EvalConfig` is overridden as every config is (`calligrax.config`): `seeds=64`,
+`factors=light_direction,pose`, `score.max_stray=0.2`, `rules.press_step=none`, `rules=none`.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import dataclasses
 
 from calligrax import resources
 from calligrax.errors import ConfigError
+from calligrax.policy.rules import PlannerRules
 from calligrax.task import glyphs, metrics
 from calligrax.world import episodes, perturb
 
@@ -36,6 +41,9 @@ class EvalConfig:
       video_seeds: perturbed seeds in the video beside the nominal episode.
       video_size: side of the re-rendered video frames, px.
       video_hold_s: how long the video holds each character's final canvas, s.
+      rules: the planner's hand rules the policy writes with (None: the checkpoint's own,
+        `TrainConfig.rules`; `checkpoints.eval_config` sets `rules.FIELD=VALUE` over those). report.json
+        records the rules that ran under "rules", not here.
     """
 
     seeds: int = 64
@@ -54,6 +62,7 @@ class EvalConfig:
     video_seeds: int = 1
     video_size: int = 256
     video_hold_s: float = 1.0
+    rules: PlannerRules | None = None
 
     def __post_init__(self):
         perturb.PerturbConfig(self.lighting_scale, self.pose_scale)  # validates the scales

@@ -25,7 +25,9 @@ def read_offline(run_dir: Path) -> dict | None:
 
 
 def config_dict(cfg: EvalConfig) -> dict:
+    """report.json's "config": `cfg` but its rules (the report's "rules" holds those it ran)."""
     d = dataclasses.asdict(cfg)
+    del d["rules"]
     d["box"] = {"center_xy": list(cfg.box.center_xy), "size_m": cfg.box.size}
     return d
 

@@ -367,7 +367,6 @@ def evaluate_checkpoint(
     out: str | Path | None = None,
     engine: world_engine.Engine | None = None,
     progress: bool = True,
-    rules: Sequence[str] = (),
     ik: str = "graph",
 ) -> EvalResult:
     """Loads a checkpoint, checks it against the engine, and `evaluate`s its policy.
@@ -375,15 +374,15 @@ def evaluate_checkpoint(
     Args:
       path: a run folder (its chosen checkpoint, else its newest: `checkpoint.resolve_policy`),
         `<run>/latest`, `<run>/best` or a ckpt_* folder.
-      cfg: the evaluation config.
+      cfg: the evaluation config; its `rules` (None: the checkpoint's own, `TrainConfig.rules`)
+        are the planner's hand rules (`checkpoints.eval_config` sets `rules.FIELD=VALUE` over
+        the checkpoint's).
       characters: the characters, any KanjiVG covers (None: all it was trained on); the
         report marks each as trained or unseen.
       out: the report folder (default `<run_dir>/eval-<timestamp>`).
       engine: a prebuilt engine (default: the scene with `RolloutConfig(record_images=False)`,
         i.e. the demonstrations' 64x64 camera).
       progress: show progress bars.
-      rules: `--rules` overrides of the planner's hand rules the checkpoint's config gives
-        (`TrainConfig.rules`; `PlannerRules.with_overrides`).
       ik: the engine's IK backend (`RolloutConfig.ik_backend`) when no engine is given.
 
     Raises:
@@ -398,7 +397,7 @@ def evaluate_checkpoint(
     engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
     agent = policy_agent(
         ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars,
-        ckpt.config.rules.with_overrides(rules),
+        ckpt.config.rules if cfg.rules is None else cfg.rules,
     )  # fmt: skip
     source = {
         "path": str(ckpt.path),

@@ -2,9 +2,12 @@
 
 `PlannerRules` are the output rules, applied by `apply_rules` after the network's prediction
 (one pure function); `PlannerRules.none()` switches every one off, for the learned policy
-alone. `InputRules` shape what the network is shown (the glimpse's height cut-off, the stroke
-clock, the progress along the stroke); training builds its windows with the same ones, so
-they are fixed by the checkpoint, not overridden at evaluation. Why each rule exists and what
+alone. They are a config section (`TrainConfig.rules`; `EvalConfig.rules` over the
+checkpoint's), set as any other: `rules.max_turn_deg=5`, `rules.press_step=none`, or the
+presets `rules=none` and `rules=default` (`calligrax.config`). `InputRules` shape what the
+network is shown (the glimpse's height cut-off, the stroke clock, the progress along the
+stroke); training builds its windows with the same ones, so they are fixed by the
+checkpoint, not overridden at evaluation. Why each rule exists and what
 it was measured to do: `docs/decisions.md`, the anchor named in each field's comment.
 """
 
@@ -12,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -87,43 +89,13 @@ class PlannerRules:
             safety_box=False,
         )
 
+    @classmethod
+    def presets(cls) -> dict[str, PlannerRules]:
+        """The rule sets `rules=NAME` names (`calligrax.config`): the defaults and every rule off."""
+        return {"default": cls(), "none": cls.none()}
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
-
-    def with_overrides(self, overrides: Sequence[str]) -> PlannerRules:
-        """These rules with `FIELD=VALUE` overrides ("none" or "default" alone: that preset;
-        a value of `none` or `off` switches a rule off)."""
-        rules = self
-        fields = {f.name: f for f in dataclasses.fields(self)}
-        for text in overrides:
-            if text in ("none", "default"):
-                rules = PlannerRules.none() if text == "none" else PlannerRules()
-                continue
-            name, sep, value = text.partition("=")
-            if not sep or name not in fields:
-                raise ConfigError(
-                    f"--rules {text!r}: expected none, default or FIELD=VALUE with FIELD one of "
-                    + ", ".join(fields)
-                )
-            rules = dataclasses.replace(rules, **{name: _parse(name, fields[name].type, value)})
-        return rules
-
-
-def _parse(name: str, hint: str, value: str):
-    text = value.strip().lower()
-    if hint == "bool":
-        if text in ("true", "on", "1", "yes"):
-            return True
-        if text in ("false", "off", "0", "no"):
-            return False
-        raise ConfigError(f"--rules {name}={value!r}: expected true or false")
-    if text in ("none", "off") and hint.endswith("None"):
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        off = " or none (off)" if hint.endswith("None") else ""
-        raise ConfigError(f"--rules {name}={value!r}: expected a number{off}") from None
 
 
 @dataclasses.dataclass(frozen=True)

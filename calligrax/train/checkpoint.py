@@ -45,7 +45,7 @@ from calligrax.errors import CheckpointError, ConfigError
 from calligrax.policy import model, normalize
 from calligrax.policy.config import ModelConfig
 from calligrax.train import optim
-from calligrax.train.config import config_from_dict, config_to_dict
+from calligrax.train.config import TrainConfig, config_from_dict, config_to_dict
 
 FORMAT = 1
 ARRAYS_FILE = "arrays.npz"
@@ -332,6 +332,19 @@ def read_meta(path: str | os.PathLike) -> dict:
     return meta
 
 
+def _config_of(meta: dict, path: Path) -> TrainConfig:
+    try:
+        return config_from_dict(meta["config"])
+    except ConfigError as err:
+        raise CheckpointError(f"{path / META_FILE}: its config does not load: {err}") from None
+
+
+def read_config(path: str | os.PathLike) -> TrainConfig:
+    """The training config of a checkpoint (or of a run folder's newest), from meta.json alone."""
+    path = resolve(path)
+    return _config_of(read_meta(path), path)
+
+
 def model_differences(saved: ModelConfig, expected: ModelConfig) -> list[str]:
     """`model.<field>=<saved> (expected <expected>)` for every field where the two differ."""
     return [
@@ -382,10 +395,7 @@ def load_checkpoint(path_or_run_dir: str | os.PathLike, expect_config: Any = Non
     """
     path = resolve(path_or_run_dir)
     meta = read_meta(path)
-    try:
-        config = config_from_dict(meta["config"])
-    except ConfigError as err:
-        raise CheckpointError(f"{path / META_FILE}: its config does not load: {err}") from None
+    config = _config_of(meta, path)
     if expect_config is not None:
         expected = getattr(expect_config, "model", expect_config)
         diff = model_differences(config.model, expected)

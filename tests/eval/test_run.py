@@ -268,13 +268,14 @@ def test_policy_checkpoint_end_to_end(engine, tmp_path):
     path = save_fake_checkpoint(run, trained)
     offline = {"val": {"一": {"trans_rmse_mm": 1.5, "hold_rmse_mm": 3.0}}}
     (run / "report.json").write_text(json.dumps({"step": 10, "offline": offline}))
-    cfg = EvalConfig(seeds=1, max_steps=12, video=False, plot_seeds=1, grid_seeds=1)
+    base = EvalConfig(seeds=1, max_steps=12, video=False, plot_seeds=1, grid_seeds=1)
+    cfg = checkpoints.eval_config(["rules.press_step=none"], run, base)
     result = eval_run.evaluate_checkpoint(
-        run, cfg, characters="一永", out=tmp_path / "out", engine=engine, progress=False,
-        rules=["press_step=none"],
-    )  # fmt: skip
+        run, cfg, characters="一永", out=tmp_path / "out", engine=engine, progress=False
+    )
     report = result.report
-    # The run's rules, with --rules on top.
+    # The run's rules, with rules.press_step on top; the config holds them nowhere else.
+    assert "rules" not in report["config"]
     planner_rules = report["rules"]["planner"]
     assert planner_rules["rise_before_press"] is None and planner_rules["max_turn_deg"] == 5.0
     assert planner_rules["press_step"] is None and planner_rules["press"] is True

@@ -1,5 +1,5 @@
 """The planner's hand rules as data: one pure function, a preset that switches them off, and
-overrides from the command line."""
+overrides through the one config parser (`calligrax.config`)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from helpers import PLAIN_RULES
 from calligrax.errors import ConfigError
 from calligrax.policy import rules
 from calligrax.policy.rules import PlannerRules
+from calligrax.train.config import TrainConfig, apply_overrides
 
 PRESS_Z = 0.002
 PRESS = rules.PressHeights(z=PRESS_Z, compression=0.0015)
@@ -60,21 +61,46 @@ def test_plain_rules_by_hand():
     np.testing.assert_allclose(up.target_7[2], max(0.0104, PRESS_Z + 0.007), atol=1e-6)
 
 
-def test_overrides_and_presets():
-    r = PlannerRules().with_overrides(["max_turn_deg=5", "press=false", "press_step=none"])
+def _rules(*overrides: str) -> PlannerRules:
+    """The rules of `TrainConfig()` with `rules.*` overrides, through the one parser."""
+    return apply_overrides(TrainConfig(), *overrides).rules
+
+
+def test_rules_are_set_as_any_config_field_with_two_presets():
+    r = _rules("rules.max_turn_deg=5", "rules.press=false", "rules.press_step=none")
     assert r == dataclasses.replace(PlannerRules(), max_turn_deg=5.0, press=False, press_step=None)
-    assert PlannerRules().with_overrides(["none"]) == PlannerRules.none()
-    assert PlannerRules.none().with_overrides(["default"]) == PlannerRules()
-    assert PlannerRules().with_overrides(["none", "safety_box=on"]).safety_box
-    with pytest.raises(ConfigError, match="FIELD one of press, press_step"):
-        PlannerRules().with_overrides(["turn=3"])
-    with pytest.raises(ConfigError, match=r"press=.*true or false"):
-        PlannerRules().with_overrides(["press=maybe"])
-    with pytest.raises(ConfigError, match=r"rise_margin=.*a number$"):
-        PlannerRules().with_overrides(["rise_margin=none"])
+    assert _rules("rules=none") == PlannerRules.none()
+    assert _rules("rules=none", "rules=default") == PlannerRules()
+    # A preset, then fields on top of it, in order.
+    on = _rules("rules=none", "rules.safety_box=on")
+    assert on == dataclasses.replace(PlannerRules.none(), safety_box=True)
+    with pytest.raises(
+        ConfigError, match=r"'rules\.turn'; valid fields of rules: press, press_step"
+    ):
+        _rules("rules.turn=3")
+    with pytest.raises(ConfigError, match=r"rules\.press='maybe': expected true or false$"):
+        _rules("rules.press=maybe")
+    with pytest.raises(ConfigError, match=r"rules\.rise_margin='none': expected a number$"):
+        _rules("rules.rise_margin=none")
+    with pytest.raises(
+        ConfigError,
+        match=r"rules='all': rules is a section; give one of its presets \(default, none\)",
+    ):
+        _rules("rules=all")
     with pytest.raises(ConfigError, match=r"max_turn_deg=-1.0: must be a finite number >= 0"):
         PlannerRules(max_turn_deg=-1.0)
     assert PlannerRules.none().to_dict()["max_turn_deg"] is None
+
+
+def test_a_rule_switched_off_by_the_parser_is_off_in_the_jitted_rule():
+    pred = jnp.asarray([0.42, 0.0, 0.010, *_turned(40.0)], jnp.float32)
+    args = (pred, jnp.float32(-5.0), TIP, jnp.bool_(False), jnp.bool_(True), None, None, AIR)
+    limited = APPLY(_rules(), *args)
+    free = APPLY(_rules("rules.max_turn_deg=none"), *args)
+    np.testing.assert_array_equal(free.target_7, pred)  # turned as predicted
+    t = 3.3 / 40.0  # the default's limit, 3.3 deg a step: normalized linear interpolation
+    q = (1 - t) * np.array([1.0, 0, 0, 0]) + t * _turned(40.0)
+    np.testing.assert_allclose(limited.target_7[3:], q / np.linalg.norm(q), atol=1e-6)
 
 
 def test_press_by_feel_holds_the_compression_on_any_sheet():
