@@ -18,8 +18,8 @@ Every command's config is a tree of frozen typed dataclasses (`TrainConfig`, `Ev
   saved config holding one at its off value loads without it; any other value is refused in
   one line naming the decision.
 
-Errors are one-line `ConfigError`s that name the field and say what is valid
-([why one parser](../docs/decisions.md#one-parser)).
+Errors are one-line `ConfigError`s that name the field and say what is valid. Why one parser
+for every command: docs/decisions.md#one-parser.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ on the host, the reference). Every character x N seeds x two conditions:
   the distinct final canvases of each condition (`distinct_canvases`).
 - `perturbed`: seeds first_seed .. first_seed + N - 1 at `lighting_scale` and `pose_scale`
   (`calligrax.world.perturb`: light direction, intensity, colour and ambient; initial joints,
-  paper placement, camera pose and joint tracking noise); `--factor NAME` (repeatable)
+  paper placement, camera pose and joint tracking noise); `factors=NAME,...` (`--factor NAME`)
   perturbs only the named quantities (`perturb.FACTORS`), the others stay nominal, which is
   how `experiments/factors.py` traces failures to their cause.
 

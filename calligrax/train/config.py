@@ -164,7 +164,7 @@ class TrainConfig:
     Attributes:
       data, model, loss, augment, optim, dagger: the sections.
       rules: the planner's hand rules the policy writes with: in the DAgger rounds' rollouts
-        and, unless `eval --rules` overrides them, in evaluation
+        and, unless evaluation's `rules.*` override them, in evaluation
         (docs/decisions.md#rules-in-config).
       steps: optimizer updates in all, DAgger rounds included (the cosine schedule spans
         them; the last `dagger.rounds * dagger.steps_per_round` come after rollouts).
