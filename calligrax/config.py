@@ -37,6 +37,7 @@ Removed = Mapping[str, tuple[Any, str]]
 """Removed fields: dotted path -> (the value that still loads, its docs/decisions.md anchor)."""
 
 NONE_REMOVED: Removed = types.MappingProxyType({})
+"""No removed fields: the default of a tree that never removed one."""
 
 INT_MIN, INT_MAX = -(2**31), 2**31 - 1
 """The range of every int field: jax's int32 (steps, seeds and sizes all become one)."""
@@ -108,9 +109,6 @@ def _preset(cls: type, value: Any, where: str) -> Any:
 
 
 def _type_name(hint: Any) -> str:
-    if (section := _section(hint)) is not None:
-        presets = ", ".join(_presets(section))
-        return f"a preset ({presets}) or a JSON object of fields" if presets else "a JSON object"
     if (inner := _optional(hint)) is not None:
         return f"{_type_name(inner)} or none (off)"
     if typing.get_origin(hint) is tuple:
@@ -162,13 +160,13 @@ def _coerce_number(value: Any, hint: type, where: str, bad: ConfigError) -> int 
 
 def _coerce(value: Any, hint: Any, where: str, removed: Removed = NONE_REMOVED) -> Any:  # noqa: PLR0911
     """A JSON value or a CLI string -> the field's type (ConfigError naming the field)."""
-    bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
     if (section := _section(hint)) is not None:
         if value is None and section is not hint:
             return None
         if isinstance(value, str):
             return _preset(section, value, where)
         return from_dict(value, section, where, removed)
+    bad = ConfigError(f"{where}={value!r}: expected {_type_name(hint)}")
     if (inner := _optional(hint)) is not None:
         if value is None or (isinstance(value, str) and value.strip().lower() in _NONE):
             return None

@@ -5,7 +5,7 @@
                              [--set FIELD=VALUE ...] [FIELD=VALUE ...]
 
 `FIELD=VALUE` (or `--set`) sets any `EvalConfig` field, parsed as every config is
-(`calligrax.config`): `seeds=64`, `first_seed=0`, `factors=light_direction,pose`,
+(`calligrax.config`): `seeds=64`, `first_seed=0`, `factors=light_direction,sheet_xy`,
 `batch=128`, `max_steps=40`, `video=false`, `score.max_stray=0.2`, `box.size=0.08`; and
 `rules.FIELD=VALUE` the checkpoint's planner rules (`PlannerRules`: `rules.press_step=none`,
 `rules.max_turn_deg=5`), or `rules=none` (every rule off) and `rules=default`. The older flags
@@ -33,7 +33,7 @@ from calligrax import cli, config, devices, io
 from calligrax.errors import ConfigError
 from calligrax.eval.agents import expert_agent
 from calligrax.eval.checkpoints import eval_config, latest_run
-from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS
+from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS, EvalConfig
 from calligrax.eval.run import evaluate, evaluate_checkpoint, prepare_out_dir
 from calligrax.world import engine as world_engine
 from calligrax.world import ik as world_ik
@@ -63,10 +63,18 @@ def build_parser() -> cli.ArgumentParser:
         "report marks each trained or unseen)",
     )
     shorthand = parser.add_argument_group("shorthands for FIELD=VALUE overrides")
-    shorthand.add_argument("--seeds", metavar="N", help="seeds=N: seeds per character (64)")
-    shorthand.add_argument("--first-seed", metavar="N", help="first_seed=N (0)")
-    shorthand.add_argument("--lighting-scale", metavar="X", help="lighting_scale=X (1)")
-    shorthand.add_argument("--pose-scale", metavar="X", help="pose_scale=X (1)")
+    shorthand.add_argument(
+        "--seeds", metavar="N", help=f"seeds=N: seeds per character ({EvalConfig.seeds})"
+    )
+    shorthand.add_argument(
+        "--first-seed", metavar="N", help=f"first_seed=N ({EvalConfig.first_seed})"
+    )
+    shorthand.add_argument(
+        "--lighting-scale", metavar="X", help=f"lighting_scale=X ({EvalConfig.lighting_scale:g})"
+    )
+    shorthand.add_argument(
+        "--pose-scale", metavar="X", help=f"pose_scale=X ({EvalConfig.pose_scale:g})"
+    )
     shorthand.add_argument(
         "--factor",
         action="append",

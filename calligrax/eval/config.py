@@ -1,7 +1,7 @@
 """What a closed-loop evaluation runs: seeds, conditions, episode length, outputs, rules.
 
 `EvalConfig` is overridden as every config is (`calligrax.config`): `seeds=64`,
-`factors=light_direction,pose`, `score.max_stray=0.2`, `rules.press_step=none`, `rules=none`.
+`factors=light_direction,sheet_xy`, `score.max_stray=0.2`, `rules.press_step=none`, `rules=none`.
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ class EvalConfig:
       video_size: side of the re-rendered video frames, px.
       video_hold_s: how long the video holds each character's final canvas, s.
       rules: the planner's hand rules the policy writes with (None: the checkpoint's own,
-        `TrainConfig.rules`; `checkpoints.eval_config` sets `rules.FIELD=VALUE` over those). report.json
-        records the rules that ran under "rules", not here.
+        `TrainConfig.rules`; `checkpoints.eval_config` sets `rules.FIELD=VALUE` over those).
+        report.json records the rules that ran under "rules", not in its "config".
     """
 
     seeds: int = 64

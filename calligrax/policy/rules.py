@@ -7,8 +7,8 @@ checkpoint's), set as any other: `rules.max_turn_deg=5`, `rules.press_step=none`
 presets `rules=none` and `rules=default` (`calligrax.config`). `InputRules` shape what the
 network is shown (the glimpse's height cut-off, the stroke clock, the progress along the
 stroke); training builds its windows with the same ones, so they are fixed by the
-checkpoint, not overridden at evaluation. Why each rule exists and what
-it was measured to do: `docs/decisions.md`, the anchor named in each field's comment.
+checkpoint, not overridden at evaluation. Why each rule exists and what it was measured to do:
+`docs/decisions.md`, the anchor named in each field's comment.
 """
 
 from __future__ import annotations
