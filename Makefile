@@ -26,8 +26,10 @@ demos: $(STAMP)
 eval: $(STAMP)
 	$(BIN)/python -m calligrax.eval --seeds 64
 
-# The paper's ablation study: the model and its five ablations, same data, budget and seeds;
-# writes experiments/ablations/RESULTS.md and its figures. ABLATION_ARGS="--base full" on a GPU.
+# The paper's ablation study: the model and its five ablations, training seeds 0 1 2 each, on
+# plain cloning and on the default (DAgger) recipe, eval --seeds 64 per run; resumes what is
+# done; writes experiments/ablations/RESULTS.md and its figures. 36 jobs, an estimated 30 to
+# 50 min each on the 2-core CPU; on a GPU, e.g. ABLATION_ARGS="--jobs 6" (six jobs share it).
 ablations: $(STAMP)
 	$(BIN)/python experiments/ablations/run.py $(ABLATION_ARGS)
 

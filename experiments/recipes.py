@@ -3,9 +3,10 @@
     python experiments/recipes.py [--seeds-train 0 1 2] [--seeds 64] [--jobs 1]
                                   [--runs runs/recipes] [--recipes plain default] [--every-round]
 
-Each recipe is a named config (`plain`, `default`, `dart`, ...) trained per training seed with
-`experiments/train_seeds.py` into `<runs>/<recipe>/seed<S>/` and evaluated with
-`eval --seeds N` (no video). A DAgger run keeps every checkpoint; its own `eval/` is of the
+Each recipe is a named config (`plain`, `default`, `dart`, ...) trained per training seed into
+`<runs>/<recipe>/seed<S>/` and evaluated with `eval --seeds N` (no video), one
+`experiments/study.py` job each (its log in `<runs>/logs/`). A DAgger run keeps every
+checkpoint; its own `eval/` is of the
 policy the run chose (`train.dagger.choose`); with `--every-round` the checkpoint at the end of
 each round r (step `steps - (rounds - r) * steps_per_round`) is evaluated too, into
 `<runs>/<recipe>/seed<S>/eval_round<r>/` (a copy of `eval/` where the run chose it). What is
@@ -20,51 +21,45 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from train_seeds import pooled
+import study
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import io
+from calligrax.errors import CalligraxError
 from calligrax.eval.config import CONDITIONS
 from calligrax.train import dagger
 from calligrax.train.config import resolve_config
 
-HERE = Path(__file__).parent
+
+def job(recipe: str, seed: int, args) -> study.Job:
+    """One recipe and training seed; a DAgger run keeps every checkpoint (for --every-round)."""
+    keep = ("keep_checkpoints=0",) if rounds(recipe) else ()
+    return study.Job(
+        (recipe,), (*keep, f"name=seed{seed}"), seed, Path(args.runs) / recipe / f"seed{seed}"
+    )
 
 
-def _run(cmd: list[str], log: Path) -> None:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("w") as f:
-        done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False)
-    if done.returncode:
-        raise SystemExit(f"error: {' '.join(cmd)} failed; see {log}")
-
-
-def seed_job(recipe: str, seed: int, args) -> None:
-    """Trains and evaluates one recipe and seed (train_seeds), then a DAgger run's rounds."""
-    runs = Path(args.runs) / recipe
-    keep = ["keep_checkpoints=0"] if rounds(recipe) else []
-    cmd = [sys.executable, str(HERE / "train_seeds.py"), "--config", recipe, "--seeds-train",
-           str(seed), "--seeds", str(args.seeds), "--runs", str(runs), *keep]  # fmt: skip
-    _run(cmd, runs / "logs" / f"seed{seed}.log")
-    rs = rounds(recipe) if args.every_round else []
-    chosen = runs / f"seed{seed}" / "eval"
-    chosen_path = json.loads((chosen / "report.json").read_text())["source"]["path"] if rs else ""
-    for r, step in rs:
-        out = runs / f"seed{seed}" / f"eval_round{r}"
+def round_evals(recipe: str, seed: int, args) -> list[tuple[list[str], Path]]:
+    """The evaluations (command, log) of a DAgger run's round checkpoints not done yet; the
+    run's choice is copied where it chose a round's end."""
+    run = Path(args.runs) / recipe / f"seed{seed}"
+    chosen = json.loads((run / "eval" / "report.json").read_text())["source"]["path"]
+    tasks = []
+    for r, step in rounds(recipe):
+        out = run / f"eval_round{r}"
         if (out / "report.json").is_file():
             continue
-        ckpt = runs / f"seed{seed}" / f"ckpt_{step:08d}"
-        if chosen_path.endswith(ckpt.name):
-            shutil.copytree(chosen, out)  # the run chose this round's policy: evaluated already
+        ckpt = run / f"ckpt_{step:08d}"
+        if Path(chosen).name == ckpt.name:
+            shutil.copytree(run / "eval", out)  # the run chose this round's policy
             continue
         cmd = [sys.executable, "-m", "calligrax.eval", "--checkpoint", str(ckpt), "--seeds",
                str(args.seeds), "--no-video", "--no-progress", "--out", str(out)]  # fmt: skip
-        _run(cmd, runs / "logs" / f"seed{seed}_round{r}.log")
+        tasks.append((cmd, Path(args.runs) / "logs" / f"{recipe}_seed{seed}_round{r}.log"))
+    return tasks
 
 
 def rounds(recipe: str) -> list[tuple[int, int]]:
@@ -107,7 +102,7 @@ def table(args) -> tuple[str, dict]:
             continue
         cells, entry = [], {}
         for cond in CONDITIONS:
-            entry[cond] = pooled(reports, reports[0]["characters"], cond)
+            entry[cond] = study.pooled(reports, cond)
             ks, ns, (lo, hi) = (
                 entry[cond]["per_seed"],
                 entry[cond]["n_per_seed"],
@@ -136,9 +131,17 @@ def main() -> int:
     parser.add_argument("--runs", default="runs/recipes")
     parser.add_argument("--jobs", type=int, default=1)
     args = parser.parse_args()
-    jobs = [(r, s) for r in args.recipes for s in args.seeds_train]
-    with ThreadPoolExecutor(args.jobs) as pool:
-        list(pool.map(lambda job: seed_job(*job, args), jobs))
+    jobs = [job(r, s, args) for r in args.recipes for s in args.seeds_train]
+    try:
+        study.run_jobs(jobs, args.seeds, args.jobs, Path(args.runs))
+    except CalligraxError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    if args.every_round:
+        tasks = [t for r in args.recipes for s in args.seeds_train for t in round_evals(r, s, args)]
+        failed = study.run_processes(tasks, args.jobs)
+        if failed:
+            print(f"error: evaluations failed; see {', '.join(map(str, failed))}", file=sys.stderr)
     text, numbers = table(args)
     io.write_text_atomic(Path(args.runs) / "RECIPES.md", text)
     io.write_json(Path(args.runs) / "recipes.json", {"seeds": args.seeds, "numbers": numbers})

@@ -22,7 +22,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
+from study import BOOTSTRAP, outcomes, paired_difference
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import io
@@ -40,7 +40,6 @@ SETTINGS = {
     "plain's lift floors on": ["rise_before_press=0.006", "lift_above_press=0.003"],
 }
 """Setting name -> `--rules` overrides of the run's own rules, in the order they are run."""
-BOOTSTRAP = 4000
 
 
 def folder(run: Path, setting: str) -> Path:
@@ -71,33 +70,6 @@ def evaluate_run(run: Path, seeds: int, settings: list[str]) -> None:
 
 def _complete(report: Path, seeds: int) -> bool:
     return report.is_file() and json.loads(report.read_text())["seeds"] == list(range(seeds))
-
-
-def outcomes(report: dict, cond: str) -> np.ndarray:
-    """Completion (0/1) of every episode of every character under `cond`, in report order."""
-    return np.asarray(
-        [
-            bool(e["completion"])
-            for c in report["characters"]
-            for e in report["per_character"][c][cond]["episodes"]
-        ],
-        float,
-    )
-
-
-def paired_difference(base: list[np.ndarray], other: list[np.ndarray], seed: int = 0):
-    """Pooled rate of `other` minus `base` (episodes paired: the same seeds) and its 95 %
-    bootstrap interval, episodes resampled within each run."""
-    rng = np.random.default_rng(seed)
-    diff = [o - b for b, o in zip(base, other, strict=True)]
-    n = sum(len(d) for d in diff)
-    point = sum(d.sum() for d in diff) / n
-    draws = np.zeros(BOOTSTRAP)
-    for d in diff:
-        idx = rng.integers(0, len(d), (BOOTSTRAP, len(d)))
-        draws += d[idx].sum(axis=1)
-    lo, hi = np.percentile(draws / n, [2.5, 97.5])
-    return float(point), float(lo), float(hi)
 
 
 def table(runs: list[Path]) -> tuple[str, dict]:

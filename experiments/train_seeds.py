@@ -6,8 +6,9 @@
 Trains the recipe (`--config`, the one `make train` uses on this machine by default) once per
 training seed (`seed=S`, the root of every PRNG key of a run) into `<runs>/seed<S>/`, and
 evaluates each in closed loop with `calligrax.eval` over `--seeds` perturbation seeds (both
-conditions, no video) into `<runs>/seed<S>/eval/`. A seed whose run or evaluation is complete
-is not redone, so an interrupted study resumes. It writes `<runs>/SEEDS.md`: per character and
+conditions, no video) into `<runs>/seed<S>/eval/` (`study.train_and_eval`, which records
+where each part ran in `<runs>/seed<S>/where.json`). A seed whose run or evaluation is
+complete is not redone, so an interrupted study resumes. It writes `<runs>/SEEDS.md`: per character and
 condition, each seed's completion and the pooled completion over all of them with its 95 %
 Wilson interval (episodes of every seed together), and `<runs>/seeds.json` with the numbers.
 """
@@ -15,57 +16,16 @@ Wilson interval (episodes of every seed together), and `<runs>/seeds.json` with 
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
 import sys
 from pathlib import Path
 
 import jax
+import study
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import io
 from calligrax.errors import CalligraxError
-from calligrax.eval import run as eval_run
-from calligrax.eval.config import CONDITIONS, EvalConfig
-from calligrax.task import metrics
-from calligrax.train import checkpoint, rounds
-from calligrax.train.config import resolve_config
-
-
-def run_seed(seed: int, args) -> dict:
-    """Trains (unless done) and evaluates (unless done) one training seed; its report.json."""
-    run_dir = Path(args.runs) / f"seed{seed}"
-    cfg = resolve_config([args.config], [*args.overrides, f"seed={seed}", f"name=seed{seed}"])
-    print(f"[seed {seed}] {cfg.steps} training steps into {run_dir}", file=sys.stderr)
-    rounds.train_or_resume(cfg, run_dir)
-    eval_dir = run_dir / "eval"
-    report_path = eval_dir / "report.json"
-    if report_path.is_file():
-        report = json.loads(report_path.read_text())
-        policy = checkpoint.resolve_policy(run_dir).name  # a DAgger run's chosen one
-        if report["seeds"] == list(range(args.seeds)) and report["source"]["path"].endswith(policy):
-            return report
-    if eval_dir.exists():
-        shutil.rmtree(eval_dir)  # an incomplete or different evaluation
-    print(f"[seed {seed}] evaluating {args.seeds} seeds into {eval_dir}", file=sys.stderr)
-    return eval_run.evaluate_checkpoint(
-        run_dir, EvalConfig(seeds=args.seeds, video=False), None, eval_dir
-    ).report
-
-
-def pooled(reports, chars: str, cond: str) -> dict:
-    """Completed episodes of `chars` under `cond` in each report (one per training seed), and
-    the 95 % Wilson interval of them pooled: {"per_seed", "n_per_seed", "ci95"}."""
-    ks, ns = [], []
-    for rep in reports:
-        eps = [e for c in chars for e in rep["per_character"][c][cond]["episodes"]]
-        ks.append(sum(bool(e["completion"]) for e in eps))
-        ns.append(len(eps))
-    return {
-        "per_seed": ks,
-        "n_per_seed": ns,
-        "ci95": list(metrics.wilson_interval(sum(ks), sum(ns))),
-    }
+from calligrax.eval.config import CONDITIONS
 
 
 def seeds_markdown(reports: dict[int, dict], config: str = "default") -> tuple[str, dict]:
@@ -84,7 +44,7 @@ def seeds_markdown(reports: dict[int, dict], config: str = "default") -> tuple[s
     ]
     for c in [*chars, "all"]:
         for cond in CONDITIONS:
-            entry = pooled(reports.values(), chars if c == "all" else c, cond)
+            entry = study.pooled(reports.values(), cond, chars if c == "all" else c)
             numbers.setdefault(c, {})[cond] = entry
             ks, ns, (lo, hi) = entry["per_seed"], entry["n_per_seed"], entry["ci95"]
             cells = " | ".join(f"{k}/{n}" for k, n in zip(ks, ns, strict=True))
@@ -103,16 +63,23 @@ def main() -> int:
     parser.add_argument("--runs", default="runs/train_seeds")
     parser.add_argument("overrides", nargs="*", help="config overrides, field=value")
     args = parser.parse_args()
+    runs = Path(args.runs)
     try:
-        reports = {s: run_seed(s, args) for s in args.seeds_train}
+        reports = {
+            s: study.train_and_eval(
+                study.Job((args.config,), (*args.overrides, f"name=seed{s}"), s, runs / f"seed{s}"),
+                args.seeds,
+            )
+            for s in args.seeds_train
+        }
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     text, numbers = seeds_markdown(reports, args.config)
-    io.write_text_atomic(Path(args.runs) / "SEEDS.md", text)
+    io.write_text_atomic(runs / "SEEDS.md", text)
     summary = {"config": args.config, "overrides": args.overrides, "seeds": args.seeds,
                "numbers": numbers}  # fmt: skip
-    io.write_json(Path(args.runs) / "seeds.json", summary)
+    io.write_json(runs / "seeds.json", summary)
     print(text)
     return 0
 

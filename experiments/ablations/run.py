@@ -1,209 +1,337 @@
-"""The paper's ablation study: the model and its five ablations, same data, budget and seeds.
+"""The paper's ablation study: the model and its five ablations over training seeds, on plain
+cloning and on the default (DAgger) recipe.
 
-    python experiments/ablations/run.py [--base default|full] [--seeds 16] [--steps N]
-                                        [--characters 一人あ永書] [--runs runs/ablations]
+    python experiments/ablations/run.py [--settings plain default] [--seeds-train 0 1 2]
+                                        [--seeds 64] [--jobs 1] [--runs runs/ablations]
+                                        [--results experiments/ablations/RESULTS.md]
+                                        [field=value ...]
 
-`make ablations` runs it. Each variant is the base config plus one ablation config of
-`calligrax/configs/` (`ablation_uni_lstm`, `ablation_no_vae`, `ablation_resnet`,
-`ablation_no_image_aug`, `ablation_no_pose_aug`), trained with the same steps, batch and seed
-on the same demonstrations of `--characters` (one character: the paper's per-character mode)
-into `<runs>/<variant>/`, then evaluated in closed loop on the same
-perturbation seeds (`calligrax.eval`, both conditions) into `<runs>/<variant>/eval/`. A
-variant whose run or evaluation is already complete is not redone, so an interrupted study
-resumes. Then `experiments/ablations/RESULTS.md` gets the tables (completion with 95% Wilson
-intervals, Chamfer and IoU, on the most complex character and over all of them, nominal and
-perturbed) and `experiments/ablations/figures/` the written characters and x-y plots of every
-variant. Everything below the line `<!-- reading -->` of RESULTS.md (the hand-written
-reading of the results) is kept when the file is rewritten.
+`make ablations` runs it. A setting is a named config: `plain` (behaviour cloning alone, the
+paper's setting) or `default` (the DAgger recipe `make train` runs). Each variant is the
+setting plus one ablation config of `calligrax/configs/` (`ablation_uni_lstm`,
+`ablation_no_vae`, `ablation_resnet`, `ablation_no_image_aug`, `ablation_no_pose_aug`; none for
+the model) and the overrides, trained per training seed on the setting's demonstrations into
+`<runs>/<setting>/<variant>/seed<S>/`, and the policy the run chose evaluated with
+`eval --seeds N --no-video` into its `eval/`: one `experiments/study.py` job each, `--jobs` of
+them at once (on one GPU they share it), each job's log in `<runs>/logs/`. A job already
+trained and evaluated is not redone, so an interrupted study resumes.
 
-On the 2-core CPU the default (CPU-size model, 16 seeds) takes about 6 x (6 + 15) minutes;
-`--base full` is the GPU recipe (the large model, then DAgger's rounds).
+Then `--results` (RESULTS.md) gets, per setting: each variant's nominal and perturbed
+completion pooled over the training seeds (95 % Wilson interval), each seed's rate, the paired
+difference from the model (`study.paired_difference`), one verdict per paper claim
+(`verdict`), where each job ran and its wall time; `<runs>/ablations.json` the numbers;
+`figures/<setting>/<variant>_{canvases,xy}.png` the first training seed's written characters
+and x-y plots. Everything below the line `<!-- reading -->` of RESULTS.md (the hand-written
+reading) is kept when the file is rewritten.
+
+The whole study is 36 jobs; by the training and evaluation times of docs/benchmarks.md, about
+30 min (plain) to 50 min (default) each on the 2-core CPU (not measured as a study). On one
+GPU, `--jobs 6`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import shutil
 import sys
 import time
 from pathlib import Path
 
-import jax
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/, for study.py
+import study
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
-from calligrax.eval import run as eval_run
-from calligrax.eval.config import EvalConfig
-from calligrax.task import glyphs
-from calligrax.train import rounds
-from calligrax.train.config import resolve_config
+from calligrax import io
+from calligrax.errors import CalligraxError
+from calligrax.eval.config import CONDITIONS
 
 HERE = Path(__file__).resolve().parent
-VARIANTS = (
-    ("model", None, "The model (FPN encoder, VAE, BiLSTM, both augmentations)"),
-    ("uni_lstm", "ablation_uni_lstm", "W/O bidirectional LSTM (uni-directional)"),
-    ("no_vae", "ablation_no_vae", "W/O variational encoder (z = mu, no KL)"),
-    ("resnet", "ablation_resnet", "W/O feature pyramid (plain ResNet encoder)"),
-    ("no_image_aug", "ablation_no_image_aug", "W/O image augmentation"),
-    ("no_pose_aug", "ablation_no_pose_aug", "W/O pose augmentation"),
-)
 READING_MARK = "<!-- reading -->"
+SETTINGS = {
+    "plain": "behaviour cloning alone, the paper's setting (`--config plain`)",
+    "default": "the default recipe, DAgger's rounds after the plain updates (`make train`)",
+}
+"""Setting (a named config) -> what it is, for RESULTS.md."""
 
 
-def run_variant(name, ablation, args) -> dict:
-    """Trains (unless done) and evaluates (unless done) one variant; returns its report.json."""
-    run_dir = Path(args.runs) / name
-    names = [args.base] + ([ablation] if ablation else [])
-    sets = [f"name={name}", f"data.characters={args.characters}"]
-    sets += [f"steps={args.steps}"] if args.steps else []
-    cfg = resolve_config(names, sets)
-    print(f"[{name}] {cfg.steps} training steps into {run_dir}", file=sys.stderr, flush=True)
-    rounds.train_or_resume(cfg, run_dir)
-    eval_dir = run_dir / "eval"
-    report_path = eval_dir / "report.json"
-    if report_path.is_file():
-        report = json.loads(report_path.read_text())
-        if report["seeds"] == list(range(args.seeds)) and report["characters"] == args.characters:
-            return report
-    if eval_dir.exists():
-        shutil.rmtree(eval_dir)  # an incomplete or different evaluation
-    print(f"[{name}] evaluating {args.seeds} seeds into {eval_dir}", file=sys.stderr, flush=True)
-    cfg_eval = EvalConfig(seeds=args.seeds, video=False)
-    return eval_run.evaluate_checkpoint(run_dir, cfg_eval, args.characters, eval_dir).report
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One row of the study.
+
+    Attributes:
+      name: its folder name.
+      config: the ablation's named config (None: the model).
+      label: its row label.
+      component: what the ablation removes, as the paper's claim names it (None: the model).
+    """
+
+    name: str
+    config: str | None
+    label: str
+    component: str | None
 
 
-def _strokes(char: str) -> str:
-    n = len(glyphs.load_glyph(char).strokes)
-    return f"{n} stroke" + ("s" if n != 1 else "")
+VARIANTS = (
+    Variant("model", None, "The model (FPN encoder, VAE, BiLSTM, both augmentations)", None),
+    Variant("uni_lstm", "ablation_uni_lstm", "W/O bidirectional LSTM (uni-directional)",
+            "the bidirectional LSTM"),
+    Variant("no_vae", "ablation_no_vae", "W/O variational encoder (z = mu, no KL)",
+            "the variational encoder"),
+    Variant("resnet", "ablation_resnet", "W/O feature pyramid (plain ResNet encoder)",
+            "the feature pyramid"),
+    Variant("no_image_aug", "ablation_no_image_aug", "W/O image augmentation",
+            "image augmentation"),
+    Variant("no_pose_aug", "ablation_no_pose_aug", "W/O pose augmentation", "pose augmentation"),
+)  # fmt: skip
+
+VERDICT_RULE = (
+    "A claim is that removing the component lowers completion. Per condition it is "
+    "**reproduced** where the 95 % interval of Δ (the ablation minus the model) lies entirely "
+    "below 0, **refuted** (the component does not help, or hurts) where it lies entirely at or "
+    "above 0, and **undecided at this sample size** where it contains 0 and negative values."
+)
 
 
-def _rate(summary: dict) -> str:
-    lo, hi = summary["completion_ci95"]
-    n = summary["n"]
-    k = round(summary["completion_rate"] * n)
-    return f"{k}/{n} [{lo:.2f}, {hi:.2f}]"
+def verdict(lo: float, hi: float) -> str:
+    """The claim that removing a component lowers completion, judged by the 95 % interval
+    [lo, hi] of Δ (the ablation minus the model): see `VERDICT_RULE`."""
+    if hi < 0:
+        return "reproduced"
+    if lo >= 0:
+        return "refuted"
+    return "undecided at this sample size"
 
 
-def _row(label: str, s_nom: dict, s_per: dict) -> str:
-    cells = [label]
-    for s in (s_nom, s_per):
-        cells += [
-            _rate(s),
-            f"{s['strokes_covered_mean']:.2f}/{s['num_strokes_mean']:.0f}",
-            f"{s['chamfer_mm_mean']:.2f}",
-            f"{s['iou_mean']:.3f}",
+def jobs(setting: str, seeds_train, runs: Path, overrides) -> dict[tuple[str, int], study.Job]:
+    """(variant, training seed) -> its job, seed by seed (a seed's variants run together)."""
+    return {
+        (v.name, s): study.Job(
+            (setting, *([v.config] if v.config else [])),
+            (*overrides, f"name={setting}-{v.name}-seed{s}"),
+            s,
+            runs / setting / v.name / f"seed{s}",
+        )
+        for s in seeds_train
+        for v in VARIANTS
+    }
+
+
+def _share(entry: dict) -> float:
+    """The pooled rate of a `study.pooled` entry."""
+    return sum(entry["per_seed"]) / sum(entry["n_per_seed"])
+
+
+def _delta(d: tuple[float, float, float]) -> str:
+    return f"{d[0]:+.3f} [{d[1]:+.3f}, {d[2]:+.3f}]"
+
+
+def setting_numbers(reports: dict[str, list[dict]]) -> dict:
+    """Per variant and condition of one setting: `study.pooled` over its seeds' reports, with
+    "difference" (Δ, lo, hi; `study.paired_difference` against the model) and "verdict"."""
+    base = {c: [study.outcomes(r, c) for r in reports["model"]] for c in CONDITIONS}
+    numbers: dict = {}
+    for v in VARIANTS:
+        for cond in CONDITIONS:
+            entry = study.pooled(reports[v.name], cond)
+            if v.config:
+                other = [study.outcomes(r, cond) for r in reports[v.name]]
+                entry["difference"] = list(study.paired_difference(base[cond], other))
+                entry["verdict"] = verdict(*entry["difference"][1:])
+            numbers.setdefault(v.name, {})[cond] = entry
+    return numbers
+
+
+def setting_markdown(
+    setting: str, reports: dict[str, list[dict]], seeds_train
+) -> tuple[list[str], dict]:
+    """RESULTS.md's section of one setting and its numbers."""
+    numbers = setting_numbers(reports)
+    chars = reports["model"][0]["characters"]
+    seeds = "/".join(map(str, seeds_train))
+    lines = [
+        f"## `{setting}`: {SETTINGS.get(setting, 'a named config')}",
+        "",
+        f"| variant | nominal [95 % CI] | per seed ({seeds}) | Δ nominal [95 % CI] "
+        f"| perturbed [95 % CI] | per seed ({seeds}) | Δ perturbed [95 % CI] |",
+        "| --- | ---: | --- | ---: | ---: | --- | ---: |",
+    ]
+    for v in VARIANTS:
+        cells = [v.label]
+        for cond in CONDITIONS:
+            e = numbers[v.name][cond]
+            ks, ns, (lo, hi) = e["per_seed"], e["n_per_seed"], e["ci95"]
+            cells += [
+                f"{sum(ks)}/{sum(ns)} {_share(e):.2f} [{lo:.2f}, {hi:.2f}]",
+                " / ".join(f"{k / n:.2f}" for k, n in zip(ks, ns, strict=True)),
+                _delta(e["difference"]) if "difference" in e else "",
+            ]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Per character, pooled over the seeds (nominal / perturbed):", ""]
+    lines += ["| variant | " + " | ".join(chars) + " |", "| --- |" + " ---: |" * len(chars)]
+    for v in VARIANTS:
+        rates = [
+            " / ".join(
+                f"{_share(study.pooled(reports[v.name], cond, c)):.2f}" for cond in CONDITIONS
+            )
+            for c in chars
         ]
-    return "| " + " | ".join(cells) + " |"
+        lines.append(f"| {v.label} | " + " | ".join(rates) + " |")
+    lines += ["", "The paper's claims (the rule above):", ""]
+    for v in VARIANTS[1:]:
+        e = numbers[v.name]
+        parts = [f"{c} {e[c]['verdict']} (Δ {_delta(e[c]['difference'])})" for c in CONDITIONS]
+        lines.append(f"- Removing {v.component} lowers completion: {'; '.join(parts)}.")
+    lines += [
+        "",
+        f"![the model's written characters, `{setting}`, training seed {seeds_train[0]}]"
+        f"(figures/{setting}/model_canvases.png)",
+        "",
+    ]
+    return lines, numbers
 
 
-def _devices(args) -> str:
-    """The devices the evaluations ran on (each eval's timing.json), this one if unrecorded.
-
-    Why not just this process's device: a study may be trained and evaluated elsewhere (a GPU
-    machine) and only tabulated here, when every variant is already done."""
-    kinds = []
-    for name, _, _ in VARIANTS:
-        timing = Path(args.runs) / name / "eval" / "timing.json"
-        try:
-            kind = json.loads(timing.read_text())["device"]
-        except (OSError, ValueError, KeyError):
-            kind = str(jax.devices()[0].device_kind)
-        kinds += [kind] if kind not in kinds else []
-    return ", ".join(kinds)
+def _minutes(entries) -> float | None:
+    walls = [e["wall_s"] for e in entries if e]
+    return sum(walls) / 60 if walls else None
 
 
-def results_markdown(reports: dict, args, wall_s: float) -> str:
-    chars = args.characters
-    hardest = max(chars, key=lambda c: len(glyphs.load_glyph(c).strokes))
-    any_report = next(iter(reports.values()))
-    head = (
-        "| variant | nominal completed [95% CI] | strokes | Chamfer [mm] | IoU "
-        "| perturbed completed [95% CI] | strokes | Chamfer [mm] | IoU |\n"
-        "| --- | --- | ---: | ---: | ---: | --- | ---: | ---: | ---: |"
-    )
+def _duration(minutes: float) -> str:
+    return f"{minutes:.0f} min" if minutes < 120 else f"{minutes / 60:.1f} h"
+
+
+def where_markdown(wheres: dict[str, dict[str, list[dict]]], seeds_train, wall_s: float):
+    """RESULTS.md's section on where each job ran: machine, device, wall times, total."""
+    lines = [
+        "## Where it ran",
+        "",
+        "Per job (one variant and training seed), from its run's `where.json`: the machine, the "
+        "device, the training's wall time (summed over the invocations that trained) and the "
+        "evaluation's; — where a part ran before the study recorded it.",
+        "",
+        "| setting | variant | seed | machine | device | train [min] | eval [min] |",
+        "| --- | --- | ---: | --- | --- | ---: | ---: |",
+    ]
+    total = 0.0
+    for setting, by_variant in wheres.items():
+        for v in VARIANTS:
+            for s, w in zip(seeds_train, by_variant[v.name], strict=True):
+                parts = [*w.get("train", []), w.get("eval")]
+                hosts = sorted({p["host"] for p in parts if p})
+                devices = sorted({f"{p['devices']} × {p['device']}" for p in parts if p})
+                train, ev = _minutes(w.get("train", [])), _minutes([w.get("eval")])
+                total += (train or 0) + (ev or 0)
+                cells = [", ".join(hosts) or "—", ", ".join(devices) or "—",
+                         *("—" if m is None else f"{m:.1f}" for m in (train, ev))]  # fmt: skip
+                lines.append(f"| {setting} | {v.name} | {s} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"The jobs' wall times add up to {_duration(total)}; this invocation of the study took "
+        f"{_duration(wall_s / 60)} (jobs already done are not redone; jobs run side by side "
+        "overlap).",
+        "",
+    ]
+    return lines
+
+
+def results_markdown(
+    reports: dict[str, dict[str, list[dict]]],
+    wheres: dict[str, dict[str, list[dict]]],
+    seeds_train,
+    eval_seeds: int,
+    overrides,
+    wall_s: float,
+) -> tuple[str, dict]:
+    """RESULTS.md above the reading mark and its numbers, from setting -> variant -> each
+    training seed's report.json (and where.json)."""
+    first = next(iter(next(iter(reports.values())).values()))[0]
     lines = [
         "# Ablation study",
         "",
-        f"Written by `experiments/ablations/run.py` (`make ablations`): base config `{args.base}`, "
-        f"every variant trained {any_report['source'].get('step')} steps on the same "
-        f"demonstrations with the same seed, then evaluated in closed loop on perturbation "
-        f"seeds 0..{args.seeds - 1} of characters {chars}, nominal and perturbed (lighting "
-        f"scale {any_report['conditions']['perturbed']['lighting_scale']}, pose scale "
-        f"{any_report['conditions']['perturbed']['pose_scale']}). Evaluated on: "
-        f"{_devices(args)}; the whole study took "
-        f"{wall_s / 60:.0f} min in this invocation (variants already done are not redone).",
+        "Written by `experiments/ablations/run.py` (`make ablations`). Each variant is a "
+        "setting's named config plus one ablation config"
+        + (f" and `{' '.join(overrides)}`" if overrides else "")
+        + f", trained with training seeds {', '.join(map(str, seeds_train))} on the setting's "
+        "demonstrations; the policy each run chose was evaluated in closed loop "
+        f"(`eval --seeds {eval_seeds} --no-video`) on characters {first['characters']}, "
+        "nominal and perturbed.",
         "",
         "Completion: every stroke covered over >= 80 % of its length within 2 mm, and <= 10 % "
-        "of the ink farther than 3 mm from the reference (`calligrax/metrics.py`). Strokes: "
-        "mean strokes covered / strokes. Chamfer: ink skeleton against the KanjiVG centrelines.",
+        "of the ink farther than 3 mm from the reference (`calligrax/task/metrics.py`). A rate "
+        "is of the episodes of every training seed together, with its 95 % Wilson interval; "
+        "per seed, each seed's rate. Δ is the variant's rate minus the model's, the episodes "
+        "paired by training seed, character, evaluation seed and condition; its 95 % interval "
+        f"is a bootstrap of {study.BOOTSTRAP} draws that resamples the training seeds, then the "
+        "episodes within each (`experiments/study.py`).",
         "",
-        f"## The most complex character, {hardest} ({_strokes(hardest)})",
+        VERDICT_RULE,
         "",
-        head,
     ]
-    for name, _, label in VARIANTS:
-        pc = reports[name]["per_character"][hardest]
-        lines.append(_row(label, pc["nominal"]["summary"], pc["perturbed"]["summary"]))
-    lines += ["", f"## All characters ({chars})", "", head]
-    for name, _, label in VARIANTS:
-        s = reports[name]["summary"]
-        lines.append(_row(label, s["nominal"], s["perturbed"]))
-    lines += ["", "## Per character, completion (nominal / perturbed)", ""]
-    lines.append("| variant | " + " | ".join(chars) + " |")
-    lines.append("| --- |" + " --- |" * len(chars))
-    for name, _, label in VARIANTS:
-        cells = []
-        for c in chars:
-            pc = reports[name]["per_character"][c]
-            cells.append(
-                f"{pc['nominal']['summary']['completion_rate']:.2f} / "
-                f"{pc['perturbed']['summary']['completion_rate']:.2f}"
-            )
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    numbers: dict = {}
+    for setting, by_variant in reports.items():
+        section, numbers[setting] = setting_markdown(setting, by_variant, seeds_train)
+        lines += section
+    lines += where_markdown(wheres, seeds_train, wall_s)
     lines += [
-        "",
         "## Figures",
         "",
-        "`figures/<variant>_canvases.png`: the written characters (top row nominal, then "
-        "perturbed seeds; green frame = complete); `figures/<variant>_xy.png`: pen-down tip "
-        "paths, closed loop (red) against the expert (blue).",
-        "",
-        "![written characters of the model](figures/model_canvases.png)",
+        "`figures/<setting>/<variant>_canvases.png`: the written characters of training seed "
+        f"{seeds_train[0]} (top row nominal, then perturbed seeds; green frame = complete); "
+        "`figures/<setting>/<variant>_xy.png`: its pen-down tip paths, closed loop (red) "
+        "against the expert (blue).",
         "",
     ]
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n", numbers
+
+
+def write_results(path: Path, text: str) -> None:
+    """Writes `text` to RESULTS.md, keeping everything below its reading mark."""
+    reading = "\n"
+    if path.is_file() and READING_MARK in path.read_text():
+        reading = path.read_text().split(READING_MARK, 1)[1]
+    io.write_text_atomic(path, text + READING_MARK + reading)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--base", default="default", help="base named config (GPU: full)")
-    parser.add_argument("--seeds", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=None, help="override the base's steps")
-    parser.add_argument(
-        "--characters", default="一人あ永書", help="trained and evaluated (one: per-character mode)"
-    )
-    parser.add_argument("--runs", default="runs/ablations")
-    parser.add_argument("--results", default=str(HERE / "RESULTS.md"))
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS), help="named configs")
+    parser.add_argument("--seeds-train", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
+    parser.add_argument("--jobs", type=int, default=1, help="jobs at once")
+    parser.add_argument("--runs", type=Path, default=Path("runs/ablations"))
+    parser.add_argument("--results", type=Path, default=HERE / "RESULTS.md")
+    parser.add_argument("overrides", nargs="*", help="config overrides of every run, field=value")
     args = parser.parse_args()
     t0 = time.perf_counter()
-    reports = {}
-    for name, ablation, _ in VARIANTS:
-        reports[name] = run_variant(name, ablation, args)
-    fig_dir = Path(args.results).parent / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    for name, _, _ in VARIANTS:
-        src = Path(args.runs) / name / "eval" / "figures"
-        shutil.copyfile(src / "canvases.png", fig_dir / f"{name}_canvases.png")
-        shutil.copyfile(src / "xy.png", fig_dir / f"{name}_xy.png")
-    results = Path(args.results)
-    reading = ""
-    if results.is_file() and READING_MARK in results.read_text():
-        reading = results.read_text().split(READING_MARK, 1)[1]
-    text = results_markdown(reports, args, time.perf_counter() - t0)
-    tmp = results.with_suffix(".tmp")
-    tmp.write_text(text + READING_MARK + (reading or "\n"))
-    tmp.replace(results)
-    print(f"wrote {results}")
+    by_setting = {s: jobs(s, args.seeds_train, args.runs, args.overrides) for s in args.settings}
+    try:
+        done = study.run_jobs(
+            [j for js in by_setting.values() for j in js.values()], args.seeds, args.jobs,
+            args.runs,
+        )  # fmt: skip
+    except CalligraxError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    reports, wheres = {}, {}
+    for setting, js in by_setting.items():
+        reports[setting] = {v.name: [done[js[v.name, s]] for s in args.seeds_train]
+                            for v in VARIANTS}  # fmt: skip
+        wheres[setting] = {v.name: [study.where(js[v.name, s].run_dir) for s in args.seeds_train]
+                           for v in VARIANTS}  # fmt: skip
+        for v in VARIANTS:
+            src = js[v.name, args.seeds_train[0]].run_dir / "eval" / "figures"
+            fig_dir = args.results.parent / "figures" / setting
+            fig_dir.mkdir(parents=True, exist_ok=True)
+            for fig in ("canvases", "xy"):
+                shutil.copyfile(src / f"{fig}.png", fig_dir / f"{v.name}_{fig}.png")
+    text, numbers = results_markdown(
+        reports, wheres, args.seeds_train, args.seeds, args.overrides, time.perf_counter() - t0
+    )
+    write_results(args.results, text)
+    io.write_json(args.runs / "ablations.json", {"seeds": args.seeds,
+                  "seeds_train": args.seeds_train, "overrides": args.overrides,
+                  "numbers": numbers, "where": wheres})  # fmt: skip
+    print(f"wrote {args.results}")
     return 0
 
 
