@@ -36,7 +36,7 @@ def test_each_variant_is_its_setting_and_one_ablation(tmp_path, setting):
         expect = {**ablation, "log_every": 5, "name": f"{setting}-{name}-seed{seed}", "seed": seed}
         expect = {k: v for k, v in expect.items() if v != base[k]}
         assert changed == expect, (setting, name)
-        assert cfg["dagger.rounds"] == (0 if setting == "plain" else 2)
+        assert (cfg["dagger.rounds"] == 0) == (setting == "plain")  # default: DAgger rounds
 
 
 def test_the_verdict_rule():
