@@ -17,6 +17,13 @@ class ArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
+def add_overrides(parser: argparse.ArgumentParser, help_set: str) -> None:
+    """Adds the config overrides every command takes: repeatable `--set FIELD=VALUE` and
+    positional `FIELD=VALUE` (parse with `parse_intermixed_args` to allow them among flags)."""
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help=help_set)
+    parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
+
+
 def run_main(
     main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None
 ) -> None:

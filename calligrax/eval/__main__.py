@@ -110,14 +110,10 @@ def build_parser() -> cli.ArgumentParser:
         help="IK in the jitted rollout (graph, default) or mink on the host (the reference)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="set an EvalConfig field, e.g. --set seeds=8 or rules.press=false (repeatable)",
+    cli.add_overrides(
+        parser,
+        "set an EvalConfig field, e.g. --set seeds=8 or rules.press=false (repeatable)",
     )
-    parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
     return parser
 
 

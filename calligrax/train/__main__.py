@@ -55,14 +55,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--stop-at", type=int, metavar="N", help="stop after N steps (with a checkpoint)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a config field, e.g. --set model.latent_dim=32 (repeatable)",
+    cli.add_overrides(
+        parser,
+        "override a config field, e.g. --set model.latent_dim=32 (repeatable)",
     )
-    parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
     args = parser.parse_intermixed_args(argv)  # FIELD=VALUE before and after flags
     devices.initialize()
     devices.check_shared_folder(bool(args.out or args.resume), "--out DIR (or --resume DIR)")
