@@ -17,12 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from study import BOOTSTRAP, outcomes, paired_difference
+from study import BOOTSTRAP, outcomes, paired_difference, run_processes
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import io
@@ -131,17 +129,13 @@ def main() -> int:
     if missing:
         raise SystemExit(f"error: no run folder {', '.join(missing)}")
 
-    def job(run: Path) -> None:
-        cmd = [sys.executable, __file__, str(run), "--one", "--seeds", str(args.seeds),
-               "--settings", *args.settings]  # fmt: skip
-        log = args.out / "logs" / f"{run.name}.log"
-        log.parent.mkdir(parents=True, exist_ok=True)
-        with log.open("w") as f:
-            if subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False).returncode:
-                print(f"error: {' '.join(cmd)} failed; see {log}", file=sys.stderr)
-
-    with ThreadPoolExecutor(args.jobs) as pool:
-        list(pool.map(job, args.runs))
+    tasks = [
+        ([sys.executable, __file__, str(run), "--one", "--seeds", str(args.seeds),
+          "--settings", *args.settings], args.out / "logs" / f"{run.name}.log")
+        for run in args.runs
+    ]  # fmt: skip
+    for log in run_processes(tasks, args.jobs):
+        print(f"error: a run's evaluations failed; see {log}", file=sys.stderr)
     text, numbers = table(args.runs)
     io.write_text_atomic(args.out / "RULES.md", text)
     io.write_json(args.out / "rules.json", numbers)
