@@ -1,7 +1,7 @@
 """What a policy does step by step on one character: its stroke clock, presses, height and
 distance to the stroke it is due to write.
 
-    python experiments/trace.py CHECKPOINT CHAR [--seeds 8] [--out runs/trace]
+    python experiments/stroke_trace.py CHECKPOINT CHAR [--seeds 8] [--out runs/trace]
 
 Rolls the checkpoint's policy out on CHAR for `--seeds` nominal and as many perturbed seeds
 (`calligrax.eval`'s episodes, its rules) and records, per control step, the planner's stroke
