@@ -49,10 +49,6 @@ class ModelConfig:
       glimpse_ahead: > 0: the glimpse shows only the stroke's next glimpse_ahead KanjiVG
         units from the pen's progress along it; 0: the whole guide; needs glimpse and
         stroke_guide (#glimpse-ahead).
-      glimpse_coarse: f > 0: the glimpse also sees a wide view, glimpse_size^2 samples one
-        apart of the glimpse's image mean-pooled over f x f glyph pixels, so a stroke ahead
-        beyond the fine view is seen relative to the pen; 0: off; needs glimpse, f divides
-        glyph_size (#glimpse-coarse).
     """
 
     image_size: int = 64
@@ -80,7 +76,6 @@ class ModelConfig:
     glimpse_dim: int = 64
     stroke_guide: bool = True
     glimpse_ahead: float = 12.0
-    glimpse_coarse: int = 0
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -113,13 +108,6 @@ class ModelConfig:
             raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
         if self.glimpse_ahead and not (self.glimpse and self.stroke_guide):
             raise ConfigError("ModelConfig.glimpse_ahead needs glimpse and stroke_guide")
-        if self.glimpse_coarse < 0 or (self.glimpse_coarse and self.glyph_size % self.glimpse_coarse):
-            raise ConfigError(
-                f"ModelConfig.glimpse_coarse={self.glimpse_coarse}: must be 0 (off) or a pooling "
-                f"factor >= 1 that divides glyph_size={self.glyph_size}"
-            )
-        if self.glimpse_coarse and not self.glimpse:
-            raise ConfigError("ModelConfig.glimpse_coarse widens the glimpse: set glimpse")
         if not self.glimpse_ahead >= 0:
             raise ConfigError(f"ModelConfig.glimpse_ahead={self.glimpse_ahead}: must be >= 0")
         for name in ("channels", "glyph_channels"):
@@ -135,11 +123,6 @@ class ModelConfig:
                     f"ModelConfig.{what}: size {size} is not divisible by 2^{len(stages)}; "
                     f"use a multiple of {2 ** len(stages)} or fewer stages"
                 )
-
-    @property
-    def glimpse_views(self) -> int:
-        """How many K x K views the glimpse samples: the fine one, and the coarse one if on."""
-        return 1 + bool(self.glimpse_coarse)
 
     @property
     def image_feature_dim(self) -> int:

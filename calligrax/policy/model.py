@@ -120,8 +120,7 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
         | (
             {
                 "glimpse_encoder": nn.init_mlp(
-                    k_glimpse,
-                    (cfg.glimpse_size**2 * cfg.glimpse_views, cfg.decoder_hidden, cfg.glimpse_dim),
+                    k_glimpse, (cfg.glimpse_size**2, cfg.decoder_hidden, cfg.glimpse_dim)
                 )
             }
             if cfg.glimpse
@@ -170,19 +169,16 @@ def embed_glyph(params: nn.Params, cfg: ModelConfig, glyph_BxGxG: jax.Array) -> 
     return nn.dense(p["out"], nn.global_avg_pool(x))
 
 
-def glimpse_samples(
-    cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array, stride: float | None = None
-) -> jax.Array:
+def glimpse_samples(cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array) -> jax.Array:
     """The glyph around the pen: glimpse_BxKxK bilinear samples (K = cfg.glimpse_size).
 
     Sample (i, j) is at glyph pixel (row, column) = (v G - 1/2, u G - 1/2) + ((i, j) -
-    (K - 1) / 2) * stride (default `cfg.glimpse_stride`); 0 (no ink) off the glyph. Row i
-    grows towards the character's bottom, column j towards its right, as in the glyph image.
+    (K - 1) / 2) * glimpse_stride; 0 (no ink) off the glyph. Row i grows towards the
+    character's bottom, column j towards its right, as in the glyph image.
     """
     g = glyph_BxGxG.shape[-1]
-    stride = cfg.glimpse_stride if stride is None else stride
     offsets_K = (jnp.arange(cfg.glimpse_size, dtype=jnp.float32) - (cfg.glimpse_size - 1) / 2) * (
-        stride
+        cfg.glimpse_stride
     )
 
     def one(glyph_GxG, uv_2):
@@ -196,15 +192,6 @@ def glimpse_samples(
     return jax.vmap(one)(glyph_BxGxG, uv_Bx2)
 
 
-def coarse_glimpse(cfg: ModelConfig, glyph_BxGxG: jax.Array, uv_Bx2: jax.Array) -> jax.Array:
-    """The wide view around the pen (`ModelConfig.glimpse_coarse` = f): the glyph mean-pooled
-    over f x f pixels, then `glimpse_samples` of it one pooled pixel apart (B x K x K)."""
-    f = cfg.glimpse_coarse
-    b, g = glyph_BxGxG.shape[0], glyph_BxGxG.shape[-1]
-    pooled = glyph_BxGxG.reshape(b, g // f, f, g // f, f).mean(axis=(2, 4))
-    return glimpse_samples(cfg, pooled, uv_Bx2, stride=1.0)
-
-
 def _condition(
     params: nn.Params,
     cfg: ModelConfig,
@@ -214,8 +201,7 @@ def _condition(
     glimpse_BxGxG: jax.Array | None = None,
 ) -> jax.Array:
     """The decoders' conditioning: the glyph embedding, and with `cfg.glimpse` the glimpse's
-    feature (of glimpse_BxGxG with `cfg.glimpse_ahead`; with `cfg.glimpse_coarse` of its wide
-    view too)."""
+    feature (of glimpse_BxGxG with `cfg.glimpse_ahead`)."""
     parts = [glyph_BxE]
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
@@ -224,11 +210,13 @@ def _condition(
             if glimpse_BxGxG is None:
                 raise ConfigError("this ModelConfig's glimpse needs its own image (glimpse_BxGxG)")
             glyph_BxGxG = glimpse_BxGxG
-        views = [glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)]
-        if cfg.glimpse_coarse:
-            views.append(coarse_glimpse(cfg, glyph_BxGxG, pen_uv_Bx2))
-        samples_BxN = jnp.concatenate([v.reshape(v.shape[0], -1) for v in views], axis=-1)
-        parts.append(nn.mlp(params["glimpse_encoder"], 2.0 * samples_BxN - 1.0))
+        patch_BxKxK = glimpse_samples(cfg, glyph_BxGxG, pen_uv_Bx2)
+        parts.append(
+            nn.mlp(
+                params["glimpse_encoder"],
+                2.0 * patch_BxKxK.reshape(patch_BxKxK.shape[0], -1) - 1.0,
+            )
+        )
     return jnp.concatenate(parts, axis=-1) if len(parts) > 1 else glyph_BxE
 
 

@@ -219,6 +219,7 @@ REMOVED_FIELDS = {
     "model.residual_pose": (True, "removed-absolute-pose"),  # True: the residual that remains
     "data.target": ("command", "removed-measured-target"),
     "dagger.beta": (0.0, "removed-dagger-beta"),
+    "model.glimpse_coarse": (0, "removed-glimpse-coarse"),
 }
 """Fields removed (measured no better, or never used): (off value, decision anchor). A saved
 config (an older checkpoint's or run's) that holds one at its off value loads without it."""

@@ -55,40 +55,10 @@ def test_glimpse_sees_the_stroke_under_the_pen_and_moves_with_it():
     np.testing.assert_allclose(down[:-2], on[2:], atol=1e-5)
 
 
-def test_the_coarse_glimpse_sees_a_stroke_beyond_the_fine_one_where_it_is():
-    g = 64
-    glyph = glyphs.load_glyph("一")
-    image = jnp.asarray(strokes.guide_images("一", g, False, 1))
-    cfg = dataclasses.replace(GLIMPSE, glyph_size=g, glimpse_size=16, glimpse_coarse=4)
-    mid_uv = jnp.asarray(glyph.strokes[0].points_Nx2[len(glyph.strokes[0].points_Nx2) // 2] / 109)
-    # The pen 20 glyph pixels above the stroke: the fine view (+-7.5 px) sees nothing of it.
-    above = (mid_uv - jnp.asarray([0.0, 20.0 / g]))[None]
-    assert float(model.glimpse_samples(cfg, image, above).max()) < 0.05
-    wide = model.coarse_glimpse(cfg, image, above)[0]
-    assert wide.shape == (16, 16)
-    # By hand: pooled pixel (r, c) = the mean of glyph pixels 4r..4r+3, 4c..4c+3; the
-    # sample one pooled pixel apart, centred on the pen, lands on pooled pixels exactly here.
-    pooled = np.asarray(image[0]).reshape(16, 4, 16, 4).mean(axis=(1, 3))
-    row0 = float(above[0, 1]) * 16 - 0.5 - 7.5
-    col0 = float(above[0, 0]) * 16 - 0.5 - 7.5
-    r, c = np.unravel_index(int(np.argmax(wide)), wide.shape)
-    want = jax.scipy.ndimage.map_coordinates(
-        jnp.asarray(pooled), [jnp.asarray([row0 + r]), jnp.asarray([col0 + c])], order=1
-    )
-    np.testing.assert_allclose(float(wide[r, c]), float(want[0]), atol=1e-5)
-    # The stroke is 20 glyph pixels = 5 pooled rows below the pen: below the view's centre.
-    assert float(wide.max()) > 0.3 and r > 8
-    with pytest.raises(ConfigError, match="divides glyph_size"):
-        dataclasses.replace(cfg, glimpse_coarse=3)
-    with pytest.raises(ConfigError, match="set glimpse"):
-        dataclasses.replace(TINY_MODEL, glimpse_coarse=2)
-
-
-@pytest.mark.parametrize("coarse", [0, 2])
-def test_policy_step_equals_policy_apply_with_the_glimpse(coarse):
-    cfg = dataclasses.replace(GLIMPSE, glimpse_coarse=coarse)
+def test_policy_step_equals_policy_apply_with_the_glimpse():
+    cfg = GLIMPSE
     params = model.init_policy(jax.random.key(0), cfg)
-    assert params["glimpse_encoder"]["dense_0"]["w"].shape[0] == 25 * (1 + bool(coarse))
+    assert params["glimpse_encoder"]["dense_0"]["w"].shape[0] == 25
     rng = np.random.default_rng(0)
     w, s = cfg.window, cfg.image_size
     obs = Observation(
