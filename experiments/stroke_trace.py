@@ -7,8 +7,8 @@ Rolls the checkpoint's policy out on CHAR for `--seeds` nominal and as many pert
 (`calligrax.eval`'s episodes, its rules) and records, per control step, the planner's stroke
 clock (which stroke is due), its press decision, the tip's height over the sheet and, while
 the pen is up, the tip's distance to the due stroke's start. Writes `<out>/trace_<codepoint>.npz`
-(the series, B x T), `<out>/trace_<codepoint>.png` (height and distance against the step,
-one line per episode, the expert's stroke starts marked) and `<out>/TRACE.md`: per episode,
+(the series, B x T), `<out>/trace_<codepoint>.png` (height, distance and the clock against
+the step, one line per episode) and `<out>/TRACE.md`: per episode,
 the strokes the clock reached, the pressed steps and, where the clock stops before the last
 stroke, the stall (where the tip stays, how high, how far from the due stroke's start).
 """
@@ -80,9 +80,6 @@ def trace(ckpt_path: str, char: str, seeds: int) -> dict:
         "to_start_mm_BxT": 1e3 * np.linalg.norm(tip_BxTx3[..., :2] - due_BxTx2, axis=-1),
         "tip_BxTx3": tip_BxTx3,
         "strokes": np.int32(len(glyph.strokes)),
-        "expert_starts_T": np.nonzero(np.diff(np.asarray(reference.stroke_T) >= 0, prepend=0) > 0)[
-            0
-        ],
     }
 
 
@@ -168,7 +165,6 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/trace"))
     args = parser.parse_args()
     try:
-        glyphs.load_glyph(args.char)
         if args.seeds < 1:
             raise CalligraxError(f"--seeds={args.seeds}: must be >= 1")
         series = trace(args.checkpoint, args.char, args.seeds)
