@@ -70,7 +70,7 @@ def worker(args) -> dict:
 
     if args.checkpoint:
         ckpt = checkpoint.load_checkpoint(args.checkpoint)
-        params, model_cfg, norm = ckpt.params, ckpt.config.model, ckpt.norm
+        params, model_cfg, norm = ckpt.policy_params, ckpt.config.model, ckpt.norm
     else:
         params, model_cfg, norm = model.init_policy(key, cfg.model), cfg.model, dataset.norm
     eng = world_engine.Engine(scene.load_model(), world_engine.RolloutConfig(record_images=False))

@@ -123,7 +123,7 @@ def main() -> None:
     if args.checkpoint:
         ckpt = checkpoint.load_checkpoint(args.checkpoint)
         agent = agents.policy_agent(
-            ckpt.params, ckpt.config.model, ckpt.norm, 20.0, ckpt.config.data.characters
+            ckpt.policy_params, ckpt.config.model, ckpt.norm, 20.0, ckpt.config.data.characters
         )
         source = str(ckpt.path)
     else:

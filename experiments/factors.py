@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         ckpt = checkpoint.load_checkpoint(args.checkpoint)
         chars = checkpoints.check_compatible(ckpt.config, engine.cfg.render, chars, ckpt.path)
         built["policy"] = agents.policy_agent(
-            ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars
+            ckpt.policy_params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars
         )
     chars = chars or DEFAULT_CHARACTERS
     if "expert" in names:

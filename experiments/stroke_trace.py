@@ -54,7 +54,12 @@ def trace(ckpt_path: str, char: str, seeds: int) -> dict:
     ckpt, _, rollout_cfg = checkpoints.load_policy(ckpt_path, char)
     eng = world_engine.Engine(scene.load_model(), rollout_cfg)
     agent = agents.policy_agent(
-        ckpt.params, ckpt.config.model, ckpt.norm, eng.cfg.control_hz, char, ckpt.config.rules
+        ckpt.policy_params,
+        ckpt.config.model,
+        ckpt.norm,
+        eng.cfg.control_hz,
+        char,
+        ckpt.config.rules,
     )
 
     def planner(state: Traced, obs):

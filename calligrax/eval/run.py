@@ -396,7 +396,7 @@ def evaluate_checkpoint(
         prepare_out_dir(out)  # refuse before the engine is built
     engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
     agent = policy_agent(
-        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars,
+        ckpt.policy_params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, chars,
         ckpt.config.rules if cfg.rules is None else cfg.rules,
     )  # fmt: skip
     source = {

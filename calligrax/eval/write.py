@@ -134,7 +134,7 @@ def write_checkpoint(
     ckpt, _, rollout_cfg = load_policy(path or latest_run(io.RUNS_DIR), char, engine)
     engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
     agent = policy_agent(
-        ckpt.params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, char, rules
+        ckpt.policy_params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, char, rules
     )
     trained = ckpt.config.data.characters
     written = write_character(engine, agent, char, cfg, video, trained, progress)

@@ -49,6 +49,9 @@ class ModelConfig:
       glimpse_ahead: > 0: the glimpse shows only the stroke's next glimpse_ahead KanjiVG
         units from the pen's progress along it; 0: the whole guide; needs glimpse and
         stroke_guide (#glimpse-ahead).
+      aim: the pose and pen decoders also see the offset from the tip to where the clock's
+        stroke goes on (its start before it is begun; `strokes.aim`); needs glimpse_ahead
+        (#aim).
     """
 
     image_size: int = 64
@@ -76,6 +79,7 @@ class ModelConfig:
     glimpse_dim: int = 64
     stroke_guide: bool = True
     glimpse_ahead: float = 12.0
+    aim: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "channels", tuple(int(c) for c in self.channels))
@@ -108,6 +112,8 @@ class ModelConfig:
             raise ConfigError("ModelConfig.glimpse feeds the pose decoder's skip: set pose_skip")
         if self.glimpse_ahead and not (self.glimpse and self.stroke_guide):
             raise ConfigError("ModelConfig.glimpse_ahead needs glimpse and stroke_guide")
+        if self.aim and not self.glimpse_ahead:
+            raise ConfigError("ModelConfig.aim follows the progress of glimpse_ahead: set it")
         if not self.glimpse_ahead >= 0:
             raise ConfigError(f"ModelConfig.glimpse_ahead={self.glimpse_ahead}: must be >= 0")
         for name in ("channels", "glyph_channels"):

@@ -22,6 +22,8 @@ class Batch:
         models.
       glimpse_BxGxG: the image the glimpse samples where it is not glyph_BxGxG: the guide
         cut to the stroke's next part (`ModelConfig.glimpse_ahead`); those models need it.
+      aim_Bx3: where the stroke goes on from the last pose's tip (`strokes.aim`);
+        `ModelConfig.aim` models need it.
       next_pose_Bx7: target, the pose at the next control step (same normalization).
       next_image_BxHxWx3: target, the next camera frame, float32 in [0, 1].
       next_pen_down_B: target, 1.0 where the pen is pressed at the next step, else 0.0.
@@ -33,6 +35,7 @@ class Batch:
     time_BxT: jax.Array
     pen_uv_Bx2: jax.Array | None = None
     glimpse_BxGxG: jax.Array | None = None
+    aim_Bx3: jax.Array | None = None
     next_pose_Bx7: jax.Array | None = None
     next_image_BxHxWx3: jax.Array | None = None
     next_pen_down_B: jax.Array | None = None
@@ -50,6 +53,7 @@ class Observation:
       time: scalar, seconds since the episode's start / 10.
       pen_uv_2: where the glimpse looks (`normalize.glimpse_uv`); `glimpse` models.
       glimpse_GxG: what the glimpse samples (`Batch.glimpse_BxGxG`); `glimpse_ahead` models.
+      aim_3: where the stroke goes on from the tip (`Batch.aim_Bx3`); `aim` models.
     """
 
     image_HxWx3: jax.Array
@@ -58,6 +62,7 @@ class Observation:
     time: jax.Array
     pen_uv_2: jax.Array | None = None
     glimpse_GxG: jax.Array | None = None
+    aim_3: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass

@@ -96,7 +96,10 @@ def init_policy(key: jax.Array, cfg: ModelConfig) -> nn.Params:
     # The pose head starts near "no motion, pen straight down": tiny last-layer weights, and the
     # quaternion bias at the identity (the pen-down orientation, see common conventions), so
     # the unit normalization never starts near the zero vector, where its gradient blows up.
-    pose_in = z + (7 + cfg.glyph_dim if cfg.pose_skip else 0) + cfg.glimpse * cfg.glimpse_dim
+    pose_in = (
+        z + (7 + cfg.glyph_dim if cfg.pose_skip else 0) + cfg.glimpse * cfg.glimpse_dim
+        + 3 * cfg.aim
+    )  # fmt: skip
     k_pose, k_pen = jax.random.split(k_pose)
     pose_decoder = nn.init_mlp(k_pose, (pose_in, cfg.decoder_hidden, cfg.decoder_hidden, 7), 0.01)
     last = f"dense_{len(pose_decoder) - 1}"
@@ -199,9 +202,10 @@ def _condition(
     glyph_BxGxG: jax.Array,
     pen_uv_Bx2: jax.Array | None,
     glimpse_BxGxG: jax.Array | None = None,
+    aim_Bx3: jax.Array | None = None,
 ) -> jax.Array:
-    """The decoders' conditioning: the glyph embedding, and with `cfg.glimpse` the glimpse's
-    feature (of glimpse_BxGxG with `cfg.glimpse_ahead`)."""
+    """The decoders' conditioning: the glyph embedding, with `cfg.glimpse` the glimpse's
+    feature (of glimpse_BxGxG with `cfg.glimpse_ahead`), with `cfg.aim` the aim."""
     parts = [glyph_BxE]
     if cfg.glimpse:
         if pen_uv_Bx2 is None:
@@ -217,6 +221,10 @@ def _condition(
                 2.0 * patch_BxKxK.reshape(patch_BxKxK.shape[0], -1) - 1.0,
             )
         )
+    if cfg.aim:
+        if aim_Bx3 is None:
+            raise ConfigError("a ModelConfig.aim model needs the aim (aim_Bx3, strokes.aim)")
+        parts.append(aim_Bx3)
     return jnp.concatenate(parts, axis=-1) if len(parts) > 1 else glyph_BxE
 
 
@@ -394,6 +402,7 @@ def policy_apply(
             batch.glyph_BxGxG,
             batch.pen_uv_Bx2,
             batch.glimpse_BxGxG,
+            batch.aim_Bx3,
         )
         next_pose = decode_pose(params, cfg, z_next, last_pose, cond_BxE)
         next_image = decode_image(params, cfg, z_next)
@@ -451,7 +460,8 @@ def policy_step(
     z_next = predict_latent(params, cfg, mu_WxZ[None], glyph_1xE)
     uv = None if obs.pen_uv_2 is None else obs.pen_uv_2[None]
     glimpse = None if obs.glimpse_GxG is None else obs.glimpse_GxG[None]
-    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, glimpse)
+    aim = None if obs.aim_3 is None else obs.aim_3[None]
+    cond_1xE = _condition(params, cfg, glyph_1xE, obs.glyph_GxG[None], uv, glimpse, aim)
     pose_7 = geometry.canonicalize_pose(
         decode_pose(params, cfg, z_next, obs.pose_7[None], cond_1xE)[0]
     )

@@ -163,6 +163,7 @@ def model_observation(
     guide_GxG: jax.Array,
     seconds: jax.Array,
     glimpse_GxG: jax.Array | None = None,
+    aim_3: jax.Array | None = None,
 ) -> Observation:
     """The policy's input from one engine observation, normalized as the training data were.
 
@@ -172,6 +173,7 @@ def model_observation(
       guide_GxG: the conditioning image (the whole glyph, or the guide of the clock's stroke).
       seconds: the time the time input counts, s.
       glimpse_GxG: what the glimpse samples (`ModelConfig.glimpse_ahead` models).
+      aim_3: where the stroke goes on from the tip (`ModelConfig.aim` models).
     """
     pose_n_7 = normalize.pose_in(norm, obs.pose_7)
     return Observation(
@@ -181,6 +183,7 @@ def model_observation(
         time=normalize.time_in(norm, seconds),
         pen_uv_2=normalize.glimpse_uv(norm, pose_n_7),
         glimpse_GxG=glimpse_GxG,
+        aim_3=aim_3,
     )
 
 
@@ -190,6 +193,7 @@ class StrokeView(NamedTuple):
     guide_GxG: jax.Array
     glimpse_GxG: jax.Array
     progress: jax.Array
+    aim_3: jax.Array | None = None
 
 
 def stroke_view(
@@ -212,7 +216,8 @@ def stroke_view(
 
     Returns:
       the guide; the glimpse's image (the guide, or its next part with
-      `ModelConfig.glimpse_ahead`); the progress along the stroke after this step (`strokes.advance_progress`).
+      `ModelConfig.glimpse_ahead`); the progress along the stroke after this step
+      (`strokes.advance_progress`); with `ModelConfig.aim`, the aim from it (`strokes.aim`).
     """
     guide = state.guides_SxGxG[slot]
     uv_2 = normalize.glyph_uv(norm, normalize.pose_in(norm, obs.pose_7))
@@ -230,7 +235,10 @@ def stroke_view(
         glimpse = strokes.ahead_window(
             guide, state.along_SxGxG[slot], progress, model_cfg.glimpse_ahead
         )
-    return StrokeView(guide, glimpse, progress)
+    aim_3 = None
+    if model_cfg.aim:
+        aim_3 = strokes.aim(state.paths_SxMx2[slot], state.lengths_S[slot], progress, uv_2)
+    return StrokeView(guide, glimpse, progress, aim_3)
 
 
 def make_planner(
@@ -289,6 +297,7 @@ def make_planner(
             view.guide_GxG,
             seconds,
             view.glimpse_GxG,
+            view.aim_3,
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pred_7 = normalize.pose_out(norm, pose_n_7)

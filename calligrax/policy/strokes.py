@@ -25,7 +25,8 @@ stroke: nothing left to write) and beyond are all zeros, so the policy learns to
 
 The ahead window (`ahead_window`) of a `ModelConfig.glimpse_ahead` model shows the next part
 of the stroke from the pen's progress along it (`advance_progress`); at the stroke's start that
-is its head.
+is its head. An `ModelConfig.aim` model is also told where the stroke goes on from the tip
+(`aim`): the offset to the point at the progress, which before the stroke is begun is its start.
 """
 
 from __future__ import annotations
@@ -286,6 +287,31 @@ def track_progress(tip_uv_Tx2, pressed_T, clock_T: StrokeClock, paths_SxMx2, len
         jnp.asarray(lengths_S),
     )
     return np.asarray(progress_T)[: len(tip_uv_Tx2)]
+
+
+AIM_SCALE = 4.0
+"""`aim`'s offset is in quarters of the glyph's side (about 25 mm each)."""
+
+
+def aim(path_Mx2, length, progress, tip_uv_2):
+    """Where the clock's stroke goes on from the tip (`ModelConfig.aim`): (3,) float32,
+    `AIM_SCALE` x (the stroke's point at the progress, its start before it is begun, minus
+    the tip) in glyph (u, v), then 1; zeros for the blank slots after the last stroke.
+
+    Args:
+      path_Mx2, length: the clock's stroke (`stroke_paths`).
+      progress: the progress along it, KanjiVG units (`advance_progress`).
+      tip_uv_2: where the tip is over the glyph (`normalize.glyph_uv`).
+    """
+    m = path_Mx2.shape[0]
+    at = jnp.clip(progress / jnp.maximum(length, 1e-6), 0.0, 1.0) * (m - 1)
+    lo = jnp.floor(at).astype(jnp.int32)
+    hi = jnp.minimum(lo + 1, m - 1)
+    frac = at - lo
+    point_2 = (1.0 - frac) * path_Mx2[lo] + frac * path_Mx2[hi]
+    has = length > 0
+    offset_2 = jnp.where(has, AIM_SCALE * (point_2 - tip_uv_2), 0.0)
+    return jnp.concatenate([offset_2, has[None].astype(offset_2.dtype)]).astype(jnp.float32)
 
 
 def ahead_window(guide_GxG, along_GxG, progress, ahead: float):

@@ -82,6 +82,12 @@ class Checkpoint:
     version: str
     log_window: dict = dataclasses.field(default_factory=lambda: {"sums": {}, "count": 0})
 
+    @property
+    def policy_params(self) -> Any:
+        """The parameters the policy acts with (`optim.policy_params`: the moving average
+        where the run keeps one)."""
+        return optim.policy_params(self.params, self.opt_state)
+
 
 def checkpoint_dir(run_dir: str | os.PathLike, step: int) -> Path:
     """`run_dir/ckpt_<step:08d>`."""

@@ -95,6 +95,9 @@ class OptimConfig:
       weight_decay: decoupled weight decay of the weight matrices and kernels (not of biases
         and norm parameters).
       b1, b2: Adam's moment decay rates.
+      average_decay: the decay of the parameters' exponential moving average, the policy
+        that rollouts, evaluation and validation use (`optim.param_average`); 0: none, the
+        last update's parameters.
     """
 
     lr: float = 1e-3
@@ -104,6 +107,7 @@ class OptimConfig:
     weight_decay: float = 1e-4
     b1: float = 0.9
     b2: float = 0.999
+    average_decay: float = 0.0
 
     def __post_init__(self):
         if not self.lr > 0:
@@ -118,7 +122,7 @@ class OptimConfig:
             raise ConfigError(f"optim.grad_clip={self.grad_clip}: must be > 0")
         if not self.weight_decay >= 0:
             raise ConfigError(f"optim.weight_decay={self.weight_decay}: must be >= 0")
-        for name in ("b1", "b2"):
+        for name in ("b1", "b2", "average_decay"):
             if not 0 <= getattr(self, name) < 1:
                 raise ConfigError(f"optim.{name}={getattr(self, name)}: must be in [0, 1)")
 

@@ -200,7 +200,7 @@ def rollout_round(
     chars = cfg.data.characters
     box = glyphs.WritingBox()
     policy = policy_planner.make_planner(
-        ckpt.params, model_cfg, ckpt.norm, engine.cfg.control_hz, rules=cfg.rules
+        ckpt.policy_params, model_cfg, ckpt.norm, engine.cfg.control_hz, rules=cfg.rules
     )
     planner = labeled_planner(policy)
     slots = strokes.guide_slots(chars, model_cfg.stroke_guide)

@@ -50,6 +50,8 @@ class DeviceData:
         (`strokes.along_images`; zeros for models without `ModelConfig.glimpse_ahead`).
       progress_N: the progress along the frame's stroke, KanjiVG units
         (`strokes.track_progress` over the demonstration's measured tips; zeros likewise).
+      paths_CxSxMx2, lengths_CxS: the strokes' paths and lengths per character
+        (`strokes.stroke_paths`) for the aim of `ModelConfig.aim` models; None for others.
       norm: the normalization (for `normalize.glyph_uv`, the tip over the glyph).
     """
 
@@ -65,6 +67,8 @@ class DeviceData:
     along_CxSxGxG: jax.Array
     progress_N: jax.Array
     norm: normalize.Normalization
+    paths_CxSxMx2: jax.Array | None = None
+    lengths_CxS: jax.Array | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -294,9 +298,13 @@ def build_dataset(
     along_CxSxGxG = np.zeros_like(guides_CxSxGxG)
     progress = [np.zeros(r.steps, np.float32) for r in refs]
     pose_Nx7 = normalize.pose_in(norm, jnp.asarray(np.concatenate(poses)))
+    paths_CxSxMx2 = lengths_CxS = None
     if cfg.model.glimpse_ahead > 0:
         along_CxSxGxG = np.stack([strokes.along_images(c, size, slots) for c in chars])
         paths = {c: strokes.stroke_paths(c, slots) for c in chars}
+        if cfg.model.aim:
+            paths_CxSxMx2 = jnp.asarray(np.stack([paths[c][0] for c in chars]))
+            lengths_CxS = jnp.asarray(np.stack([paths[c][1] for c in chars]))
         # The progress as the planner will track it, from the same measured tips; all frames
         # at once (per demonstration, every new length would compile the ops anew).
         tip_uv_Nx2 = np.asarray(normalize.glyph_uv(norm, pose_Nx7))
@@ -316,6 +324,8 @@ def build_dataset(
         along_CxSxGxG=jnp.asarray(along_CxSxGxG),
         progress_N=jnp.asarray(np.concatenate(progress)),
         norm=norm,
+        paths_CxSxMx2=paths_CxSxMx2,
+        lengths_CxS=lengths_CxS,
     )
     return Dataset(
         device=device,
@@ -371,7 +381,8 @@ def with_pen_inputs(data: DeviceData, batch: Batch, t_B: jax.Array, ahead: float
     (recomputed after augmentation: a drifted pose sees the glyph shifted, as a closed loop
     that has drifted does), and what the glimpse samples: the
     stroke's next part from the demonstration's progress along it with `ahead` > 0
-    (`ModelConfig.glimpse_ahead`, `strokes.ahead_window`), else the guide itself."""
+    (`ModelConfig.glimpse_ahead`, `strokes.ahead_window`), else the guide itself; and the
+    aim (`strokes.aim`) where the data hold the strokes' paths (`ModelConfig.aim`)."""
     last_pose_Bx7 = batch.pose_BxTx7[:, -1]
     char_B, slot_B = data.char_N[t_B], data.guide_N[t_B]
     guide_BxGxG = data.guides_CxSxGxG[char_B, slot_B]
@@ -380,8 +391,15 @@ def with_pen_inputs(data: DeviceData, batch: Batch, t_B: jax.Array, ahead: float
         glimpse_BxGxG = jax.vmap(strokes.ahead_window, in_axes=(0, 0, 0, None))(
             guide_BxGxG, data.along_CxSxGxG[char_B, slot_B], data.progress_N[t_B], ahead
         )
+    aim_Bx3 = None
+    if data.paths_CxSxMx2 is not None:
+        aim_Bx3 = jax.vmap(strokes.aim)(
+            data.paths_CxSxMx2[char_B, slot_B], data.lengths_CxS[char_B, slot_B],
+            data.progress_N[t_B], normalize.glyph_uv(data.norm, last_pose_Bx7),
+        )  # fmt: skip
     return dataclasses.replace(
         batch,
         pen_uv_Bx2=normalize.glimpse_uv(data.norm, last_pose_Bx7),
         glimpse_BxGxG=glimpse_BxGxG,
+        aim_Bx3=aim_Bx3,
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -90,15 +90,57 @@ def _decay_prefix(weight_decay: float, decayed: int) -> optax.GradientTransforma
     return optax.GradientTransformation(init, update)
 
 
+class ParamAverage(NamedTuple):
+    """`param_average`'s state: the running average of the updated parameters.
+
+    Attributes:
+      mean_P: the average, flat (P,).
+      count: int32 scalar, updates averaged.
+    """
+
+    mean_P: jax.Array
+    count: jax.Array
+
+
+def param_average(decay: float) -> optax.GradientTransformation:
+    """An exponential moving average of the parameters after each update, kept in the state
+    (the updates pass unchanged); the decay warms up as min(decay, (1 + n) / (10 + n)) so the
+    average forgets the initialization (docs/decisions.md#param-average). optax averages
+    updates (`optax.ema`), not parameters, hence our own."""
+
+    def init(params):
+        return ParamAverage(jnp.asarray(params), jnp.zeros((), jnp.int32))
+
+    def update(updates, state, params):
+        n = state.count.astype(jnp.float32)
+        d = jnp.minimum(decay, (1.0 + n) / (10.0 + n))
+        mean_P = d * state.mean_P + (1.0 - d) * (params + updates)
+        return updates, ParamAverage(mean_P, state.count + 1)
+
+    return optax.GradientTransformation(init, update)
+
+
 def make_optimizer(
     optim: OptimConfig, total_steps: int, layout: ParamLayout
 ) -> optax.GradientTransformation:
     """AdamW on the flat parameter vector of `layout`: global-norm clipping, Adam, weight decay
     of the weights and kernels (not biases and norm parameters), the learning-rate schedule
-    (the same chain as `optax.adamw` with a mask)."""
-    return optax.chain(
+    (the same chain as `optax.adamw` with a mask); with `optim.average_decay`, last, the
+    parameters' moving average (`param_average`)."""
+    chain = [
         optax.clip_by_global_norm(optim.grad_clip),
         optax.scale_by_adam(b1=optim.b1, b2=optim.b2),
         _decay_prefix(optim.weight_decay, layout.decayed),
         optax.scale_by_learning_rate(lr_schedule(optim, total_steps)),
-    )
+    ]
+    if optim.average_decay:
+        chain.append(param_average(optim.average_decay))
+    return optax.chain(*chain)
+
+
+def policy_params(params: Any, opt_state: Any) -> Any:
+    """The parameters the policy acts with: the moving average where the optimizer keeps one
+    (`param_average`), else `params` itself."""
+    if isinstance(opt_state, tuple) and opt_state and isinstance(opt_state[-1], ParamAverage):
+        return ParamLayout.of(params).unflatten(opt_state[-1].mean_P)
+    return params

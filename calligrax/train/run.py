@@ -41,7 +41,7 @@ from tqdm.auto import tqdm
 import calligrax
 from calligrax import devices, io
 from calligrax.errors import ConfigError
-from calligrax.train import checkpoint, dagger
+from calligrax.train import checkpoint, dagger, optim
 from calligrax.train.config import TrainConfig, config_to_dict
 from calligrax.train.dataset import Dataset, load_dataset
 from calligrax.train.offline import Evaluator, offline_report, report_markdown
@@ -335,7 +335,7 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             handle(*pending)  # the NaN guard sees this step before anything is saved
             pending = None
             if due_eval:
-                validate(step, state.params)
+                validate(step, optim.policy_params(state.params, state.opt_state))
             if due_ckpt and main:
                 params, opt_state = devices.to_host((state.params, state.opt_state))
                 checkpoint.save_checkpoint(
@@ -371,7 +371,9 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             "device": str(jax.devices()[0].device_kind),
             **parallel,
             "calligrax_version": calligrax.__version__,
-            "offline": offline_report(evaluator, state.params, dataset),
+            "offline": offline_report(
+                evaluator, optim.policy_params(state.params, state.opt_state), dataset
+            ),
         }
         if main:
             io.write_json(run_dir / REPORT, report, allow_nan=True)

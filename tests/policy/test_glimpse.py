@@ -88,6 +88,43 @@ def test_policy_step_equals_policy_apply_with_the_glimpse():
         model.policy_apply(params, cfg, dataclasses.replace(batch, pen_uv_Bx2=None), None, False)
 
 
+def test_policy_step_equals_policy_apply_with_the_aim():
+    cfg = dataclasses.replace(GLIMPSE, stroke_guide=True, glimpse_ahead=12.0, aim=True)
+    params = model.init_policy(jax.random.key(0), cfg)
+    rng = np.random.default_rng(1)
+    w, s = cfg.window, cfg.image_size
+    glyph = jnp.broadcast_to(jnp.asarray(rng.uniform(size=(8, 8)), jnp.float32), (w, 8, 8))
+    pose = _world_pose_n(NORM, np.array([0.42, 0.0]) + 0.03 * rng.normal(size=(w, 2)))
+    obs = Observation(
+        image_HxWx3=jnp.asarray(rng.uniform(size=(w, s, s, 3)), jnp.float32), pose_7=pose,
+        glyph_GxG=glyph, time=jnp.arange(w, dtype=jnp.float32) / 10,
+        pen_uv_2=normalize.glyph_uv(NORM, pose), glimpse_GxG=glyph,
+        aim_3=jnp.asarray(rng.normal(size=(w, 3)), jnp.float32),
+    )  # fmt: skip
+
+    def step(state, o):
+        pose, _, state = model.policy_step(params, cfg, state, o)
+        return state, pose
+
+    poses = jax.lax.scan(step, model.init_window_state(cfg), obs)[1]
+    batch = Batch(
+        image_BxTxHxWx3=obs.image_HxWx3[None], pose_BxTx7=obs.pose_7[None],
+        glyph_BxGxG=glyph[:1], time_BxT=obs.time[None], pen_uv_Bx2=obs.pen_uv_2[-1:],
+        glimpse_BxGxG=glyph[:1], aim_Bx3=obs.aim_3[-1:],
+    )  # fmt: skip
+    out = model.policy_apply(params, cfg, batch, None, False)
+    np.testing.assert_allclose(
+        poses[-1], geometry.canonicalize_pose(out["next_pose_Bx7"][0]), atol=2e-5
+    )
+    other = dataclasses.replace(batch, aim_Bx3=batch.aim_Bx3 + 1.0)
+    assert not np.allclose(model.policy_apply(params, cfg, other, None, False)["pen_logit_B"],
+                           out["pen_logit_B"])  # fmt: skip
+    with pytest.raises(ConfigError, match="aim"):
+        model.policy_apply(params, cfg, dataclasses.replace(batch, aim_Bx3=None), None, False)
+    with pytest.raises(ConfigError, match="glimpse_ahead"):
+        dataclasses.replace(cfg, glimpse_ahead=0.0)
+
+
 def test_glimpse_needs_the_pose_skip_and_a_positive_stride():
     with pytest.raises(ConfigError, match="pose_skip"):
         dataclasses.replace(GLIMPSE, pose_skip=False)

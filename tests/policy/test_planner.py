@@ -315,8 +315,8 @@ def test_random_policy_plugs_into_the_engine(params):
     assert np.all(target <= np.maximum(HI_3, tip) + 1e-6)
 
 
-@pytest.mark.parametrize("ahead", [0.0, 12.0])
-def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahead):
+@pytest.mark.parametrize("ahead, aim", [(0.0, False), (12.0, False), (12.0, True)])
+def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahead, aim):
     cfg = dataclasses.replace(
         CFG,
         stroke_guide=True,
@@ -325,6 +325,7 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
         glimpse_stride=0.25,  # samples 0.8 to 2.3 mm from the pen
         glimpse_dim=8,
         glimpse_ahead=ahead,
+        aim=aim,
     )
     params = random_params(cfg)
     # The pose head keeps its random weights (its xy depends on the guide) but sinks in z, so
@@ -398,6 +399,13 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
                 along[:, slot] <= progress_B[:, None, None] + ahead
             )
             glimpse_B = guides[:, slot] * keep
+        aim_B = None
+        if aim:  # 4 x (the path's point at the progress - the tip), then 1
+            point_Bx2 = np.stack(
+                [0.5 - 0.1 * np.arange(B), 0.72 - 0.32 * progress_B / lengths[:, 0]], 1
+            )
+            aim_B = np.concatenate([4.0 * (point_Bx2 - uv_by_step[-1]), np.ones((B, 1))], 1)
+            aim_B = jnp.asarray(aim_B, jnp.float32)
         hand = Observation(
             image_HxWx3=jnp.asarray(np.asarray(obs.image_HxWx3, np.float32) / 255.0),
             pose_7=pose_n,
@@ -405,6 +413,7 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
             pen_uv_2=normalize.glimpse_uv(NORM_PRESS, pose_n),
             glimpse_GxG=jnp.asarray(glimpse_B, jnp.float32),
             time=jnp.full((B,), (step - start) / HZ / 10.0, jnp.float32),
+            aim_3=aim_B,
         )
         want, ref_window = reference(ref_window, hand)
         got_xy = np.asarray(target)[:, :2]

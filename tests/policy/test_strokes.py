@@ -185,3 +185,17 @@ def test_the_ahead_window_keeps_the_next_part_of_the_stroke():
     ys, xs = np.nonzero(start > 0)
     u0, v0 = glyph.strokes[2].points_Nx2[0] / px
     assert np.hypot(xs + 0.5 - u0, ys + 0.5 - v0).max() * px <= 12.0 + 3 * px
+
+
+def test_the_aim_points_from_the_tip_to_the_stroke_at_the_progress():
+    paths, lengths = strokes.stroke_paths("人", 3)
+    tip = jnp.asarray([0.5, 0.5])
+
+    def aim(slot, progress):
+        return np.asarray(strokes.aim(paths[slot], lengths[slot], progress, tip))
+
+    np.testing.assert_allclose(aim(1, 0.0), [*(4 * (paths[1, 0] - 0.5)), 1.0], atol=1e-6)
+    np.testing.assert_allclose(aim(1, 1e3), [*(4 * (paths[1, -1] - 0.5)), 1.0], atol=1e-6)
+    half = 0.5 * (paths[0, 127] + paths[0, 128])  # midway by arc length: between the middle two
+    np.testing.assert_allclose(aim(0, lengths[0] / 2), [*(4 * (half - 0.5)), 1.0], atol=1e-5)
+    np.testing.assert_array_equal(aim(2, 0.0), [0.0, 0.0, 0.0])  # after the last stroke

@@ -66,6 +66,22 @@ def test_windows_repeat_the_first_frame_before_the_start():
     np.testing.assert_array_equal(batch.next_pen_down_B, [1, 0, 1])
     np.testing.assert_allclose(batch.next_image_BxHxWx3[:, 0, 0, 0], np.array([1, 3, 6]) / 255)
     np.testing.assert_array_equal(batch.glyph_BxGxG[:, 0, 0], [0, 0, 1])
+    assert batch.aim_Bx3 is None  # no paths: no aim
+    # With the strokes' paths (ModelConfig.aim): character 1's stroke runs down u = 0.3 over
+    # v in [0, 1], 100 units long; frame 5's progress 25 is at v = 0.25.
+    path_M = np.stack([np.full(256, 0.3), np.linspace(0.0, 1.0, 256)], 1)
+    aimed = dataclasses.replace(
+        data,
+        paths_CxSxMx2=jnp.asarray(np.stack([np.zeros_like(path_M), path_M])[:, None], jnp.float32),
+        lengths_CxS=jnp.asarray([[0.0], [100.0]], jnp.float32),
+    )
+    got = jax.jit(train_dataset.gather_batch, static_argnums=(2, 3))(
+        aimed, jnp.array([2, 5]), 3, 12.0
+    ).aim_Bx3
+    tip_Bx2 = np.asarray(normalize.glyph_uv(data.norm, batch.pose_BxTx7[1:, -1]))
+    np.testing.assert_array_equal(got[0], [0, 0, 0])  # character 0 has no stroke there
+    np.testing.assert_allclose(got[1, :2], 4 * (np.array([0.3, 0.25]) - tip_Bx2[1]), atol=1e-5)
+    assert got[1, 2] == 1.0
 
 
 def test_targets_are_the_expert_command(dataset):
