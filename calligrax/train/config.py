@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 from collections.abc import Sequence
@@ -96,8 +97,8 @@ class OptimConfig:
         and norm parameters).
       b1, b2: Adam's moment decay rates.
       average_decay: the decay of the parameters' exponential moving average, the policy
-        that rollouts, evaluation and validation use (`optim.param_average`); 0: none, the
-        last update's parameters.
+        that rollouts, evaluation and validation use (`optim.param_average`,
+        docs/decisions.md#param-average); 0: none, the last update's parameters.
     """
 
     lr: float = 1e-3
@@ -107,7 +108,7 @@ class OptimConfig:
     weight_decay: float = 1e-4
     b1: float = 0.9
     b2: float = 0.999
-    average_decay: float = 0.0
+    average_decay: float = 0.999
 
     def __post_init__(self):
         if not self.lr > 0:
@@ -229,6 +230,29 @@ REMOVED_FIELDS = {
 config (an older checkpoint's or run's) that holds one at its off value loads without it."""
 
 
+ADDED_FIELDS = {
+    "optim.average_decay": (0.0, "param-average"),
+}
+"""Fields added with a default that changes the run: (what a config saved without the field
+meant, decision anchor). A saved config (a checkpoint's, a run's config.json) that lacks one
+loads with that value, not the new default."""
+
+
+def _as_saved(d: Any) -> Any:
+    """A saved config dict with each added field it lacks set to what it meant (`ADDED_FIELDS`)."""
+    if not isinstance(d, dict):
+        return d
+    out = copy.deepcopy(d)
+    for path, (meant, _) in ADDED_FIELDS.items():
+        *sections, leaf = path.split(".")
+        node = out
+        for section in sections:
+            node = node.get(section) if isinstance(node, dict) else None
+        if isinstance(node, dict) and leaf not in node:
+            node[leaf] = meant
+    return out
+
+
 config_to_dict = config.to_dict
 parse_override = config.parse_override
 
@@ -239,7 +263,7 @@ def config_from_dict(d: Any) -> TrainConfig:
     Raises:
       ConfigError: an unknown field (listing the valid ones) or a value of the wrong type.
     """
-    return config.from_dict(d, TrainConfig, removed=REMOVED_FIELDS)
+    return config.from_dict(_as_saved(d), TrainConfig, removed=REMOVED_FIELDS)
 
 
 def _merge(base: dict, overrides: dict) -> dict:
@@ -284,7 +308,9 @@ def named_config(name: str, _chain: tuple[str, ...] = ()) -> dict:
     if not isinstance(d, dict):
         raise ConfigError(f"config {path}: expected a JSON object of overrides")
     d.pop("description", None)
-    d.pop("parallel", None)  # a run's config.json: the devices it ran on, not a setting
+    if "parallel" in d:  # a run's config.json (the devices it ran on, not a setting): saved
+        d = _as_saved(d)
+        d.pop("parallel")
     bases = d.pop("base", [])
     bases = [bases] if isinstance(bases, str) else bases
     if not isinstance(bases, list) or not all(isinstance(b, str) for b in bases):

@@ -240,3 +240,20 @@ def test_named_configs_build_on_others_by_name_and_removed_ones_say_what_replace
         resolve_config([str(bad)])
     with pytest.raises(ConfigError, match="'dagger' was removed: DAgger is the default recipe"):
         resolve_config(["dagger"])
+
+
+def test_a_config_saved_before_an_added_field_loads_with_what_it_meant(tmp_path):
+    from calligrax.train.config import ADDED_FIELDS
+
+    saved = config_to_dict(TrainConfig())
+    for path, (meant, _) in ADDED_FIELDS.items():
+        section, name = path.split(".")
+        assert saved[section][name] != meant  # the default moved on
+        old = {**saved, section: {k: v for k, v in saved[section].items() if k != name}}
+        assert getattr(getattr(config_from_dict(old), section), name) == meant
+        assert getattr(getattr(config_from_dict(saved), section), name) == saved[section][name]
+        run_config = tmp_path / "config.json"  # `--config runs/<run>/config.json`
+        run_config.write_text(json.dumps({**old, "parallel": {}}))
+        assert getattr(getattr(resolve_config([str(run_config)]), section), name) == meant
+        # A named config's overrides are not a saved config: the new default stays.
+        assert getattr(getattr(resolve_config(["plain"]), section), name) == saved[section][name]

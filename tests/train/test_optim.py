@@ -43,7 +43,7 @@ def test_policy_params_is_the_average_where_kept(demos_dir, dataset, tmp_path):
     w, w_last = ckpt.policy_params["latent_head"]["w"], ckpt.params["latent_head"]["w"]
     assert not np.allclose(w, w_last)  # the average lags the last update
     plain = checkpoint.load_checkpoint(
-        train_run.run(tiny_config(demos_dir), tmp_path / "plain", progress=False,
-                      dataset=dataset).run_dir
+        train_run.run(tiny_config(demos_dir, a="optim.average_decay=0"), tmp_path / "plain",
+                      progress=False, dataset=dataset).run_dir
     )  # fmt: skip
     assert plain.policy_params is plain.params

@@ -71,7 +71,7 @@ def test_a_four_device_checkpoint_loads_on_one(runs, demos_dir, dataset):
     cfg = tiny_config(demos_dir)
     t_V = dataset.val_idx_V
     t_V = t_V[np.linspace(0, len(t_V) - 1, cfg.data.val_windows).round().astype(int)]
-    here = Evaluator(cfg, dataset).summary(ckpt.params, t_V)
+    here = Evaluator(cfg, dataset).summary(ckpt.policy_params, t_V)
     keys = [k for k, v in val.items() if isinstance(v, float)]
     assert len(keys) > 3
     np.testing.assert_allclose([here[k] for k in keys], [val[k] for k in keys], rtol=1e-4)
