@@ -303,12 +303,9 @@ def aim(path_Mx2, length, progress, tip_uv_2):
       progress: the progress along it, KanjiVG units (`advance_progress`).
       tip_uv_2: where the tip is over the glyph (`normalize.glyph_uv`).
     """
-    m = path_Mx2.shape[0]
-    at = jnp.clip(progress / jnp.maximum(length, 1e-6), 0.0, 1.0) * (m - 1)
-    lo = jnp.floor(at).astype(jnp.int32)
-    hi = jnp.minimum(lo + 1, m - 1)
-    frac = at - lo
-    point_2 = (1.0 - frac) * path_Mx2[lo] + frac * path_Mx2[hi]
+    # The path's points by arc length, as `advance_progress` has them (jnp.interp clamps).
+    arc_M = jnp.linspace(0.0, 1.0, path_Mx2.shape[0]) * jnp.maximum(length, 1e-6)
+    point_2 = jnp.stack([jnp.interp(progress, arc_M, path_Mx2[:, k]) for k in (0, 1)])
     has = length > 0
     offset_2 = jnp.where(has, AIM_SCALE * (point_2 - tip_uv_2), 0.0)
     return jnp.concatenate([offset_2, has[None].astype(offset_2.dtype)]).astype(jnp.float32)

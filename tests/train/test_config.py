@@ -13,6 +13,7 @@ from calligrax.errors import ConfigError
 from calligrax.policy.config import ModelConfig
 from calligrax.policy.rules import PlannerRules
 from calligrax.train.config import (
+    ADDED_FIELDS,
     TrainConfig,
     apply_overrides,
     available_configs,
@@ -243,8 +244,6 @@ def test_named_configs_build_on_others_by_name_and_removed_ones_say_what_replace
 
 
 def test_a_config_saved_before_an_added_field_loads_with_what_it_meant(tmp_path):
-    from calligrax.train.config import ADDED_FIELDS
-
     saved = config_to_dict(TrainConfig())
     for path, (meant, _) in ADDED_FIELDS.items():
         section, name = path.split(".")
