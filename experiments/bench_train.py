@@ -73,7 +73,7 @@ def default_peak_tflops(device_kind: str) -> tuple[float | None, str]:
 
 def synthetic_batch(key: jax.Array, cfg: ModelConfig, batch_size: int) -> Batch:
     """A random training batch as the loader would ship it: uint8 images, float poses."""
-    k_img, k_next, k_trans, k_quat, k_glyph, k_tn, k_qn = jax.random.split(key, 7)
+    k_img, k_next, k_trans, k_quat, k_glyph, k_tn, k_qn, k_uv, k_aim = jax.random.split(key, 9)
     b, t, s = batch_size, cfg.window, cfg.image_size
 
     def poses(k_t, k_q, shape):
@@ -86,6 +86,13 @@ def synthetic_batch(key: jax.Array, cfg: ModelConfig, batch_size: int) -> Batch:
         pose_BxTx7=poses(k_trans, k_quat, (b, t)),
         glyph_BxGxG=jax.random.uniform(k_glyph, (b, cfg.glyph_size, cfg.glyph_size)),
         time_BxT=jnp.broadcast_to(jnp.arange(t, dtype=jnp.float32) / 200.0, (b, t)),
+        pen_uv_Bx2=jax.random.uniform(k_uv, (b, 2)) if cfg.glimpse else None,
+        glimpse_BxGxG=(
+            jax.random.uniform(k_glyph, (b, cfg.glyph_size, cfg.glyph_size))
+            if cfg.glimpse_ahead
+            else None
+        ),
+        aim_Bx3=jax.random.normal(k_aim, (b, 3)) if cfg.aim else None,
         next_pose_Bx7=poses(k_tn, k_qn, (b,)),
         next_image_BxHxWx3=jax.random.randint(k_next, (b, s, s, 3), 0, 256).astype(jnp.uint8),
         next_pen_down_B=(jax.random.uniform(k_glyph, (b,)) < 0.3).astype(jnp.float32),
