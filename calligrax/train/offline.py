@@ -152,14 +152,25 @@ def offline_report(evaluator: Evaluator, params: Any, dataset: Dataset) -> dict[
     return report
 
 
+def _speed(report: dict) -> str:
+    """The speed of the updates this process made, and which they were."""
+    speed = (
+        f"{report['steps_per_s']:.2f} steps/s ({report['samples_per_s']:.0f} samples/s), "
+        f"{report['wall_s'] / 60:.1f} min"
+    )
+    first = report.get("first_step", 0)
+    if not first:
+        return f": {speed} in all"
+    return f"; its last segment (steps {first} to {report['step']}: a DAgger round or a resume): {speed}"
+
+
 def report_markdown(report: dict, cfg: TrainConfig) -> str:
     """REPORT.md: the offline errors per character as tables."""
     lines = [
         f"# Training report: {Path(report['run_dir']).name}",
         "",
         f"Config `{cfg.name}`, {report['step']} steps of batch {cfg.batch_size} on "
-        f"{report['device']}: {report['steps_per_s']:.2f} steps/s "
-        f"({report['samples_per_s']:.0f} samples/s), {report['wall_s'] / 60:.1f} min in all.",
+        f"{report['device']}{_speed(report)}.",
         "",
         "Offline (teacher-forced) errors of the next-pose prediction: the recorded window in, "
         "z = mu, no augmentation. Translation RMSE over windows of the 3D tip error; rotation: "

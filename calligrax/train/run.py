@@ -361,6 +361,7 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
             "run_dir": str(run_dir),
             "config": cfg.name,
             "step": end,
+            "first_step": start,
             "steps_per_s": steps_per_s,
             "samples_per_s": steps_per_s * cfg.batch_size,
             "wall_s": time.perf_counter() - t_start,

@@ -53,3 +53,13 @@ def test_evaluator_agrees_with_the_loss_definitions(demos_dir, dataset, straight
     # Translation error in mm, by hand: de-normalize with the std and compare.
     d = (out["next_pose_Bx7"][:, :3] - batch.next_pose_Bx7[:, :3]) * dataset.norm.pose_std_3
     np.testing.assert_allclose(e["trans_err_mm"], 1e3 * np.linalg.norm(d, axis=1), rtol=1e-4)
+
+
+def test_report_says_which_updates_its_speed_covers(tmp_path):
+    report = {"run_dir": "runs/r", "step": 9800, "device": "cpu", "steps_per_s": 10.0,
+              "samples_per_s": 160.0, "wall_s": 150.0, "offline": {}}  # fmt: skip
+    whole = offline.report_markdown(report, tiny_config(tmp_path))
+    assert "10.00 steps/s (160 samples/s), 2.5 min in all." in whole
+    last = offline.report_markdown({**report, "first_step": 8400}, tiny_config(tmp_path))
+    assert "in all" not in last
+    assert "last segment (steps 8400 to 9800: a DAgger round or a resume)" in last
