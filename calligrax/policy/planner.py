@@ -56,6 +56,8 @@ class PlannerState:
         counts: the command that produced this step's frame).
       risen: bool, the pen has been `PlannerRules.rise_before_press` above the press height since its last
         lift (True at the start), so it may press.
+      end_steps: int32, consecutive steps the pen has been pressed with the progress at its
+        stroke's end (`PlannerRules.lift_at_end`).
     """
 
     window: WindowState
@@ -67,6 +69,7 @@ class PlannerState:
     progress: jax.Array
     pen_down: jax.Array
     risen: jax.Array
+    end_steps: jax.Array
 
 
 def guide_stack(model_cfg: ModelConfig, char: str, slots: int | None = None) -> tuple:
@@ -154,6 +157,7 @@ def initial_state(
         progress=jnp.zeros(b, jnp.float32),
         pen_down=jnp.zeros(b, bool),
         risen=jnp.ones(b, bool),
+        end_steps=jnp.zeros(b, jnp.int32),
     )
 
 
@@ -267,6 +271,11 @@ def make_planner(
     """
     if not control_hz > 0:
         raise ConfigError(f"control_hz={control_hz}: must be a positive rate in Hz")
+    if rules.lift_at_end is not None and not model_cfg.glimpse_ahead > 0:
+        raise ConfigError(
+            "rules.lift_at_end follows the progress along the stroke, which only a "
+            "ModelConfig.glimpse_ahead policy tracks: set rules.lift_at_end=none"
+        )
     box = None
     if rules.safety_box:
         lo_3, hi_3 = rules_mod.safety_bounds(rules, paper_center_3, scene.PAPER_HALF)
@@ -301,9 +310,12 @@ def make_planner(
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pred_7 = normalize.pose_out(norm, pose_n_7)
+        end_steps = rules_mod.count_end_steps(
+            state.end_steps, state.pen_down, view.progress, state.lengths_S[slot]
+        )
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
-            obs.compression,
+            obs.compression, end_steps,
         )  # fmt: skip
         return target_7, dataclasses.replace(
             state,
@@ -312,6 +324,7 @@ def make_planner(
             pen_down=down,
             risen=risen,
             progress=view.progress,
+            end_steps=end_steps,
         )
 
     return planner

@@ -47,6 +47,9 @@ class PlannerRules:
       rise_margin: see rise_before_press, m.
       max_turn_deg: the target orientation differs from the measured one by at most this much
         per control step, deg (#turn-limit).
+      lift_at_end: a pen pressed this many consecutive steps at its stroke's end (the
+        progress within `END_MARGIN` of the stroke's length) lifts: "up", the target at least
+        `END_LIFT` above the press height (#lift-at-end); off by default.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
@@ -60,6 +63,7 @@ class PlannerRules:
     rise_before_press: float | None = None  # plain cloning's 0.006 (configs/plain.json)
     rise_margin: float = 0.001
     max_turn_deg: float | None = 3.3
+    lift_at_end: int | None = None
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004
@@ -86,6 +90,7 @@ class PlannerRules:
             lift_above_press=None,
             rise_before_press=None,
             max_turn_deg=None,
+            lift_at_end=None,
             safety_box=False,
         )
 
@@ -129,6 +134,12 @@ class InputRules:
 INPUT_RULES = InputRules()
 """The input rules every policy is trained and run with."""
 
+END_MARGIN = 1.0
+"""`PlannerRules.lift_at_end`: a progress this near the stroke's length is at its end, KanjiVG
+units."""
+END_LIFT = 0.003
+"""`PlannerRules.lift_at_end`: the lift's target is at least this far above the press height, m."""
+
 
 def safety_bounds(rules: PlannerRules, paper_center_3, paper_half: float):
     """(lo_3, hi_3): the box the target tip translation is clipped to, world frame, m."""
@@ -153,6 +164,14 @@ class PressHeights(NamedTuple):
         return cls(float(norm.press_z), float(norm.press_compression))
 
 
+def count_end_steps(end_steps, pen_down, progress, length):
+    """`PlannerRules.lift_at_end`'s count after one step: one more where the pen is pressed
+    (`pen_down`, the flag that produced this frame) with the progress within `END_MARGIN` of
+    the stroke's length, else 0."""
+    at_end = progress >= length - END_MARGIN
+    return jnp.where(jnp.asarray(pen_down, bool) & at_end, end_steps + 1, 0).astype(jnp.int32)
+
+
 class RuledTarget(NamedTuple):
     """What `apply_rules` returns."""
 
@@ -171,6 +190,7 @@ def apply_rules(
     press: PressHeights | None,
     box: tuple[jax.Array, jax.Array] | None,
     compression: jax.Array | None = None,
+    end_steps: jax.Array | None = None,
 ) -> RuledTarget:
     """The target pen pose from the network's prediction and the measured pose (one seed).
 
@@ -186,6 +206,8 @@ def apply_rules(
         rules).
       box: the safety box (`safety_bounds`), or None.
       compression: the measured compression, m (needed with `rules.press`).
+      end_steps: consecutive pressed steps at the stroke's end before this one (needed with
+        `rules.lift_at_end`).
 
     Returns:
       The target (a non-finite one replaced by the measured pose: the arm holds still), the
@@ -199,6 +221,12 @@ def apply_rules(
             risen = risen | (tip_7[2] > press_z + rules.rise_before_press)
         if rules.lift_rise is not None:
             down = down & ~(pose_7[2] > tip_7[2] + rules.lift_rise)
+        ended = jnp.bool_(False)
+        if rules.lift_at_end is not None:
+            if end_steps is None:
+                raise ConfigError("the lift at the stroke's end counts steps: pass end_steps")
+            ended = end_steps >= rules.lift_at_end
+            down = down & ~ended
         if rules.rise_before_press is not None:
             down = down & (risen | was_down)  # a press continues, or begins from above
             risen = risen & (down | ~was_down)  # a lift: rise again before pressing
@@ -210,6 +238,7 @@ def apply_rules(
                 z_up = jnp.maximum(z_up, press_z + jnp.where(risen, above, held))
             elif rules.lift_above_press is not None:
                 z_up = jnp.maximum(z_up, press_z + rules.lift_above_press)
+            z_up = jnp.where(ended, jnp.maximum(z_up, press_z + END_LIFT), z_up)
             if compression is None:
                 raise ConfigError("the press rule presses by feel: pass the measured compression")
             # Until it touches, a press goes down press_step below the measured tip a step (off:

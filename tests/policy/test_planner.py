@@ -282,6 +282,8 @@ def test_wrong_sizes_and_rates_raise(params):
         policy_planner.initial_state(CFG, np.zeros((B, 2, 16, 16), np.float32))
     with pytest.raises(ConfigError, match="control_hz=0"):
         policy_planner.make_planner(params, CFG, NORM, 0.0)
+    with pytest.raises(ConfigError, match="set rules.lift_at_end=none"):  # CFG tracks no progress
+        policy_planner.make_planner(params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=20))
 
 
 def test_glyph_image_is_ink_one_on_zero():

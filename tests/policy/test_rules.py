@@ -123,3 +123,37 @@ def test_press_by_feel_holds_the_compression_on_any_sheet():
     with pytest.raises(ConfigError, match="presses by feel: pass the measured compression"):
         rules.apply_rules(r, pred, jnp.float32(5.0), TIP, jnp.bool_(False), jnp.bool_(True),
                           PRESS, None)  # fmt: skip
+
+
+def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
+    r = dataclasses.replace(PlannerRules(), lift_at_end=20)
+    tip = TIP.at[2].set(PRESS_Z - 0.0015)  # pressed, the demonstrations' compression
+    pred = tip.at[2].set(PRESS_Z - 0.004)  # the decoder presses on
+    c = jnp.float32(0.0015)
+    for steps, lifted in ((0, False), (19, False), (20, True), (150, True)):
+        out = APPLY(r, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True), PRESS,
+                    None, c, jnp.int32(steps))  # fmt: skip
+        assert bool(out.pen_down) == (not lifted)
+        if lifted:  # up, and at least END_LIFT above the press height
+            np.testing.assert_allclose(out.target_7[2], PRESS_Z + rules.END_LIFT, atol=1e-7)
+        else:
+            np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
+    # Off (the default), any count presses on; on, the count must be passed.
+    out = APPLY(PlannerRules(), pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
+                PRESS, None, c, jnp.int32(150))  # fmt: skip
+    assert bool(out.pen_down)
+    with pytest.raises(ConfigError, match="pass end_steps"):
+        rules.apply_rules(r, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
+                          PRESS, None, c)  # fmt: skip
+
+
+def test_the_end_count_counts_pressed_steps_at_the_stroke_end_only():
+    count = jax.jit(rules.count_end_steps)
+    length = jnp.float32(40.0)
+    steps = jnp.int32(0)
+    # pressed along the stroke, then at its end (within END_MARGIN = 1 unit), then lifted
+    for pen_down, progress, want in ((True, 10.0, 0), (True, 38.5, 0), (True, 39.2, 1),
+                                     (True, 40.0, 2), (True, 40.0, 3), (False, 40.0, 0),
+                                     (True, 40.0, 1), (True, 0.0, 0)):  # fmt: skip
+        steps = count(steps, jnp.bool_(pen_down), jnp.float32(progress), length)
+        assert int(steps) == want
