@@ -221,7 +221,7 @@ def apply_rules(
             risen = risen | (tip_7[2] > press_z + rules.rise_before_press)
         if rules.lift_rise is not None:
             down = down & ~(pose_7[2] > tip_7[2] + rules.lift_rise)
-        ended = jnp.bool_(False)
+        ended = None
         if rules.lift_at_end is not None:
             if end_steps is None:
                 raise ConfigError("the lift at the stroke's end counts steps: pass end_steps")
@@ -238,7 +238,8 @@ def apply_rules(
                 z_up = jnp.maximum(z_up, press_z + jnp.where(risen, above, held))
             elif rules.lift_above_press is not None:
                 z_up = jnp.maximum(z_up, press_z + rules.lift_above_press)
-            z_up = jnp.where(ended, jnp.maximum(z_up, press_z + END_LIFT), z_up)
+            if ended is not None:
+                z_up = jnp.where(ended, jnp.maximum(z_up, press_z + END_LIFT), z_up)
             if compression is None:
                 raise ConfigError("the press rule presses by feel: pass the measured compression")
             # Until it touches, a press goes down press_step below the measured tip a step (off:
