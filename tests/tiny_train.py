@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from helpers import WHOLE_GLYPH
+from helpers import WHOLE_GLYPH, WHOLE_GLYPH_RULES
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.data import demo as data_demo
@@ -39,7 +39,7 @@ def tiny_config(tmp_path, **overrides) -> TrainConfig:
         ),
         optim=OptimConfig(lr=3e-3, warmup_steps=2),
         dagger=DaggerConfig(rounds=0), steps=6, batch_size=4, log_every=1, ckpt_every=3,
-        eval_every=3, keep_checkpoints=0,
+        eval_every=3, keep_checkpoints=0, rules=WHOLE_GLYPH_RULES,
         name="tiny",
     )  # fmt: skip
     return apply_overrides(cfg, *overrides.values()) if overrides else cfg

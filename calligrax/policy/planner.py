@@ -271,12 +271,7 @@ def make_planner(
     """
     if not control_hz > 0:
         raise ConfigError(f"control_hz={control_hz}: must be a positive rate in Hz")
-    if rules.lift_at_end is not None and not (model_cfg.glimpse_ahead > 0 and model_cfg.pen_head):
-        raise ConfigError(
-            "rules.lift_at_end lifts a pen head's press where the progress along the stroke "
-            "ends, which only a ModelConfig.glimpse_ahead policy with a pen_head tracks: set "
-            "rules.lift_at_end=none"
-        )
+    rules_mod.check_model(rules, model_cfg)
     box = None
     if rules.safety_box:
         lo_3, hi_3 = rules_mod.safety_bounds(rules, paper_center_3, scene.PAPER_HALF)

@@ -49,7 +49,8 @@ class PlannerRules:
         per control step, deg (#turn-limit).
       lift_at_end: a pen pressed this many consecutive steps at its stroke's end (the
         progress within `END_MARGIN` of the stroke's length) lifts: "up", the target at least
-        `END_LIFT` above the press height (#lift-at-end); off by default.
+        `END_LIFT` above the press height (#lift-at-end); only a policy that tracks the
+        progress (`ModelConfig.glimpse_ahead` > 0) with a pen head can have it.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
@@ -63,7 +64,7 @@ class PlannerRules:
     rise_before_press: float | None = None  # plain cloning's 0.006 (configs/plain.json)
     rise_margin: float = 0.001
     max_turn_deg: float | None = 3.3
-    lift_at_end: int | None = None
+    lift_at_end: int | None = 20
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004
@@ -139,6 +140,16 @@ END_MARGIN = 1.0
 units."""
 END_LIFT = 0.003
 """`PlannerRules.lift_at_end`: the lift's target is at least this far above the press height, m."""
+
+
+def check_model(rules: PlannerRules, model_cfg) -> None:
+    """Raises ConfigError where `rules` need what the `ModelConfig` does not predict."""
+    if rules.lift_at_end is not None and not (model_cfg.glimpse_ahead > 0 and model_cfg.pen_head):
+        raise ConfigError(
+            f"rules.lift_at_end={rules.lift_at_end} lifts a pen head's press where the progress "
+            "along the stroke ends, which only a policy with model.glimpse_ahead > 0 and "
+            "model.pen_head tracks: set rules.lift_at_end=none"
+        )
 
 
 def safety_bounds(rules: PlannerRules, paper_center_3, paper_half: float):

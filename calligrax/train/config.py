@@ -17,6 +17,7 @@ from calligrax.policy import augment as policy_augment
 from calligrax.policy import loss as policy_loss
 from calligrax.policy.config import ModelConfig
 from calligrax.policy.rules import PlannerRules
+from calligrax.policy.rules import check_model as check_rules
 
 CONFIG_DIR = resources.CONFIG_DIR
 """Where the named configs live (`calligrax/configs`, inside the package)."""
@@ -208,6 +209,7 @@ class TrainConfig:
                 f"({self.dagger.rounds} x dagger.steps_per_round={self.dagger.steps_per_round})"
                 ": raise steps or lower the rounds"
             )
+        check_rules(self.rules, self.model)
         if self.keep_checkpoints < 0:
             raise ConfigError(f"keep_checkpoints={self.keep_checkpoints}: must be >= 0 (0 = all)")
         if not self.name or any(c in self.name for c in "/\\\0") or self.name.startswith("."):
@@ -232,6 +234,7 @@ config (an older checkpoint's or run's) that holds one at its off value loads wi
 
 ADDED_FIELDS = {
     "optim.average_decay": (0.0, "param-average"),
+    "rules.lift_at_end": (None, "lift-at-end"),
 }
 """Fields added with a default that changes the run: (what a config saved without the field
 meant, decision anchor). A saved config (a checkpoint's, a run's config.json) that lacks one
@@ -246,8 +249,8 @@ def _as_saved(d: Any) -> Any:
     for path, (meant, _) in ADDED_FIELDS.items():
         *sections, leaf = path.split(".")
         node = out
-        for section in sections:
-            node = node.get(section) if isinstance(node, dict) else None
+        for section in sections:  # a section the saved config lacks held the same meaning
+            node = node.setdefault(section, {}) if isinstance(node, dict) else None
         if isinstance(node, dict) and leaf not in node:
             node[leaf] = meant
     return out

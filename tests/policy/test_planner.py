@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import PLAIN_RULES, WHOLE_GLYPH, random_params
+from helpers import PLAIN_RULES, WHOLE_GLYPH, WHOLE_GLYPH_RULES, random_params
 
 import calligrax  # noqa: F401  (sets the CPU XLA flag before jax starts)
 from calligrax import geometry
@@ -59,7 +59,9 @@ def params():
 @jax.jit
 def _run(params, state, obs):
     """The planner vmapped over seeds, params as an argument: one compile for every variant."""
-    return jax.vmap(policy_planner.make_planner(params, CFG, NORM, HZ))(state, obs)
+    return jax.vmap(policy_planner.make_planner(params, CFG, NORM, HZ, rules=WHOLE_GLYPH_RULES))(
+        state, obs
+    )
 
 
 def _observations(step: int, pose_Bx7=None) -> world_engine.Observation:
@@ -138,7 +140,9 @@ def test_limit_turn_by_hand():
 
 
 def test_planner_equals_policy_step_on_hand_normalized_observation(params):
-    planner = jax.jit(jax.vmap(policy_planner.make_planner(params, CFG, NORM, HZ)))
+    planner = jax.jit(
+        jax.vmap(policy_planner.make_planner(params, CFG, NORM, HZ, rules=WHOLE_GLYPH_RULES))
+    )
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(params, CFG, s, o)[::2]))
     guides = _guides_BxSxGxG()
     glyph = guides[:, 0]
@@ -270,7 +274,9 @@ def test_non_finite_prediction_holds_the_measured_pose(params):
 
 def test_wrong_sizes_and_rates_raise(params):
     with pytest.raises(ConfigError, match="image_size=16"):
-        planner = jax.vmap(policy_planner.make_planner(params, CFG, NORM, HZ))
+        planner = jax.vmap(
+            policy_planner.make_planner(params, CFG, NORM, HZ, rules=WHOLE_GLYPH_RULES)
+        )
         bad = _observations(0)
         bad = world_engine.Observation(
             jnp.zeros((B, 24, 24, 3), jnp.uint8), bad.pose_7, bad.compression, bad.step
@@ -306,7 +312,9 @@ def test_random_policy_plugs_into_the_engine(params):
         scene.load_model(),
         world_engine.RolloutConfig(chunk=5, render=render.RenderConfig(16, 16, shadows=False)),
     )
-    planner = policy_planner.make_planner(params, CFG, NORM, engine.cfg.control_hz)
+    planner = policy_planner.make_planner(
+        params, CFG, NORM, engine.cfg.control_hz, rules=WHOLE_GLYPH_RULES
+    )
     state = policy_planner.initial_state(CFG, _guides_BxSxGxG()[:2])
     out = engine.rollout(planner, state, engine.perturbations([0, 1], 0.0, 1.0), 6)
     assert out.target_BxTx7.shape == (2, 6, 7) and out.image_BxTxHxWx3.shape == (2, 6, 16, 16, 3)
@@ -339,13 +347,16 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
     sinking = {**params, "pose_decoder": dec}
     down, up = (_with_head_bias(sinking, "pen_decoder", [v]) for v in (10.0, -10.0))
     forced = [0, 1, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 0, 0, 0]  # a 1-step blip at 9
+    rules = PlannerRules() if ahead else WHOLE_GLYPH_RULES  # no progress, no lift at the end
     slots = 6
     stacks = [policy_planner.guide_stack(cfg, c, slots) for c in "一人永"]
     guides = np.stack([stack[0] for stack in stacks])
     # Ink everywhere, so that a glimpse of the wrong part of the guide shows.
     guides = 0.5 + 0.5 * guides
     planner = jax.jit(
-        lambda p, s, o: jax.vmap(policy_planner.make_planner(p, cfg, NORM_PRESS, HZ))(s, o)
+        lambda p, s, o: jax.vmap(policy_planner.make_planner(p, cfg, NORM_PRESS, HZ, rules=rules))(
+            s, o
+        )
     )
     reference = jax.jit(jax.vmap(lambda s, o: model.policy_step(sinking, cfg, s, o)[::2]))
     # Every stroke's path is the pen's own line below (u = 0.5 - 0.1 b, v from 0.72 down),

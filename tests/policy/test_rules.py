@@ -106,8 +106,8 @@ def test_a_rule_switched_off_by_the_parser_is_off_in_the_jitted_rule():
 def test_press_by_feel_holds_the_compression_on_any_sheet():
     # Touching with 0.5 mm too little or too much compression, on a sheet of unknown height:
     # the target goes to the felt surface minus the demonstrations' 1.5 mm, whatever the
-    # prediction asks.
-    r = PlannerRules()
+    # prediction asks (no lift at the stroke's end: no count of steps there).
+    r = PlannerRules(lift_at_end=None)
     pred = jnp.asarray([0.42, 0.0, -0.01, 1.0, 0.0, 0.0, 0.0], jnp.float32)  # far down
     for sheet_z in (-0.0015, 0.0, 0.0015):
         for c in (0.001, 0.002):
@@ -126,7 +126,8 @@ def test_press_by_feel_holds_the_compression_on_any_sheet():
 
 
 def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
-    r = dataclasses.replace(PlannerRules(), lift_at_end=20)
+    r = PlannerRules()  # the default: lift_at_end=20
+    assert r.lift_at_end == 20
     tip = TIP.at[2].set(PRESS_Z - 0.0015)  # pressed, the demonstrations' compression
     pred = tip.at[2].set(PRESS_Z - 0.004)  # the decoder presses on
     c = jnp.float32(0.0015)
@@ -138,8 +139,8 @@ def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
             np.testing.assert_allclose(out.target_7[2], PRESS_Z + rules.END_LIFT, atol=1e-7)
         else:
             np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
-    # Off (the default), any count presses on; on, the count must be passed.
-    out = APPLY(PlannerRules(), pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
+    # Off, any count presses on; on, the count must be passed.
+    out = APPLY(PlannerRules(lift_at_end=None), pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
                 PRESS, None, c, jnp.int32(150))  # fmt: skip
     assert bool(out.pen_down)
     with pytest.raises(ConfigError, match="pass end_steps"):

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import WHOLE_GLYPH
+from helpers import WHOLE_GLYPH, WHOLE_GLYPH_RULES
 
 import calligrax  # noqa: F401  (XLA flags before jax)
 from calligrax.errors import CheckpointError
@@ -28,7 +28,13 @@ def tiny_config(**model_overrides) -> TrainConfig:
         glyph_dim=4, encoder_hidden=8, latent_dim=4, lstm_hidden=8, decoder_hidden=8, window=3, **WHOLE_GLYPH,
     )  # fmt: skip
     m.update(model_overrides)
-    return TrainConfig(model=ModelConfig(**m), steps=10, dagger=DaggerConfig(rounds=0), name="tiny")
+    return TrainConfig(
+        model=ModelConfig(**m),
+        steps=10,
+        dagger=DaggerConfig(rounds=0),
+        rules=WHOLE_GLYPH_RULES,
+        name="tiny",
+    )
 
 
 NORM = normalize.Normalization(
