@@ -57,7 +57,7 @@ class PlannerState:
       risen: bool, the pen has been `PlannerRules.rise_before_press` above the press height since its last
         lift (True at the start), so it may press.
       end_steps: int32, consecutive steps the pen has been pressed with the progress at its
-        stroke's end (`PlannerRules.lift_at_end`).
+        stroke's end (`PlannerRules.lift_at_end`; 0 while that rule is off).
     """
 
     window: WindowState
@@ -306,9 +306,11 @@ def make_planner(
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pred_7 = normalize.pose_out(norm, pose_n_7)
-        end_steps = rules_mod.count_end_steps(
-            state.end_steps, state.pen_down, view.progress, state.lengths_S[slot]
-        )
+        end_steps = state.end_steps
+        if rules.lift_at_end is not None:
+            end_steps = rules_mod.count_end_steps(
+                end_steps, state.pen_down, view.progress, state.lengths_S[slot]
+            )
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
             obs.compression, end_steps,

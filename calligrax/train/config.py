@@ -16,8 +16,7 @@ from calligrax.errors import CalligraxError, ConfigError
 from calligrax.policy import augment as policy_augment
 from calligrax.policy import loss as policy_loss
 from calligrax.policy.config import ModelConfig
-from calligrax.policy.rules import PlannerRules
-from calligrax.policy.rules import check_model as check_rules
+from calligrax.policy.rules import PlannerRules, check_model
 
 CONFIG_DIR = resources.CONFIG_DIR
 """Where the named configs live (`calligrax/configs`, inside the package)."""
@@ -209,7 +208,7 @@ class TrainConfig:
                 f"({self.dagger.rounds} x dagger.steps_per_round={self.dagger.steps_per_round})"
                 ": raise steps or lower the rounds"
             )
-        check_rules(self.rules, self.model)
+        check_model(self.rules, self.model)
         if self.keep_checkpoints < 0:
             raise ConfigError(f"keep_checkpoints={self.keep_checkpoints}: must be >= 0 (0 = all)")
         if not self.name or any(c in self.name for c in "/\\\0") or self.name.startswith("."):

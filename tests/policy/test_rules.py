@@ -140,8 +140,9 @@ def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
         else:
             np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
     # Off, any count presses on; on, the count must be passed.
-    out = APPLY(PlannerRules(lift_at_end=None), pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
-                PRESS, None, c, jnp.int32(150))  # fmt: skip
+    off = PlannerRules(lift_at_end=None)
+    out = APPLY(off, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True), PRESS, None,
+                c, jnp.int32(150))  # fmt: skip
     assert bool(out.pen_down)
     with pytest.raises(ConfigError, match="pass end_steps"):
         rules.apply_rules(r, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
