@@ -6,8 +6,9 @@ Each RUN is a training run folder (one per training seed; its chosen policy is e
 For every setting of `SETTINGS` the run is evaluated with `eval seeds=N video=false` and the
 setting's `rules` overrides into `<RUN>/eval_rules/<setting>/` (the setting "as trained" is the
 run's own rules; `<RUN>/eval/` is reused where it holds the same seeds). What is complete is
-not redone, so an interrupted study resumes. `--jobs N` evaluates N runs at once, one process
-each (on one GPU they share it). Writes `<out>/RULES.md` and `<out>/rules.json`: per setting, nominal and
+not redone, so an interrupted study resumes. A setting is one process that evaluates every run
+in one engine, so the runs of one config share its compilation; `--jobs N` runs N settings at
+once (on one GPU they share it). Writes `<out>/RULES.md` and `<out>/rules.json`: per setting, nominal and
 perturbed completion pooled over the runs (95 % Wilson interval), each run's count, and the
 paired difference from "as trained" with a 95 % bootstrap interval over runs x episodes.
 """
@@ -35,6 +36,7 @@ SETTINGS = {
     "max_turn_deg off": ["rules.max_turn_deg=none"],
     "lift_rise off": ["rules.lift_rise=none"],
     "press_step off": ["rules.press_step=none"],
+    "lift_at_end off": ["rules.lift_at_end=none"],
     "plain's lift floors on": ["rules.rise_before_press=0.006", "rules.lift_above_press=0.003"],
 }
 """Setting name -> `eval` overrides over the run's own rules, in the order they are run."""
@@ -44,12 +46,15 @@ def folder(run: Path, setting: str) -> Path:
     return run / "eval_rules" / setting.replace(" ", "_").replace("'", "")
 
 
-def evaluate_run(run: Path, seeds: int, settings: list[str]) -> None:
-    """Every setting of one run, one after another in one process."""
+def evaluate_setting(runs: list[Path], seeds: int, setting: str) -> None:
+    """One setting of every run, one after another in one process and one engine."""
     from calligrax.eval import checkpoints  # noqa: PLC0415
     from calligrax.eval import run as eval_run  # noqa: PLC0415
+    from calligrax.world import engine as world_engine  # noqa: PLC0415
+    from calligrax.world import scene  # noqa: PLC0415
 
-    for setting in settings:
+    engine = None
+    for run in runs:
         out = folder(run, setting)
         if _complete(out / "report.json", seeds):
             continue
@@ -59,9 +64,12 @@ def evaluate_run(run: Path, seeds: int, settings: list[str]) -> None:
             continue
         if out.exists():
             shutil.rmtree(out)
-        print(f"[{run}] {setting}", file=sys.stderr, flush=True)
+        print(f"[{setting}] {run}", file=sys.stderr, flush=True)
         cfg = checkpoints.eval_config([f"seeds={seeds}", "video=false", *SETTINGS[setting]], run)
-        eval_run.evaluate_checkpoint(run, cfg, None, out, progress=False)
+        if engine is None:  # evaluate_checkpoint's default engine, kept for the next run
+            rollout = world_engine.RolloutConfig(record_images=False)
+            engine = world_engine.Engine(scene.load_model(), rollout)
+        eval_run.evaluate_checkpoint(run, cfg, None, out, engine=engine, progress=False)
 
 
 def _complete(report: Path, seeds: int) -> bool:
@@ -117,25 +125,25 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
-    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--jobs", type=int, default=1, help="settings evaluated at once")
     parser.add_argument("--out", type=Path, default=Path("runs/rules"))
     parser.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)  # a job's process
     args = parser.parse_args()
     if args.one:
-        evaluate_run(args.runs[0], args.seeds, args.settings)
+        evaluate_setting(args.runs, args.seeds, args.settings[0])
         return 0
     missing = [str(r) for r in args.runs if not r.is_dir()]
     if missing:
         raise SystemExit(f"error: no run folder {', '.join(missing)}")
 
     tasks = [
-        ([sys.executable, __file__, str(run), "--one", "--seeds", str(args.seeds),
-          "--settings", *args.settings], args.out / "logs" / f"{run.name}.log")
-        for run in args.runs
+        ([sys.executable, __file__, *map(str, args.runs), "--one", "--seeds", str(args.seeds),
+          "--settings", setting], args.out / "logs" / f"{folder(Path(), setting).name}.log")
+        for setting in args.settings
     ]  # fmt: skip
     for log in run_processes(tasks, args.jobs):
-        print(f"error: a run's evaluations failed; see {log}", file=sys.stderr)
+        print(f"error: a setting's evaluations failed; see {log}", file=sys.stderr)
     text, numbers = table(args.runs)
     io.write_text_atomic(args.out / "RULES.md", text)
     io.write_json(args.out / "rules.json", numbers)

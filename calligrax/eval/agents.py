@@ -44,7 +44,7 @@ def policy_agent(
     characters: Sequence[str] = (),
     rules: PlannerRules = PlannerRules(),
 ) -> Agent:
-    """The learned policy as an `Agent` (one planner, closed over the parameters, with `rules`).
+    """The learned policy as an `Agent` (one planner, its arguments the parameters, with `rules`).
 
     A stroke-guided policy's guide stacks are padded to the most strokes among `characters`
     (+ 1 blank), so that every episode's state has the same shapes and the engine compiles

@@ -22,9 +22,9 @@ Every character's 2N episodes run together (`calligrax.world.episodes.rollout`):
 length and cut into rollouts of at most `--batch` episodes (default: every episode at once on
 a GPU, up to 4096; on the CPU at most 128, of one length each: `episodes.length_groups`),
 each padded with repeats so that every rollout has one shape and the engine compiles once;
-an episode that is done stops inking. One
-planner is built per checkpoint and reused, since the engine caches its compiled functions
-per planner object. Episode length: the expert's nominal plan length x 1.25
+an episode that is done stops inking. The
+planner's parameters are arguments of the compiled step, so the checkpoints of one config
+share one compilation. Episode length: the expert's nominal plan length x 1.25
 (`EvalConfig.episode_factor`), as the policy may be slower than the expert.
 
 Scores per episode (`calligrax.task.metrics`, thresholds `ScoreConfig`):

@@ -103,7 +103,7 @@ def write_checkpoint(
     video: str | Path | None = None,
     cfg: EvalConfig = EvalConfig(),
     engine: world_engine.Engine | None = None,
-    rules: PlannerRules = PlannerRules(),
+    rules: PlannerRules | None = None,
     progress: bool = True,
 ) -> Written:
     """A checkpoint's policy writes `char` once (`write_character`); saves the writing box.
@@ -119,7 +119,8 @@ def write_checkpoint(
       video: an .mp4 of the episode (None: none).
       cfg: evaluation's episode settings.
       engine: a prebuilt engine (default: evaluation's, the demonstrations' 64x64 camera).
-      rules: the planner's hand rules.
+      rules: the planner's hand rules (None: the checkpoint's own, `TrainConfig.rules`, as
+        evaluation's).
       progress: show a progress bar.
 
     Raises:
@@ -133,6 +134,7 @@ def write_checkpoint(
         video = io.check_output_file(video, "--video", ".mp4")
     ckpt, _, rollout_cfg = load_policy(path or latest_run(io.RUNS_DIR), char, engine)
     engine = engine or world_engine.Engine(scene.load_model(), rollout_cfg)
+    rules = ckpt.config.rules if rules is None else rules
     agent = policy_agent(
         ckpt.policy_params, ckpt.config.model, ckpt.norm, engine.cfg.control_hz, char, rules
     )

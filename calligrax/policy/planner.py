@@ -10,16 +10,17 @@ seed and vmaps it over the seeds. `make_planner` builds that function from train
 3. `rules.apply_rules` turns the prediction into the target the engine's IK tracks: the
    press, lift, turn and safety-box rules of `PlannerRules` (each in `docs/decisions.md`).
 
-Parameters are closed over, not carried in the planner state, which holds only what differs
-per seed (the window, the guides, the stroke clock, the progress, the last press decision).
-The engine caches its compiled functions per planner object: build one planner per
-(params, config, rules) and reuse it for every rollout.
+The planner is a `jax.tree_util.Partial` whose arguments are the parameters and the
+normalization, so the engine traces them as inputs: one compilation serves every checkpoint of
+one (config, rules) (docs/decisions.md#planner-arguments). The planner state holds only what
+differs per seed (the window, the guides, the stroke clock, the progress, the last press
+decision).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+import functools
 from typing import NamedTuple
 
 import jax
@@ -252,13 +253,14 @@ def make_planner(
     control_hz: float,
     paper_center_3=scene.PAPER_CENTER,
     rules: PlannerRules = PlannerRules(),
-) -> Callable[[PlannerState, engine.Observation], tuple[jax.Array, PlannerState]]:
-    """The policy as an engine planner (one seed; the engine vmaps it). Reuse the result.
+) -> jax.tree_util.Partial:
+    """The policy as an engine planner (one seed; the engine vmaps it).
 
     Args:
-      params: policy parameters (`model.init_policy` or a checkpoint), closed over.
+      params: policy parameters (`model.init_policy` or a checkpoint), an argument of the
+        returned Partial.
       model_cfg: their config; `image_size` must equal the engine's render height and width.
-      norm: the normalization the policy was trained with.
+      norm: the normalization the policy was trained with (an argument, as params).
       control_hz: the engine's control rate, Hz (time = obs.step / control_hz seconds).
       paper_center_3: nominal centre of the paper's top surface, world m (the safety box).
       rules: the hand rules applied after the prediction (`rules.apply_rules`).
@@ -267,20 +269,36 @@ def make_planner(
       planner(state: PlannerState, obs: engine.Observation) -> (target_pose_7, state): the world
       target pen pose (tip m, unit quaternion wxyz with w >= 0, translation clamped to
       `rules.safety_bounds` around paper_center_3, grown to contain the measured tip) and the state with
-      the window advanced by one.
+      the window advanced by one. Planners of equal (model_cfg, control_hz, paper_center_3,
+      rules) share one function, so the engine compiles once for all of them.
     """
     if not control_hz > 0:
         raise ConfigError(f"control_hz={control_hz}: must be a positive rate in Hz")
     rules_mod.check_model(rules, model_cfg)
+    center = tuple(float(x) for x in np.asarray(paper_center_3, np.float64))
+    return jax.tree_util.Partial(
+        _policy_fn(model_cfg, float(control_hz), center, rules), params, norm
+    )
+
+
+@functools.cache
+def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, rules: PlannerRules):
+    """`planner(params, norm, state, obs)` for one static configuration (cached: one function,
+    so one compilation, per configuration)."""
     box = None
     if rules.safety_box:
-        lo_3, hi_3 = rules_mod.safety_bounds(rules, paper_center_3, scene.PAPER_HALF)
-        box = (jnp.asarray(lo_3), jnp.asarray(hi_3))
-    press = rules_mod.PressHeights.of(norm) if model_cfg.pen_head else None
+        lo_3, hi_3 = rules_mod.safety_bounds(rules, np.asarray(paper_center), scene.PAPER_HALF)
+        box = (np.asarray(lo_3, np.float32), np.asarray(hi_3, np.float32))
     size = model_cfg.image_size
     guided = model_cfg.stroke_guide
 
-    def planner(state: PlannerState, obs: engine.Observation) -> tuple[jax.Array, PlannerState]:
+    def planner(
+        params: nn.Params,
+        norm: normalize.Normalization,
+        state: PlannerState,
+        obs: engine.Observation,
+    ) -> tuple[jax.Array, PlannerState]:
+        press = rules_mod.PressHeights.of(norm) if model_cfg.pen_head else None
         last_slot = state.guides_SxGxG.shape[0] - 1
         if obs.image_HxWx3.shape != (size, size, 3):
             raise ConfigError(

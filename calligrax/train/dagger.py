@@ -29,6 +29,7 @@ The loop over the rounds, around the plain training loop, is `calligrax.train.ro
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -143,27 +144,31 @@ def guide_window(spans: StrokeSpans, clock: strokes.StrokeClock, phase):
     return spans.lo_S[s], spans.hi_S[s], jnp.where(redo, spans.press_S[s] - 1, phase)
 
 
-def labeled_planner(policy):
+def labeled_planner(policy) -> jax.tree_util.Partial:
     """An engine planner that executes the policy's command and traces the expert's label of
-    every state (within the stroke the policy's clock shows, where the state has `spans`)."""
-
-    def planner(state: LabeledState, obs):
-        target, ps = policy(state.policy, obs)
-        if state.spans is None:
-            _, es = feedback.planner(state.expert, obs)
-        else:
-            lo, hi, phase = guide_window(state.spans, ps.clock, state.expert.phase)
-            expert_in = dataclasses.replace(state.expert, phase=phase)
-            _, es = feedback.planner(expert_in, obs, window=(lo, hi))
-        trace = Trace(es.trace, ps.pen_down)
-        return target, dataclasses.replace(state, policy=ps, expert=es, trace=trace)
-
-    return planner
+    every state (within the stroke the policy's clock shows, where the state has `spans`); the
+    policy is its argument, so every round's checkpoint shares one compilation."""
+    return jax.tree_util.Partial(_labeled_step, policy)
 
 
+def _labeled_step(policy, state: LabeledState, obs):
+    """`labeled_planner`'s step."""
+    target, ps = policy(state.policy, obs)
+    if state.spans is None:
+        _, es = feedback.planner(state.expert, obs)
+    else:
+        lo, hi, phase = guide_window(state.spans, ps.clock, state.expert.phase)
+        expert_in = dataclasses.replace(state.expert, phase=phase)
+        _, es = feedback.planner(expert_in, obs, window=(lo, hi))
+    trace = Trace(es.trace, ps.pen_down)
+    return target, dataclasses.replace(state, policy=ps, expert=es, trace=trace)
+
+
+@functools.lru_cache(maxsize=4)
 def references(engine: world_engine.Engine, chars: str, box: glyphs.WritingBox):
     """The expert's nominal plans of `chars` and their noise-free replays (`feedback.Reference`,
-    leading axis: the characters, padded to the longest plan)."""
+    leading axis: the characters, padded to the longest plan); every round's are the same, so
+    they are replayed once per engine."""
     model = engine.model
     plans = [episodes.reference_plan(model, glyphs.load_glyph(c), box) for c in chars]
     pert = engine.perturbations(np.zeros(len(plans), np.int64), 0.0, 0.0)

@@ -33,7 +33,10 @@ The planner interface::
 
     planner(state, obs: Observation) -> (target_pose_7, state)
 
-is written for one seed; the engine vmaps it. `expert_planner` replays precomputed plans,
+is written for one seed; the engine vmaps it. A planner that is a `jax.tree_util.Partial` has
+its arguments (a policy's parameters, say) traced as inputs of the compiled step, so planners
+that share the function share one compilation (docs/decisions.md#planner-arguments); any other
+callable is compiled once per object. `expert_planner` replays precomputed plans,
 pressing by feel (`calligrax.task.press`). A planner state with a `trace` attribute (a pytree)
 has it recorded every step (`Rollout.trace`): what a planner decided besides its target, such
 as the expert's label of a state it did not command (`calligrax.task.feedback`).
@@ -219,7 +222,7 @@ def pad_plans(plans_Tx7: list[np.ndarray], length: int | None = None) -> np.ndar
 
 
 class Engine:
-    """Batched rollouts of one scene; compiled functions are cached per planner and length.
+    """Batched rollouts of one scene; compiled once per planner function and state shape.
 
     Args:
       model: the scene MjModel (`calligrax.world.scene.load_model()`).
@@ -241,7 +244,7 @@ class Engine:
         self.nominal_lighting = world_render.nominal_lighting(model)
         self.home_qpos = np.asarray(scene.HOME_QPOS, np.float32)
         self._ik_seconds = 0.0
-        self._compiled: dict = {}
+        self._compiled = None  # (init, chunk), built at the first rollout
 
     def perturbations(
         self,
@@ -287,8 +290,9 @@ class Engine:
         self._ik_seconds += time.perf_counter() - t0
         return out
 
-    def _build(self, planner: Planner):
-        """Jitted (init, chunk) functions for one planner; the chunk length is `cfg.chunk`."""
+    def _build(self):
+        """Jitted (init, chunk) functions; the chunk takes the planner (a `Partial`, its
+        arguments traced) and runs `cfg.chunk` steps."""
         cfg = self.cfg
         ids = self.ids
         m0 = self.mjx_model
@@ -368,7 +372,7 @@ class Engine:
                 first["trace"] = planner_state.trace
             return carry, first
 
-        def chunk(carry, pert: perturb.Perturbation, k0, steps_B):
+        def chunk(carry, pert: perturb.Perturbation, k0, steps_B, planner):
             m_B = models(pert)
 
             def control_step(carry, k):
@@ -453,9 +457,11 @@ class Engine:
         """
         from tqdm.auto import tqdm  # noqa: PLC0415
 
-        if planner not in self._compiled:
-            self._compiled[planner] = self._build(planner)
-        init, chunk = self._compiled[planner]
+        if not isinstance(planner, jax.tree_util.Partial):
+            planner = jax.tree_util.Partial(planner)
+        if self._compiled is None:
+            self._compiled = self._build()
+        init, chunk = self._compiled
         self._ik_seconds = 0.0
         t0 = time.perf_counter()
         batch = len(pert.noise_key)
@@ -470,7 +476,7 @@ class Engine:
         n_chunks = -(-(num_steps - 1) // self.cfg.chunk)
         bar = tqdm(total=num_steps - 1, desc=desc, unit="step", disable=not progress)
         for c in range(n_chunks):
-            carry, outs = chunk(carry, pert, jnp.int32(c * self.cfg.chunk), steps_B)
+            carry, outs = chunk(carry, pert, jnp.int32(c * self.cfg.chunk), steps_B, planner)
             parts.append(jax.tree.map(np.asarray, outs))
             bar.update(min(self.cfg.chunk, num_steps - 1 - c * self.cfg.chunk))
         bar.close()

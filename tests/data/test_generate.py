@@ -92,7 +92,7 @@ def test_demonstrations_of_several_characters_compile_once(small_engine, tmp_pat
     about a minute on the 2-core CPU); each demonstration keeps its own plan's length."""
 
     def compilations() -> int:
-        fns = small_engine._compiled.get(world_engine.expert_planner)
+        fns = small_engine._compiled
         return fns[1]._cache_size() if fns else 0  # the jitted chunk's
 
     before = compilations()

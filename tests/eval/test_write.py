@@ -8,6 +8,9 @@ so those tests are slow. References: the KanjiVG rendering of 一 for the PNG's 
 
 from __future__ import annotations
 
+import dataclasses
+from types import SimpleNamespace
+
 import cv2
 import numpy as np
 import pytest
@@ -54,6 +57,23 @@ def test_mistakes_are_refused_in_one_line_before_anything_is_written(tmp_path, c
     err = refusal(["永", "--out", str(out)], capsys)
     assert "no checkpoint under runs/" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "run"]
+
+
+def test_the_policy_writes_with_its_checkpoints_rules(tmp_path, monkeypatch):
+    """As evaluation: the run's own `TrainConfig.rules` unless others are given."""
+    run = tmp_path / "run"
+    cfg = tiny_policy_config()
+    save_fake_checkpoint(run, cfg)
+    seen = []
+    monkeypatch.setattr(write, "policy_agent", lambda *args: seen.append(args[-1]))
+    blank = write.Written("永", "unseen", np.full((200, 200), 255, np.uint8), {}, 1)
+    monkeypatch.setattr(write, "write_character", lambda *args, **kw: blank)
+    rollout = world_engine.RolloutConfig(render=render.RenderConfig(16, 16, shadows=False))
+    engine = SimpleNamespace(cfg=rollout)
+    write.write_checkpoint(run, "永", tmp_path / "a.png", engine=engine, progress=False)
+    other = dataclasses.replace(cfg.rules, max_turn_deg=9.0)
+    write.write_checkpoint(run, "永", tmp_path / "b.png", engine=engine, rules=other)
+    assert seen == [cfg.rules, other] and cfg.rules.lift_at_end is None
 
 
 # --------------------------------------------------------------------------------------------

@@ -324,6 +324,25 @@ def test_random_policy_plugs_into_the_engine(params):
     assert np.all(target >= np.minimum(LO_3, tip) - 1e-6)
     assert np.all(target <= np.maximum(HI_3, tip) + 1e-6)
 
+    # Another checkpoint of the same config reuses the compiled step, its parameters traced...
+    compiled = engine._compiled[1]._cache_size()
+    other = policy_planner.make_planner(
+        random_params(CFG, seed=1), CFG, NORM, engine.cfg.control_hz, rules=WHOLE_GLYPH_RULES
+    )
+    pert = engine.perturbations([0, 1], 0.0, 1.0)
+    out_other = engine.rollout(other, state, pert, 6)
+    assert engine._compiled[1]._cache_size() == compiled
+    assert not np.allclose(out_other.target_BxTx7[:, 1:], out.target_BxTx7[:, 1:])
+    # ... and the first one's rollout is still its own, step for step.
+    again = engine.rollout(planner, state, pert, 6)
+    np.testing.assert_array_equal(again.target_BxTx7, out.target_BxTx7)
+    # Other rules are another function: one more compilation.
+    engine.rollout(
+        policy_planner.make_planner(params, CFG, NORM, engine.cfg.control_hz, rules=PLAIN_RULES),
+        state, pert, 6,
+    )  # fmt: skip
+    assert engine._compiled[1]._cache_size() == compiled + 1
+
 
 @pytest.mark.parametrize("ahead, aim", [(0.0, False), (12.0, False), (12.0, True)])
 def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahead, aim):
