@@ -46,7 +46,7 @@ class Traced:
 
 
 def clock_trace(state) -> dict:
-    return {"down": state.pen_down, "stroke": state.clock.index}
+    return {"down": state.pen_down, "stroke": state.clock.index, "progress": state.progress}
 
 
 def trace(ckpt_path: str, char: str, seeds: int) -> dict:
@@ -81,6 +81,8 @@ def trace(ckpt_path: str, char: str, seeds: int) -> dict:
     return {
         "stroke_BxT": stroke_BxT,
         "down_BxT": np.asarray(out.trace["down"]),
+        "progress_BxT": np.asarray(out.trace["progress"]),
+        "paper_offset_Bx3": np.asarray(offset_Bx3),
         "height_mm_BxT": 1e3 * (tip_BxTx3[..., 2] - paper_z_B[:, None]),
         "to_start_mm_BxT": 1e3 * np.linalg.norm(tip_BxTx3[..., :2] - due_BxTx2, axis=-1),
         "tip_BxTx3": tip_BxTx3,

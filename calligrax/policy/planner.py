@@ -59,6 +59,8 @@ class PlannerState:
         lift (True at the start), so it may press.
       end_steps: int32, consecutive steps the pen has been pressed with the progress at its
         stroke's end (`PlannerRules.lift_at_end`; 0 while that rule is off).
+      still_steps: int32, consecutive steps the pen has been pressed with the progress unmoved
+        (`PlannerRules.lead_on`; 0 while that rule is off).
     """
 
     window: WindowState
@@ -71,6 +73,7 @@ class PlannerState:
     pen_down: jax.Array
     risen: jax.Array
     end_steps: jax.Array
+    still_steps: jax.Array
 
 
 def guide_stack(model_cfg: ModelConfig, char: str, slots: int | None = None) -> tuple:
@@ -159,6 +162,7 @@ def initial_state(
         pen_down=jnp.zeros(b, bool),
         risen=jnp.ones(b, bool),
         end_steps=jnp.zeros(b, jnp.int32),
+        still_steps=jnp.zeros(b, jnp.int32),
     )
 
 
@@ -329,9 +333,20 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
             end_steps = rules_mod.count_end_steps(
                 end_steps, state.pen_down, view.progress, state.lengths_S[slot]
             )
+        still_steps, lead_xy_2 = state.still_steps, None
+        if rules.lead_on is not None:
+            path, length = state.paths_SxMx2[slot], state.lengths_S[slot]
+            # The progress before this step is that of the same stroke unless its turn began now.
+            last = jnp.where(clock.start_step == obs.step, -1.0, state.progress)
+            still_steps = rules_mod.count_still_steps(
+                still_steps, state.pen_down, view.progress, last, length
+            )
+            lead_xy_2 = rules_mod.lead_point(
+                path, length, view.progress, norm.box_center_xy, norm.box_size
+            )
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
-            obs.compression, end_steps,
+            obs.compression, end_steps, still_steps, lead_xy_2,
         )  # fmt: skip
         return target_7, dataclasses.replace(
             state,
@@ -341,6 +356,7 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
             risen=risen,
             progress=view.progress,
             end_steps=end_steps,
+            still_steps=still_steps,
         )
 
     return planner

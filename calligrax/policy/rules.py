@@ -51,6 +51,9 @@ class PlannerRules:
         progress within `END_MARGIN` of the stroke's length) lifts: "up", the target at least
         `END_LIFT` above the press height (#lift-at-end); only a policy that tracks the
         progress (`ModelConfig.glimpse_ahead` > 0) with a pen head can have it.
+      lead_on: a pen pressed this many consecutive steps with its progress unmoved, short of
+        its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
+        past the progress (#lead-on); needs the progress, as lift_at_end.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
@@ -65,6 +68,7 @@ class PlannerRules:
     rise_margin: float = 0.001
     max_turn_deg: float | None = 3.3
     lift_at_end: int | None = 20
+    lead_on: int | None = 10
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004
@@ -92,6 +96,7 @@ class PlannerRules:
             rise_before_press=None,
             max_turn_deg=None,
             lift_at_end=None,
+            lead_on=None,
             safety_box=False,
         )
 
@@ -140,15 +145,25 @@ END_MARGIN = 1.0
 units."""
 END_LIFT = 0.003
 """`PlannerRules.lift_at_end`: the lift's target is at least this far above the press height, m."""
+LEAD_AHEAD = 3.0
+"""`PlannerRules.lead_on`: a stalled pen is led to the stroke's point this far past its
+progress, KanjiVG units (about one control step of the demonstrations' writing)."""
 
 
 def check_model(rules: PlannerRules, model_cfg) -> None:
     """Raises ConfigError where `rules` need what the `ModelConfig` does not predict."""
-    if rules.lift_at_end is not None and not (model_cfg.glimpse_ahead > 0 and model_cfg.pen_head):
+    tracks = model_cfg.glimpse_ahead > 0 and model_cfg.pen_head
+    if rules.lift_at_end is not None and not tracks:
         raise ConfigError(
             f"rules.lift_at_end={rules.lift_at_end} lifts a pen head's press where the progress "
             "along the stroke ends, which only a policy with model.glimpse_ahead > 0 and "
             "model.pen_head tracks: set rules.lift_at_end=none"
+        )
+    if rules.lead_on is not None and not tracks:
+        raise ConfigError(
+            f"rules.lead_on={rules.lead_on} leads a pressed pen on along its stroke's progress, "
+            "which only a policy with model.glimpse_ahead > 0 and model.pen_head tracks: set "
+            "rules.lead_on=none"
         )
 
 
@@ -183,6 +198,26 @@ def count_end_steps(end_steps, pen_down, progress, length):
     return jnp.where(jnp.asarray(pen_down, bool) & at_end, end_steps + 1, 0).astype(jnp.int32)
 
 
+def count_still_steps(still_steps, pen_down, progress, last_progress, length):
+    """`PlannerRules.lead_on`'s count after one step: one more where the pen is pressed
+    (`pen_down`, the flag that produced this frame) with the progress where it was and short of
+    the stroke's end (`END_MARGIN`), else 0."""
+    still = (progress == last_progress) & (progress < length - END_MARGIN)
+    return jnp.where(jnp.asarray(pen_down, bool) & still, still_steps + 1, 0).astype(jnp.int32)
+
+
+def lead_point(path_Mx2, length, progress, box_center_xy, box_size: float):
+    """`PlannerRules.lead_on`'s target: the world (x, y) of the stroke's point `LEAD_AHEAD`
+    past the progress (`strokes.stroke_paths` path in glyph (u, v), the demonstrations'
+    writing box), m."""
+    arc_M = jnp.linspace(0.0, 1.0, path_Mx2.shape[0]) * jnp.maximum(length, 1e-6)
+    at = jnp.minimum(progress + LEAD_AHEAD, length)
+    u, v = (jnp.interp(at, arc_M, path_Mx2[:, k]) for k in (0, 1))
+    return jnp.stack(
+        [box_center_xy[0] + (0.5 - v) * box_size, box_center_xy[1] + (0.5 - u) * box_size]
+    )
+
+
 class RuledTarget(NamedTuple):
     """What `apply_rules` returns."""
 
@@ -202,6 +237,8 @@ def apply_rules(
     box: tuple[jax.Array, jax.Array] | None,
     compression: jax.Array | None = None,
     end_steps: jax.Array | None = None,
+    still_steps: jax.Array | None = None,
+    lead_xy_2: jax.Array | None = None,
 ) -> RuledTarget:
     """The target pen pose from the network's prediction and the measured pose (one seed).
 
@@ -219,6 +256,9 @@ def apply_rules(
       compression: the measured compression, m (needed with `rules.press`).
       end_steps: consecutive pressed steps at the stroke's end before this one (needed with
         `rules.lift_at_end`).
+      still_steps, lead_xy_2: consecutive pressed steps with the progress unmoved
+        (`count_still_steps`) and where the pen is led then (`lead_point`); needed with
+        `rules.lead_on`.
 
     Returns:
       The target (a non-finite one replaced by the measured pose: the arm holds still), the
@@ -226,6 +266,11 @@ def apply_rules(
     """
     pose_7 = pred_7
     down = pen_logit > 0
+    if rules.lead_on is not None and press is not None:
+        if still_steps is None or lead_xy_2 is None:
+            raise ConfigError("the lead on a stalled pen follows the progress: pass still_steps")
+        led = (still_steps >= rules.lead_on) & jnp.asarray(was_down, bool) & down
+        pose_7 = pose_7.at[:2].set(jnp.where(led, lead_xy_2, pose_7[:2]))
     if press is not None:
         press_z = press.z
         if rules.rise_before_press is not None:

@@ -234,6 +234,7 @@ config (an older checkpoint's or run's) that holds one at its off value loads wi
 ADDED_FIELDS = {
     "optim.average_decay": (0.0, "param-average"),
     "rules.lift_at_end": (None, "lift-at-end"),
+    "rules.lead_on": (None, "lead-on"),
 }
 """Fields added with a default that changes the run: (what a config saved without the field
 meant, decision anchor). A saved config (a checkpoint's, a run's config.json) that lacks one

@@ -264,7 +264,9 @@ def test_policy_checkpoint_end_to_end(engine, tmp_path):
     run = tmp_path / "run"
     trained = dataclasses.replace(
         tiny_policy_config(),
-        rules=PlannerRules(rise_before_press=None, max_turn_deg=5.0, lift_at_end=None),
+        rules=PlannerRules(
+            rise_before_press=None, max_turn_deg=5.0, lift_at_end=None, lead_on=None
+        ),
     )
     path = save_fake_checkpoint(run, trained)
     offline = {"val": {"一": {"trans_rmse_mm": 1.5, "hold_rmse_mm": 3.0}}}

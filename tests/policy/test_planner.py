@@ -290,6 +290,8 @@ def test_wrong_sizes_and_rates_raise(params):
         policy_planner.make_planner(params, CFG, NORM, 0.0)
     with pytest.raises(ConfigError, match="set rules.lift_at_end=none"):  # CFG tracks no progress
         policy_planner.make_planner(params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=20))
+    with pytest.raises(ConfigError, match="set rules.lead_on=none"):
+        policy_planner.make_planner(params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=None))
 
 
 def test_glyph_image_is_ink_one_on_zero():

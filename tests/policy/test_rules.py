@@ -12,8 +12,9 @@ import pytest
 from helpers import PLAIN_RULES
 
 from calligrax.errors import ConfigError
-from calligrax.policy import rules
+from calligrax.policy import normalize, rules
 from calligrax.policy.rules import PlannerRules
+from calligrax.task import glyphs
 from calligrax.train.config import TrainConfig, apply_overrides
 
 PRESS_Z = 0.002
@@ -107,7 +108,7 @@ def test_press_by_feel_holds_the_compression_on_any_sheet():
     # Touching with 0.5 mm too little or too much compression, on a sheet of unknown height:
     # the target goes to the felt surface minus the demonstrations' 1.5 mm, whatever the
     # prediction asks (no lift at the stroke's end: no count of steps there).
-    r = PlannerRules(lift_at_end=None)
+    r = PlannerRules(lift_at_end=None, lead_on=None)
     pred = jnp.asarray([0.42, 0.0, -0.01, 1.0, 0.0, 0.0, 0.0], jnp.float32)  # far down
     for sheet_z in (-0.0015, 0.0, 0.0015):
         for c in (0.001, 0.002):
@@ -126,7 +127,7 @@ def test_press_by_feel_holds_the_compression_on_any_sheet():
 
 
 def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
-    r = PlannerRules()  # the default: lift_at_end=20
+    r = PlannerRules(lead_on=None)  # the default's lift_at_end=20
     assert r.lift_at_end == 20
     tip = TIP.at[2].set(PRESS_Z - 0.0015)  # pressed, the demonstrations' compression
     pred = tip.at[2].set(PRESS_Z - 0.004)  # the decoder presses on
@@ -140,7 +141,7 @@ def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
         else:
             np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
     # Off, any count presses on; on, the count must be passed.
-    off = PlannerRules(lift_at_end=None)
+    off = PlannerRules(lift_at_end=None, lead_on=None)
     out = APPLY(off, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True), PRESS, None,
                 c, jnp.int32(150))  # fmt: skip
     assert bool(out.pen_down)
@@ -159,3 +160,64 @@ def test_the_end_count_counts_pressed_steps_at_the_stroke_end_only():
                                      (True, 40.0, 1), (True, 0.0, 0)):  # fmt: skip
         steps = count(steps, jnp.bool_(pen_down), jnp.float32(progress), length)
         assert int(steps) == want
+
+
+def test_a_pressed_pen_stalled_lead_on_steps_is_led_to_its_stroke():
+    r = PlannerRules(lift_at_end=None)  # the default's lead_on=10
+    assert r.lead_on == 10
+    tip = TIP.at[2].set(PRESS_Z - 0.0015)  # pressed
+    pred = tip.at[:2].add(0.0001)  # the decoder stays where it is
+    lead = jnp.asarray([0.425, -0.003], jnp.float32)
+    c = jnp.float32(0.0015)
+
+    def target(steps, was_down=True, logit=5.0, rule=r):
+        return APPLY(rule, pred, jnp.float32(logit), tip, jnp.bool_(was_down), jnp.bool_(True),
+                     PRESS, None, c, None, jnp.int32(steps), lead)  # fmt: skip
+
+    for steps, led in ((0, False), (9, False), (10, True), (200, True)):
+        out = target(steps)
+        np.testing.assert_allclose(out.target_7[:2], lead if led else pred[:2], atol=1e-7)
+        assert bool(out.pen_down)  # the press goes on: only x and y are led
+        np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
+    # Not led: a pen that was up, or that the pen head lifts, or with the rule off.
+    for out in (target(50, was_down=False), target(50, logit=-5.0),
+                target(50, rule=PlannerRules(lift_at_end=None, lead_on=None))):  # fmt: skip
+        np.testing.assert_allclose(out.target_7[:2], pred[:2], atol=1e-7)
+    with pytest.raises(ConfigError, match="pass still_steps"):
+        rules.apply_rules(r, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
+                          PRESS, None, c)  # fmt: skip
+
+
+def test_the_still_count_counts_pressed_steps_whose_progress_stays_short_of_the_end():
+    count = jax.jit(rules.count_still_steps)
+    length = jnp.float32(40.0)
+    steps, last = jnp.int32(0), jnp.float32(-1.0)  # -1: the stroke's turn began this step
+    # pressed and still, then moving, then still at the end (within END_MARGIN), then lifted
+    for pen_down, progress, want in ((True, 0.0, 0), (True, 0.0, 1), (True, 0.0, 2),
+                                     (True, 2.5, 0), (True, 2.5, 1), (True, 39.5, 0),
+                                     (True, 39.5, 0), (False, 10.0, 0), (False, 10.0, 0),
+                                     (True, 10.0, 1)):  # fmt: skip
+        steps = count(steps, jnp.bool_(pen_down), jnp.float32(progress), last, length)
+        last = jnp.float32(progress)
+        assert int(steps) == want
+
+
+def test_the_lead_point_is_the_stroke_point_ahead_in_the_writing_box():
+    # A straight stroke along u at v = 0.3, from u = 0.2 to 0.8: 65.4 KanjiVG units long.
+    m = 33
+    path = np.stack([np.linspace(0.2, 0.8, m), np.full(m, 0.3)], axis=-1).astype(np.float32)
+    length = jnp.float32(0.6 * glyphs.KANJIVG_SIZE)
+    center, size = (0.42, 0.01), 0.1
+    norm = normalize.Normalization(
+        pose_mean_3=jnp.zeros(3), pose_std_3=jnp.ones(3), box_center_xy=center, box_size=size
+    )
+    point = jax.jit(rules.lead_point, static_argnames="box_size")
+    for progress, u_want in ((0.0, 0.2 + 3.0 / 109), (10.0, 0.2 + 13.0 / 109), (64.0, 0.8)):
+        xy = np.asarray(point(jnp.asarray(path), length, jnp.float32(progress), center, size))
+        # By hand, from glyphs.WritingBox: x = cx + (0.5 - v) size, y = cy + (0.5 - u) size.
+        np.testing.assert_allclose(xy, [0.42 + 0.2 * size, 0.01 + (0.5 - u_want) * size],
+                                   atol=1e-6)  # fmt: skip
+        # And back: the planner's own glyph (u, v) of that point (normalize.glyph_uv).
+        pose_7 = jnp.asarray([*xy, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32)
+        uv = normalize.glyph_uv(norm, normalize.pose_in(norm, pose_7))
+        np.testing.assert_allclose(uv, [u_want, 0.3], atol=1e-5)

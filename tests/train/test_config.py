@@ -56,26 +56,31 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
         ["plain"], ["rules.rise_before_press=none", "rules.max_turn_deg=5", "rules.press=false"]
     )
     assert cfg.rules == PlannerRules(
-        lift_above_press=0.003, max_turn_deg=5.0, press=False, lift_at_end=None
+        lift_above_press=0.003, max_turn_deg=5.0, press=False, lift_at_end=None, lead_on=None
     )
-    # The default (DAgger) recipe writes without the two lift floors and lifts at a stroke's
-    # end; plain cloning keeps the floors and writes without the lift.
+    # The default (DAgger) recipe writes without the two lift floors, lifts at a stroke's end
+    # and leads a stalled pen on; plain cloning keeps the floors and writes without the two.
     assert TrainConfig().rules == PlannerRules() and PlannerRules().lift_at_end == 20
+    assert PlannerRules().lead_on == 10
     assert PlannerRules().rise_before_press is None and PlannerRules().lift_above_press is None
     assert resolve_config(["plain"]).rules == PlannerRules(
-        rise_before_press=0.006, lift_above_press=0.003, lift_at_end=None
+        rise_before_press=0.006, lift_above_press=0.003, lift_at_end=None, lead_on=None
     )
-    # The lift at a stroke's end needs a policy that tracks the progress: refused at once.
+    # The lift at a stroke's end and the lead need a policy that tracks the progress: refused
+    # at once.
     with pytest.raises(ConfigError, match=r"lift_at_end=20 .* set rules\.lift_at_end=none"):
         resolve_config([], ["model.glimpse_ahead=0"])
-    assert resolve_config([], ["model.glimpse_ahead=0", "rules.lift_at_end=none"])
+    with pytest.raises(ConfigError, match=r"lead_on=10 .* set rules\.lead_on=none"):
+        resolve_config([], ["model.glimpse_ahead=0", "rules.lift_at_end=none"])
+    off = ["rules.lift_at_end=none", "rules.lead_on=none"]
+    assert resolve_config([], ["model.glimpse_ahead=0", *off])
     d = json.loads(json.dumps(config_to_dict(cfg)))
     assert d["rules"]["rise_before_press"] is None
     assert config_from_dict(d) == cfg
     # An older run's config, without the section, loads with every rule at its default but
     # the ones added since (ADDED_FIELDS): those at what the run wrote with.
     del d["rules"]
-    assert config_from_dict(d).rules == PlannerRules(lift_at_end=None)
+    assert config_from_dict(d).rules == PlannerRules(lift_at_end=None, lead_on=None)
     with pytest.raises(ConfigError, match=r"rules\.max_turn_deg='abc': expected a number or none"):
         apply_overrides(TrainConfig(), "rules.max_turn_deg=abc")
     with pytest.raises(ConfigError, match=r"rules\.press='none': expected true or false"):
