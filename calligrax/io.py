@@ -135,26 +135,32 @@ def claim_dir(
     aside = None
     if overwrite and _has_content(path):
         aside = _move_aside(path, label, kind, hint)
+    created = not path.exists()  # then a failure or Ctrl-C before the return removes it
+    lock = None
     try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        _put_back(aside, path, label)
-        raise ConfigError(f"{label} {path} cannot be created: {err.strerror or err}") from None
-    try:
-        lock = FolderLock(path, label).acquire()
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"{label} {path} cannot be created: {err.strerror or err}") from None
+        try:
+            lock = FolderLock(path, label).acquire()
+        except ConfigError:
+            created = False  # another writer's folder (its lock refused us): left to it
+            raise
+        lock.replaced = aside
+        try:
+            check_output_dir(path, label, kind, hint)  # again, now that it is ours: still empty
+            marker = {"kind": kind, "calligrax_version": calligrax.__version__}
+            write_text_atomic(path / MARKER, json.dumps(marker) + "\n")
+        except OSError as err:
+            raise ConfigError(f"{label} {path} cannot be written: {err.strerror or err}") from None
     except BaseException:
+        if lock is not None:
+            lock.replaced = None  # put back below, once the new folder is gone
+            lock.release()
+        if created:
+            shutil.rmtree(path, ignore_errors=True)
         _put_back(aside, path, label)
-        raise
-    lock.replaced = aside
-    try:
-        check_output_dir(path, label, kind, hint)  # again, now that it is ours: still empty
-        marker = {"kind": kind, "calligrax_version": calligrax.__version__}
-        write_text_atomic(path / MARKER, json.dumps(marker) + "\n")
-    except OSError as err:
-        lock.release()
-        raise ConfigError(f"{label} {path} cannot be written: {err.strerror or err}") from None
-    except BaseException:
-        lock.release()
         raise
     return lock
 

@@ -35,7 +35,7 @@ import numpy as np
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
 from calligrax import devices
 from calligrax.errors import CalligraxError
-from calligrax.eval import agents
+from calligrax.eval import agents, checkpoints
 from calligrax.policy import model
 from calligrax.policy.rules import PlannerRules
 from calligrax.train import checkpoint
@@ -73,7 +73,7 @@ def worker(args) -> dict:
         params, model_cfg, norm = ckpt.policy_params, ckpt.config.model, ckpt.norm
     else:
         params, model_cfg, norm = model.init_policy(key, cfg.model), cfg.model, dataset.norm
-    eng = world_engine.Engine(scene.load_model(), world_engine.RolloutConfig(record_images=False))
+    eng = world_engine.Engine(scene.load_model(), checkpoints.default_rollout())
     agent = agents.policy_agent(params, model_cfg, norm, eng.cfg.control_hz, "一", PlannerRules())
     seeds = k * args.per_device_seeds
     pert = eng.perturbations(np.arange(seeds), 1.0, 1.0)

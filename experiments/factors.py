@@ -140,9 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         "choose a new folder",
     )
 
-    engine = world_engine.Engine(
-        scene.load_model(), world_engine.RolloutConfig(record_images=False)
-    )
+    engine = world_engine.Engine(scene.load_model(), checkpoints.default_rollout())
     built: dict[str, agents.Agent] = {}
     chars = args.characters
     if "policy" in names:

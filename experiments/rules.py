@@ -68,8 +68,7 @@ def evaluate_setting(runs: list[Path], seeds: int, setting: str) -> None:
         print(f"[{setting}] {run}", file=sys.stderr, flush=True)
         cfg = checkpoints.eval_config([f"seeds={seeds}", "video=false", *SETTINGS[setting]], run)
         if engine is None:  # evaluate_checkpoint's default engine, kept for the next run
-            rollout = world_engine.RolloutConfig(record_images=False)
-            engine = world_engine.Engine(scene.load_model(), rollout)
+            engine = world_engine.Engine(scene.load_model(), checkpoints.default_rollout())
         eval_run.evaluate_checkpoint(run, cfg, None, out, engine=engine, progress=False)
 
 

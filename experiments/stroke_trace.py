@@ -5,8 +5,9 @@ distance to the stroke it is due to write.
 
 Rolls the checkpoint's policy out on CHAR for `--seeds` nominal and as many perturbed seeds
 (`calligrax.eval`'s episodes, its rules) and records, per control step, the planner's stroke
-clock (which stroke is due), its press decision, the tip's height over the sheet and, while
-the pen is up, the tip's distance to the due stroke's start. Writes `<out>/trace_<codepoint>.npz`
+clock (which stroke is due), its press decision, its progress along the stroke (KanjiVG
+units), the tip's height over the sheet and, while the pen is up, the tip's distance to the
+due stroke's start (on the seed's moved sheet; the paper offsets are saved beside). Writes `<out>/trace_<codepoint>.npz`
 (the series, B x T), `<out>/trace_<codepoint>.png` (height, distance and the clock against
 the step, one line per episode) and `<out>/TRACE.md`: per episode,
 the strokes the clock reached, the pressed steps and, where the clock stops before the last

@@ -50,6 +50,37 @@ def test_overwrite_replaces_only_a_marked_folder_of_the_same_kind(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run", "victim"]
 
 
+def test_a_claim_stopped_inside_leaves_no_new_folder_and_puts_the_old_one_back(
+    tmp_path, monkeypatch
+):
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt  # Ctrl-C while the marker is written
+
+    run = tmp_path / "run"
+    with monkeypatch.context() as m:
+        m.setattr(io, "write_text_atomic", stop)
+        with pytest.raises(KeyboardInterrupt):
+            io.claim_dir(run, "run folder", "run", "hint")
+    assert not run.exists()
+    io.claim_dir(run, "run folder", "run", "hint").release()
+    (run / "config.json").write_text("{}")
+    with monkeypatch.context() as m:
+        m.setattr(io, "write_text_atomic", stop)
+        with pytest.raises(KeyboardInterrupt):
+            io.claim_dir(run, "run folder", "run", "hint", overwrite=True)
+    assert sorted(p.name for p in run.iterdir()) == sorted([io.MARKER, "config.json"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    # A folder another writer holds is refused and left as it is.
+    other = tmp_path / "other"
+    held = io.claim_dir(other, "run folder", "run", "hint")
+    try:
+        with pytest.raises(ConfigError, match="is being written by process"):
+            io.claim_dir(other, "run folder", "run", "hint")
+        assert (other / io.LOCK).is_file() and (other / io.MARKER).is_file()
+    finally:
+        held.release()
+
+
 def test_a_folder_left_aside_by_a_killed_process_is_reported(tmp_path, capsys):
     run = tmp_path / "run"
     io.claim_dir(run, "run folder", "run", "hint").release()

@@ -32,7 +32,7 @@ from pathlib import Path
 from calligrax import cli, config, devices, io
 from calligrax.errors import ConfigError
 from calligrax.eval.agents import expert_agent
-from calligrax.eval.checkpoints import eval_config, latest_run
+from calligrax.eval.checkpoints import default_rollout, eval_config, latest_run
 from calligrax.eval.config import CONDITIONS, DEFAULT_CHARACTERS, EvalConfig
 from calligrax.eval.run import evaluate, evaluate_checkpoint, prepare_out_dir
 from calligrax.world import engine as world_engine
@@ -154,10 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out = Path(args.out or io.RUNS_DIR / f"eval-expert-{io.timestamp()}")
         if devices.is_main():
             prepare_out_dir(out)
-        engine = world_engine.Engine(
-            scene.load_model(),
-            world_engine.RolloutConfig(record_images=False, ik_backend=args.ik),
-        )
+        engine = world_engine.Engine(scene.load_model(), default_rollout(args.ik))
         chars = args.characters or DEFAULT_CHARACTERS
         result = evaluate(
             engine, expert_agent(engine.model, cfg.box, chars), chars, cfg, out, {}, None, progress

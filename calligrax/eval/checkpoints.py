@@ -83,6 +83,12 @@ def check_compatible(
     return chars
 
 
+def default_rollout(ik: str = "graph") -> world_engine.RolloutConfig:
+    """Evaluation's engine config: the default rollout without the recorded camera images,
+    with IK backend `ik` (`RolloutConfig.ik_backend`)."""
+    return world_engine.RolloutConfig(record_images=False, ik_backend=ik)
+
+
 def load_policy(
     path: str | Path,
     characters: str | None,
@@ -106,11 +112,7 @@ def load_policy(
       UnknownCharacterError: a character KanjiVG lacks.
     """
     ckpt = checkpoint.load_checkpoint(checkpoint.resolve_policy(path))
-    rollout_cfg = (
-        engine.cfg
-        if engine is not None
-        else world_engine.RolloutConfig(record_images=False, ik_backend=ik)
-    )
+    rollout_cfg = engine.cfg if engine is not None else default_rollout(ik)
     chars = check_compatible(ckpt.config, rollout_cfg.render, characters, ckpt.path)
     return ckpt, chars, rollout_cfg
 

@@ -380,8 +380,8 @@ def evaluate_checkpoint(
       characters: the characters, any KanjiVG covers (None: all it was trained on); the
         report marks each as trained or unseen.
       out: the report folder (default `<run_dir>/eval-<timestamp>`).
-      engine: a prebuilt engine (default: the scene with `RolloutConfig(record_images=False)`,
-        i.e. the demonstrations' 64x64 camera).
+      engine: a prebuilt engine (default: the scene with `checkpoints.default_rollout`, the
+        demonstrations' 64x64 camera).
       progress: show progress bars.
       ik: the engine's IK backend (`RolloutConfig.ik_backend`) when no engine is given.
 

@@ -223,22 +223,21 @@ def run(
         _check_records(records, metrics_path, ckpt)
     if dataset is None:
         dataset = load_dataset(cfg, ckpt.norm if ckpt else None, progress)
-    if not main:
-        lock = None
-    elif fresh:
-        lock = io.claim_dir(run_dir, "run folder", "run", _hint(run_dir), overwrite)
-    else:
-        lock = io.FolderLock(run_dir, "run folder").acquire()
+    lock = None
     started = []  # set once the first step has run
-    # A run replaced by --overwrite waits aside until the new one has a checkpoint; released
-    # before that (a failure, Ctrl-C), the lock puts it back as it was.
-    saved = lock.discard_replaced if lock is not None else lambda: None
-    try:
+    try:  # from the claim on: a Ctrl-C anywhere leaves no folder of a run that never started
+        if main and fresh:  # claim_dir removes a folder it made if it is stopped inside
+            lock = io.claim_dir(run_dir, "run folder", "run", _hint(run_dir), overwrite)
+        elif main:
+            lock = io.FolderLock(run_dir, "run folder").acquire()
+        # A run replaced by --overwrite waits aside until the new one has a checkpoint;
+        # released before that (a failure, Ctrl-C), the lock puts it back as it was.
+        saved = lock.discard_replaced if lock is not None else lambda: None
         return _train(
             cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started, saved
         )
     except BaseException:
-        if fresh and main and not started and lock.replaced is None:
+        if fresh and lock is not None and not started and lock.replaced is None:
             shutil.rmtree(run_dir, ignore_errors=True)  # a run that never started leaves nothing
         raise
     finally:
