@@ -151,6 +151,14 @@ def glyph_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
     return jnp.stack([u, v], axis=-1)
 
 
+def glyph_xy(norm: Normalization, uv_x2: jax.Array) -> jax.Array:
+    """Glyph (u, v), fractions of the glyph image -> world (x, y) over the writing box, m
+    (..., 2): the inverse of `glyph_uv`."""
+    x = norm.box_center_xy[0] + (0.5 - uv_x2[..., 1]) * norm.box_size
+    y = norm.box_center_xy[1] + (0.5 - uv_x2[..., 0]) * norm.box_size
+    return jnp.stack([x, y], axis=-1)
+
+
 def glimpse_uv(norm: Normalization, pose_n_x7: jax.Array) -> jax.Array:
     """Where the glimpse looks, (..., 2): `glyph_uv`, or off the glyph while the pen is more
     than `INPUT_RULES.glimpse_max_height` above `press_z` (docs/decisions.md#glimpse-max-height).

@@ -250,6 +250,16 @@ def stroke_view(
     return StrokeView(guide, glimpse, progress, aim_3)
 
 
+def lead_point(path_Mx2, length, progress, norm: normalize.Normalization) -> jax.Array:
+    """`PlannerRules.lead_on`'s target: the world (x, y) of the stroke's point
+    `rules.LEAD_AHEAD` past the progress, in the demonstrations' writing box, m."""
+    # jnp.interp clamps too; clamping first keeps the compiled program, and so the measured
+    # episodes, as they were (without it they differ at round-off).
+    at = jnp.minimum(progress + rules_mod.LEAD_AHEAD, length)
+    uv_2 = strokes.path_point(path_Mx2, length, at)
+    return normalize.glyph_xy(norm, uv_2)
+
+
 def make_planner(
     params: nn.Params,
     model_cfg: ModelConfig,
@@ -341,9 +351,7 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
             still_steps = rules_mod.count_still_steps(
                 still_steps, state.pen_down, view.progress, last, length
             )
-            lead_xy_2 = rules_mod.lead_point(
-                path, length, view.progress, norm.box_center_xy, norm.box_size
-            )
+            lead_xy_2 = lead_point(path, length, view.progress, norm)
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
             obs.compression, end_steps, still_steps, lead_xy_2,

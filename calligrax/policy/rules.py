@@ -206,18 +206,6 @@ def count_still_steps(still_steps, pen_down, progress, last_progress, length):
     return jnp.where(jnp.asarray(pen_down, bool) & still, still_steps + 1, 0).astype(jnp.int32)
 
 
-def lead_point(path_Mx2, length, progress, box_center_xy, box_size: float):
-    """`PlannerRules.lead_on`'s target: the world (x, y) of the stroke's point `LEAD_AHEAD`
-    past the progress (`strokes.stroke_paths` path in glyph (u, v), the demonstrations'
-    writing box), m."""
-    arc_M = jnp.linspace(0.0, 1.0, path_Mx2.shape[0]) * jnp.maximum(length, 1e-6)
-    at = jnp.minimum(progress + LEAD_AHEAD, length)
-    u, v = (jnp.interp(at, arc_M, path_Mx2[:, k]) for k in (0, 1))
-    return jnp.stack(
-        [box_center_xy[0] + (0.5 - v) * box_size, box_center_xy[1] + (0.5 - u) * box_size]
-    )
-
-
 class RuledTarget(NamedTuple):
     """What `apply_rules` returns."""
 
@@ -257,7 +245,7 @@ def apply_rules(
       end_steps: consecutive pressed steps at the stroke's end before this one (needed with
         `rules.lift_at_end`).
       still_steps, lead_xy_2: consecutive pressed steps with the progress unmoved
-        (`count_still_steps`) and where the pen is led then (`lead_point`); needed with
+        (`count_still_steps`) and where the pen is led then (`planner.lead_point`); needed with
         `rules.lead_on`.
 
     Returns:

@@ -293,6 +293,13 @@ AIM_SCALE = 4.0
 """`aim`'s offset is in quarters of the glyph's side (about 25 mm each)."""
 
 
+def path_point(path_Mx2, length, at):
+    """The stroke's glyph (u, v) at arc length `at`, KanjiVG units (clamped to the path's
+    ends; its points by arc length, as `advance_progress` has them): (2,) float32."""
+    arc_M = jnp.linspace(0.0, 1.0, path_Mx2.shape[0]) * jnp.maximum(length, 1e-6)
+    return jnp.stack([jnp.interp(at, arc_M, path_Mx2[:, k]) for k in (0, 1)])
+
+
 def aim(path_Mx2, length, progress, tip_uv_2):
     """Where the clock's stroke goes on from the tip (`ModelConfig.aim`): (3,) float32,
     `AIM_SCALE` x (the stroke's point at the progress, its start before it is begun, minus
@@ -303,9 +310,7 @@ def aim(path_Mx2, length, progress, tip_uv_2):
       progress: the progress along it, KanjiVG units (`advance_progress`).
       tip_uv_2: where the tip is over the glyph (`normalize.glyph_uv`).
     """
-    # The path's points by arc length, as `advance_progress` has them (jnp.interp clamps).
-    arc_M = jnp.linspace(0.0, 1.0, path_Mx2.shape[0]) * jnp.maximum(length, 1e-6)
-    point_2 = jnp.stack([jnp.interp(progress, arc_M, path_Mx2[:, k]) for k in (0, 1)])
+    point_2 = path_point(path_Mx2, length, progress)
     has = length > 0
     offset_2 = jnp.where(has, AIM_SCALE * (point_2 - tip_uv_2), 0.0)
     return jnp.concatenate([offset_2, has[None].astype(offset_2.dtype)]).astype(jnp.float32)

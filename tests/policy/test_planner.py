@@ -488,3 +488,24 @@ def test_after_a_lift_the_pen_rises_before_it_presses_again(params):
     # A press that continues is never refused (no lift in between).
     target, state = _run_press(down, pressed, low)
     assert np.all(state.pen_down)
+
+
+def test_the_lead_point_is_the_stroke_point_ahead_in_the_writing_box():
+    # A straight stroke along u at v = 0.3, from u = 0.2 to 0.8: 65.4 KanjiVG units long.
+    m = 33
+    path = np.stack([np.linspace(0.2, 0.8, m), np.full(m, 0.3)], axis=-1).astype(np.float32)
+    length = jnp.float32(0.6 * glyphs.KANJIVG_SIZE)
+    center, size = (0.42, 0.01), 0.1
+    norm = normalize.Normalization(
+        pose_mean_3=jnp.zeros(3), pose_std_3=jnp.ones(3), box_center_xy=center, box_size=size
+    )
+    point = jax.jit(policy_planner.lead_point)
+    for progress, u_want in ((0.0, 0.2 + 3.0 / 109), (10.0, 0.2 + 13.0 / 109), (64.0, 0.8)):
+        xy = np.asarray(point(jnp.asarray(path), length, jnp.float32(progress), norm))
+        # By hand, from glyphs.WritingBox: x = cx + (0.5 - v) size, y = cy + (0.5 - u) size.
+        np.testing.assert_allclose(xy, [0.42 + 0.2 * size, 0.01 + (0.5 - u_want) * size],
+                                   atol=1e-6)  # fmt: skip
+        # And back: the planner's own glyph (u, v) of that point (normalize.glyph_uv).
+        pose_7 = jnp.asarray([*xy, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32)
+        uv = normalize.glyph_uv(norm, normalize.pose_in(norm, pose_7))
+        np.testing.assert_allclose(uv, [u_want, 0.3], atol=1e-5)
