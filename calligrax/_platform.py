@@ -142,10 +142,17 @@ def import_mjx_quietly() -> None:
 
 INTERRUPTED = 130
 """The exit status of a command stopped by Ctrl-C (128 + SIGINT), as shells report it."""
+TERMINATED = 143
+"""The exit status of a command stopped by SIGTERM (128 + SIGTERM): `kill`, a batch queue."""
 
 
-def exit_interrupted() -> None:
-    """Prints "interrupted" and ends the process with `INTERRUPTED` at once.
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised as Ctrl-C is, so that the same clean-up runs as it unwinds."""
+
+
+def exit_interrupted(terminated: bool = False) -> None:
+    """Prints "interrupted" (or "terminated") and ends the process with `INTERRUPTED` (or
+    `TERMINATED`) at once.
 
     `os._exit`, not `sys.exit`: a Ctrl-C that lands while XLA compiles leaves jaxlib's
     objects so that the interpreter's teardown dies of SIGSEGV (exit -11 instead of 130);
@@ -157,12 +164,16 @@ def exit_interrupted() -> None:
             stream.flush()
         except (OSError, ValueError, AttributeError):
             pass
-    os.write(2, b"interrupted\n")
-    os._exit(INTERRUPTED)
+    os.write(2, b"terminated\n" if terminated else b"interrupted\n")
+    os._exit(TERMINATED if terminated else INTERRUPTED)
 
 
 def _interrupted_now(signum, frame) -> None:
-    exit_interrupted()
+    exit_interrupted(signum == signal.SIGTERM)
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated()
 
 
 def _run_as_command() -> bool:
@@ -183,25 +194,31 @@ def exit_on_early_interrupt() -> None:
     nothing to clean up yet) instead of a traceback; `calligrax.cli.run_main` takes over.
     A SIGINT the parent ignores (a background job) stays ignored; a library import changes
     nothing."""
-    if (
-        _run_as_command()
-        and threading.current_thread() is threading.main_thread()
-        and signal.getsignal(signal.SIGINT) is signal.default_int_handler
-    ):
+    if not (_run_as_command() and threading.current_thread() is threading.main_thread()):
+        return
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         signal.signal(signal.SIGINT, _interrupted_now)
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, _interrupted_now)
 
 
 def take_interrupts() -> None:
-    """From here on Ctrl-C raises KeyboardInterrupt (so that folders and locks are cleaned
-    up as it unwinds), also one that lands where Python would swallow it: in a garbage
-    collection callback or a `__del__` (jax has both), it is raised again just after."""
+    """From here on Ctrl-C raises KeyboardInterrupt and SIGTERM `Terminated` (so that folders
+    and locks are cleaned up as it unwinds), also one that lands where Python would swallow
+    it: in a garbage collection callback or a `__del__` (jax has both), it is raised again
+    just after."""
     if signal.getsignal(signal.SIGINT) is _interrupted_now:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(
+        signal.SIGTERM
+    ) in (signal.SIG_DFL, _interrupted_now):
+        signal.signal(signal.SIGTERM, _terminate)
     if getattr(sys.unraisablehook, "_calligrax", False):
         return
     previous = sys.unraisablehook
 
     swallowed = threading.Event()
+    which = [signal.SIGINT]
     main = threading.main_thread().ident
 
     def send_again() -> None:
@@ -209,7 +226,7 @@ def take_interrupts() -> None:
             swallowed.wait()
             swallowed.clear()
             time.sleep(0.02)  # the hook has returned by then
-            signal.pthread_kill(main, signal.SIGINT)
+            signal.pthread_kill(main, which[0])
 
     # Sent again from a thread waiting for it: one raised (or a thread started) in the hook
     # would be lost as well.
@@ -217,6 +234,8 @@ def take_interrupts() -> None:
 
     def hook(unraisable) -> None:
         if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            terminated = isinstance(unraisable.exc_value, Terminated)
+            which[0] = signal.SIGTERM if terminated else signal.SIGINT
             swallowed.set()
             return
         previous(unraisable)

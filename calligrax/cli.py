@@ -28,13 +28,14 @@ def run_main(
     main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None
 ) -> None:
     """Runs `main`, turning a `CalligraxError` into one line on stderr and exit code 1, and
-    Ctrl-C into "interrupted" and exit code 130 (`_platform.exit_interrupted`)."""
+    Ctrl-C into "interrupted" and exit code 130, SIGTERM into "terminated" and 143
+    (`_platform.exit_interrupted`), once what was half-written is cleaned up."""
     _platform.take_interrupts()
     try:
         code = main(argv)
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
-    except KeyboardInterrupt:
-        _platform.exit_interrupted()
+    except KeyboardInterrupt as err:
+        _platform.exit_interrupted(isinstance(err, _platform.Terminated))
     sys.exit(code or 0)

@@ -162,6 +162,7 @@ def claim_dir(
             shutil.rmtree(path, ignore_errors=True)
         _put_back(aside, path, label)
         raise
+    lock.created = created
     return lock
 
 
@@ -243,6 +244,8 @@ class FolderLock:
         self.held = False
         self.replaced: Path | None = None
         """The folder `claim_dir --overwrite` moved aside, until discarded or put back."""
+        self.created = False
+        """`claim_dir` made the folder (`abandon` removes it)."""
 
     def __enter__(self) -> FolderLock:
         return self.acquire()
@@ -303,18 +306,36 @@ class FolderLock:
             shutil.rmtree(self.replaced)
             self.replaced = None
 
+    def abandon(self) -> None:
+        """Undoes a `claim_dir` whose output will not be complete (a failure, Ctrl-C): a
+        folder it created is removed, one that was there before is emptied, and the lock is
+        released (which puts a folder moved aside back)."""
+        folder = self.file.parent
+        if self.held and self.replaced is None:
+            if self.created:
+                shutil.rmtree(folder, ignore_errors=True)
+                self.held = False
+            else:
+                self._empty()
+        self.release()
+
+    def _empty(self) -> None:
+        """Deletes everything in the folder but the lock."""
+        folder = self.file.parent
+        for child in folder.iterdir() if folder.is_dir() else ():
+            if child.name == LOCK:
+                continue
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+
     def release(self) -> None:
         """Gives the lock back (idempotent); a folder still moved aside (`replaced`) is put
         back in place of what was written since, as it was."""
         if self.replaced is not None:
             folder = self.file.parent
-            for child in folder.iterdir() if folder.is_dir() else ():
-                if child.name == LOCK:
-                    continue
-                if child.is_dir() and not child.is_symlink():
-                    shutil.rmtree(child)
-                else:
-                    child.unlink()
+            self._empty()
             self.file.unlink(missing_ok=True)
             self.held = False
             _put_back(self.replaced, folder, self.label)

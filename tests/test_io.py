@@ -81,6 +81,30 @@ def test_a_claim_stopped_inside_leaves_no_new_folder_and_puts_the_old_one_back(
         held.release()
 
 
+def test_an_abandoned_claim_leaves_what_was_there_before(tmp_path):
+    made = tmp_path / "deep" / "made"
+    lock = io.claim_dir(made, "--out", "eval", "hint")
+    (made / "canvas.png").write_bytes(b"x")
+    lock.abandon()
+    assert not made.exists() and not lock.held
+    lock.release()  # idempotent
+    empty = tmp_path / "empty"
+    empty.mkdir()  # the user's own empty folder: kept, emptied
+    lock = io.claim_dir(empty, "--out", "eval", "hint")
+    (empty / "sub").mkdir()
+    (empty / "sub" / "a.png").write_bytes(b"x")
+    lock.abandon()
+    assert empty.is_dir() and not any(empty.iterdir())
+    old = tmp_path / "old"  # replaced with --overwrite: put back as it was
+    io.claim_dir(old, "--out", "eval", "hint").release()
+    (old / "report.json").write_text("{}")
+    lock = io.claim_dir(old, "--out", "eval", "hint", overwrite=True)
+    (old / "part.png").write_bytes(b"x")
+    lock.abandon()
+    assert sorted(p.name for p in old.iterdir()) == sorted([io.MARKER, "report.json"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["deep", "empty", "old"]
+
+
 def test_a_folder_left_aside_by_a_killed_process_is_reported(tmp_path, capsys):
     run = tmp_path / "run"
     io.claim_dir(run, "run folder", "run", "hint").release()

@@ -355,6 +355,10 @@ def evaluate(
         timing.update(scoring_s=t_score, figures_s=t_fig, total_s=time.perf_counter() - t_start)
         io.write_json(out / "timing.json", timing)
         return EvalResult(report=report, timing=timing, out_dir=out)
+    except BaseException:
+        if lock is not None:
+            lock.abandon()  # an evaluation stopped before its report leaves no folder
+        raise
     finally:
         if lock is not None:
             lock.release()
