@@ -1,10 +1,11 @@
 """What a policy does step by step on one character: its stroke clock, presses, height and
 distance to the stroke it is due to write.
 
-    python experiments/stroke_trace.py CHECKPOINT CHAR [--seeds 8] [--out runs/trace]
+    python experiments/stroke_trace.py CHECKPOINT CHAR [--seeds 8] [--first-seed 0]
+                                       [--out runs/trace]
 
 Rolls the checkpoint's policy out on CHAR for `--seeds` nominal and as many perturbed seeds
-(`calligrax.eval`'s episodes, its rules) and records, per control step, the planner's stroke
+from `--first-seed` on (`calligrax.eval`'s episodes, its rules) and records, per control step, the planner's stroke
 clock (which stroke is due), its press decision, its progress along the stroke (KanjiVG
 units), the tip's height over the sheet and, while the pen is up, the tip's distance to the
 due stroke's start (on the seed's moved sheet; the paper offsets are saved beside). Writes `<out>/trace_<codepoint>.npz`
@@ -50,8 +51,9 @@ def clock_trace(state) -> dict:
     return {"down": state.pen_down, "stroke": state.clock.index, "progress": state.progress}
 
 
-def trace(ckpt_path: str, char: str, seeds: int) -> dict:
-    """The rollout's series for 2 x `seeds` episodes (nominal, then perturbed), B x T each."""
+def trace(ckpt_path: str, char: str, seeds: int, first_seed: int = 0) -> dict:
+    """The rollout's series for 2 x `seeds` episodes (nominal, then perturbed, from evaluation
+    seed `first_seed`), B x T each."""
     ckpt, _, rollout_cfg = checkpoints.load_policy(ckpt_path, char)
     eng = world_engine.Engine(scene.load_model(), rollout_cfg)
     agent = agents.policy_agent(
@@ -67,7 +69,7 @@ def trace(ckpt_path: str, char: str, seeds: int) -> dict:
         target, inner = agent.planner(state.inner, obs)
         return target, Traced(inner, clock_trace(inner))
 
-    cfg = EvalConfig(seeds=seeds)
+    cfg = EvalConfig(seeds=seeds, first_seed=first_seed)
     pert = episode_perturbations(eng, cfg)
     offset_Bx3, _, paper_z_B = eng.paper_places(pert)
     glyph = glyphs.load_glyph(char)
@@ -105,7 +107,7 @@ def stall(series: dict, b: int, tail: int = 40) -> dict | None:
     }
 
 
-def markdown(char: str, ckpt: str, series: dict, seeds: int) -> str:
+def markdown(char: str, ckpt: str, series: dict, seeds: int, first_seed: int = 0) -> str:
     lines = [
         f"# {char}: {ckpt}",
         "",
@@ -114,7 +116,7 @@ def markdown(char: str, ckpt: str, series: dict, seeds: int) -> str:
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for b in range(2 * seeds):
-        name = f"{'nominal' if b < seeds else 'perturbed'} {b % seeds}"
+        name = f"{'nominal' if b < seeds else 'perturbed'} {first_seed + b % seeds}"
         reached = min(int(series["stroke_BxT"][b, -1]), int(series["strokes"]))
         s = stall(series, b)
         cells = (
@@ -170,12 +172,15 @@ def main() -> int:
     parser.add_argument("checkpoint")
     parser.add_argument("char")
     parser.add_argument("--seeds", type=int, default=8, help="nominal and perturbed seeds each")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first evaluation seed")
     parser.add_argument("--out", type=Path, default=Path("runs/trace"))
     args = parser.parse_args()
     try:
-        if args.seeds < 1:
-            raise CalligraxError(f"--seeds={args.seeds}: must be >= 1")
-        series = trace(args.checkpoint, args.char, args.seeds)
+        if args.seeds < 1 or args.first_seed < 0:
+            raise CalligraxError(
+                f"--seeds={args.seeds}, --first-seed={args.first_seed}: must be >= 1 and >= 0"
+            )
+        series = trace(args.checkpoint, args.char, args.seeds, args.first_seed)
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
@@ -183,7 +188,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     np.savez(args.out / f"trace_{code}.npz", **series)
     figures.save_png(args.out / f"trace_{code}.png", figure(series, f"U+{code.upper()}"))
-    text = markdown(args.char, args.checkpoint, series, args.seeds)
+    text = markdown(args.char, args.checkpoint, series, args.seeds, args.first_seed)
     io.write_text_atomic(args.out / "TRACE.md", text)
     print(text)
     return 0
