@@ -57,8 +57,8 @@ class PlannerState:
         counts: the command that produced this step's frame).
       risen: bool, the pen has been `PlannerRules.rise_before_press` above the press height since its last
         lift (True at the start), so it may press.
-      end_steps: int32, consecutive steps at the stroke's end with the pen pressed, then
-        lifted by `PlannerRules.lift_at_end` (`rules.count_end_steps`; 0 while it is off).
+      end_steps: int32, consecutive steps the pen has been pressed with the progress at its
+        stroke's end (`PlannerRules.lift_at_end`; 0 while that rule is off).
       still_steps: int32, consecutive steps the pen has been pressed with the progress unmoved
         (`PlannerRules.lead_on`; 0 while that rule is off).
     """
@@ -341,7 +341,7 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
         end_steps = state.end_steps
         if rules.lift_at_end is not None:
             end_steps = rules_mod.count_end_steps(
-                end_steps, state.pen_down, view.progress, state.lengths_S[slot], rules.lift_at_end
+                end_steps, state.pen_down, view.progress, state.lengths_S[slot]
             )
         still_steps, lead_xy_2 = state.still_steps, None
         if rules.lead_on is not None:

@@ -48,10 +48,9 @@ class PlannerRules:
       max_turn_deg: the target orientation differs from the measured one by at most this much
         per control step, deg (#turn-limit).
       lift_at_end: a pen pressed this many consecutive steps at its stroke's end (the
-        progress within `END_MARGIN` of the stroke's length) lifts for `InputRules.up_steps`
-        steps: "up", the target at least `END_LIFT` above the press height (#lift-at-end);
-        only a policy that tracks the progress (`ModelConfig.glimpse_ahead` > 0) with a pen
-        head can have it.
+        progress within `END_MARGIN` of the stroke's length) lifts: "up", the target at least
+        `END_LIFT` above the press height (#lift-at-end); only a policy that tracks the
+        progress (`ModelConfig.glimpse_ahead` > 0) with a pen head can have it.
       lead_on: a pen pressed this many consecutive steps with its progress unmoved, short of
         its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
         past the progress (#lead-on); needs the progress, as lift_at_end.
@@ -191,17 +190,12 @@ class PressHeights(NamedTuple):
         return cls(float(norm.press_z), float(norm.press_compression))
 
 
-def count_end_steps(end_steps, pen_down, progress, length, lift_at_end: int):
-    """`PlannerRules.lift_at_end`'s count after one step, with the progress within `END_MARGIN`
-    of the stroke's length: one more where the pen is pressed (`pen_down`, the flag that
-    produced this frame) or the lift is in force (the count >= `lift_at_end`); 0 elsewhere and
-    once the lift has lasted `INPUT_RULES.up_steps` steps, the lifted steps the stroke clock
-    needs to begin the next stroke's turn (#lift-at-end)."""
+def count_end_steps(end_steps, pen_down, progress, length):
+    """`PlannerRules.lift_at_end`'s count after one step: one more where the pen is pressed
+    (`pen_down`, the flag that produced this frame) with the progress within `END_MARGIN` of
+    the stroke's length, else 0."""
     at_end = progress >= length - END_MARGIN
-    lifting = end_steps >= lift_at_end
-    steps = jnp.where((jnp.asarray(pen_down, bool) | lifting) & at_end, end_steps + 1, 0)
-    steps = jnp.where(steps >= lift_at_end + INPUT_RULES.up_steps, 0, steps)
-    return steps.astype(jnp.int32)
+    return jnp.where(jnp.asarray(pen_down, bool) & at_end, end_steps + 1, 0).astype(jnp.int32)
 
 
 def count_still_steps(still_steps, pen_down, progress, last_progress, length):

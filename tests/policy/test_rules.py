@@ -12,7 +12,7 @@ import pytest
 from helpers import PLAIN_RULES
 
 from calligrax.errors import ConfigError
-from calligrax.policy import rules, strokes
+from calligrax.policy import rules
 from calligrax.policy.rules import PlannerRules
 from calligrax.train.config import TrainConfig, apply_overrides
 
@@ -149,47 +149,16 @@ def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
                           PRESS, None, c)  # fmt: skip
 
 
-def test_the_end_count_counts_pressed_steps_at_the_stroke_end_then_the_lift():
-    count = jax.jit(rules.count_end_steps, static_argnums=4)
+def test_the_end_count_counts_pressed_steps_at_the_stroke_end_only():
+    count = jax.jit(rules.count_end_steps)
     length = jnp.float32(40.0)
-    n = 4  # lift_at_end
-    assert rules.INPUT_RULES.up_steps == 3
     steps = jnp.int32(0)
-    # pressed along the stroke, then at its end (within END_MARGIN = 1 unit), lifted by hand
-    # before the rule's count, pressed at the end until the rule lifts, the lift held for
-    # up_steps steps while the pen head presses on (down), then counted from 0 again
-    seq = ((True, 10.0, 0), (True, 38.5, 0), (True, 39.2, 1), (True, 40.0, 2), (False, 40.0, 0),
-           (True, 40.0, 1), (True, 40.0, 2), (True, 40.0, 3), (True, 40.0, 4),  # lifts now
-           (False, 40.0, 5), (False, 40.0, 6), (False, 40.0, 0), (True, 40.0, 1))  # fmt: skip
-    for pen_down, progress, want in seq:
-        steps = count(steps, jnp.bool_(pen_down), jnp.float32(progress), length, n)
+    # pressed along the stroke, then at its end (within END_MARGIN = 1 unit), then lifted
+    for pen_down, progress, want in ((True, 10.0, 0), (True, 38.5, 0), (True, 39.2, 1),
+                                     (True, 40.0, 2), (True, 40.0, 3), (False, 40.0, 0),
+                                     (True, 40.0, 1), (True, 0.0, 0)):  # fmt: skip
+        steps = count(steps, jnp.bool_(pen_down), jnp.float32(progress), length)
         assert int(steps) == want
-        assert bool(steps >= n) == (want >= n)  # apply_rules lifts at counts n .. n + 2
-    # a lift ends where the next stroke's turn begins: its progress is not at the end
-    steps = count(jnp.int32(n + 1), jnp.bool_(False), jnp.float32(0.0), length, n)
-    assert int(steps) == 0
-
-
-def test_the_planner_holds_the_lift_at_a_stroke_end_for_up_steps_so_the_next_stroke_is_due():
-    """The pen head pressing on at its stroke's end: the rule's lift lasts up_steps steps, and
-    the stroke clock, counting the planner's flags, begins the next stroke's turn."""
-    r = PlannerRules(lift_at_end=4, lead_on=None)
-    tip = TIP.at[2].set(PRESS_Z - 0.0015)
-    pred = tip.at[2].set(PRESS_Z - 0.004)
-    c, length = jnp.float32(0.0015), jnp.float32(40.0)
-    clock = strokes.init_clock()
-    end_steps, down, flags = jnp.int32(0), jnp.bool_(True), []
-    for step in range(12):
-        clock = strokes.advance(clock, down, jnp.int32(step))
-        progress = jnp.where(clock.index == 0, 40.0, 0.0)  # at the end of stroke 0
-        end_steps = rules.count_end_steps(end_steps, down, progress, length, r.lift_at_end)
-        down = APPLY(r, pred, jnp.float32(5.0), tip, down, jnp.bool_(True), PRESS, None, c,
-                     end_steps).pen_down  # fmt: skip
-        flags.append(bool(down))
-        if int(clock.index) == 1:
-            break
-    assert int(clock.index) == 1, flags  # the next stroke's turn began
-    assert flags[-4:-1] == [False] * 3 and flags[-1] is True, flags
 
 
 def test_a_pressed_pen_stalled_lead_on_steps_is_led_to_its_stroke():
