@@ -37,4 +37,6 @@ def test_a_stall_is_where_an_unfinished_clock_rests():
     text = stroke_trace.markdown("二", "ckpt", series, 1)
     assert "| nominal 0 | 2/2 | 0 | - |" in text
     assert "| perturbed 0 | 1/2 | 0 | 2 | 1.0 | 7.0 | 19.0 |" in text
+    text = stroke_trace.markdown("二", "ckpt", series, 1, first_seed=19)  # --first-seed 19
+    assert "| nominal 19 | 2/2 |" in text and "| perturbed 19 | 1/2 |" in text
     assert stroke_trace.figure(series, "U+4E8C").ndim == 3
