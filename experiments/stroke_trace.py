@@ -5,10 +5,10 @@ distance to the stroke it is due to write.
                                        [--out runs/trace]
 
 Rolls the checkpoint's policy out on CHAR for `--seeds` nominal and as many perturbed seeds
-from `--first-seed` on (`calligrax.eval`'s episodes, its rules) and records, per control step, the planner's stroke
-clock (which stroke is due), its press decision, its progress along the stroke (KanjiVG
-units), the tip's height over the sheet and, while the pen is up, the tip's distance to the
-due stroke's start (on the seed's moved sheet; the paper offsets are saved beside). Writes `<out>/trace_<codepoint>.npz`
+from `--first-seed` on (`calligrax.eval`'s episodes, its rules) and records, per control
+step, the planner's stroke clock (which stroke is due), its press decision, its progress
+along the stroke (KanjiVG units), the tip's height over the sheet and, while the pen is up,
+the tip's distance to the due stroke's start (on the seed's moved sheet; the paper offsets are saved beside). Writes `<out>/trace_<codepoint>.npz`
 (the series, B x T), `<out>/trace_<codepoint>.png` (height, distance and the clock against
 the step, one line per episode) and `<out>/TRACE.md`: per episode,
 the strokes the clock reached, the pressed steps and, where the clock stops before the last
@@ -176,10 +176,10 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("runs/trace"))
     args = parser.parse_args()
     try:
-        if args.seeds < 1 or args.first_seed < 0:
-            raise CalligraxError(
-                f"--seeds={args.seeds}, --first-seed={args.first_seed}: must be >= 1 and >= 0"
-            )
+        if args.seeds < 1:
+            raise CalligraxError(f"--seeds={args.seeds}: must be >= 1")
+        if args.first_seed < 0:
+            raise CalligraxError(f"--first-seed={args.first_seed}: must be >= 0")
         series = trace(args.checkpoint, args.char, args.seeds, args.first_seed)
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
