@@ -140,6 +140,16 @@ def color_matrix(brightness: jax.Array, saturation: jax.Array, hue_turns: jax.Ar
     )
 
 
+def mix_colours(frames_BxTxHxWx3: jax.Array, m_Bx3x3: jax.Array) -> jax.Array:
+    """out[..., d] = sum_c m[b, d, c] * frames[b, ..., c]: each sample's colour matrix.
+
+    Three broadcast multiply-adds, which XLA fuses; the same einsum is a 3-wide contraction,
+    about 15x slower on the CPU (docs/decisions.md#subpixel-upsampling).
+    """
+    m = m_Bx3x3[:, None, None, None]  # B x 1 x 1 x 1 x 3 (d) x 3 (c)
+    return sum(frames_BxTxHxWx3[..., c : c + 1] * m[..., c] for c in range(3))
+
+
 def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch) -> Batch:
     """Augments a training batch (pure, jit- and vmap-friendly).
 
@@ -176,7 +186,7 @@ def augment(key: jax.Array, cfg: AugmentConfig, batch: Batch) -> Batch:
         sat_B = nn.uniform(k_sat, (b,), 1 - cfg.saturation, 1 + cfg.saturation)
         hue_B = nn.uniform(k_hue, (b,), -cfg.hue, cfg.hue)
         m_Bx3x3 = jax.vmap(color_matrix)(bright_B, sat_B, hue_B)
-        frames = jnp.clip(jnp.einsum("btijc,bdc->btijd", frames, m_Bx3x3), 0.0, 1.0)
+        frames = jnp.clip(mix_colours(frames, m_Bx3x3), 0.0, 1.0)
         frames = frames.astype(batch.image_BxTxHxWx3.dtype)
         changes["image_BxTxHxWx3"] = frames[:, :t]
         if has_target:

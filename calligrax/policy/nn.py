@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Params = dict
 _CONV_DIMS = ("NHWC", "HWIO", "NHWC")
@@ -105,15 +106,21 @@ def init_conv_transpose2d(
 
 
 def conv_transpose2d(params: Params, x_BxHxWxC: jax.Array, stride: int = 2) -> jax.Array:
-    """Upsampling by `stride` with a learned kernel: `lax.conv_transpose(..., "SAME")`.
+    """Upsampling by `stride` with a learned kernel: `lax.conv_transpose(..., "SAME")`, computed
+    sub-pixel (docs/decisions.md#subpixel-upsampling).
 
-    `lax.conv_transpose` with the default `transpose_kernel=False` is `conv_general_dilated`
-    with `lhs_dilation=stride` (stride - 1 zeros inserted between input pixels) and padding
-    (for k = 4, s = 2: 2 on each side) chosen so the output is exactly stride * H. The kernel
-    is used as is, HWIO with I = our input channels. That op is the transpose (the VJP with
-    respect to the input) of a stride-s SAME `conv2d` whose kernel is this one spatially
-    flipped with I and O swapped; `transpose_kernel=True` would do that flip for us, which for
-    a learned kernel only reparameterizes the same family (tests check the adjoint identity).
+    The op is `lax.conv_transpose` with the default `transpose_kernel=False`: the kernel is
+    used as is, HWIO with I = our input channels, on the input dilated by `stride` and padded
+    so that the output is exactly stride * H. It is the transpose (the VJP with respect to the
+    input) of a stride-s SAME `conv2d` whose kernel is this one spatially flipped with I and O
+    swapped; `transpose_kernel=True` would do that flip for us, which for a learned kernel only
+    reparameterizes the same family (tests check the adjoint identity). The default k = 4 is a
+    multiple of the stride 2, so every output pixel gets the same number of kernel taps (no
+    checkerboard as with k = 3).
+
+    Computed as one stride-1 convolution of the undilated input whose stride^2 * O output
+    channels are the output's phases, then depth-to-space: output row s*i + a takes the taps
+    k of the dilated form with (a + k - pad) divisible by s, from input row i + (a + k - pad)/s.
 
     Args:
       params: from `init_conv_transpose2d`.
@@ -123,9 +130,28 @@ def conv_transpose2d(params: Params, x_BxHxWxC: jax.Array, stride: int = 2) -> j
     Returns:
       y_Bx(sH)x(sW)xO.
     """
-    y = jax.lax.conv_transpose(
-        x_BxHxWxC, params["w"], (stride, stride), "SAME", dimension_numbers=_CONV_DIMS
+    w = params["w"]
+    k, s = w.shape[0], stride
+    i_ch, o_ch = w.shape[2], w.shape[3]
+    pad = k - 1 if s > k - 1 else -(-(k + s - 2) // 2)  # lax.conv_transpose's SAME, before
+    offsets = [(a + t - pad) // s for a in range(s) for t in range(k) if (a + t - pad) % s == 0]
+    lo, hi = min(offsets), max(offsets)
+    # taps[d - lo, a]: the kernel index feeding phase a from input offset d (k: none, a zero).
+    taps = np.full((hi - lo + 1, s), k)
+    for d in range(lo, hi + 1):
+        for a in range(s):
+            t = s * d + pad - a
+            if 0 <= t < k:
+                taps[d - lo, a] = t
+    w_ext = jnp.pad(w, ((0, 1), (0, 1), (0, 0), (0, 0)))
+    w_sub = w_ext[taps[:, :, None, None], taps[None, None, :, :]]  # (n, s, n, s, I, O)
+    n = hi - lo + 1
+    w_sub = w_sub.transpose(0, 2, 4, 1, 3, 5).reshape(n, n, i_ch, s * s * o_ch)
+    y = jax.lax.conv_general_dilated(
+        x_BxHxWxC, w_sub, (1, 1), ((-lo, hi), (-lo, hi)), dimension_numbers=_CONV_DIMS
     )
+    b, h, wd = y.shape[:3]
+    y = y.reshape(b, h, wd, s, s, o_ch).transpose(0, 1, 3, 2, 4, 5).reshape(b, s * h, s * wd, o_ch)
     return y + params["b"]
 
 

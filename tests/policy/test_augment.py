@@ -200,3 +200,13 @@ def test_config_validation():
         augment.AugmentConfig(brightness=-0.1)
     with pytest.raises(ConfigError, match="hue"):
         augment.AugmentConfig(hue=0.7)
+
+
+def test_mix_colours_is_each_samples_matrix_times_each_pixel():
+    frames = jax.random.uniform(jax.random.key(0), (2, 3, 4, 5, 3))
+    m = jax.random.normal(jax.random.key(1), (2, 3, 3))
+    np.testing.assert_allclose(
+        jax.jit(augment.mix_colours)(frames, m),
+        np.einsum("btijc,bdc->btijd", np.asarray(frames), np.asarray(m)),
+        atol=1e-6,
+    )

@@ -302,3 +302,15 @@ def test_bilstm_is_two_lstms_by_hand(keys):
     # The backward output at the last step has seen only the last input.
     h_last, _ = lstm_cell_reference(params["bwd"], zeros, zeros, _np(x)[-1])
     np.testing.assert_allclose(out[-1, :, 4:], h_last, atol=1e-5)
+
+
+@pytest.mark.parametrize("k, stride", [(4, 2), (3, 2), (2, 2), (6, 3), (3, 1)])
+def test_conv_transpose2d_is_lax_conv_transpose(keys, k, stride):
+    params = {"w": randn(0, (k, k, 3, 2)), "b": randn(1, (2,))}
+    x = randn(2, (2, 4, 5, 3))
+    y = jax.jit(nn.conv_transpose2d, static_argnums=2)(params, x, stride)
+    want = jax.lax.conv_transpose(
+        x, params["w"], (stride, stride), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+    assert y.shape == (2, 4 * stride, 5 * stride, 2)
+    np.testing.assert_allclose(y, want + params["b"], atol=1e-5)
