@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -237,8 +236,8 @@ def run(
             cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, started, saved
         )
     except BaseException:
-        if fresh and lock is not None and not started and lock.replaced is None:
-            shutil.rmtree(run_dir, ignore_errors=True)  # a run that never started leaves nothing
+        if fresh and lock is not None and not started:
+            lock.abandon()  # a run that never started leaves the folder as it found it
         raise
     finally:
         if lock is not None:

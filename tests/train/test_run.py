@@ -203,7 +203,7 @@ def test_a_second_writer_is_refused(demos_dir, dataset, tmp_path):
     assert [p.name for p in checkpoint.list_checkpoints(tmp_path / "r")] == ["ckpt_00000003"]
 
 
-def test_a_run_that_fails_before_its_first_step_leaves_no_folder(
+def test_a_run_that_fails_before_its_first_step_leaves_the_folder_as_it_was(
     demos_dir, dataset, tmp_path, monkeypatch
 ):
     def broken(*args, **kwargs):
@@ -213,6 +213,10 @@ def test_a_run_that_fails_before_its_first_step_leaves_no_folder(
     with pytest.raises(RuntimeError, match="no device"):
         train_run.run(tiny_config(demos_dir), tmp_path / "r", progress=False, dataset=dataset)
     assert not (tmp_path / "r").exists()
+    (tmp_path / "mine").mkdir()  # a user's own empty folder, named with --out
+    with pytest.raises(RuntimeError, match="no device"):
+        train_run.run(tiny_config(demos_dir), tmp_path / "mine", progress=False, dataset=dataset)
+    assert (tmp_path / "mine").is_dir() and not any((tmp_path / "mine").iterdir())
 
 
 def test_train_or_resume_skips_a_finished_run_and_resumes_a_partial_one(
