@@ -19,7 +19,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import jax
 import study
 
 import calligrax  # noqa: F401, I001  (XLA flags before jax)
@@ -59,7 +58,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds-train", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--seeds", type=int, default=64, help="evaluation seeds per character")
-    parser.add_argument("--config", default="full" if jax.default_backend() == "gpu" else "default")
+    parser.add_argument("--config", default="default")
     parser.add_argument("--runs", default="runs/train_seeds")
     parser.add_argument("overrides", nargs="*", help="config overrides, field=value")
     args = parser.parse_args()

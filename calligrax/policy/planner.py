@@ -260,6 +260,12 @@ def lead_point(path_Mx2, length, progress, norm: normalize.Normalization) -> jax
     return normalize.glyph_xy(norm, uv_2)
 
 
+def stroke_start(path_Mx2, length, norm: normalize.Normalization) -> jax.Array:
+    """`PlannerRules.approach`'s goal: the world (x, y) of the stroke's start, in the
+    demonstrations' writing box, m."""
+    return normalize.glyph_xy(norm, strokes.path_point(path_Mx2, length, 0.0))
+
+
 def make_planner(
     params: nn.Params,
     model_cfg: ModelConfig,
@@ -352,9 +358,14 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
                 still_steps, state.pen_down, view.progress, last, length
             )
             lead_xy_2 = lead_point(path, length, view.progress, norm)
+        approaching, start_xy_2 = None, None
+        if rules.approach is not None:
+            length = state.lengths_S[slot]  # 0: the blank slots after the last stroke
+            approaching = (clock.up_steps >= rules.approach) & (clock.wrote == 0) & (length > 0)
+            start_xy_2 = stroke_start(state.paths_SxMx2[slot], length, norm)
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
-            obs.compression, end_steps, still_steps, lead_xy_2,
+            obs.compression, end_steps, still_steps, lead_xy_2, approaching, start_xy_2,
         )  # fmt: skip
         return target_7, dataclasses.replace(
             state,

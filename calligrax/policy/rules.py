@@ -54,6 +54,11 @@ class PlannerRules:
       lead_on: a pen pressed this many consecutive steps with its progress unmoved, short of
         its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
         past the progress (#lead-on); needs the progress, as lift_at_end.
+      approach: a pen up this many consecutive steps with a stroke due and not yet begun is
+        led to that stroke's start: the target's x and y at most `APPROACH_STEP` a step from
+        the measured tip towards it, the height at most `APPROACH_HOVER` above the press height,
+        and no press farther than `APPROACH_RADIUS` from it (#approach); needs the stroke
+        paths, as lift_at_end. Off by default.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
@@ -69,6 +74,7 @@ class PlannerRules:
     max_turn_deg: float | None = 3.3
     lift_at_end: int | None = 20
     lead_on: int | None = 10
+    approach: int | None = None
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004
@@ -97,6 +103,7 @@ class PlannerRules:
             max_turn_deg=None,
             lift_at_end=None,
             lead_on=None,
+            approach=None,
             safety_box=False,
         )
 
@@ -148,6 +155,12 @@ END_LIFT = 0.003
 LEAD_AHEAD = 3.0
 """`PlannerRules.lead_on`: a stalled pen is led to the stroke's point this far past its
 progress, KanjiVG units (about one control step of the demonstrations' writing)."""
+APPROACH_STEP = 0.003
+"""`PlannerRules.approach`: the most the target moves from the measured tip a step, m (60 mm/s)."""
+APPROACH_HOVER = 0.002
+"""`PlannerRules.approach`: the target's height is at most this far above the press height, m."""
+APPROACH_RADIUS = 0.0015
+"""`PlannerRules.approach`: no press farther than this from the due stroke's start, m."""
 
 
 def check_model(rules: PlannerRules, model_cfg) -> None:
@@ -158,6 +171,12 @@ def check_model(rules: PlannerRules, model_cfg) -> None:
             f"rules.lift_at_end={rules.lift_at_end} lifts a pen head's press where the progress "
             "along the stroke ends, which only a policy with model.glimpse_ahead > 0 and "
             "model.pen_head tracks: set rules.lift_at_end=none"
+        )
+    if rules.approach is not None and not tracks:
+        raise ConfigError(
+            f"rules.approach={rules.approach} leads a pen to its due stroke's start, which only "
+            "a policy with model.glimpse_ahead > 0 and model.pen_head knows: set "
+            "rules.approach=none"
         )
     if rules.lead_on is not None and not tracks:
         raise ConfigError(
@@ -227,6 +246,8 @@ def apply_rules(
     end_steps: jax.Array | None = None,
     still_steps: jax.Array | None = None,
     lead_xy_2: jax.Array | None = None,
+    approaching: jax.Array | None = None,
+    start_xy_2: jax.Array | None = None,
 ) -> RuledTarget:
     """The target pen pose from the network's prediction and the measured pose (one seed).
 
@@ -247,6 +268,9 @@ def apply_rules(
       still_steps, lead_xy_2: consecutive pressed steps with the progress unmoved
         (`count_still_steps`) and where the pen is led then (`planner.lead_point`); needed with
         `rules.lead_on`.
+      approaching, start_xy_2: bool, the pen has been up `rules.approach` steps with a stroke
+        due and not begun, and that stroke's start, world m (`planner.stroke_start`); needed
+        with `rules.approach`.
 
     Returns:
       The target (a non-finite one replaced by the measured pose: the arm holds still), the
@@ -259,6 +283,15 @@ def apply_rules(
             raise ConfigError("the lead on a stalled pen follows the progress: pass still_steps")
         led = (still_steps >= rules.lead_on) & jnp.asarray(was_down, bool) & down
         pose_7 = pose_7.at[:2].set(jnp.where(led, lead_xy_2, pose_7[:2]))
+    if rules.approach is not None and press is not None:
+        if approaching is None or start_xy_2 is None:
+            raise ConfigError("the approach goes to the due stroke's start: pass start_xy_2")
+        to_2 = start_xy_2 - tip_7[:2]
+        dist = jnp.linalg.norm(to_2)
+        xy_2 = tip_7[:2] + to_2 * jnp.minimum(1.0, APPROACH_STEP / jnp.maximum(dist, 1e-9))
+        z = jnp.maximum(jnp.minimum(pose_7[2], press.z + APPROACH_HOVER), tip_7[2] - APPROACH_STEP)
+        pose_7 = pose_7.at[:3].set(jnp.where(approaching, jnp.append(xy_2, z), pose_7[:3]))
+        down = down & ~(approaching & (dist > APPROACH_RADIUS))
     if press is not None:
         press_z = press.z
         if rules.rise_before_press is not None:

@@ -3,12 +3,13 @@
     python -m calligrax.train [--config NAME ...] [--steps N] [--out DIR] [--resume DIR]
                               [--overwrite] [--set model.latent_dim=32 ...] [field=value ...]
 
-Config is typed frozen dataclasses (`TrainConfig` and its sections) with the CPU default in
-code. A named config `calligrax/configs/NAME.json` holds overrides on top of it (`default`:
-none, the CPU run of `make train`; `full`: the GPU size; `ablation_*`: the paper's ablations);
-several `--config` apply in order (`--config full --config ablation_no_vae` is the ablation at
-GPU size). On a GPU without `--config`, `full` is used. `--set field=value` (or a bare
-`field=value`) sets any field, the value parsed with the field's type.
+Config is typed frozen dataclasses (`TrainConfig` and its sections) with the default in code,
+the recipe `make train` runs on any machine (docs/decisions.md#one-default). A named config
+`calligrax/configs/NAME.json` holds overrides on top of it (`default`: none; `plain`: behaviour
+cloning alone; `full`: a larger model; `ablation_*`: the paper's ablations); several
+`--config` apply in order (`--config full --config ablation_no_vae` is the ablation of the
+larger model). `--set field=value` (or a bare `field=value`) sets any field, the value parsed
+with the field's type.
 
 It generates the demonstrations first when they are missing, then trains (`rounds.train_all`:
 the plain loop of `calligrax.train.run`, then DAgger's rounds where the config has them) and
@@ -19,8 +20,6 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-
-import jax
 
 from calligrax import cli, devices
 from calligrax.errors import ConfigError
@@ -74,11 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         meta = checkpoint.read_meta(args.resume)
         cfg = apply_overrides(config_from_dict(meta["config"]), *sets)
     else:
-        names = args.config
-        if not names and jax.default_backend() == "gpu":
-            print("GPU found and no --config given: training the 'full' config")
-            names = ["full"]
-        cfg = resolve_config(names, sets)
+        cfg = resolve_config(args.config, sets)  # no --config: the default, on any machine
     result = train_all(
         cfg,
         run_dir=args.out,

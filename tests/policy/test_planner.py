@@ -292,6 +292,10 @@ def test_wrong_sizes_and_rates_raise(params):
         policy_planner.make_planner(params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=20))
     with pytest.raises(ConfigError, match="set rules.lead_on=none"):
         policy_planner.make_planner(params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=None))
+    with pytest.raises(ConfigError, match="set rules.approach=none"):
+        policy_planner.make_planner(
+            params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=None, lead_on=None, approach=30)
+        )
 
 
 def test_glyph_image_is_ink_one_on_zero():
@@ -509,3 +513,46 @@ def test_the_lead_point_is_the_stroke_point_ahead_in_the_writing_box():
         pose_7 = jnp.asarray([*xy, 0.0, 1.0, 0.0, 0.0, 0.0], jnp.float32)
         uv = normalize.glyph_uv(norm, normalize.pose_in(norm, pose_7))
         np.testing.assert_allclose(uv, [u_want, 0.3], atol=1e-5)
+    # The approach's goal is the stroke's start, u = 0.2.
+    start = np.asarray(jax.jit(policy_planner.stroke_start)(jnp.asarray(path), length, norm))
+    np.testing.assert_allclose(start, [0.42 + 0.2 * size, 0.01 + 0.3 * size], atol=1e-6)
+
+
+def test_a_pen_left_up_is_led_to_its_due_strokes_start():
+    cfg = dataclasses.replace(CFG, stroke_guide=True, glimpse=True, glimpse_size=4,
+                              glimpse_stride=0.25, glimpse_dim=8, glimpse_ahead=12.0)  # fmt: skip
+    params = _with_head_bias(random_params(cfg), "pen_decoder", [-10.0])  # never presses
+    stacks = [policy_planner.guide_stack(cfg, c, 6) for c in "一人永"]
+    inputs = [np.stack([stack[k] for stack in stacks]) for k in range(4)]
+    state = policy_planner.initial_state(cfg, *inputs)
+    paths, lengths = inputs[2], inputs[3]
+    starts = np.stack([policy_planner.stroke_start(paths[b, 0], lengths[b, 0], NORM_PRESS)
+                       for b in range(B)])  # fmt: skip
+
+    def planner(r):
+        return jax.jit(jax.vmap(policy_planner.make_planner(params, cfg, NORM_PRESS, HZ,
+                                                            rules=r)))  # fmt: skip
+
+    led, free = planner(PlannerRules(approach=5)), planner(PlannerRules())
+    quat = np.array([1.0, 0.0, 0.0, 0.0])
+    tip = np.array([[0.40, 0.01 * b, 0.012] for b in range(B)])
+    obs_pose = np.concatenate([tip, np.tile(quat, (B, 1))], 1)
+    for step in range(8):
+        obs = _observations(step, obs_pose)
+        target, next_state = led(state, obs)
+        target_free, _ = free(state, obs)
+        if step + 1 < 5:  # up 1, 2, ... steps: the policy's own target
+            np.testing.assert_allclose(target, target_free, atol=1e-6)
+        else:  # up 5 steps: towards stroke 0's start, APPROACH_STEP at a time
+            move = np.asarray(target)[:, :2] - tip[:, :2]
+            np.testing.assert_allclose(np.linalg.norm(move, axis=1), rules.APPROACH_STEP,
+                                       rtol=1e-4)  # fmt: skip
+            to = starts - tip[:, :2]
+            cos = (
+                np.sum(move * to, axis=1)
+                / np.linalg.norm(move, axis=1)
+                / np.linalg.norm(to, axis=1)
+            )
+            np.testing.assert_allclose(cos, 1.0, atol=1e-5)
+        assert not np.any(np.asarray(next_state.pen_down))
+        state = next_state

@@ -199,3 +199,38 @@ def test_the_still_count_counts_pressed_steps_whose_progress_stays_short_of_the_
         steps = count(steps, jnp.bool_(pen_down), jnp.float32(progress), last, length)
         last = jnp.float32(progress)
         assert int(steps) == want
+
+
+def test_a_pen_up_approach_steps_is_led_to_its_due_strokes_start():
+    r = PlannerRules(lift_at_end=None, lead_on=None, approach=30)
+    tip = TIP.at[2].set(0.021)  # hovering 21 mm up
+    pred = tip.at[:2].add(0.0001)  # the decoder stays where it is, and presses
+    start = jnp.asarray([0.430, -0.004], jnp.float32)  # 10.8 mm away in x and y
+
+    def target(approaching, logit=5.0, at=tip, rule=r):
+        return APPLY(rule, pred, jnp.float32(logit), at, jnp.bool_(False), jnp.bool_(True),
+                     PRESS, None, AIR, None, None, None, jnp.bool_(approaching), start)  # fmt: skip
+
+    out = target(True)
+    step = out.target_7[:2] - tip[:2]
+    np.testing.assert_allclose(np.linalg.norm(step), rules.APPROACH_STEP, rtol=1e-4)
+    to = np.asarray(start - tip[:2])
+    np.testing.assert_allclose(step / np.linalg.norm(step), to / np.linalg.norm(to), atol=1e-3)
+    np.testing.assert_allclose(out.target_7[2], 0.021 - rules.APPROACH_STEP, atol=1e-7)
+    assert not bool(out.pen_down)  # no press on the way, whatever the pen head says
+    low = tip.at[2].set(PRESS_Z + 0.003)
+    out = target(True, at=low)  # low already: the height goes to the hover
+    np.testing.assert_allclose(out.target_7[2], PRESS_Z + rules.APPROACH_HOVER, atol=1e-7)
+    # At the start: the target is the start and the pen head's press goes through.
+    there = low.at[:2].set(start + 0.001)
+    out = target(True, at=there)
+    np.testing.assert_allclose(out.target_7[:2], start, atol=1e-7)
+    assert bool(out.pen_down)
+    assert not bool(target(True, logit=-5.0, at=there).pen_down)  # the pen head decides
+    # Not approaching, or the rule off: the prediction as it was.
+    off = PlannerRules(lift_at_end=None, lead_on=None)
+    for out in (target(False), target(True, rule=off)):
+        np.testing.assert_allclose(out.target_7[:2], pred[:2], atol=1e-7)
+    with pytest.raises(ConfigError, match="pass start_xy_2"):
+        rules.apply_rules(r, pred, jnp.float32(5.0), tip, jnp.bool_(False), jnp.bool_(True),
+                          PRESS, None, AIR)  # fmt: skip
