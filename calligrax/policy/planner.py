@@ -361,7 +361,12 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
         approaching, start_xy_2 = None, None
         if rules.approach is not None:
             length = state.lengths_S[slot]  # 0: the blank slots after the last stroke
-            approaching = (clock.up_steps >= rules.approach) & (clock.wrote == 0) & (length > 0)
+            approaching = (
+                (clock.up_steps >= rules.approach)
+                & (obs.step >= rules_mod.APPROACH_FIRST)
+                & (clock.wrote == 0)
+                & (length > 0)
+            )
             start_xy_2 = stroke_start(state.paths_SxMx2[slot], length, norm)
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,

@@ -54,8 +54,8 @@ class PlannerRules:
       lead_on: a pen pressed this many consecutive steps with its progress unmoved, short of
         its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
         past the progress (#lead-on); needs the progress, as lift_at_end.
-      approach: a pen up this many consecutive steps with a stroke due and not yet begun is
-        led to that stroke's start: the target's x and y at most `APPROACH_STEP` a step from
+      approach: a pen up this many consecutive steps (and at step `APPROACH_FIRST` or later)
+        with a stroke due and not yet begun is led to that stroke's start: the target's x and y at most `APPROACH_STEP` a step from
         the measured tip towards it, the height at most `APPROACH_HOVER` above the press height,
         and no press farther than `APPROACH_RADIUS` from it (#approach); needs the stroke
         paths, as lift_at_end. Off by default.
@@ -161,6 +161,9 @@ APPROACH_HOVER = 0.002
 """`PlannerRules.approach`: the target's height is at most this far above the press height, m."""
 APPROACH_RADIUS = 0.0015
 """`PlannerRules.approach`: no press farther than this from the due stroke's start, m."""
+APPROACH_FIRST = 120
+"""`PlannerRules.approach`: not before this control step (the demonstrations' first press comes
+from their home pose by step 111)."""
 
 
 def check_model(rules: PlannerRules, model_cfg) -> None:

@@ -533,17 +533,18 @@ def test_a_pen_left_up_is_led_to_its_due_strokes_start():
         return jax.jit(jax.vmap(policy_planner.make_planner(params, cfg, NORM_PRESS, HZ,
                                                             rules=r)))  # fmt: skip
 
-    led, free = planner(PlannerRules(approach=5)), planner(PlannerRules())
+    led, free = planner(PlannerRules(approach=2)), planner(PlannerRules())
     quat = np.array([1.0, 0.0, 0.0, 0.0])
     tip = np.array([[0.40, 0.01 * b, 0.012] for b in range(B)])
     obs_pose = np.concatenate([tip, np.tile(quat, (B, 1))], 1)
-    for step in range(8):
+    first = rules.APPROACH_FIRST - 4
+    for step in range(first, first + 8):
         obs = _observations(step, obs_pose)
         target, next_state = led(state, obs)
         target_free, _ = free(state, obs)
-        if step + 1 < 5:  # up 1, 2, ... steps: the policy's own target
+        if step < rules.APPROACH_FIRST:  # up 2 steps or more, but too early
             np.testing.assert_allclose(target, target_free, atol=1e-6)
-        else:  # up 5 steps: towards stroke 0's start, APPROACH_STEP at a time
+        else:  # towards stroke 0's start, APPROACH_STEP at a time
             move = np.asarray(target)[:, :2] - tip[:, :2]
             np.testing.assert_allclose(np.linalg.norm(move, axis=1), rules.APPROACH_STEP,
                                        rtol=1e-4)  # fmt: skip
