@@ -344,14 +344,13 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
         )
         pose_n_7, pen_logit, window = model.policy_step(params, model_cfg, state.window, model_obs)
         pred_7 = normalize.pose_out(norm, pose_n_7)
+        # The clock's stroke (its length 0 in the blank slots after the last stroke).
+        path, length = state.paths_SxMx2[slot], state.lengths_S[slot]
         end_steps = state.end_steps
         if rules.lift_at_end is not None:
-            end_steps = rules_mod.count_end_steps(
-                end_steps, state.pen_down, view.progress, state.lengths_S[slot]
-            )
+            end_steps = rules_mod.count_end_steps(end_steps, state.pen_down, view.progress, length)
         still_steps, lead_xy_2 = state.still_steps, None
         if rules.lead_on is not None:
-            path, length = state.paths_SxMx2[slot], state.lengths_S[slot]
             # The progress before this step is that of the same stroke unless its turn began now.
             last = jnp.where(clock.start_step == obs.step, -1.0, state.progress)
             still_steps = rules_mod.count_still_steps(
@@ -360,14 +359,13 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
             lead_xy_2 = lead_point(path, length, view.progress, norm)
         approaching, start_xy_2 = None, None
         if rules.approach is not None:
-            length = state.lengths_S[slot]  # 0: the blank slots after the last stroke
             approaching = (
                 (clock.up_steps >= rules.approach)
                 & (obs.step >= rules_mod.APPROACH_FIRST)
                 & (clock.wrote == 0)
                 & (length > 0)
             )
-            start_xy_2 = stroke_start(state.paths_SxMx2[slot], length, norm)
+            start_xy_2 = stroke_start(path, length, norm)
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
             obs.compression, end_steps, still_steps, lead_xy_2, approaching, start_xy_2,

@@ -55,10 +55,10 @@ class PlannerRules:
         its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
         past the progress (#lead-on); needs the progress, as lift_at_end.
       approach: a pen up this many consecutive steps (and at step `APPROACH_FIRST` or later)
-        with a stroke due and not yet begun is led to that stroke's start: the target's x and y at most `APPROACH_STEP` a step from
-        the measured tip towards it, the height at most `APPROACH_HOVER` above the press height,
-        and no press farther than `APPROACH_RADIUS` from it (#approach); needs the stroke
-        paths, as lift_at_end. Off by default.
+        with a stroke due and not yet begun is led to that stroke's start: the target's x and
+        y at most `APPROACH_STEP` a step from the measured tip towards it, the height at most
+        `APPROACH_HOVER` above the press height, and no press farther than `APPROACH_RADIUS`
+        from it (#approach); needs the stroke paths, as lift_at_end. Off by default.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
