@@ -12,6 +12,10 @@ does those matmuls; the flag is known to, and ignored by, the CPU backend).
 
 A user's own choice of either flag in XLA_FLAGS always wins.
 
+On the CPU jax makes two host devices of the cores (`split_cpu`) unless the user chose a
+number: a training step split over them runs 1.5 times as fast on a 2-core machine; rollouts
+keep to the first (docs/decisions.md#cpu-devices).
+
 Compiled programs are kept in a persistent cache (`configure_cache`), so a second
 evaluation or training of the same shapes does not compile again.
 
@@ -31,6 +35,11 @@ CPU_FAST_FLAG = "--xla_cpu_use_fusion_emitters=false"
 _FLAG_NAME = "xla_cpu_use_fusion_emitters"
 GPU_SAFE_FLAG = "--xla_gpu_enable_triton_gemm=false"
 _GPU_FLAG_NAME = "xla_gpu_enable_triton_gemm"
+CPU_DEVICES = 2
+"""The host devices jax makes of the CPU unless the user chose a number (`split_cpu`)."""
+_CPU_DEVICES_FLAG = "xla_force_host_platform_device_count"
+_CPU_DEVICES_ENV = "JAX_NUM_CPU_DEVICES"
+_cpu_split = [False]
 
 
 def _version(dist: str) -> tuple[int, ...] | None:
@@ -75,6 +84,40 @@ def configure_xla(environ: dict[str, str] | None = None) -> str:
         flags = f"{flags} {GPU_SAFE_FLAG}".strip()
     env["XLA_FLAGS"] = flags
     return flags
+
+
+def cpu_devices() -> int:
+    """`CPU_DEVICES`, or as many as the cores this process may run on where they are fewer."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(CPU_DEVICES, cores))
+
+
+def split_cpu(environ: dict[str, str] | None = None) -> bool:
+    """Has jax make `cpu_devices()` host devices of the CPU, unless the user chose a number
+    (XLA_FLAGS' device count, JAX_NUM_CPU_DEVICES or jax's config) or jax has started its
+    backends; returns whether it did (`cpu_split`)."""
+    env = os.environ if environ is None else environ
+    count = cpu_devices()
+    if _CPU_DEVICES_FLAG in env.get("XLA_FLAGS", "") or _CPU_DEVICES_ENV in env or count < 2:
+        return False
+    import jax  # noqa: PLC0415  (after configure_xla: the flags are read when jax starts)
+
+    if jax.config.jax_num_cpu_devices != -1:
+        return False
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:  # jax has started: its devices stay as they are
+        return False
+    _cpu_split[0] = True
+    return True
+
+
+def cpu_split() -> bool:
+    """Whether the CPU's host devices are `split_cpu`'s (not the user's choice)."""
+    return _cpu_split[0]
 
 
 CACHE_ENV = "CALLIGRAX_CACHE"

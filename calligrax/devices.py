@@ -26,7 +26,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from calligrax import io
+from calligrax import _platform, io
 from calligrax.errors import CalligraxError, ConfigError
 
 AXIS = "devices"
@@ -189,9 +189,25 @@ def mesh() -> Mesh:
     return Mesh(np.asarray(jax.devices()), (AXIS,))
 
 
-def local_mesh() -> Mesh:
-    """A one-axis mesh of this process's devices."""
-    return Mesh(np.asarray(jax.local_devices()), (AXIS,))
+def training_mesh(batch_size: int) -> Mesh:
+    """The mesh a training step splits `batch_size` over: every device; in one process on the
+    CPU, whose devices are shares of its cores (`calligrax._platform.split_cpu`), the most
+    of them whose number divides the batch."""
+    every = jax.devices()
+    if jax.default_backend() == "cpu" and jax.process_count() == 1:
+        count = max(k for k in range(1, len(every) + 1) if batch_size % k == 0)
+        every = every[:count]
+    return Mesh(np.asarray(every), (AXIS,))
+
+
+def rollout_mesh() -> Mesh:
+    """A one-axis mesh of the devices a rollout splits its seeds over: this process's; only the
+    first where they are calligrax's split of the CPU (`_platform.split_cpu`), over which a
+    rollout runs no faster and compiles longer (docs/decisions.md#cpu-devices)."""
+    local = jax.local_devices()
+    if jax.default_backend() == "cpu" and _platform.cpu_split():
+        local = local[:1]
+    return Mesh(np.asarray(local), (AXIS,))
 
 
 def split(total: int, what: str, m: Mesh) -> int:

@@ -38,6 +38,7 @@ SETTINGS = {
     "press_step off": ["rules.press_step=none"],
     "lift_at_end off": ["rules.lift_at_end=none"],
     "lead_on off": ["rules.lead_on=none"],
+    "approach off": ["rules.approach=none"],
     "plain's lift floors on": ["rules.rise_before_press=0.006", "rules.lift_above_press=0.003"],
 }
 """Setting name -> `eval` overrides over the run's own rules, in the order they are run."""

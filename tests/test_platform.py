@@ -67,3 +67,38 @@ def test_installed_jaxlib_supports_the_flag():
     if _platform._version("jaxlib") >= (0, 11):
         pytest.skip("jaxlib >= 0.11: the flag no longer exists")
     assert _platform.flag_supported()
+
+
+def test_the_cpu_is_split_in_two_unless_the_user_chose(monkeypatch):
+    for cores, count in ((1, 1), (2, 2), (16, 2)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, n=cores: set(range(n)))
+        assert _platform.cpu_devices() == count
+    monkeypatch.setattr(_platform, "cpu_devices", lambda: 2)
+    # A user's count in XLA_FLAGS or in jax's environment variable: left alone.
+    assert not _platform.split_cpu({"XLA_FLAGS": "--xla_force_host_platform_device_count=3"})
+    assert not _platform.split_cpu({"JAX_NUM_CPU_DEVICES": "3"})
+    monkeypatch.setattr(_platform, "cpu_devices", lambda: 1)
+    assert not _platform.split_cpu({})  # one core: one device
+
+
+def test_import_splits_the_cpu_and_rollouts_keep_to_one_device():
+    code = (
+        "import calligrax, jax; from calligrax import _platform, devices;"
+        "print(len(jax.devices()), _platform.cpu_split(), devices.training_mesh(16).size,"
+        " devices.rollout_mesh().size)"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+    assert out.returncode == 0, out.stderr
+    n = _platform.cpu_devices()
+    assert out.stdout.split() == [str(n), str(n > 1), str(n), "1"]
+    # The user's count: rollouts split over it as training does.
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["4", "False", "4", "4"]

@@ -58,7 +58,7 @@ class PlannerRules:
         with a stroke due and not yet begun is led to that stroke's start: the target's x and
         y at most `APPROACH_STEP` a step from the measured tip towards it, the height at most
         `APPROACH_HOVER` above the press height, and no press farther than `APPROACH_RADIUS`
-        from it (#approach); needs the stroke paths, as lift_at_end. Off by default.
+        from it (#approach); needs the stroke paths, as lift_at_end.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
@@ -74,7 +74,7 @@ class PlannerRules:
     max_turn_deg: float | None = 3.3
     lift_at_end: int | None = 20
     lead_on: int | None = 10
-    approach: int | None = None
+    approach: int | None = 40
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004

@@ -42,7 +42,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=[],
         metavar="NAME",
         help=f"named config from calligrax/configs ({', '.join(available_configs())}) or a "
-        ".json path; repeat to stack; default: 'default' on a CPU, 'full' on a GPU",
+        ".json path; repeat to stack; default: 'default', on every machine",
     )
     parser.add_argument("--steps", type=int, help="total optimizer steps (overrides the config)")
     parser.add_argument("--out", help="run folder (default runs/<name>-<timestamp>)")

@@ -235,6 +235,7 @@ ADDED_FIELDS = {
     "optim.average_decay": (0.0, "param-average"),
     "rules.lift_at_end": (None, "lift-at-end"),
     "rules.lead_on": (None, "lead-on"),
+    "rules.approach": (None, "approach"),
 }
 """Fields added with a default that changes the run: (what a config saved without the field
 meant, decision anchor). A saved config (a checkpoint's, a run's config.json) that lacks one

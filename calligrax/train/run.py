@@ -262,7 +262,7 @@ def _train(cfg, run_dir, ckpt, dataset, records, stop_at, progress, t_start, sta
         key = k_train
         start = 0
     end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
-    mesh = devices.mesh()
+    mesh = devices.training_mesh(cfg.batch_size)
     dataset = dataclasses.replace(dataset, device=devices.replicate(dataset.device, mesh))
     train_step = TrainStep(cfg, dataset, mesh)
     state = train_step.place(state)

@@ -105,7 +105,7 @@ class TrainStep:
     is module level with the config static, so runs of one config in one process (a resume,
     the tests) share its compilation.
 
-    Over several devices (`calligrax.devices.mesh`) the same global batch is drawn; its
+    Over several devices (`calligrax.devices.training_mesh`) the same global batch is drawn; its
     samples are split over the devices, the data, parameters and optimizer state replicated
     (`place`), and XLA sums the gradient over the devices (docs/decisions.md#many-devices).
     """
@@ -113,7 +113,7 @@ class TrainStep:
     def __init__(self, cfg: TrainConfig, dataset: Dataset, mesh: jax.sharding.Mesh | None = None):
         self.cfg = cfg
         self.step_cfg = (cfg.model, cfg.loss, cfg.augment, cfg.optim, cfg.steps, cfg.batch_size)
-        self.mesh = mesh or devices.mesh()
+        self.mesh = mesh or devices.training_mesh(cfg.batch_size)
         self.per_device_batch = devices.split(cfg.batch_size, "batch_size", self.mesh)
         self._by_sample = devices.batch_sharding(self.mesh)
         self._data = devices.replicate(dataset.device, self.mesh)

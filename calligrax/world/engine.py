@@ -20,8 +20,8 @@ One call of `Engine.rollout` runs B seeds for T control steps inside one jit-com
    the `pen_tip` site and the compression off the `pen_slide` joint.
 
 With several local devices (GPUs, or CPU devices under
-`XLA_FLAGS=--xla_force_host_platform_device_count=N`) the seed axis is sharded across all of
-them (`jax.sharding`, a one-axis mesh "seeds"); the batch is padded with copies of its last seed
+`XLA_FLAGS=--xla_force_host_platform_device_count=N`; not calligrax's own two of the CPU,
+`devices.rollout_mesh`) the seed axis is sharded across all of them (`jax.sharding`, a one-axis mesh "seeds"); the batch is padded with copies of its last seed
 to a multiple of the device count and the copies are cut from the outputs. Every seed's
 arithmetic is its own; XLA's float round-off varies with the batch shape per device
 (docs/decisions.md#seed-sharding).
@@ -271,7 +271,7 @@ class Engine:
 
     def _place(self, tree: Any, batch: int) -> Any:
         """`tree` (leading axis `batch`) padded and sharded by seed over the local devices."""
-        by_seed = devices.batch_sharding(devices.local_mesh())
+        by_seed = devices.batch_sharding(devices.rollout_mesh())
         if by_seed is None:
             return tree
         padded = -(-batch // by_seed.mesh.size) * by_seed.mesh.size

@@ -82,7 +82,9 @@ def test_rules_none_is_the_preset_either_way(flags, fields, rules):
 
 
 def test_rules_overrides_start_from_the_checkpoints_rules(tmp_path):
-    own = PlannerRules(max_turn_deg=5.0, lift_above_press=0.003, lift_at_end=None, lead_on=None)
+    own = PlannerRules(
+        max_turn_deg=5.0, lift_above_press=0.003, lift_at_end=None, lead_on=None, approach=None
+    )
     save_fake_checkpoint(tmp_path / "run", dataclasses.replace(tiny_policy_config(), rules=own))
     run = tmp_path / "run"
     assert eval_config(["seeds=2"], run).rules is None  # the checkpoint's own, when loaded

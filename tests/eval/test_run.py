@@ -265,7 +265,7 @@ def test_policy_checkpoint_end_to_end(engine, tmp_path):
     trained = dataclasses.replace(
         tiny_policy_config(),
         rules=PlannerRules(
-            rise_before_press=None, max_turn_deg=5.0, lift_at_end=None, lead_on=None
+            rise_before_press=None, max_turn_deg=5.0, lift_at_end=None, lead_on=None, approach=None
         ),
     )
     path = save_fake_checkpoint(run, trained)

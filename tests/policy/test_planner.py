@@ -291,7 +291,9 @@ def test_wrong_sizes_and_rates_raise(params):
     with pytest.raises(ConfigError, match="set rules.lift_at_end=none"):  # CFG tracks no progress
         policy_planner.make_planner(params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=20))
     with pytest.raises(ConfigError, match="set rules.lead_on=none"):
-        policy_planner.make_planner(params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=None))
+        policy_planner.make_planner(
+            params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=None, approach=None)
+        )
     with pytest.raises(ConfigError, match="set rules.approach=none"):
         policy_planner.make_planner(
             params, CFG, NORM, HZ, rules=PlannerRules(lift_at_end=None, lead_on=None, approach=30)

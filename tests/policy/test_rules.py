@@ -107,7 +107,7 @@ def test_press_by_feel_holds_the_compression_on_any_sheet():
     # Touching with 0.5 mm too little or too much compression, on a sheet of unknown height:
     # the target goes to the felt surface minus the demonstrations' 1.5 mm, whatever the
     # prediction asks (no lift at the stroke's end: no count of steps there).
-    r = PlannerRules(lift_at_end=None, lead_on=None)
+    r = PlannerRules(lift_at_end=None, lead_on=None, approach=None)
     pred = jnp.asarray([0.42, 0.0, -0.01, 1.0, 0.0, 0.0, 0.0], jnp.float32)  # far down
     for sheet_z in (-0.0015, 0.0, 0.0015):
         for c in (0.001, 0.002):
@@ -126,7 +126,7 @@ def test_press_by_feel_holds_the_compression_on_any_sheet():
 
 
 def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
-    r = PlannerRules(lead_on=None)  # the default's lift_at_end=20
+    r = PlannerRules(lead_on=None, approach=None)  # the default's lift_at_end=20
     assert r.lift_at_end == 20
     tip = TIP.at[2].set(PRESS_Z - 0.0015)  # pressed, the demonstrations' compression
     pred = tip.at[2].set(PRESS_Z - 0.004)  # the decoder presses on
@@ -140,7 +140,7 @@ def test_a_pen_pressed_at_its_stroke_end_lifts_after_lift_at_end_steps():
         else:
             np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
     # Off, any count presses on; on, the count must be passed.
-    off = PlannerRules(lift_at_end=None, lead_on=None)
+    off = PlannerRules(lift_at_end=None, lead_on=None, approach=None)
     out = APPLY(off, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True), PRESS, None,
                 c, jnp.int32(150))  # fmt: skip
     assert bool(out.pen_down)
@@ -162,7 +162,7 @@ def test_the_end_count_counts_pressed_steps_at_the_stroke_end_only():
 
 
 def test_a_pressed_pen_stalled_lead_on_steps_is_led_to_its_stroke():
-    r = PlannerRules(lift_at_end=None)  # the default's lead_on=10
+    r = PlannerRules(lift_at_end=None, approach=None)  # the default's lead_on=10
     assert r.lead_on == 10
     tip = TIP.at[2].set(PRESS_Z - 0.0015)  # pressed
     pred = tip.at[:2].add(0.0001)  # the decoder stays where it is
@@ -180,7 +180,7 @@ def test_a_pressed_pen_stalled_lead_on_steps_is_led_to_its_stroke():
         np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
     # Not led: a pen that was up, or that the pen head lifts, or with the rule off.
     for out in (target(50, was_down=False), target(50, logit=-5.0),
-                target(50, rule=PlannerRules(lift_at_end=None, lead_on=None))):  # fmt: skip
+                target(50, rule=PlannerRules(lift_at_end=None, lead_on=None, approach=None))):  # fmt: skip
         np.testing.assert_allclose(out.target_7[:2], pred[:2], atol=1e-7)
     with pytest.raises(ConfigError, match="pass still_steps"):
         rules.apply_rules(r, pred, jnp.float32(5.0), tip, jnp.bool_(True), jnp.bool_(True),
@@ -228,7 +228,7 @@ def test_a_pen_up_approach_steps_is_led_to_its_due_strokes_start():
     assert bool(out.pen_down)
     assert not bool(target(True, logit=-5.0, at=there).pen_down)  # the pen head decides
     # Not approaching, or the rule off: the prediction as it was.
-    off = PlannerRules(lift_at_end=None, lead_on=None)
+    off = PlannerRules(lift_at_end=None, lead_on=None, approach=None)
     for out in (target(False), target(True, rule=off)):
         np.testing.assert_allclose(out.target_7[:2], pred[:2], atol=1e-7)
     with pytest.raises(ConfigError, match="pass start_xy_2"):

@@ -56,23 +56,36 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
         ["plain"], ["rules.rise_before_press=none", "rules.max_turn_deg=5", "rules.press=false"]
     )
     assert cfg.rules == PlannerRules(
-        lift_above_press=0.003, max_turn_deg=5.0, press=False, lift_at_end=None, lead_on=None
+        lift_above_press=0.003,
+        max_turn_deg=5.0,
+        press=False,
+        lift_at_end=None,
+        lead_on=None,
+        approach=None,
     )
     # The default (DAgger) recipe writes without the two lift floors, lifts at a stroke's end
     # and leads a stalled pen on; plain cloning keeps the floors and writes without the two.
     assert TrainConfig().rules == PlannerRules() and PlannerRules().lift_at_end == 20
-    assert PlannerRules().lead_on == 10
+    assert PlannerRules().lead_on == 10 and PlannerRules().approach == 40
     assert PlannerRules().rise_before_press is None and PlannerRules().lift_above_press is None
     assert resolve_config(["plain"]).rules == PlannerRules(
-        rise_before_press=0.006, lift_above_press=0.003, lift_at_end=None, lead_on=None
+        rise_before_press=0.006,
+        lift_above_press=0.003,
+        lift_at_end=None,
+        lead_on=None,
+        approach=None,
     )
     # The lift at a stroke's end and the lead need a policy that tracks the progress: refused
     # at once.
     with pytest.raises(ConfigError, match=r"lift_at_end=20 .* set rules\.lift_at_end=none"):
         resolve_config([], ["model.glimpse_ahead=0"])
-    with pytest.raises(ConfigError, match=r"lead_on=10 .* set rules\.lead_on=none"):
+    with pytest.raises(ConfigError, match=r"approach=40 .* set rules\.approach=none"):
         resolve_config([], ["model.glimpse_ahead=0", "rules.lift_at_end=none"])
-    off = ["rules.lift_at_end=none", "rules.lead_on=none"]
+    with pytest.raises(ConfigError, match=r"lead_on=10 .* set rules\.lead_on=none"):
+        resolve_config(
+            [], ["model.glimpse_ahead=0", "rules.lift_at_end=none", "rules.approach=none"]
+        )
+    off = ["rules.lift_at_end=none", "rules.lead_on=none", "rules.approach=none"]
     assert resolve_config([], ["model.glimpse_ahead=0", *off])
     d = json.loads(json.dumps(config_to_dict(cfg)))
     assert d["rules"]["rise_before_press"] is None
@@ -80,7 +93,7 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
     # An older run's config, without the section, loads with every rule at its default but
     # the ones added since (ADDED_FIELDS): those at what the run wrote with.
     del d["rules"]
-    assert config_from_dict(d).rules == PlannerRules(lift_at_end=None, lead_on=None)
+    assert config_from_dict(d).rules == PlannerRules(lift_at_end=None, lead_on=None, approach=None)
     with pytest.raises(ConfigError, match=r"rules\.max_turn_deg='abc': expected a number or none"):
         apply_overrides(TrainConfig(), "rules.max_turn_deg=abc")
     with pytest.raises(ConfigError, match=r"rules\.press='none': expected true or false"):

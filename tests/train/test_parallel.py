@@ -62,7 +62,7 @@ def test_four_devices_train_as_one(runs):
 
 def test_a_four_device_checkpoint_loads_on_one(runs, demos_dir, dataset):
     run4, _ = runs[4]
-    assert len(jax.devices()) == 1
+    assert len(jax.devices()) < 4  # this process: one device, or calligrax's two of the CPU
     ckpt = checkpoint.load_checkpoint(run4)
     assert ckpt.step == STEPS
     # On one device, its weights give the validation errors the 4-device run measured.
@@ -78,12 +78,24 @@ def test_a_four_device_checkpoint_loads_on_one(runs, demos_dir, dataset):
 
 
 def test_a_batch_that_does_not_split_is_refused(demos_dir, dataset):
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices() * 1), ("devices",))
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("devices",))
     assert devices.split(8, "batch_size", mesh) == 8
     fake = type("FakeMesh", (), {"size": 3})()
     with pytest.raises(ConfigError, match=r"batch_size=8 does not split over 3 devices"):
         devices.split(8, "batch_size", fake)
     assert TrainStep(tiny_config(demos_dir), dataset, mesh).per_device_batch == 4
+
+
+def test_the_cpu_training_mesh_is_the_most_devices_that_divide_the_batch():
+    code = (
+        "import calligrax, jax; from calligrax import devices; "
+        "print([devices.training_mesh(b).size for b in (8, 6, 5, 15, 12)], len(jax.devices()))"
+    )
+    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=False, timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split("\n")[0] == "[4, 3, 1, 3, 4] 4"
 
 
 def test_distributed_environment_is_checked(monkeypatch):
@@ -143,7 +155,9 @@ def test_calligrax_distributed_without_a_cluster_is_one_line(tmp_path):
 def test_two_processes_train_as_one_device(runs, demos_dir, tmp_path):
     # Two processes of one CPU device each, joined by jax.distributed over localhost (Gloo).
     cmd = [sys.executable, str(TESTS / "parallel_worker.py"), str(demos_dir), str(tmp_path / "r")]
-    run_processes([*cmd, str(STEPS)], env=_env())
+    run_processes(
+        [*cmd, str(STEPS)], env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    )
     two = _train_records(tmp_path / "r")
     _, one = runs[1]
     np.testing.assert_allclose([r["loss"] for r in two], [r["loss"] for r in one], rtol=2e-4)
