@@ -341,7 +341,8 @@ def test_seeds_sharded_over_devices_give_the_same_report(expert_runs, tmp_path):
     # results are not bit-identical across batch shapes (docs/decisions.md#seed-sharding):
     # every count, flag and identity must agree, every float to round-off.
     one_device, _ = expert_runs
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=3")
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=3"
     out = subprocess.run(
         [sys.executable, "-c", SHARDED, str(tmp_path / "sharded")],
         env=env,

@@ -28,7 +28,8 @@ STEPS = 50
 
 def _env(**extra) -> dict:
     path = os.pathsep.join([str(TESTS), str(TESTS.parent)])
-    return {**os.environ, "PYTHONPATH": path, "JAX_PLATFORMS": "cpu", **extra}
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}  # XLA_FLAGS': ours
+    return {**env, "PYTHONPATH": path, "JAX_PLATFORMS": "cpu", **extra}
 
 
 def _train_records(run_dir: Path) -> list[dict]:
@@ -62,7 +63,7 @@ def test_four_devices_train_as_one(runs):
 
 def test_a_four_device_checkpoint_loads_on_one(runs, demos_dir, dataset):
     run4, _ = runs[4]
-    assert len(jax.devices()) < 4  # this process: one device, or calligrax's two of the CPU
+    assert len(jax.devices()) == 1
     ckpt = checkpoint.load_checkpoint(run4)
     assert ckpt.step == STEPS
     # On one device, its weights give the validation errors the 4-device run measured.
