@@ -18,14 +18,15 @@ from calligrax.policy.config import ModelConfig
 from calligrax.policy.rules import PlannerRules
 from calligrax.task import expert, glyphs
 from calligrax.train import checkpoint, optim
-from calligrax.train.config import DaggerConfig, DataConfig, TrainConfig
+from calligrax.train.config import DaggerConfig, DataConfig, TrainConfig, resolve_config
 from calligrax.world import episodes, scene
 
 WHOLE_GLYPH = dict(glimpse=False, stroke_guide=False, glimpse_ahead=0.0)
 """The paper's whole-glyph conditioning: the tiny models leave the default's extensions off
 unless a test turns them on."""
 WHOLE_GLYPH_RULES = PlannerRules(lift_at_end=None, lead_on=None, approach=None)
-"""The default rules but the lift at a stroke's end, which a `WHOLE_GLYPH` model cannot have."""
+"""The default rules but the three that follow a stroke's progress (the lift at its end, the
+lead on, the approach), which a `WHOLE_GLYPH` model cannot have."""
 
 # The tiny policy of the model and loss tests: one config, so their jit compiles are shared.
 TINY_MODEL = ModelConfig(
@@ -85,11 +86,10 @@ NORM = normalize.Normalization(  # host arrays: importing this starts no JAX bac
 )
 
 
-PLAIN_RULES = PlannerRules(
-    rise_before_press=0.006, lift_above_press=0.003, lift_at_end=None, lead_on=None, approach=None
-)
-"""The rules plain cloning writes with (configs/plain.json): the default's, the lift floors and
-no lift at a stroke's end (which the tiny whole-glyph models cannot have)."""
+PLAIN_RULES = resolve_config(["plain"]).rules
+"""The rules plain cloning writes with (configs/plain.json): the default's, the lift floors on
+and the three that follow a stroke's progress off (which the tiny whole-glyph models cannot
+have)."""
 
 
 def tiny_policy_config(characters: str = "一人", **model_overrides) -> TrainConfig:

@@ -28,7 +28,8 @@ STEPS = 50
 
 def _env(**extra) -> dict:
     path = os.pathsep.join([str(TESTS), str(TESTS.parent)])
-    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}  # XLA_FLAGS': ours
+    # Without tests/conftest.py's one device, so that the XLA_FLAGS count passed here holds.
+    env = {k: v for k, v in os.environ.items() if k != "JAX_NUM_CPU_DEVICES"}
     return {**env, "PYTHONPATH": path, "JAX_PLATFORMS": "cpu", **extra}
 
 
