@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -245,6 +246,7 @@ class Engine:
         self.home_qpos = np.asarray(scene.HOME_QPOS, np.float32)
         self._ik_seconds = 0.0
         self._compiled = None  # (init, chunk), built at the first rollout
+        self._build_lock = threading.Lock()  # rollouts may run in threads (`episodes.rollout`)
 
     def perturbations(
         self,
@@ -433,6 +435,7 @@ class Engine:
         progress: bool = False,
         steps_B=None,
         desc: str = "rollout",
+        on_chunk: Callable[[int], None] | None = None,
     ) -> Rollout:
         """Runs `num_steps` control steps (including the initial state) for every seed.
 
@@ -451,6 +454,7 @@ class Engine:
           steps_B: each episode's control steps, int (B,), each <= num_steps (None: all
             num_steps).
           desc: the progress bar's label.
+          on_chunk: called with the control steps of each chunk once it has run.
 
         Returns:
           A `Rollout` of NumPy arrays.
@@ -459,8 +463,9 @@ class Engine:
 
         if not isinstance(planner, jax.tree_util.Partial):
             planner = jax.tree_util.Partial(planner)
-        if self._compiled is None:
-            self._compiled = self._build()
+        with self._build_lock:
+            if self._compiled is None:
+                self._compiled = self._build()
         init, chunk = self._compiled
         self._ik_seconds = 0.0
         t0 = time.perf_counter()
@@ -478,7 +483,10 @@ class Engine:
         for c in range(n_chunks):
             carry, outs = chunk(carry, pert, jnp.int32(c * self.cfg.chunk), steps_B, planner)
             parts.append(jax.tree.map(np.asarray, outs))
-            bar.update(min(self.cfg.chunk, num_steps - 1 - c * self.cfg.chunk))
+            done = min(self.cfg.chunk, num_steps - 1 - c * self.cfg.chunk)
+            bar.update(done)
+            if on_chunk is not None:
+                on_chunk(done)
         bar.close()
         canvas = np.asarray(carry[3])[:batch]
         seconds = time.perf_counter() - t0

@@ -20,6 +20,8 @@ import concurrent.futures
 import dataclasses
 import math
 import os
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -208,7 +210,7 @@ class Episodes:
     Attributes:
       rollout: the episodes as one `world_engine.Rollout` (leading axis B, T the longest
         episode; an episode's rows after its own `steps_B` repeat its last one); its seconds
-        and IK seconds are the rollouts' sums.
+        the wall time of them all, its IK seconds the rollouts' sum.
       steps_B: each episode's control steps, int (B,).
       timing: one entry per rollout: episodes, steps, seconds, IK seconds, env-steps/s.
     """
@@ -223,6 +225,15 @@ _PATHS = ("pose_BxTx7", "qpos_BxTx7", "compression_BxT", "target_BxTx7", "image_
 """The `Rollout` fields with a time axis."""
 
 
+def concurrent_rollouts(engine: world_engine.Engine) -> int:
+    """How many rollouts `rollout` runs at once: on the CPU two, one per core of two or more
+    (a rollout leaves a quarter of two cores idle: docs/decisions.md#cpu-rollout-threads),
+    unless the IK runs on the host (its time is counted per engine); elsewhere one."""
+    if not on_cpu() or engine.cfg.ik_backend != "graph" or jax.process_count() > 1:
+        return 1
+    return max(1, min(2, len(os.sched_getaffinity(0))))
+
+
 def rollout(
     engine: world_engine.Engine,
     planner: world_engine.Planner,
@@ -233,7 +244,8 @@ def rollout(
     progress: bool = False,
     shares: Path | None = None,
 ) -> Episodes | None:
-    """Rolls out B episodes of any lengths in as few rollouts as `batch` allows.
+    """Rolls out B episodes of any lengths in as few rollouts as `batch` allows, up to
+    `concurrent_rollouts` of them at once (threads; the first alone until it has compiled).
 
     With several processes each rolls out its share of every rollout (`devices.share`) and
     process 0 gathers them through `shares`, a folder they share; the others get None.
@@ -244,68 +256,102 @@ def rollout(
         episodes' perturbations (leading axis B).
       steps_B: each episode's control steps (including the initial state).
       batch: the most episodes per rollout (None: `default_batch()`).
-      progress: show a progress bar per rollout.
+      progress: show a progress bar over the rollouts' control steps.
       shares: the processes' shared folder (several processes only).
     """
+    from tqdm.auto import tqdm  # noqa: PLC0415
+
+    t0 = time.perf_counter()
     steps_B = np.asarray(steps_B, int)
     n = len(steps_B)
     groups = rollout_groups(steps_B, batch)
     t_max = int(steps_B.max())
+    lengths = [int(steps_B[g].max()) for g in groups]
     paths: dict[str, Any] | None = None
     canvas_BxHxW = None
-    timing = []
-    for gi, group in enumerate(groups):
-        idx = devices.share(group)
-        t_group = int(steps_B[group].max())
+    timing: dict[int, dict] = {}
+    bar = tqdm(total=sum(t - 1 for t in lengths), desc=f"rollout ({len(groups)} of "
+               f"{len(groups[0])} episodes)", unit="step", disable=not progress)  # fmt: skip
+    lock = threading.Lock()
+
+    def advance(steps: int) -> None:
+        with lock:
+            bar.update(steps)
+
+    def run(gi: int, compiled: threading.Event | None = None):
+        idx = devices.share(groups[gi])
+
+        def on_chunk(steps: int) -> None:
+            advance(steps)
+            if compiled is not None:
+                compiled.set()
+
         result = engine.rollout(
             planner,
             jax.tree.map(lambda x, idx=idx: x[idx], state),
             jax.tree.map(lambda x, idx=idx: x[idx], pert),
-            t_group,
-            progress=progress,
+            lengths[gi],
             steps_B=steps_B[idx],
-            desc=f"rollout {gi + 1}/{len(groups)}",
+            on_chunk=on_chunk,
         )
+        return gi, idx, result
+
+    def merge(gi: int, idx: np.ndarray, result: world_engine.Rollout) -> None:
+        nonlocal paths, canvas_BxHxW
+        group, t_group = groups[gi], lengths[gi]
         mine = {k: getattr(result, k) for k in _PATHS if getattr(result, k) is not None}
         leaves, treedef = jax.tree.flatten(mine)
         flat = {"canvas": result.canvas_BxHxW, **{f"leaf{i}": x for i, x in enumerate(leaves)}}
         every = devices.gather_shares(flat, len(group), shares, f"group{gi}")
         if every is None:  # another process's share: process 0 has it now
-            continue
+            return
         canvas = every.pop("canvas")
+        got = treedef.unflatten([every[f"leaf{i}"] for i in range(len(leaves))])
         if canvas_BxHxW is None:
             canvas_BxHxW = np.empty((n, *canvas.shape[1:]), canvas.dtype)
-            paths = jax.tree.map(
-                lambda x: np.empty((n, t_max, *x.shape[2:]), x.dtype),
-                treedef.unflatten([every[f"leaf{i}"] for i in range(len(leaves))]),
-            )
+            paths = jax.tree.map(lambda x: np.empty((n, t_max, *x.shape[2:]), x.dtype), got)
         canvas_BxHxW[group] = canvas
-        got = treedef.unflatten([every[f"leaf{i}"] for i in range(len(leaves))])
 
-        def put(dst, src, group=group, t_group=t_group):
+        def put(dst, src):
             dst[group, :t_group] = src[:, :t_group]
             return dst
 
         paths = jax.tree.map(put, paths, got)
-        timing.append(
-            {
-                "episodes": len(idx),
-                "steps": t_group,
-                "seconds": result.seconds,
-                "ik_seconds": result.ik_seconds,
-                "env_steps_per_s": float((steps_B[idx] - 1).sum() / result.seconds),
-            }
-        )
+        timing[gi] = {
+            "episodes": len(idx),
+            "steps": t_group,
+            "seconds": result.seconds,
+            "ik_seconds": result.ik_seconds,
+            "env_steps_per_s": float((steps_B[idx] - 1).sum() / result.seconds),
+        }
+
+    workers = min(concurrent_rollouts(engine), len(groups))
+    if workers == 1:
+        for gi in range(len(groups)):
+            merge(*run(gi))
+    else:
+        with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+            compiled = threading.Event()
+            first = pool.submit(run, 0, compiled)
+            # The others start once the first chunk has run (its compilation is theirs too).
+            while not compiled.wait(0.2) and not first.done():
+                pass
+            if first.done():
+                first.result()  # raises what stopped it
+            pending = [first, *(pool.submit(run, gi) for gi in range(1, len(groups)))]
+            for future in concurrent.futures.as_completed(pending):
+                merge(*future.result())
+    bar.close()
     if paths is None:
         return None
     paths = jax.tree.map(lambda x: _hold_last(x, steps_B), paths)
     merged = world_engine.Rollout(
         **{k: paths.get(k) for k in _PATHS},
         canvas_BxHxW=canvas_BxHxW,
-        seconds=sum(t["seconds"] for t in timing),
-        ik_seconds=sum(t["ik_seconds"] for t in timing),
+        seconds=time.perf_counter() - t0,
+        ik_seconds=sum(t["ik_seconds"] for t in timing.values()),
     )
-    return Episodes(merged, steps_B, timing)
+    return Episodes(merged, steps_B, [timing[gi] for gi in sorted(timing)])
 
 
 def _hold_last(x_BxT: np.ndarray, steps_B: np.ndarray) -> np.ndarray:

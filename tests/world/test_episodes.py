@@ -3,7 +3,9 @@ the eval config and its JSON-ready numbers."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import types
 
 import jax
 import numpy as np
@@ -141,6 +143,52 @@ def test_one_rollout_of_several_characters_and_lengths_is_each_alone(small_engin
     np.testing.assert_array_equal(two.canvas_BxHxW[1], short.canvas_BxHxW[1])
     np.testing.assert_array_equal(two.pose_BxTx7[1, :105], short.pose_BxTx7[1])
     assert 0 < two.canvas_BxHxW[1].sum() < two.canvas_BxHxW[0].sum()
+
+
+def test_rollouts_at_once_give_what_one_at_a_time_gives(small_engine, monkeypatch):
+    """Three rollouts (three lengths) in two threads: every episode's rows and canvas bit for
+    bit as one rollout at a time gives them, the timing entries in the groups' order, and the
+    progress counted over every rollout's steps."""
+    engine = small_engine
+    chars = ["一", "人", "人", "一"]
+    steps_B = [9, 7, 5, 9]
+    agent = agents.expert_agent(engine.model, glyphs.WritingBox(), "一人")
+    pert = engine.perturbations(np.arange(4), 1.0, 1.0)
+    runs, chunks = {}, []
+    real = engine.rollout
+
+    def counted(*args, on_chunk=None, **kw):
+        def count(steps):
+            chunks.append(steps)
+            on_chunk(steps)
+
+        return real(*args, on_chunk=count, **kw)
+
+    monkeypatch.setattr(engine, "rollout", counted)
+    for workers in (1, 2):
+        monkeypatch.setattr(episodes, "concurrent_rollouts", lambda engine, w=workers: w)
+        runs[workers] = episodes.rollout(
+            engine, agent.planner, agent.initial_state(chars), pert, steps_B, batch=2
+        )
+    one, two = runs[1], runs[2]
+    assert [t["steps"] for t in two.timing] == [t["steps"] for t in one.timing]
+    for field in ("pose_BxTx7", "qpos_BxTx7", "target_BxTx7", "compression_BxT", "canvas_BxHxW"):
+        np.testing.assert_array_equal(getattr(two.rollout, field), getattr(one.rollout, field))
+    groups = episodes.rollout_groups(steps_B, 2)
+    assert sum(chunks) == 2 * sum(int(np.asarray(steps_B)[g].max()) - 1 for g in groups)
+
+
+def test_only_a_cpu_with_graph_ik_runs_rollouts_at_once(small_engine, monkeypatch):
+    monkeypatch.setattr(episodes, "on_cpu", lambda: True)
+    monkeypatch.setattr(episodes.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    assert episodes.concurrent_rollouts(small_engine) == 2
+    monkeypatch.setattr(episodes.os, "sched_getaffinity", lambda pid: {0})
+    assert episodes.concurrent_rollouts(small_engine) == 1
+    monkeypatch.setattr(episodes.os, "sched_getaffinity", lambda pid: {0, 1})
+    mink = types.SimpleNamespace(cfg=dataclasses.replace(small_engine.cfg, ik_backend="mink"))
+    assert episodes.concurrent_rollouts(mink) == 1
+    monkeypatch.setattr(episodes, "on_cpu", lambda: False)
+    assert episodes.concurrent_rollouts(small_engine) == 1
 
 
 def test_eval_config_is_validated():
