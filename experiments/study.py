@@ -101,6 +101,8 @@ def train_and_eval(job: Job, eval_seeds: int) -> dict:
 def finished(job: Job, eval_seeds: int) -> dict | None:
     """`job`'s report.json where its run folder holds an evaluation on these seeds of the
     policy the run chooses now (`train_and_eval` evaluates only a trained run); else None.
+    A run folder without checkpoints (a job run on another machine, its config, `where.json`
+    and evaluation brought back) keeps its evaluation.
 
     Raises:
       ConfigError: the run folder holds a run of another config.
@@ -111,12 +113,15 @@ def finished(job: Job, eval_seeds: int) -> dict | None:
     if not path.is_file():
         return None
     report = json.loads(path.read_text())
+    if report["seeds"] != list(range(eval_seeds)):
+        return None
+    if not checkpoint.list_checkpoints(run_dir):
+        return report if (run_dir / WHERE).is_file() else None
     try:
         policy = checkpoint.resolve_policy(run_dir).name  # a DAgger run's chosen one
     except CalligraxError:
         return None
-    same_policy = Path(report["source"]["path"]).name == policy
-    return report if same_policy and report["seeds"] == list(range(eval_seeds)) else None
+    return report if Path(report["source"]["path"]).name == policy else None
 
 
 def check_config(cfg: TrainConfig, run_dir: Path) -> None:

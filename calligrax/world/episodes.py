@@ -10,8 +10,9 @@ and the reference (`score_episode`).
 Any number of episodes, of any characters and lengths, go through `rollout` together: they
 are sorted by length and cut into rollouts of at most `batch` episodes (one shape, so the
 engine compiles once), each as long as its longest episode (on the CPU, episodes of one
-length only: `length_groups`); an episode that is done stops inking (`Engine.rollout`'s
-`steps_B`) and its rows after its end repeat its last one (docs/decisions.md#one-rollout).
+length only: `length_groups`, two rollouts at a time: `concurrent_rollouts`); an episode that
+is done stops inking (`Engine.rollout`'s `steps_B`) and its rows after its end repeat its
+last one (docs/decisions.md#one-rollout).
 """
 
 from __future__ import annotations

@@ -14,7 +14,9 @@ the model) and the overrides, trained per training seed on the setting's demonst
 `<runs>/<setting>/<variant>/seed<S>/`, and the policy the run chose evaluated with
 `eval --seeds N --no-video` into its `eval/`: one `experiments/study.py` job each, `--jobs` of
 them at once (on one GPU they share it), each job's log in `<runs>/logs/`. A job already
-trained and evaluated is not redone, so an interrupted study resumes.
+trained and evaluated is not redone, so an interrupted study resumes; so is a job run on
+another machine whose run folder came back without its checkpoints (`config.json`,
+`where.json`, `eval/report.json` and `eval/figures/`: `study.finished`).
 
 Then `--results` (RESULTS.md) gets, per setting: each variant's nominal and perturbed
 completion pooled over the training seeds (95 % Wilson interval), each seed's rate, the paired

@@ -4,6 +4,7 @@ outcomes, and a job's resume (training and evaluation stubbed)."""
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import types
 from pathlib import Path
@@ -100,6 +101,14 @@ def test_a_job_trained_and_evaluated_is_not_redone(stubbed, tmp_path):
     # The run chose another checkpoint: its evaluation is of another policy.
     (job.run_dir / "ckpt_00000009").mkdir()
     (job.run_dir / "ckpt_00000009" / checkpoint.META_FILE).write_text("{}")
+    assert study.finished(job, 3) is None
+    # Its checkpoints moved away (a job run elsewhere, its results brought back): the
+    # evaluation stands; without where.json (nothing the study ran) it does not.
+    assert study.train_and_eval(job, 3)["seeds"] == [0, 1, 2] and stubbed["eval"] == 3
+    for ckpt in checkpoint.list_checkpoints(job.run_dir):
+        shutil.rmtree(ckpt)
+    assert study.finished(job, 3)["seeds"] == [0, 1, 2] and study.finished(job, 2) is None
+    (job.run_dir / study.WHERE).unlink()
     assert study.finished(job, 3) is None
     # Another config in the same folder is refused, not resumed.
     other = study.Job(("plain",), ("name=x",), 1, job.run_dir)
