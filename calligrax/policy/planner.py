@@ -357,8 +357,6 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
                 still_steps, state.pen_down, view.progress, last, length
             )
             lead_xy_2 = lead_point(path, length, view.progress, norm)
-        elif rules.hold is not None:
-            lead_xy_2 = lead_point(path, length, view.progress, norm)
         approaching, start_xy_2 = None, None
         if rules.approach is not None:
             approaching = (
@@ -371,7 +369,6 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
             obs.compression, end_steps, still_steps, lead_xy_2, approaching, start_xy_2,
-            view.progress, length,
         )  # fmt: skip
         return target_7, dataclasses.replace(
             state,

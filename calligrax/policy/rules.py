@@ -54,9 +54,6 @@ class PlannerRules:
       lead_on: a pen pressed this many consecutive steps with its progress unmoved, short of
         its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
         past the progress (#lead-on); needs the progress, as lift_at_end.
-      hold: a pressed pen whose stroke's progress is past `HOLD_BEGUN` and short of its end by
-        more than this (KanjiVG units) does not lift: it stays pressed and is led on as
-        `lead_on` leads (#hold); needs the progress, as lift_at_end. Off by default.
       approach: a pen up this many consecutive steps (and at step `APPROACH_FIRST` or later)
         with a stroke due and not yet begun is led to that stroke's start: the target's x and
         y at most `APPROACH_STEP` a step from the measured tip towards it, the height at most
@@ -77,7 +74,6 @@ class PlannerRules:
     max_turn_deg: float | None = 3.3
     lift_at_end: int | None = 20
     lead_on: int | None = 10
-    hold: float | None = None
     approach: int | None = 40
     safety_box: bool = True
     xy_margin: float = 0.02
@@ -107,7 +103,6 @@ class PlannerRules:
             max_turn_deg=None,
             lift_at_end=None,
             lead_on=None,
-            hold=None,
             approach=None,
             safety_box=False,
         )
@@ -160,8 +155,6 @@ END_LIFT = 0.003
 LEAD_AHEAD = 3.0
 """`PlannerRules.lead_on`: a stalled pen is led to the stroke's point this far past its
 progress, KanjiVG units (about one control step of the demonstrations' writing)."""
-HOLD_BEGUN = 3.0
-"""`PlannerRules.hold`: a stroke is begun once its progress is past this, KanjiVG units."""
 APPROACH_STEP = 0.003
 """`PlannerRules.approach`: the most the target moves from the measured tip a step, m (60 mm/s)."""
 APPROACH_HOVER = 0.002
@@ -187,11 +180,6 @@ def check_model(rules: PlannerRules, model_cfg) -> None:
             f"rules.approach={rules.approach} leads a pen to its due stroke's start, which only "
             "a policy with model.glimpse_ahead > 0 and model.pen_head knows: set "
             "rules.approach=none"
-        )
-    if rules.hold is not None and not tracks:
-        raise ConfigError(
-            f"rules.hold={rules.hold} keeps a pen pressed short of its stroke's end, which only "
-            "a policy with model.glimpse_ahead > 0 and model.pen_head tracks: set rules.hold=none"
         )
     if rules.lead_on is not None and not tracks:
         raise ConfigError(
@@ -263,8 +251,6 @@ def apply_rules(
     lead_xy_2: jax.Array | None = None,
     approaching: jax.Array | None = None,
     start_xy_2: jax.Array | None = None,
-    progress: jax.Array | None = None,
-    length: jax.Array | None = None,
 ) -> RuledTarget:
     """The target pen pose from the network's prediction and the measured pose (one seed).
 
@@ -285,8 +271,6 @@ def apply_rules(
       still_steps, lead_xy_2: consecutive pressed steps with the progress unmoved
         (`count_still_steps`) and where the pen is led then (`planner.lead_point`); needed with
         `rules.lead_on`.
-      progress, length: the progress along the clock's stroke and its length, KanjiVG units
-        (needed with `rules.hold`, beside `lead_xy_2`).
       approaching, start_xy_2: bool, the pen has been up `rules.approach` steps with a stroke
         due and not begun, and that stroke's start, world m (`planner.stroke_start`); needed
         with `rules.approach`.
@@ -302,14 +286,6 @@ def apply_rules(
             raise ConfigError("the lead on a stalled pen follows the progress: pass still_steps")
         led = (still_steps >= rules.lead_on) & jnp.asarray(was_down, bool) & down
         pose_7 = pose_7.at[:2].set(jnp.where(led, lead_xy_2, pose_7[:2]))
-    held = jnp.asarray(False)
-    if rules.hold is not None and press is not None:
-        if progress is None or length is None or lead_xy_2 is None:
-            raise ConfigError("the hold follows the progress: pass progress, length, lead_xy_2")
-        held = (
-            jnp.asarray(was_down, bool) & (progress > HOLD_BEGUN) & (progress < length - rules.hold)
-        )
-        pose_7 = pose_7.at[:2].set(jnp.where(held & ~down, lead_xy_2, pose_7[:2]))
     if rules.approach is not None and press is not None:
         if approaching is None or start_xy_2 is None:
             raise ConfigError("the approach goes to the due stroke's start: pass start_xy_2")
@@ -325,7 +301,6 @@ def apply_rules(
             risen = risen | (tip_7[2] > press_z + rules.rise_before_press)
         if rules.lift_rise is not None:
             down = down & ~(pose_7[2] > tip_7[2] + rules.lift_rise)
-        down = down | held
         ended = None
         if rules.lift_at_end is not None:
             if end_steps is None:

@@ -187,38 +187,6 @@ def test_a_pressed_pen_stalled_lead_on_steps_is_led_to_its_stroke():
                           PRESS, None, c)  # fmt: skip
 
 
-def test_a_pen_lifted_short_of_its_strokes_end_is_held_pressed_and_led_on():
-    r = PlannerRules(lift_at_end=None, lead_on=None, approach=None, hold=2.0)
-    tip = TIP.at[2].set(PRESS_Z - 0.0015)  # pressed
-    pred = tip.at[:3].add(jnp.asarray([0.004, 0.004, 0.005]))  # the decoder lifts and leaves
-    lead = jnp.asarray([0.425, -0.003], jnp.float32)
-    c, length = jnp.float32(0.0015), jnp.float32(40.0)
-
-    def target(progress, logit=-5.0, was_down=True, rule=r):
-        return APPLY(rule, pred, jnp.float32(logit), tip, jnp.bool_(was_down), jnp.bool_(True),
-                     PRESS, None, c, None, None, lead, None, None, jnp.float32(progress),
-                     length)  # fmt: skip
-
-    # Begun (past HOLD_BEGUN) and more than `hold` short of the end: pressed on, led along.
-    for progress in (rules.HOLD_BEGUN + 0.5, 20.0, 37.9):
-        out = target(progress)
-        assert bool(out.pen_down)
-        np.testing.assert_allclose(out.target_7[:2], lead, atol=1e-7)
-        np.testing.assert_allclose(out.target_7[2], PRESS_Z - 0.0015, atol=1e-6)
-    # Not held: not begun, near the end, a pen that was up, the rule off. A press the pen head
-    # goes on with keeps the decoder's x and y.
-    off = dataclasses.replace(r, hold=None)
-    for out in (target(rules.HOLD_BEGUN - 0.5), target(38.5), target(20.0, was_down=False),
-                target(20.0, rule=off)):  # fmt: skip
-        assert not bool(out.pen_down)
-        np.testing.assert_allclose(out.target_7[:2], pred[:2], atol=1e-7)
-    out = target(20.0, logit=5.0)
-    np.testing.assert_allclose(out.target_7[:2], pred[:2], atol=1e-7)
-    with pytest.raises(ConfigError, match="pass progress"):
-        rules.apply_rules(r, pred, jnp.float32(-5.0), tip, jnp.bool_(True), jnp.bool_(True),
-                          PRESS, None, c)  # fmt: skip
-
-
 def test_the_still_count_counts_pressed_steps_whose_progress_stays_short_of_the_end():
     count = jax.jit(rules.count_still_steps)
     length = jnp.float32(40.0)
