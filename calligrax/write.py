@@ -1,9 +1,11 @@
 """`calligrax write` (`python -m calligrax.write`): the learned policy writes one character.
 
     python -m calligrax.write 花 --out written.png [--checkpoint RUN] [--video written.mp4]
+        [--rules FIELD=VALUE ...]
 
 A checkpoint's policy (default: the latest run under runs/) writes CHAR once in evaluation's
-nominal condition (`calligrax.eval.write`); it prints whether the writing completes and its
+nominal condition (`calligrax.eval.write`), with the checkpoint's planner rules or, as
+`calligrax eval --rules`, others over them; it prints whether the writing completes and its
 Chamfer distance to KanjiVG's strokes.
 """
 
@@ -12,9 +14,9 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from calligrax import cli
+from calligrax import cli, io
 from calligrax.eval import write
-from calligrax.eval.config import EvalConfig
+from calligrax.eval.checkpoints import eval_config, latest_run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -26,12 +28,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--checkpoint", help="run folder, <run>/latest or ckpt_* (default: latest run in runs/)"
     )
     parser.add_argument("--video", help="optional MP4 of the episode beside its writing box")
+    parser.add_argument(
+        "--rules",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a planner rule over the checkpoint's, as eval's --rules, e.g. --rules approach=15; "
+        "`--rules none` every rule off, `--rules default` the defaults",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    cfg = EvalConfig()
+    sets = [f"rules={r}" if r in ("none", "default") else f"rules.{r}" for r in args.rules]
+    cfg = eval_config(sets)  # a bad rule fails before anything is read
+    if sets:  # over the checkpoint's own
+        cfg = eval_config(sets, args.checkpoint or latest_run(io.RUNS_DIR))
     written = write.write_checkpoint(
-        args.checkpoint, args.char, args.out, args.video, cfg, progress=not args.no_progress
-    )
+        args.checkpoint, args.char, args.out, args.video, cfg, rules=cfg.rules,
+        progress=not args.no_progress,
+    )  # fmt: skip
     s = written.scores
     chamfer = f"{s['chamfer_mm']:.2f} mm" + (" (no ink)" if s["ink_fraction"] == 0 else "")
     print(

@@ -76,6 +76,31 @@ def test_the_policy_writes_with_its_checkpoints_rules(tmp_path, monkeypatch):
     assert seen == [cfg.rules, other] and cfg.rules.lift_at_end is None
 
 
+def test_the_command_sets_rules_over_the_checkpoints(tmp_path, monkeypatch, capsys):
+    """`--rules FIELD=VALUE` as eval's: over the checkpoint's own; a bad one refused first."""
+    run = tmp_path / "run"
+    cfg = tiny_policy_config()
+    save_fake_checkpoint(run, cfg)
+    seen = []
+
+    def writes(path, char, out, video=None, cfg=None, engine=None, rules=None, progress=True):
+        seen.append(rules)
+        scores = {"chamfer_mm": 1.0, "ink_fraction": 0.1, "num_strokes": 5, "completion": True,
+                  "strokes_covered": 5, "stray_fraction": 0.0}  # fmt: skip
+        return write.Written(char, "unseen", np.full((200, 200), 255, np.uint8), scores, 1)
+
+    monkeypatch.setattr(write, "write_checkpoint", writes)
+    out = str(tmp_path / "w.png")
+    assert write_cli.main(["永", "--out", out, "--checkpoint", str(run)]) == 0
+    assert write_cli.main(["永", "--out", out, "--checkpoint", str(run), "--rules",
+                           "max_turn_deg=9", "--rules", "press_step=none"]) == 0  # fmt: skip
+    want = dataclasses.replace(cfg.rules, max_turn_deg=9.0, press_step=None)
+    assert seen == [None, want] and cfg.rules.lift_at_end is None  # the checkpoint's, not ours
+    capsys.readouterr()
+    err = refusal(["永", "--out", out, "--checkpoint", str(run), "--rules", "nope=1"], capsys)
+    assert "nope" in err and len(seen) == 2
+
+
 # --------------------------------------------------------------------------------------------
 # The writing (slow: a compilation per agent).
 
