@@ -86,13 +86,17 @@ def configure_xla(environ: dict[str, str] | None = None) -> str:
     return flags
 
 
+def cpu_cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def cpu_devices() -> int:
     """`CPU_DEVICES`, or as many as the cores this process may run on where they are fewer."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(CPU_DEVICES, cores))
+    return max(1, min(CPU_DEVICES, cpu_cores()))
 
 
 def split_cpu(environ: dict[str, str] | None = None) -> bool:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import statistics
 import time
@@ -25,6 +24,7 @@ import jax
 import numpy as np
 
 import calligrax  # noqa: F401  (CPU XLA flag before jax starts)
+from calligrax import _platform
 from calligrax.eval import agents
 from calligrax.task import glyphs
 from calligrax.train import checkpoint
@@ -86,7 +86,7 @@ def main() -> None:
     one, many = med.values()
     result = {
         "machine": platform.processor() or platform.machine(),
-        "cores": len(os.sched_getaffinity(0)),
+        "cores": _platform.cpu_cores(),
         "device": str(jax.devices()[0].device_kind),
         "agent": agent.name if not args.checkpoint else str(args.checkpoint),
         "episodes": len(chars_B),

@@ -30,7 +30,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from calligrax import devices
+from calligrax import _platform, devices
 from calligrax.task import expert, glyphs, metrics
 from calligrax.world import cell, ink
 from calligrax.world import engine as world_engine
@@ -232,7 +232,7 @@ def concurrent_rollouts(engine: world_engine.Engine) -> int:
     unless the IK runs on the host (its time is counted per engine); elsewhere one."""
     if not on_cpu() or engine.cfg.ik_backend != "graph" or jax.process_count() > 1:
         return 1
-    return max(1, min(2, len(os.sched_getaffinity(0))))
+    return min(2, _platform.cpu_cores())
 
 
 def rollout(

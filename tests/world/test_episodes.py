@@ -180,11 +180,11 @@ def test_rollouts_at_once_give_what_one_at_a_time_gives(small_engine, monkeypatc
 
 def test_only_a_cpu_with_graph_ik_runs_rollouts_at_once(small_engine, monkeypatch):
     monkeypatch.setattr(episodes, "on_cpu", lambda: True)
-    monkeypatch.setattr(episodes.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    monkeypatch.setattr(episodes._platform, "cpu_cores", lambda: 4)
     assert episodes.concurrent_rollouts(small_engine) == 2
-    monkeypatch.setattr(episodes.os, "sched_getaffinity", lambda pid: {0})
+    monkeypatch.setattr(episodes._platform, "cpu_cores", lambda: 1)
     assert episodes.concurrent_rollouts(small_engine) == 1
-    monkeypatch.setattr(episodes.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(episodes._platform, "cpu_cores", lambda: 2)
     mink = types.SimpleNamespace(cfg=dataclasses.replace(small_engine.cfg, ik_backend="mink"))
     assert episodes.concurrent_rollouts(mink) == 1
     monkeypatch.setattr(episodes, "on_cpu", lambda: False)
