@@ -24,6 +24,25 @@ def add_overrides(parser: argparse.ArgumentParser, help_set: str) -> None:
     parser.add_argument("overrides", nargs="*", metavar="FIELD=VALUE", help="as --set")
 
 
+def add_rules(parser) -> None:
+    """Adds the repeatable `--rules FIELD=VALUE|none|default` of the commands that run a learned
+    policy (`rules_overrides` turns its values into config overrides)."""
+    parser.add_argument(
+        "--rules",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="rules.FIELD=VALUE: a planner rule over the checkpoint's (PlannerRules), e.g. "
+        "--rules max_turn_deg=5 or press_step=none; `--rules none` (rules=none) switches every "
+        "rule off (the learned policy alone), `--rules default` (rules=default) the defaults",
+    )
+
+
+def rules_overrides(values: Sequence[str]) -> list[str]:
+    """`--rules` values as config overrides: `rules=none|default`, else `rules.FIELD=VALUE`."""
+    return [f"rules={r}" if r in ("none", "default") else f"rules.{r}" for r in values]
+
+
 def run_main(
     main: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None
 ) -> None:

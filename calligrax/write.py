@@ -28,17 +28,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--checkpoint", help="run folder, <run>/latest or ckpt_* (default: latest run in runs/)"
     )
     parser.add_argument("--video", help="optional MP4 of the episode beside its writing box")
-    parser.add_argument(
-        "--rules",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="a planner rule over the checkpoint's, as eval's --rules, e.g. --rules approach=15; "
-        "`--rules none` every rule off, `--rules default` the defaults",
-    )
+    cli.add_rules(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
-    sets = [f"rules={r}" if r in ("none", "default") else f"rules.{r}" for r in args.rules]
+    sets = cli.rules_overrides(args.rules)
     cfg = eval_config(sets)  # a bad rule fails before anything is read
     if sets:  # over the checkpoint's own
         cfg = eval_config(sets, args.checkpoint or latest_run(io.RUNS_DIR))

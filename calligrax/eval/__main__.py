@@ -93,15 +93,7 @@ def build_parser() -> cli.ArgumentParser:
         "--max-steps", metavar="N", help="max_steps=N: cap on the episode length (smoke runs)"
     )
     shorthand.add_argument("--no-video", action="store_true", help="video=false: no rollouts.mp4")
-    shorthand.add_argument(
-        "--rules",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="rules.FIELD=VALUE: a planner rule over the checkpoint's (PlannerRules), e.g. "
-        "--rules max_turn_deg=5 or press_step=none; `--rules none` (rules=none) switches every "
-        "rule off (the learned policy alone), `--rules default` (rules=default) the defaults",
-    )
+    cli.add_rules(shorthand)
     parser.add_argument("--out", help="report folder (default <run_dir>/eval-<timestamp>)")
     parser.add_argument(
         "--ik",
@@ -131,7 +123,7 @@ def overrides(args: argparse.Namespace) -> list[str]:
         "video": "false" if args.no_video else None,
     }
     sets = [f"{name}={value}" for name, value in flags.items() if value is not None]
-    sets += [f"rules={r}" if r in ("none", "default") else f"rules.{r}" for r in args.rules]
+    sets += cli.rules_overrides(args.rules)
     return [*sets, *args.set, *args.overrides]
 
 
