@@ -348,7 +348,10 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
         path, length = state.paths_SxMx2[slot], state.lengths_S[slot]
         end_steps = state.end_steps
         if rules.lift_at_end is not None:
-            end_steps = rules_mod.count_end_steps(end_steps, state.pen_down, view.progress, length)
+            hold = rules.lift_at_end if rules.lift_until_turn else None
+            end_steps = rules_mod.count_end_steps(
+                end_steps, state.pen_down, view.progress, length, hold
+            )
         still_steps, lead_xy_2 = state.still_steps, None
         if rules.lead_on is not None:
             # The progress before this step is that of the same stroke unless its turn began now.

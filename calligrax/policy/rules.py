@@ -51,6 +51,8 @@ class PlannerRules:
         progress within `END_MARGIN` of the stroke's length) lifts: "up", the target at least
         `END_LIFT` above the press height (#lift-at-end); only a policy that tracks the
         progress (`ModelConfig.glimpse_ahead` > 0) with a pen head can have it.
+      lift_until_turn: lift_at_end's lift is held, pressed or not, until the clock turns to
+        the next stroke (#approach; `configs/general.json`); nothing without lift_at_end.
       lead_on: a pen pressed this many consecutive steps with its progress unmoved, short of
         its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
         past the progress (#lead-on); needs the progress, as lift_at_end.
@@ -59,6 +61,8 @@ class PlannerRules:
         y at most `APPROACH_STEP` a step from the measured tip towards it, the height at most
         `APPROACH_HOVER` above the press height, and no press farther than `APPROACH_RADIUS`
         from it (#approach); needs the stroke paths, as lift_at_end.
+      approach_glide: the approach's height cap is the hover plus the distance still to go,
+        a 45-degree glide (#approach; `configs/general.json`); nothing without approach.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
@@ -75,6 +79,8 @@ class PlannerRules:
     lift_at_end: int | None = 20
     lead_on: int | None = 10
     approach: int | None = 40
+    lift_until_turn: bool = False
+    approach_glide: bool = False
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004
@@ -212,12 +218,17 @@ class PressHeights(NamedTuple):
         return cls(float(norm.press_z), float(norm.press_compression))
 
 
-def count_end_steps(end_steps, pen_down, progress, length):
+def count_end_steps(end_steps, pen_down, progress, length, hold=None):
     """`PlannerRules.lift_at_end`'s count after one step: one more where the pen is pressed
     (`pen_down`, the flag that produced this frame) with the progress within `END_MARGIN` of
-    the stroke's length, else 0."""
+    the stroke's length, else 0; with `hold` (the rule's N, `lift_until_turn`) a count that
+    reached it goes on while the pen is up at the end, until the clock turns to the next
+    stroke."""
     at_end = progress >= length - END_MARGIN
-    return jnp.where(jnp.asarray(pen_down, bool) & at_end, end_steps + 1, 0).astype(jnp.int32)
+    go = jnp.asarray(pen_down, bool)
+    if hold is not None:
+        go = go | (end_steps >= hold)
+    return jnp.where(go & at_end, end_steps + 1, 0).astype(jnp.int32)
 
 
 def count_still_steps(still_steps, pen_down, progress, last_progress, length):
@@ -292,7 +303,12 @@ def apply_rules(
         to_2 = start_xy_2 - tip_7[:2]
         dist = jnp.linalg.norm(to_2)
         xy_2 = tip_7[:2] + to_2 * jnp.minimum(1.0, APPROACH_STEP / jnp.maximum(dist, 1e-9))
-        z = jnp.maximum(jnp.minimum(pose_7[2], press.z + APPROACH_HOVER), tip_7[2] - APPROACH_STEP)
+        # The glide: the height over the press height at most the hover plus the distance
+        # still to go after this step, so a raised sheet is not brushed (#approach).
+        cap = press.z + APPROACH_HOVER
+        if rules.approach_glide:
+            cap = cap + jnp.maximum(dist - APPROACH_STEP, 0.0)
+        z = jnp.maximum(jnp.minimum(pose_7[2], cap), tip_7[2] - APPROACH_STEP)
         pose_7 = pose_7.at[:3].set(jnp.where(approaching, jnp.append(xy_2, z), pose_7[:3]))
         down = down & ~(approaching & (dist > APPROACH_RADIUS))
     if press is not None:

@@ -161,6 +161,20 @@ def test_the_end_count_counts_pressed_steps_at_the_stroke_end_only():
         assert int(steps) == want
 
 
+def test_a_lift_at_the_stroke_end_is_held_until_the_next_strokes_turn():
+    count = jax.jit(rules.count_end_steps, static_argnums=4)
+    length = jnp.float32(40.0)
+    steps = jnp.int32(0)
+    # Pressed at the end to the rule's N = 3, then up at the end: the count (and so the lift)
+    # goes on, pressed or not, until the clock's next stroke (progress 0) resets it.
+    for pen_down, progress, want in ((True, 40.0, 1), (True, 40.0, 2), (False, 40.0, 0),
+                                     (True, 40.0, 1), (True, 40.0, 2), (True, 40.0, 3),
+                                     (False, 40.0, 4), (False, 40.0, 5), (True, 40.0, 6),
+                                     (False, 0.0, 0), (True, 0.0, 0)):  # fmt: skip
+        steps = count(steps, jnp.bool_(pen_down), jnp.float32(progress), length, 3)
+        assert int(steps) == want
+
+
 def test_a_pressed_pen_stalled_lead_on_steps_is_led_to_its_stroke():
     r = PlannerRules(lift_at_end=None, approach=None)  # the default's lead_on=10
     assert r.lead_on == 10
@@ -220,6 +234,15 @@ def test_a_pen_up_approach_steps_is_led_to_its_due_strokes_start():
     assert not bool(out.pen_down)  # no press on the way, whatever the pen head says
     low = tip.at[2].set(PRESS_Z + 0.003)
     out = target(True, at=low)  # low already: the height goes to the hover
+    np.testing.assert_allclose(out.target_7[2], PRESS_Z + rules.APPROACH_HOVER, atol=1e-7)
+    # The glide: low and far off, the cap is the hover plus what is still to go after the step.
+    glide = dataclasses.replace(r, approach_glide=True)
+    out = target(True, at=low, rule=glide)
+    left = np.linalg.norm(to) - rules.APPROACH_STEP
+    np.testing.assert_allclose(out.target_7[2], PRESS_Z + rules.APPROACH_HOVER + left, atol=1e-6)
+    assert float(out.target_7[2]) > float(low[2])
+    near = low.at[:2].set(start + jnp.asarray([0.002, 0.0]))  # a step from the start: the hover
+    out = target(True, at=near, rule=glide)
     np.testing.assert_allclose(out.target_7[2], PRESS_Z + rules.APPROACH_HOVER, atol=1e-7)
     # At the start: the target is the start and the pen head's press goes through.
     there = low.at[:2].set(start + 0.001)

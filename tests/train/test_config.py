@@ -152,6 +152,12 @@ def test_named_configs_are_the_paper_ablations():
     full_cfg = resolve_config(["full"])
     assert full_cfg.dagger == TrainConfig().dagger and full_cfg.rules == TrainConfig().rules
     assert full_cfg.dagger.rounds == 3 and full_cfg.steps == 26000
+    # The recipe for characters it never saw: the default but for three of its rules.
+    general = resolve_config(["general"])
+    assert general.dagger == TrainConfig().dagger and general.steps == TrainConfig().steps
+    assert general.rules == dataclasses.replace(
+        PlannerRules(), approach=15, approach_glide=True, lift_until_turn=True
+    )
     # Plain cloning: no rounds, 5600 steps; the configs that are plain cloning build on it.
     plain = resolve_config(["plain"])
     assert plain.dagger.rounds == 0 and plain.steps == 5600
