@@ -559,3 +559,27 @@ def test_a_pen_left_up_is_led_to_its_due_strokes_start():
             np.testing.assert_allclose(cos, 1.0, atol=1e-5)
         assert not np.any(np.asarray(next_state.pen_down))
         state = next_state
+
+
+def test_the_lift_at_a_strokes_end_is_held_until_the_turn_with_lift_until_turn():
+    cfg = dataclasses.replace(CFG, stroke_guide=True, glimpse=True, glimpse_size=4,
+                              glimpse_stride=0.25, glimpse_dim=8, glimpse_ahead=12.0)  # fmt: skip
+    params = _with_head_bias(random_params(cfg), "pen_decoder", [10.0])  # always presses
+    stacks = [policy_planner.guide_stack(cfg, c, 6) for c in "一人永"]
+    inputs = [np.stack([stack[k] for stack in stacks]) for k in range(4)]
+    # Lifted at stroke 0's end after lift_at_end = 20 pressed steps there.
+    state = dataclasses.replace(
+        policy_planner.initial_state(cfg, *inputs),
+        progress=jnp.asarray(inputs[3][:, 0]),
+        end_steps=jnp.full(B, 20, jnp.int32),
+        pen_down=jnp.zeros(B, bool),
+    )
+    obs = _observations(150)
+    for hold, want in ((True, 21), (False, 0)):
+        r = PlannerRules(approach=None, lift_until_turn=hold)
+        planner = jax.jit(jax.vmap(policy_planner.make_planner(params, cfg, NORM_PRESS, HZ,
+                                                               rules=r)))  # fmt: skip
+        _, next_state = planner(state, obs)
+        np.testing.assert_array_equal(np.asarray(next_state.end_steps), want)
+        # Held, the pen head's press is refused; not held, it presses again at once.
+        np.testing.assert_array_equal(np.asarray(next_state.pen_down), not hold)
