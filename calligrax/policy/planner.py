@@ -362,13 +362,12 @@ def _policy_fn(model_cfg: ModelConfig, control_hz: float, paper_center: tuple, r
             lead_xy_2 = lead_point(path, length, view.progress, norm)
         approaching, start_xy_2 = None, None
         if rules.approach is not None:
-            approaching = (
-                (clock.up_steps >= rules.approach)
-                & (obs.step >= rules_mod.APPROACH_FIRST)
-                & (clock.wrote == 0)
-                & (length > 0)
-            )
             start_xy_2 = stroke_start(path, length, norm)
+            due = (clock.up_steps >= rules.approach) & (obs.step >= rules_mod.APPROACH_FIRST)
+            if rules.press_near_start:  # a press from the air farther off leads there first
+                far = jnp.linalg.norm(start_xy_2 - obs.pose_7[:2]) > rules_mod.APPROACH_RADIUS
+                due = due | ((pen_logit > 0) & ~jnp.asarray(state.pen_down, bool) & far)
+            approaching = due & (clock.wrote == 0) & (length > 0)
         target_7, down, risen = rules_mod.apply_rules(
             rules, pred_7, pen_logit, obs.pose_7, state.pen_down, state.risen, press, box,
             obs.compression, end_steps, still_steps, lead_xy_2, approaching, start_xy_2,

@@ -63,6 +63,9 @@ class PlannerRules:
         from it (#approach); needs the stroke paths, as lift_at_end.
       approach_glide: the approach's height cap is the hover plus the distance still to go,
         a 45-degree glide (#approach; `configs/general.json`); nothing without approach.
+      press_near_start: a press the pen head begins in the air farther than `APPROACH_RADIUS`
+        from a stroke not yet begun is the approach too, at any step: led to the start first
+        (#approach); nothing without approach.
       safety_box: clip the target tip to a box around the paper grown to contain the measured
         tip (#safety-box).
       xy_margin, z_below, z_above: the box: the sheet plus xy_margin in x and y, from z_below
@@ -81,6 +84,7 @@ class PlannerRules:
     approach: int | None = 40
     lift_until_turn: bool = False
     approach_glide: bool = False
+    press_near_start: bool = False
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004

@@ -583,3 +583,31 @@ def test_the_lift_at_a_strokes_end_is_held_until_the_turn_with_lift_until_turn()
         np.testing.assert_array_equal(np.asarray(next_state.end_steps), want)
         # Held, the pen head's press is refused; not held, it presses again at once.
         np.testing.assert_array_equal(np.asarray(next_state.pen_down), not hold)
+
+
+def test_a_press_begun_in_the_air_far_from_the_due_strokes_start_is_led_there_first():
+    cfg = dataclasses.replace(CFG, stroke_guide=True, glimpse=True, glimpse_size=4,
+                              glimpse_stride=0.25, glimpse_dim=8, glimpse_ahead=12.0)  # fmt: skip
+    params = _with_head_bias(random_params(cfg), "pen_decoder", [10.0])  # always presses
+    stacks = [policy_planner.guide_stack(cfg, c, 6) for c in "一人永"]
+    inputs = [np.stack([stack[k] for stack in stacks]) for k in range(4)]
+    state = policy_planner.initial_state(cfg, *inputs)
+    starts = np.stack([policy_planner.stroke_start(inputs[2][b, 0], inputs[3][b, 0], NORM_PRESS)
+                       for b in range(B)])  # fmt: skip
+    quat = np.array([1.0, 0.0, 0.0, 0.0])
+    tip = np.array([[0.40, 0.01 * b, 0.012] for b in range(B)])  # 12 mm up, centimetres off
+    obs = _observations(50, np.concatenate([tip, np.tile(quat, (B, 1))], 1))  # before FIRST
+    for near in (True, False):
+        r = PlannerRules(press_near_start=near)
+        planner = jax.jit(jax.vmap(policy_planner.make_planner(params, cfg, NORM_PRESS, HZ,
+                                                               rules=r)))  # fmt: skip
+        target, next_state = planner(state, obs)
+        # Led: no press, APPROACH_STEP towards the start; else the pen head's press goes through.
+        np.testing.assert_array_equal(np.asarray(next_state.pen_down), not near)
+        if near:
+            move = np.asarray(target)[:, :2] - tip[:, :2]
+            np.testing.assert_allclose(np.linalg.norm(move, axis=1), rules.APPROACH_STEP,
+                                       rtol=1e-4)  # fmt: skip
+            to = starts - tip[:, :2]
+            cos = np.sum(move * to, 1) / np.linalg.norm(move, axis=1) / np.linalg.norm(to, axis=1)
+            np.testing.assert_allclose(cos, 1.0, atol=1e-5)
