@@ -102,6 +102,30 @@ PRESS_COMPRESSION = 0.0015
 NORM_PRESS = dataclasses.replace(NORM, press_z=PRESS_Z, press_compression=PRESS_COMPRESSION)
 
 
+GUIDED = dataclasses.replace(CFG, stroke_guide=True, glimpse=True, glimpse_size=4,
+                             glimpse_stride=0.25, glimpse_dim=8, glimpse_ahead=12.0)  # fmt: skip
+"""A stroke-guided policy that tracks the progress, as the rules on strokes need."""
+
+
+def _guided_inputs() -> list[np.ndarray]:
+    """GUIDED's per-stroke inputs for 一人永 in 6 slots: guides, along, paths, lengths (B first)."""
+    stacks = [policy_planner.guide_stack(GUIDED, c, 6) for c in "一人永"]
+    return [np.stack([stack[k] for stack in stacks]) for k in range(4)]
+
+
+def _guided_planner(params, rules):
+    """The batched, jitted planner of a GUIDED policy under `rules`."""
+    return jax.jit(jax.vmap(policy_planner.make_planner(params, GUIDED, NORM_PRESS, HZ,
+                                                        rules=rules)))  # fmt: skip
+
+
+def _first_starts(inputs) -> np.ndarray:
+    """Each character's first stroke's start, (B, 2) world x-y."""
+    paths, lengths = inputs[2], inputs[3]
+    return np.stack([policy_planner.stroke_start(paths[b, 0], lengths[b, 0], NORM_PRESS)
+                     for b in range(B)])  # fmt: skip
+
+
 @jax.jit
 def _run_press(params, state, obs):
     """`_run` with a known press height, so the pen-head rules apply."""
@@ -521,21 +545,12 @@ def test_the_lead_point_is_the_stroke_point_ahead_in_the_writing_box():
 
 
 def test_a_pen_left_up_is_led_to_its_due_strokes_start():
-    cfg = dataclasses.replace(CFG, stroke_guide=True, glimpse=True, glimpse_size=4,
-                              glimpse_stride=0.25, glimpse_dim=8, glimpse_ahead=12.0)  # fmt: skip
-    params = _with_head_bias(random_params(cfg), "pen_decoder", [-10.0])  # never presses
-    stacks = [policy_planner.guide_stack(cfg, c, 6) for c in "一人永"]
-    inputs = [np.stack([stack[k] for stack in stacks]) for k in range(4)]
-    state = policy_planner.initial_state(cfg, *inputs)
-    paths, lengths = inputs[2], inputs[3]
-    starts = np.stack([policy_planner.stroke_start(paths[b, 0], lengths[b, 0], NORM_PRESS)
-                       for b in range(B)])  # fmt: skip
-
-    def planner(r):
-        return jax.jit(jax.vmap(policy_planner.make_planner(params, cfg, NORM_PRESS, HZ,
-                                                            rules=r)))  # fmt: skip
-
-    led, free = planner(PlannerRules(approach=2)), planner(PlannerRules())
+    params = _with_head_bias(random_params(GUIDED), "pen_decoder", [-10.0])  # never presses
+    inputs = _guided_inputs()
+    state = policy_planner.initial_state(GUIDED, *inputs)
+    starts = _first_starts(inputs)
+    led = _guided_planner(params, PlannerRules(approach=2))
+    free = _guided_planner(params, PlannerRules())
     quat = np.array([1.0, 0.0, 0.0, 0.0])
     tip = np.array([[0.40, 0.01 * b, 0.012] for b in range(B)])
     obs_pose = np.concatenate([tip, np.tile(quat, (B, 1))], 1)
@@ -562,23 +577,18 @@ def test_a_pen_left_up_is_led_to_its_due_strokes_start():
 
 
 def test_the_lift_at_a_strokes_end_is_held_until_the_turn_with_lift_until_turn():
-    cfg = dataclasses.replace(CFG, stroke_guide=True, glimpse=True, glimpse_size=4,
-                              glimpse_stride=0.25, glimpse_dim=8, glimpse_ahead=12.0)  # fmt: skip
-    params = _with_head_bias(random_params(cfg), "pen_decoder", [10.0])  # always presses
-    stacks = [policy_planner.guide_stack(cfg, c, 6) for c in "一人永"]
-    inputs = [np.stack([stack[k] for stack in stacks]) for k in range(4)]
+    params = _with_head_bias(random_params(GUIDED), "pen_decoder", [10.0])  # always presses
+    inputs = _guided_inputs()
     # Lifted at stroke 0's end after lift_at_end = 20 pressed steps there.
     state = dataclasses.replace(
-        policy_planner.initial_state(cfg, *inputs),
+        policy_planner.initial_state(GUIDED, *inputs),
         progress=jnp.asarray(inputs[3][:, 0]),
         end_steps=jnp.full(B, 20, jnp.int32),
         pen_down=jnp.zeros(B, bool),
     )
     obs = _observations(150)
     for hold, want in ((True, 21), (False, 0)):
-        r = PlannerRules(approach=None, lift_until_turn=hold)
-        planner = jax.jit(jax.vmap(policy_planner.make_planner(params, cfg, NORM_PRESS, HZ,
-                                                               rules=r)))  # fmt: skip
+        planner = _guided_planner(params, PlannerRules(approach=None, lift_until_turn=hold))
         _, next_state = planner(state, obs)
         np.testing.assert_array_equal(np.asarray(next_state.end_steps), want)
         # Held, the pen head's press is refused; not held, it presses again at once.
@@ -586,22 +596,17 @@ def test_the_lift_at_a_strokes_end_is_held_until_the_turn_with_lift_until_turn()
 
 
 def test_a_press_begun_in_the_air_far_from_the_due_strokes_start_is_led_there_first():
-    cfg = dataclasses.replace(CFG, stroke_guide=True, glimpse=True, glimpse_size=4,
-                              glimpse_stride=0.25, glimpse_dim=8, glimpse_ahead=12.0)  # fmt: skip
-    params = _with_head_bias(random_params(cfg), "pen_decoder", [10.0])  # always presses
-    stacks = [policy_planner.guide_stack(cfg, c, 6) for c in "一人永"]
-    inputs = [np.stack([stack[k] for stack in stacks]) for k in range(4)]
-    state = policy_planner.initial_state(cfg, *inputs)
-    starts = np.stack([policy_planner.stroke_start(inputs[2][b, 0], inputs[3][b, 0], NORM_PRESS)
-                       for b in range(B)])  # fmt: skip
+    params = _with_head_bias(random_params(GUIDED), "pen_decoder", [10.0])  # always presses
+    inputs = _guided_inputs()
+    state = policy_planner.initial_state(GUIDED, *inputs)
+    starts = _first_starts(inputs)
     quat = np.array([1.0, 0.0, 0.0, 0.0])
     tip = np.array([[0.40, 0.01 * b, 0.012] for b in range(B)])  # 12 mm up, centimetres off
     obs = _observations(50, np.concatenate([tip, np.tile(quat, (B, 1))], 1))  # before FIRST
     for near in (True, False):
-        r = PlannerRules(press_near_start=near)
-        planner = jax.jit(jax.vmap(policy_planner.make_planner(params, cfg, NORM_PRESS, HZ,
-                                                               rules=r)))  # fmt: skip
-        target, next_state = planner(state, obs)
+        target, next_state = _guided_planner(params, PlannerRules(press_near_start=near))(
+            state, obs
+        )
         # Led: no press, APPROACH_STEP towards the start; else the pen head's press goes through.
         np.testing.assert_array_equal(np.asarray(next_state.pen_down), not near)
         if near:
