@@ -52,7 +52,7 @@ class PlannerRules:
         `END_LIFT` above the press height (#lift-at-end); only a policy that tracks the
         progress (`ModelConfig.glimpse_ahead` > 0) with a pen head can have it.
       lift_until_turn: lift_at_end's lift is held, pressed or not, until the clock turns to
-        the next stroke (#approach; `configs/general.json`); nothing without lift_at_end.
+        the next stroke (#approach); nothing without lift_at_end.
       lead_on: a pen pressed this many consecutive steps with its progress unmoved, short of
         its stroke's end, is led on: the target's x and y are the stroke's point `LEAD_AHEAD`
         past the progress (#lead-on); needs the progress, as lift_at_end.
@@ -62,7 +62,7 @@ class PlannerRules:
         `APPROACH_HOVER` above the press height, and no press farther than `APPROACH_RADIUS`
         from it (#approach); needs the stroke paths, as lift_at_end.
       approach_glide: the approach's height cap is the hover plus the distance still to go,
-        a 45-degree glide (#approach; `configs/general.json`); nothing without approach.
+        a 45-degree glide (#approach); nothing without approach.
       press_near_start: a press the pen head begins in the air farther than `APPROACH_RADIUS`
         from a stroke not yet begun is the approach too, at any step: led to the start first
         (#approach); nothing without approach.
@@ -81,10 +81,10 @@ class PlannerRules:
     max_turn_deg: float | None = 3.3
     lift_at_end: int | None = 20
     lead_on: int | None = 10
-    approach: int | None = 40
-    lift_until_turn: bool = False
-    approach_glide: bool = False
-    press_near_start: bool = False
+    approach: int | None = 15
+    lift_until_turn: bool = True
+    approach_glide: bool = True
+    press_near_start: bool = True
     safety_box: bool = True
     xy_margin: float = 0.02
     z_below: float = 0.004

@@ -236,6 +236,9 @@ ADDED_FIELDS = {
     "rules.lift_at_end": (None, "lift-at-end"),
     "rules.lead_on": (None, "lead-on"),
     "rules.approach": (None, "approach"),
+    "rules.lift_until_turn": (False, "approach"),
+    "rules.approach_glide": (False, "approach"),
+    "rules.press_near_start": (False, "approach"),
 }
 """Fields added with a default that changes the run: (what a config saved without the field
 meant, decision anchor). A saved config (a checkpoint's, a run's config.json) that lacks one
@@ -287,6 +290,8 @@ def available_configs() -> list[str]:
 REMOVED_CONFIGS = {
     "dagger": "DAgger is the default recipe now: leave --config dagger out "
     "(--config plain for behaviour cloning alone; docs/decisions.md#default-recipe)",
+    "general": "its rules are the default's now: leave --config general out "
+    "(docs/decisions.md#approach)",
 }
 """Named configs that are gone: the one line that says what to use instead."""
 

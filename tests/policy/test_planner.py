@@ -398,7 +398,9 @@ def test_stroke_guided_planner_counts_its_own_presses_and_shows_that_stroke(ahea
     sinking = {**params, "pose_decoder": dec}
     down, up = (_with_head_bias(sinking, "pen_decoder", [v]) for v in (10.0, -10.0))
     forced = [0, 1, 1, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 1, 1, 1, 0, 0, 0, 0]  # a 1-step blip at 9
-    rules = PlannerRules() if ahead else WHOLE_GLYPH_RULES  # no progress, no lift at the end
+    # No progress: no lift at the end. The forced presses begin away from the strokes' starts,
+    # which the press near the start would lead there first.
+    rules = PlannerRules(press_near_start=False) if ahead else WHOLE_GLYPH_RULES
     slots = 6
     stacks = [policy_planner.guide_stack(cfg, c, slots) for c in "一人永"]
     guides = np.stack([stack[0] for stack in stacks])

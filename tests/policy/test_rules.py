@@ -216,7 +216,7 @@ def test_the_still_count_counts_pressed_steps_whose_progress_stays_short_of_the_
 
 
 def test_a_pen_up_approach_steps_is_led_to_its_due_strokes_start():
-    r = PlannerRules(lift_at_end=None, lead_on=None, approach=30)
+    r = PlannerRules(lift_at_end=None, lead_on=None, approach=30, approach_glide=False)
     tip = TIP.at[2].set(0.021)  # hovering 21 mm up
     pred = tip.at[:2].add(0.0001)  # the decoder stays where it is, and presses
     start = jnp.asarray([0.430, -0.004], jnp.float32)  # 10.8 mm away in x and y

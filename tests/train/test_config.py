@@ -62,11 +62,16 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
         lift_at_end=None,
         lead_on=None,
         approach=None,
+        lift_until_turn=False,
+        approach_glide=False,
+        press_near_start=False,
     )
     # The default (DAgger) recipe writes without the two lift floors, lifts at a stroke's end
     # and leads a stalled pen on; plain cloning keeps the floors and writes without the two.
     assert TrainConfig().rules == PlannerRules() and PlannerRules().lift_at_end == 20
-    assert PlannerRules().lead_on == 10 and PlannerRules().approach == 40
+    assert PlannerRules().lead_on == 10 and PlannerRules().approach == 15
+    assert PlannerRules().approach_glide and PlannerRules().lift_until_turn
+    assert PlannerRules().press_near_start
     assert PlannerRules().rise_before_press is None and PlannerRules().lift_above_press is None
     assert resolve_config(["plain"]).rules == PlannerRules(
         rise_before_press=0.006,
@@ -74,12 +79,15 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
         lift_at_end=None,
         lead_on=None,
         approach=None,
+        lift_until_turn=False,
+        approach_glide=False,
+        press_near_start=False,
     )
     # The lift at a stroke's end and the lead need a policy that tracks the progress: refused
     # at once.
     with pytest.raises(ConfigError, match=r"lift_at_end=20 .* set rules\.lift_at_end=none"):
         resolve_config([], ["model.glimpse_ahead=0"])
-    with pytest.raises(ConfigError, match=r"approach=40 .* set rules\.approach=none"):
+    with pytest.raises(ConfigError, match=r"approach=15 .* set rules\.approach=none"):
         resolve_config([], ["model.glimpse_ahead=0", "rules.lift_at_end=none"])
     with pytest.raises(ConfigError, match=r"lead_on=10 .* set rules\.lead_on=none"):
         resolve_config(
@@ -93,7 +101,14 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
     # An older run's config, without the section, loads with every rule at its default but
     # the ones added since (ADDED_FIELDS): those at what the run wrote with.
     del d["rules"]
-    assert config_from_dict(d).rules == PlannerRules(lift_at_end=None, lead_on=None, approach=None)
+    assert config_from_dict(d).rules == PlannerRules(
+        lift_at_end=None,
+        lead_on=None,
+        approach=None,
+        lift_until_turn=False,
+        approach_glide=False,
+        press_near_start=False,
+    )
     with pytest.raises(ConfigError, match=r"rules\.max_turn_deg='abc': expected a number or none"):
         apply_overrides(TrainConfig(), "rules.max_turn_deg=abc")
     with pytest.raises(ConfigError, match=r"rules\.press='none': expected true or false"):
@@ -152,12 +167,6 @@ def test_named_configs_are_the_paper_ablations():
     full_cfg = resolve_config(["full"])
     assert full_cfg.dagger == TrainConfig().dagger and full_cfg.rules == TrainConfig().rules
     assert full_cfg.dagger.rounds == 3 and full_cfg.steps == 26000
-    # The recipe for characters it never saw: the default but for three of its rules.
-    general = resolve_config(["general"])
-    assert general.dagger == TrainConfig().dagger and general.steps == TrainConfig().steps
-    assert general.rules == dataclasses.replace(
-        PlannerRules(), approach=15, approach_glide=True, lift_until_turn=True
-    )
     # Plain cloning: no rounds, 5600 steps; the configs that are plain cloning build on it.
     plain = resolve_config(["plain"])
     assert plain.dagger.rounds == 0 and plain.steps == 5600
@@ -273,6 +282,8 @@ def test_named_configs_build_on_others_by_name_and_removed_ones_say_what_replace
         resolve_config([str(bad)])
     with pytest.raises(ConfigError, match="'dagger' was removed: DAgger is the default recipe"):
         resolve_config(["dagger"])
+    with pytest.raises(ConfigError, match="'general' was removed: its rules are the default's"):
+        resolve_config(["general"])
 
 
 def test_a_config_saved_before_an_added_field_loads_with_what_it_meant(tmp_path):
