@@ -51,20 +51,24 @@ def test_overrides_parse_with_the_field_type():
     assert TrainConfig().model.latent_dim == ModelConfig().latent_dim  # untouched
 
 
+RULES_ADDED_OFF = dict(
+    lift_at_end=None,
+    lead_on=None,
+    approach=None,
+    lift_until_turn=False,
+    approach_glide=False,
+    press_near_start=False,
+)
+"""The default's rules for a stroke's end, a stalled pen and the approach, off: plain cloning's,
+and an older run's without the rules section (ADDED_FIELDS)."""
+
+
 def test_the_rules_section_switches_rules_off_and_round_trips():
     cfg = resolve_config(
         ["plain"], ["rules.rise_before_press=none", "rules.max_turn_deg=5", "rules.press=false"]
     )
     assert cfg.rules == PlannerRules(
-        lift_above_press=0.003,
-        max_turn_deg=5.0,
-        press=False,
-        lift_at_end=None,
-        lead_on=None,
-        approach=None,
-        lift_until_turn=False,
-        approach_glide=False,
-        press_near_start=False,
+        lift_above_press=0.003, max_turn_deg=5.0, press=False, **RULES_ADDED_OFF
     )
     # The default (DAgger) recipe writes without the two lift floors, lifts at a stroke's end
     # and leads a stalled pen on; plain cloning keeps the floors and writes without the two.
@@ -74,14 +78,7 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
     assert PlannerRules().press_near_start
     assert PlannerRules().rise_before_press is None and PlannerRules().lift_above_press is None
     assert resolve_config(["plain"]).rules == PlannerRules(
-        rise_before_press=0.006,
-        lift_above_press=0.003,
-        lift_at_end=None,
-        lead_on=None,
-        approach=None,
-        lift_until_turn=False,
-        approach_glide=False,
-        press_near_start=False,
+        rise_before_press=0.006, lift_above_press=0.003, **RULES_ADDED_OFF
     )
     # The lift at a stroke's end and the lead need a policy that tracks the progress: refused
     # at once.
@@ -101,14 +98,7 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
     # An older run's config, without the section, loads with every rule at its default but
     # the ones added since (ADDED_FIELDS): those at what the run wrote with.
     del d["rules"]
-    assert config_from_dict(d).rules == PlannerRules(
-        lift_at_end=None,
-        lead_on=None,
-        approach=None,
-        lift_until_turn=False,
-        approach_glide=False,
-        press_near_start=False,
-    )
+    assert config_from_dict(d).rules == PlannerRules(**RULES_ADDED_OFF)
     with pytest.raises(ConfigError, match=r"rules\.max_turn_deg='abc': expected a number or none"):
         apply_overrides(TrainConfig(), "rules.max_turn_deg=abc")
     with pytest.raises(ConfigError, match=r"rules\.press='none': expected true or false"):
