@@ -71,7 +71,9 @@ def test_the_rules_section_switches_rules_off_and_round_trips():
         lift_above_press=0.003, max_turn_deg=5.0, press=False, **RULES_ADDED_OFF
     )
     # The default (DAgger) recipe writes without the two lift floors, lifts at a stroke's end
-    # and leads a stalled pen on; plain cloning keeps the floors and writes without the two.
+    # (held to the next turn), leads a stalled pen on and approaches a due stroke (gliding in,
+    # and from a press begun away from its start); plain cloning keeps the floors and writes
+    # without the others.
     assert TrainConfig().rules == PlannerRules() and PlannerRules().lift_at_end == 20
     assert PlannerRules().lead_on == 10 and PlannerRules().approach == 15
     assert PlannerRules().approach_glide and PlannerRules().lift_until_turn
