@@ -28,8 +28,8 @@ eval: $(STAMP)
 
 # The paper's ablation study: the model and its five ablations, training seeds 0 1 2 each, on
 # plain cloning and on the default (DAgger) recipe, eval --seeds 64 per run; resumes what is
-# done; writes experiments/ablations/RESULTS.md and its figures. 36 jobs, an estimated 30 to
-# 50 min each on the 2-core CPU; on a GPU, e.g. ABLATION_ARGS="--jobs 6" (six jobs share it).
+# done; writes experiments/ablations/RESULTS.md and its figures. 36 jobs; a plain job took 12
+# to 34 min on the 2-core CPU, and twelve took 13 min on one H200 with ABLATION_ARGS="--jobs 6".
 ablations: $(STAMP)
 	$(BIN)/python experiments/ablations/run.py $(ABLATION_ARGS)
 

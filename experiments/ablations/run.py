@@ -26,9 +26,9 @@ difference from the model (`study.paired_difference`), one verdict per paper cla
 and x-y plots. Everything below the line `<!-- reading -->` of RESULTS.md (the hand-written
 reading) is kept when the file is rewritten.
 
-The whole study is 36 jobs; by the training and evaluation times of docs/benchmarks.md, about
-30 min (plain) to 50 min (default) each on the 2-core CPU (not measured as a study). On one
-GPU, `--jobs 6`.
+The whole study is 36 jobs. A plain job took 12 to 34 min on the 2-core CPU, and twelve of
+them 13 min on one H200 with `--jobs 6`; a default job, about 45 min on the CPU
+(docs/benchmarks.md#ablations).
 """
 
 from __future__ import annotations
