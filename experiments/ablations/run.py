@@ -4,7 +4,7 @@ cloning and on the default (DAgger) recipe.
     python experiments/ablations/run.py [--settings plain default] [--seeds-train 0 1 2]
                                         [--seeds 64] [--jobs 1] [--runs runs/ablations]
                                         [--results experiments/ablations/RESULTS.md]
-                                        [field=value ...]
+                                        [--report] [field=value ...]
 
 `make ablations` runs it. A setting is a named config: `plain` (behaviour cloning alone, the
 paper's setting) or `default` (the DAgger recipe `make train` runs). Each variant is the
@@ -24,7 +24,9 @@ difference from the model (`study.paired_difference`), one verdict per paper cla
 (`verdict`), where each job ran and its wall time; `<runs>/ablations.json` the numbers;
 `figures/<setting>/<variant>_{canvases,xy}.png` the first training seed's written characters
 and x-y plots. Everything below the line `<!-- reading -->` of RESULTS.md (the hand-written
-reading) is kept when the file is rewritten.
+reading) is kept when the file is rewritten. `--report` trains nothing: it writes RESULTS.md
+from the jobs finished so far (a study spread over machines and days), each setting over the
+training seeds whose every variant is finished, and lists the jobs still to run.
 
 The whole study is 36 jobs. A plain job took 12 to 34 min on the 2-core CPU, and twelve of
 them 13 min on one H200 with `--jobs 6`; a default job, about 45 min on the CPU
@@ -154,6 +156,8 @@ def setting_markdown(
     lines = [
         f"## `{setting}`: {SETTINGS.get(setting, 'a named config')}",
         "",
+        f"Training seeds {', '.join(map(str, seeds_train))}.",
+        "",
         f"| variant | nominal [95 % CI] | per seed ({seeds}) | Δ nominal [95 % CI] "
         f"| perturbed [95 % CI] | per seed ({seeds}) | Δ perturbed [95 % CI] |",
         "| --- | ---: | --- | ---: | ---: | --- | ---: |",
@@ -202,7 +206,7 @@ def _duration(minutes: float) -> str:
     return f"{minutes:.0f} min" if minutes < 120 else f"{minutes / 60:.1f} h"
 
 
-def where_markdown(wheres: dict[str, dict[str, list[dict]]], seeds_train, wall_s: float):
+def where_markdown(wheres: dict[str, dict[str, list[dict]]], seeds_by_setting, wall_s: float):
     """RESULTS.md's section on where each job ran: machine, device, wall times, total."""
     lines = [
         "## Where it ran",
@@ -217,7 +221,7 @@ def where_markdown(wheres: dict[str, dict[str, list[dict]]], seeds_train, wall_s
     total = 0.0
     for setting, by_variant in wheres.items():
         for v in VARIANTS:
-            for s, w in zip(seeds_train, by_variant[v.name], strict=True):
+            for s, w in zip(seeds_by_setting[setting], by_variant[v.name], strict=True):
                 parts = [*w.get("train", []), w.get("eval")]
                 hosts = sorted({p["host"] for p in parts if p})
                 devices = sorted({f"{p['devices']} × {p['device']}" for p in parts if p})
@@ -236,16 +240,28 @@ def where_markdown(wheres: dict[str, dict[str, list[dict]]], seeds_train, wall_s
     return lines
 
 
+def _unfinished_lines(unfinished) -> list[str]:
+    """One line per setting and training seed: the variants still to run."""
+    groups: dict[tuple[str, str], list[str]] = {}
+    for u in unfinished:
+        setting, variant, seed = u.split("/")
+        groups.setdefault((setting, seed.removeprefix("seed")), []).append(variant)
+    return [f"- `{s}`, training seed {seed}: {', '.join(vs)}" for (s, seed), vs in groups.items()]
+
+
 def results_markdown(
     reports: dict[str, dict[str, list[dict]]],
     wheres: dict[str, dict[str, list[dict]]],
-    seeds_train,
+    seeds_by_setting: dict[str, list[int]],
     eval_seeds: int,
     overrides,
     wall_s: float,
+    unfinished: list[str] = (),
 ) -> tuple[str, dict]:
     """RESULTS.md above the reading mark and its numbers, from setting -> variant -> each
-    training seed's report.json (and where.json)."""
+    training seed's report.json (and where.json), over setting -> its training seeds; with
+    `unfinished` (the jobs still to run, as `<setting>/<variant>/seed<S>`), a section that
+    lists them."""
     first = next(iter(next(iter(reports.values())).values()))[0]
     lines = [
         "# Ablation study",
@@ -253,7 +269,7 @@ def results_markdown(
         "Written by `experiments/ablations/run.py` (`make ablations`). Each variant is a "
         "setting's named config plus one ablation config"
         + (f" and `{' '.join(overrides)}`" if overrides else "")
-        + f", trained with training seeds {', '.join(map(str, seeds_train))} on the setting's "
+        + ", trained per training seed on the setting's "
         "demonstrations; the policy each run chose was evaluated in closed loop "
         f"(`eval --seeds {eval_seeds} --no-video`) on characters {first['characters']}, "
         "nominal and perturbed.",
@@ -271,14 +287,25 @@ def results_markdown(
     ]
     numbers: dict = {}
     for setting, by_variant in reports.items():
-        section, numbers[setting] = setting_markdown(setting, by_variant, seeds_train)
+        section, numbers[setting] = setting_markdown(setting, by_variant, seeds_by_setting[setting])
         lines += section
-    lines += where_markdown(wheres, seeds_train, wall_s)
+    if unfinished:
+        lines += [
+            "## Not finished",
+            "",
+            f"{len(unfinished)} jobs are still to run (`--report` wrote the tables above from "
+            "the finished ones; a setting appears over the training seeds whose every variant "
+            "is finished):",
+            "",
+            *_unfinished_lines(unfinished),
+            "",
+        ]
+    lines += where_markdown(wheres, seeds_by_setting, wall_s)
     lines += [
         "## Figures",
         "",
-        "`figures/<setting>/<variant>_canvases.png`: the written characters of training seed "
-        f"{seeds_train[0]} (top row nominal, then perturbed seeds; green frame = complete); "
+        "`figures/<setting>/<variant>_canvases.png`: the written characters of the setting's "
+        "first training seed (top row nominal, then perturbed seeds; green frame = complete); "
         "`figures/<setting>/<variant>_xy.png`: its pen-down tip paths, closed loop (red) "
         "against the expert (blue).",
         "",
@@ -302,37 +329,53 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=1, help="jobs at once")
     parser.add_argument("--runs", type=Path, default=Path("runs/ablations"))
     parser.add_argument("--results", type=Path, default=HERE / "RESULTS.md")
+    parser.add_argument(
+        "--report", action="store_true", help="train nothing: write from the finished jobs"
+    )
     parser.add_argument("overrides", nargs="*", help="config overrides of every run, field=value")
     args = parser.parse_args()
     t0 = time.perf_counter()
     by_setting = {s: jobs(s, args.seeds_train, args.runs, args.overrides) for s in args.settings}
+    every = [j for js in by_setting.values() for j in js.values()]
     try:
-        done = study.run_jobs(
-            [j for js in by_setting.values() for j in js.values()], args.seeds, args.jobs,
-            args.runs,
-        )  # fmt: skip
+        if args.report:
+            done = {j: study.finished(j, args.seeds) for j in every}
+        else:
+            done = study.run_jobs(every, args.seeds, args.jobs, args.runs)
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    seeds_by_setting = {
+        setting: [s for s in args.seeds_train if all(done[js[v.name, s]] for v in VARIANTS)]
+        for setting, js in by_setting.items()
+    }
+    unfinished = [j.run_dir.relative_to(args.runs).as_posix() for j in every if done[j] is None]
+    if not any(seeds_by_setting.values()):
+        print(f"error: no training seed has every variant finished in {args.runs} "
+              f"({len(unfinished)} of {len(every)} jobs to run): run without --report",
+              file=sys.stderr)  # fmt: skip
+        return 1
+    seeds_by_setting = {k: v for k, v in seeds_by_setting.items() if v}
     reports, wheres = {}, {}
-    for setting, js in by_setting.items():
-        reports[setting] = {v.name: [done[js[v.name, s]] for s in args.seeds_train]
-                            for v in VARIANTS}  # fmt: skip
-        wheres[setting] = {v.name: [study.where(js[v.name, s].run_dir) for s in args.seeds_train]
+    for setting, seeds in seeds_by_setting.items():
+        js = by_setting[setting]
+        reports[setting] = {v.name: [done[js[v.name, s]] for s in seeds] for v in VARIANTS}
+        wheres[setting] = {v.name: [study.where(js[v.name, s].run_dir) for s in seeds]
                            for v in VARIANTS}  # fmt: skip
         for v in VARIANTS:
-            src = js[v.name, args.seeds_train[0]].run_dir / "eval" / "figures"
+            src = js[v.name, seeds[0]].run_dir / "eval" / "figures"
             fig_dir = args.results.parent / "figures" / setting
             fig_dir.mkdir(parents=True, exist_ok=True)
             for fig in ("canvases", "xy"):
                 shutil.copyfile(src / f"{fig}.png", fig_dir / f"{v.name}_{fig}.png")
     text, numbers = results_markdown(
-        reports, wheres, args.seeds_train, args.seeds, args.overrides, time.perf_counter() - t0
-    )
+        reports, wheres, seeds_by_setting, args.seeds, args.overrides,
+        time.perf_counter() - t0, unfinished,
+    )  # fmt: skip
     write_results(args.results, text)
     io.write_json(args.runs / "ablations.json", {"seeds": args.seeds,
-                  "seeds_train": args.seeds_train, "overrides": args.overrides,
-                  "numbers": numbers, "where": wheres})  # fmt: skip
+                  "seeds_train": seeds_by_setting, "overrides": args.overrides,
+                  "numbers": numbers, "where": wheres, "unfinished": unfinished})  # fmt: skip
     print(f"wrote {args.results}")
     return 0
 

@@ -67,7 +67,7 @@ def test_results_markdown_from_fake_reports():
              "eval": {"host": "h1", "device": "NVIDIA H100", "devices": 1, "wall_s": 120.0}}  # fmt: skip
     wheres = {"plain": {v.name: [where, {}] for v in ablations.VARIANTS}}
     text, numbers = ablations.results_markdown(
-        {"plain": _reports()}, wheres, [0, 1], 4, ["steps=8"], 600.0
+        {"plain": _reports()}, wheres, {"plain": [0, 1]}, 4, ["steps=8"], 600.0
     )
     assert "(`eval --seeds 4 --no-video`) on characters 一人" in text and "`steps=8`" in text
     assert ablations.VERDICT_RULE in text
@@ -95,6 +95,7 @@ def test_results_markdown_from_fake_reports():
     assert "| plain | model | 0 | h1 | 1 × NVIDIA H100 | 1.5 | 2.0 |" in text
     assert "| plain | model | 1 | — | — | — | — |" in text
     assert "add up to 21 min; this invocation of the study took 10 min" in text  # 6 x 3.5 min
+    assert "Training seeds 0, 1." in text and "## Not finished" not in text
 
 
 def test_results_keep_the_reading(tmp_path):
@@ -128,6 +129,53 @@ def test_main_writes_results_figures_and_numbers(tmp_path, monkeypatch):
     assert ablations.main() == 0
     assert (results.parent / "figures" / "plain" / "no_vae_xy.png").read_bytes() == b"no_vae 1"
     numbers = json.loads((runs / "ablations.json").read_text())
-    assert numbers["seeds_train"] == [1, 2] and numbers["where"]["plain"]["model"] == [{}, {}]
+    assert numbers["seeds_train"] == {"plain": [1, 2]} and numbers["unfinished"] == []
+    assert numbers["where"]["plain"]["model"] == [{}, {}]
     assert numbers["numbers"]["plain"]["no_pose_aug"]["perturbed"]["verdict"] == "reproduced"
     assert "## `plain`: behaviour cloning alone" in results.read_text()
+
+
+def test_report_writes_the_finished_seeds_and_lists_the_rest(tmp_path, monkeypatch, capsys):
+    """--report trains nothing: plain over its seeds whose six variants are all finished,
+    default left out (only its model finished), and the unfinished jobs listed."""
+    runs, results = tmp_path / "runs", tmp_path / "RESULTS.md"
+    reports = _reports()
+
+    def finished(job, eval_seeds):
+        assert eval_seeds == 4
+        setting, name = job.run_dir.parent.parent.name, job.run_dir.parent.name
+        if setting == "default" and name != "model" or (job.seed == 2 and name == "no_vae"):
+            return None
+        figs = job.run_dir / "eval" / "figures"
+        figs.mkdir(parents=True, exist_ok=True)
+        for fig in ("canvases", "xy"):
+            (figs / f"{fig}.png").write_bytes(b"png")
+        return reports[name][job.seed % 2]
+
+    def no_training(*args):
+        raise AssertionError("--report must not run jobs")
+
+    monkeypatch.setattr(study, "finished", finished)
+    monkeypatch.setattr(study, "run_jobs", no_training)
+    argv = ["run.py", "--settings", "plain", "default", "--seeds-train", "0", "1", "2",
+            "--seeds", "4", "--runs", str(runs), "--results", str(results), "--report"]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    assert ablations.main() == 0
+    text = results.read_text()
+    assert "## `plain`" in text and "Training seeds 0, 1." in text and "## `default`" not in text
+    unfinished = [line for line in text.splitlines() if line.startswith("- `")]
+    rest = "uni_lstm, no_vae, resnet, no_image_aug, no_pose_aug"
+    assert unfinished == ["- `plain`, training seed 2: no_vae",
+                          *(f"- `default`, training seed {s}: {rest}" for s in (0, 1, 2))]  # fmt: skip
+    numbers = json.loads((runs / "ablations.json").read_text())
+    assert (
+        numbers["seeds_train"] == {"plain": [0, 1]}
+        and numbers["unfinished"][0] == "plain/no_vae/seed2"
+    )
+
+    # Nothing finished for any seed: a one-line error, nothing written.
+    results.unlink()
+    monkeypatch.setattr(study, "finished", lambda job, eval_seeds: None)
+    assert ablations.main() == 1
+    assert "no training seed has every variant finished" in capsys.readouterr().err
+    assert not results.exists()
