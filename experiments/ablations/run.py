@@ -4,7 +4,8 @@ cloning and on the default (DAgger) recipe.
     python experiments/ablations/run.py [--settings plain default] [--seeds-train 0 1 2]
                                         [--seeds 64] [--jobs 1] [--runs runs/ablations]
                                         [--results experiments/ablations/RESULTS.md]
-                                        [--report] [field=value ...]
+                                        [--variants NAME ...] [--report]
+                                        [field=value ...]
 
 `make ablations` runs it. A setting is a named config: `plain` (behaviour cloning alone, the
 paper's setting) or `default` (the DAgger recipe `make train` runs). Each variant is the
@@ -24,9 +25,10 @@ difference from the model (`study.paired_difference`), one verdict per paper cla
 (`verdict`), where each job ran and its wall time; `<runs>/ablations.json` the numbers;
 `figures/<setting>/<variant>_{canvases,xy}.png` the first training seed's written characters
 and x-y plots. Everything below the line `<!-- reading -->` of RESULTS.md (the hand-written
-reading) is kept when the file is rewritten. `--report` trains nothing: it writes RESULTS.md
-from the jobs finished so far (a study spread over machines and days), each setting over the
-training seeds whose every variant is finished, and lists the jobs still to run.
+reading) is kept when the file is rewritten. RESULTS.md is written from the jobs finished so
+far, each setting over the training seeds whose every variant is finished, and lists the jobs
+still to run: `--variants` runs only those variants' jobs (a study spread over machines), and
+`--report` runs none.
 
 The whole study is 36 jobs. A plain job took 12 to 34 min on the 2-core CPU, and twelve of
 them 13 min on one H200 with `--jobs 6`; a default job, about 45 min on the CPU
@@ -330,18 +332,22 @@ def main() -> int:
     parser.add_argument("--runs", type=Path, default=Path("runs/ablations"))
     parser.add_argument("--results", type=Path, default=HERE / "RESULTS.md")
     parser.add_argument(
-        "--report", action="store_true", help="train nothing: write from the finished jobs"
+        "--variants",
+        nargs="+",
+        choices=[v.name for v in VARIANTS],
+        default=[v.name for v in VARIANTS],
+        help="run only these variants' jobs",
     )
+    parser.add_argument("--report", action="store_true", help="run no job: write RESULTS.md")
     parser.add_argument("overrides", nargs="*", help="config overrides of every run, field=value")
     args = parser.parse_args()
     t0 = time.perf_counter()
     by_setting = {s: jobs(s, args.seeds_train, args.runs, args.overrides) for s in args.settings}
     every = [j for js in by_setting.values() for j in js.values()]
+    todo = [] if args.report else [j for j in every if j.run_dir.parent.name in args.variants]
     try:
-        if args.report:
-            done = {j: study.finished(j, args.seeds) for j in every}
-        else:
-            done = study.run_jobs(every, args.seeds, args.jobs, args.runs)
+        done = study.run_jobs(todo, args.seeds, args.jobs, args.runs) if todo else {}
+        done.update({j: study.finished(j, args.seeds) for j in every if j not in done})
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
@@ -351,10 +357,10 @@ def main() -> int:
     }
     unfinished = [j.run_dir.relative_to(args.runs).as_posix() for j in every if done[j] is None]
     if not any(seeds_by_setting.values()):
-        print(f"error: no training seed has every variant finished in {args.runs} "
-              f"({len(unfinished)} of {len(every)} jobs to run): run without --report",
-              file=sys.stderr)  # fmt: skip
-        return 1
+        print(f"{'error: ' if args.report else ''}{args.results} not written: no training seed "
+              f"has every variant finished in {args.runs} ({len(unfinished)} of {len(every)} "
+              "jobs to run; `--variants` runs some of them)", file=sys.stderr)  # fmt: skip
+        return 1 if args.report else 0
     seeds_by_setting = {k: v for k, v in seeds_by_setting.items() if v}
     reports, wheres = {}, {}
     for setting, seeds in seeds_by_setting.items():

@@ -179,3 +179,28 @@ def test_report_writes_the_finished_seeds_and_lists_the_rest(tmp_path, monkeypat
     assert ablations.main() == 1
     assert "no training seed has every variant finished" in capsys.readouterr().err
     assert not results.exists()
+
+
+def test_variants_run_only_their_jobs(tmp_path, monkeypatch, capsys):
+    """--variants runs those variants' jobs; RESULTS.md waits until a seed has all six."""
+    runs, results = tmp_path / "runs", tmp_path / "RESULTS.md"
+    ran = []
+
+    def run_jobs(jobs, eval_seeds, parallel, root):
+        ran.extend((j.run_dir.parent.name, j.seed) for j in jobs)
+        return {j: None for j in jobs}  # stands for reports: only their count matters here
+
+    monkeypatch.setattr(study, "run_jobs", run_jobs)
+    monkeypatch.setattr(study, "finished", lambda job, eval_seeds: None)
+    argv = ["run.py", "--settings", "default", "--seeds-train", "1", "2", "--seeds", "4",
+            "--runs", str(runs), "--results", str(results), "--variants", "no_vae", "resnet"]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    assert ablations.main() == 0
+    assert ran == [("no_vae", 1), ("resnet", 1), ("no_vae", 2), ("resnet", 2)]
+    assert "not written: no training seed has every variant finished" in capsys.readouterr().err
+    assert not results.exists()
+    monkeypatch.setattr(sys, "argv", [*argv[:-3], "--variants", "vae"])
+    with pytest.raises(SystemExit):  # argparse: not a variant, with the valid names
+        ablations.main()
+    err = capsys.readouterr().err
+    assert "invalid choice: 'vae'" in err and "no_pose_aug" in err
