@@ -42,6 +42,7 @@ import dataclasses
 import shutil
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/, for study.py
@@ -258,7 +259,7 @@ def results_markdown(
     eval_seeds: int,
     overrides,
     wall_s: float,
-    unfinished: list[str] = (),
+    unfinished: Sequence[str] = (),
 ) -> tuple[str, dict]:
     """RESULTS.md above the reading mark and its numbers, from setting -> variant -> each
     training seed's report.json (and where.json), over setting -> its training seeds; with
@@ -295,9 +296,8 @@ def results_markdown(
         lines += [
             "## Not finished",
             "",
-            f"{len(unfinished)} jobs are still to run (`--report` wrote the tables above from "
-            "the finished ones; a setting appears over the training seeds whose every variant "
-            "is finished):",
+            f"{len(unfinished)} jobs are still to run. The tables above are of the finished "
+            "ones: a setting over the training seeds whose every variant is finished.",
             "",
             *_unfinished_lines(unfinished),
             "",
