@@ -29,7 +29,7 @@ eval: $(STAMP)
 # The paper's ablation study: the model and its five ablations, training seeds 0 1 2 each, on
 # plain cloning and on the default (DAgger) recipe, eval --seeds 64 per run; resumes what is
 # done; writes experiments/ablations/RESULTS.md and its figures. 36 jobs; on the 2-core CPU a
-# plain job took 12 to 34 min and a default one 27 to 32; twelve plain jobs took 13 min on one
+# plain job took 12 to 34 min and a default one 27 to 34; twelve plain jobs took 13 min on one
 # H200 with ABLATION_ARGS="--jobs 6".
 ablations: $(STAMP)
 	$(BIN)/python experiments/ablations/run.py $(ABLATION_ARGS)

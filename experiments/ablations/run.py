@@ -31,7 +31,7 @@ still to run: `--variants` runs only those variants' jobs (a study spread over m
 `--report` runs none.
 
 The whole study is 36 jobs. A plain job took 12 to 34 min on the 2-core CPU, and twelve of
-them 13 min on one H200 with `--jobs 6`; a default job, 27 to 32 min on the CPU
+them 13 min on one H200 with `--jobs 6`; a default job, 27 to 34 min on the CPU
 (docs/benchmarks.md#ablations).
 """
 
