@@ -245,10 +245,9 @@ def where_markdown(wheres: dict[str, dict[str, list[dict]]], seeds_by_setting, w
 
 def _unfinished_lines(unfinished) -> list[str]:
     """One line per setting and training seed: the variants still to run."""
-    groups: dict[tuple[str, str], list[str]] = {}
-    for u in unfinished:
-        setting, variant, seed = u.split("/")
-        groups.setdefault((setting, seed.removeprefix("seed")), []).append(variant)
+    groups: dict[tuple[str, int], list[str]] = {}
+    for setting, variant, seed in unfinished:
+        groups.setdefault((setting, seed), []).append(variant)
     return [f"- `{s}`, training seed {seed}: {', '.join(vs)}" for (s, seed), vs in groups.items()]
 
 
@@ -259,12 +258,12 @@ def results_markdown(
     eval_seeds: int,
     overrides,
     wall_s: float,
-    unfinished: Sequence[str] = (),
+    unfinished: Sequence[tuple[str, str, int]] = (),
 ) -> tuple[str, dict]:
     """RESULTS.md above the reading mark and its numbers, from setting -> variant -> each
     training seed's report.json (and where.json), over setting -> its training seeds; with
-    `unfinished` (the jobs still to run, as `<setting>/<variant>/seed<S>`), a section that
-    lists them."""
+    `unfinished` (the jobs still to run, as (setting, variant, training seed)), a section
+    that lists them."""
     first = next(iter(next(iter(reports.values())).values()))[0]
     lines = [
         "# Ablation study",
@@ -344,34 +343,36 @@ def main() -> int:
     t0 = time.perf_counter()
     by_setting = {s: jobs(s, args.seeds_train, args.runs, args.overrides) for s in args.settings}
     every = [j for js in by_setting.values() for j in js.values()]
-    todo = [] if args.report else [j for j in every if j.run_dir.parent.name in args.variants]
+    todo = [] if args.report else [j for js in by_setting.values()
+                                   for (name, _), j in js.items() if name in args.variants]  # fmt: skip
     try:
         done = study.run_jobs(todo, args.seeds, args.jobs, args.runs) if todo else {}
         done.update({j: study.finished(j, args.seeds) for j in every if j not in done})
     except CalligraxError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    seeds_by_setting = {
+    complete = {
         setting: [s for s in args.seeds_train if all(done[js[v.name, s]] for v in VARIANTS)]
         for setting, js in by_setting.items()
     }
-    unfinished = [j.run_dir.relative_to(args.runs).as_posix() for j in every if done[j] is None]
-    if not any(seeds_by_setting.values()):
+    seeds_by_setting = {setting: seeds for setting, seeds in complete.items() if seeds}
+    unfinished = [(setting, name, s) for setting, js in by_setting.items()
+                  for (name, s), j in js.items() if done[j] is None]  # fmt: skip
+    if not seeds_by_setting:
         print(f"{'error: ' if args.report else ''}{args.results} not written: no training seed "
               f"has every variant finished in {args.runs} ({len(unfinished)} of {len(every)} "
               "jobs to run; `--variants` runs some of them)", file=sys.stderr)  # fmt: skip
         return 1 if args.report else 0
-    seeds_by_setting = {k: v for k, v in seeds_by_setting.items() if v}
     reports, wheres = {}, {}
     for setting, seeds in seeds_by_setting.items():
         js = by_setting[setting]
         reports[setting] = {v.name: [done[js[v.name, s]] for s in seeds] for v in VARIANTS}
         wheres[setting] = {v.name: [study.where(js[v.name, s].run_dir) for s in seeds]
                            for v in VARIANTS}  # fmt: skip
+        fig_dir = args.results.parent / "figures" / setting
+        fig_dir.mkdir(parents=True, exist_ok=True)
         for v in VARIANTS:
             src = js[v.name, seeds[0]].run_dir / "eval" / "figures"
-            fig_dir = args.results.parent / "figures" / setting
-            fig_dir.mkdir(parents=True, exist_ok=True)
             for fig in ("canvases", "xy"):
                 shutil.copyfile(src / f"{fig}.png", fig_dir / f"{v.name}_{fig}.png")
     text, numbers = results_markdown(
@@ -381,7 +382,8 @@ def main() -> int:
     write_results(args.results, text)
     io.write_json(args.runs / "ablations.json", {"seeds": args.seeds,
                   "seeds_train": seeds_by_setting, "overrides": args.overrides,
-                  "numbers": numbers, "where": wheres, "unfinished": unfinished})  # fmt: skip
+                  "numbers": numbers, "where": wheres,
+                  "unfinished": [f"{s}/{v}/seed{n}" for s, v, n in unfinished]})  # fmt: skip
     print(f"wrote {args.results}")
     return 0
 

@@ -98,6 +98,14 @@ def test_results_markdown_from_fake_reports():
     assert "Training seeds 0, 1." in text and "## Not finished" not in text
 
 
+def _write_figures(job, data: bytes) -> None:
+    """The two figures of `job`'s evaluation, each holding `data`."""
+    figs = job.run_dir / "eval" / "figures"
+    figs.mkdir(parents=True, exist_ok=True)
+    for fig in ("canvases", "xy"):
+        (figs / f"{fig}.png").write_bytes(data)
+
+
 def test_results_keep_the_reading(tmp_path):
     path = tmp_path / "RESULTS.md"
     ablations.write_results(path, "# new tables\n")
@@ -115,10 +123,7 @@ def test_main_writes_results_figures_and_numbers(tmp_path, monkeypatch):
         assert (eval_seeds, parallel, root) == (4, 6, runs) and len(jobs) == 6 * 2
         out = {}
         for job in jobs:
-            figs = job.run_dir / "eval" / "figures"
-            figs.mkdir(parents=True)
-            for fig in ("canvases", "xy"):
-                (figs / f"{fig}.png").write_bytes(f"{job.run_dir.parent.name} {job.seed}".encode())
+            _write_figures(job, f"{job.run_dir.parent.name} {job.seed}".encode())
             out[job] = reports[job.run_dir.parent.name][job.seed - 1]
         return out
 
@@ -146,10 +151,7 @@ def test_report_writes_the_finished_seeds_and_lists_the_rest(tmp_path, monkeypat
         setting, name = job.run_dir.parent.parent.name, job.run_dir.parent.name
         if setting == "default" and name != "model" or (job.seed == 2 and name == "no_vae"):
             return None
-        figs = job.run_dir / "eval" / "figures"
-        figs.mkdir(parents=True, exist_ok=True)
-        for fig in ("canvases", "xy"):
-            (figs / f"{fig}.png").write_bytes(b"png")
+        _write_figures(job, b"png")
         return reports[name][job.seed % 2]
 
     def no_training(*args):
